@@ -1,0 +1,26 @@
+"""Grad+CEM, CEM and Grad planners and the optimiser they share."""
+
+from gradcem_torchrl.planners.ascent import ActionAscent
+from gradcem_torchrl.planners.base import SequencePlanner
+from gradcem_torchrl.planners.objective import DirectRollout, env_objective
+from gradcem_torchrl.planners.planners import CEMPlanner, GradCEMPlanner, GradPlanner
+from gradcem_torchrl.planners.search import (
+    NonDifferentiableObjectiveError,
+    Objective,
+    SearchConfig,
+    optimize_sequences,
+)
+
+__all__ = [
+    "ActionAscent",
+    "CEMPlanner",
+    "DirectRollout",
+    "GradCEMPlanner",
+    "GradPlanner",
+    "NonDifferentiableObjectiveError",
+    "Objective",
+    "SearchConfig",
+    "SequencePlanner",
+    "env_objective",
+    "optimize_sequences",
+]

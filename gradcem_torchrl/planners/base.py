@@ -1,0 +1,132 @@
+"""What the three planners share: the TorchRL contract, bounds and the warm start."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Bounded
+from torchrl.envs import EnvBase
+from torchrl.modules.planners import MPCPlannerBase
+
+from gradcem_torchrl.planners.objective import env_objective
+from gradcem_torchrl.planners.search import SearchConfig, optimize_sequences
+
+__all__ = ["SequencePlanner"]
+
+Bounds = Literal["clamp", "none"]
+
+
+class SequencePlanner(MPCPlannerBase):
+    """An MPC planner that optimises open-loop action sequences with :func:`optimize_sequences`.
+
+    Subclasses only choose the :class:`SearchConfig`. See :class:`GradCEMPlanner` for the
+    arguments.
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        planning_horizon: int,
+        search: SearchConfig,
+        *,
+        init_std: float = 1.0,
+        warm_start: bool = False,
+        bounds: Bounds = "clamp",
+        reward_key: NestedKey = ("next", "reward"),
+        action_key: NestedKey = "action",
+        reset_key: NestedKey = "is_init",
+    ) -> None:
+        if planning_horizon < 1:
+            raise ValueError(
+                f"planning_horizon must be a positive integer, got {planning_horizon}."
+            )
+        if init_std <= 0:
+            raise ValueError(f"init_std must be positive, got {init_std}.")
+        if bounds not in ("clamp", "none"):
+            raise ValueError(f"Unknown bounds mode {bounds!r}: use 'clamp' or 'none'.")
+        super().__init__(env=env, action_key=action_key)
+        action_shape = self.action_spec.shape[len(env.batch_size) :]
+        if len(action_shape) != 1:
+            raise ValueError(
+                f"Planners expect a flat action vector, got an action spec of shape "
+                f"{tuple(self.action_spec.shape)} for env batch size {tuple(env.batch_size)}."
+            )
+        self.planning_horizon = planning_horizon
+        self.search = search
+        self.init_std = init_std
+        self.warm_start = warm_start
+        self.reward_key = reward_key
+        self.reset_key = reset_key
+        self._action_dim = action_shape[0]
+        low, high, centre = self._bounds(bounds)
+        self.register_buffer("_low", low, persistent=False)
+        self.register_buffer("_high", high, persistent=False)
+        self.register_buffer("_centre", centre, persistent=False)
+        self._previous_mean: Tensor | None = None
+        self.last_plan: TensorDict | None = None
+        """The last call's plan: ``action_sequence``, ``return``, ``mean``, ``std``, and the
+        per-iteration ``iteration_best_return`` / ``iteration_mean_return``."""
+
+    @property
+    def num_candidates(self) -> int:
+        return self.search.num_candidates
+
+    @property
+    def top_k(self) -> int:
+        return self.search.top_k
+
+    @property
+    def optim_steps(self) -> int:
+        return self.search.iterations
+
+    def reset(self) -> None:
+        """Forgets the previous plan: call at episode start when warm starting."""
+        self._previous_mean = None
+        self.last_plan = None
+
+    def planning(self, tensordict: TensorDictBase) -> Tensor:
+        mean, std = self._initial_distribution(tensordict)
+        objective = env_objective(
+            self.env, tensordict, reward_key=self.reward_key, action_key=self.action_key
+        )
+        plan = optimize_sequences(objective, mean, std, self.search, low=self._low, high=self._high)
+        self.last_plan = plan
+        if self.warm_start:
+            self._previous_mean = plan["mean"]
+        return plan["action_sequence"][..., 0, :]
+
+    @property
+    def action_key(self) -> NestedKey:
+        return self.out_keys[0]
+
+    def _initial_distribution(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """The Gaussian a call starts from, ``[*batch, H, A]``; warm start shifts the last mean."""
+        shape = (*tensordict.batch_size, self.planning_horizon, self._action_dim)
+        dtype = self.action_spec.dtype
+        mean = self._centre.to(dtype).expand(shape)
+        std = torch.full(shape, self.init_std, dtype=dtype, device=mean.device)
+        previous = self._previous_mean
+        if not self.warm_start or previous is None or previous.shape != mean.shape:
+            return mean.clone(), std
+        # Shift by one step: the plan's tail becomes the head, the last step starts afresh.
+        shifted = torch.cat([previous[..., 1:, :], mean[..., -1:, :]], dim=-2)
+        started = tensordict.get(self.reset_key, None)
+        if started is not None:
+            started = started.reshape(*tensordict.batch_size, 1, 1)
+            shifted = torch.where(started, mean, shifted)
+        return shifted, std
+
+    def _bounds(self, mode: Bounds) -> tuple[Tensor | None, Tensor | None, Tensor]:
+        spec = self.action_spec
+        dtype, device = spec.dtype, spec.device
+        if not isinstance(spec, Bounded):
+            return None, None, torch.zeros(self._action_dim, dtype=dtype, device=device)
+        low = spec.space.low.reshape(-1, self._action_dim)[0]
+        high = spec.space.high.reshape(-1, self._action_dim)[0]
+        centre = (low + high) / 2
+        if mode == "none":
+            return None, None, centre
+        return low, high, centre

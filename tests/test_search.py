@@ -1,0 +1,165 @@
+"""The optimiser on analytic objectives: no environment involved."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gradcem_torchrl.planners import ActionAscent, SearchConfig, optimize_sequences
+
+
+def quadratic(target: torch.Tensor):
+    """Returns of ``[*b, G, H, A]`` sequences: ``−‖a − target‖²`` summed over steps."""
+    return lambda actions: -((actions - target) ** 2).sum((-2, -1))
+
+
+class Counting:
+    def __init__(self, objective) -> None:
+        self.objective = objective
+        self.calls = 0
+
+    def __call__(self, actions):
+        self.calls += 1
+        return self.objective(actions)
+
+
+def run(config: SearchConfig, objective, shape=(5, 4), seed: int = 0, **kwargs):
+    torch.manual_seed(seed)
+    return optimize_sequences(objective, torch.zeros(shape), torch.ones(shape), config, **kwargs)
+
+
+def test_lr_zero_grad_cem_is_cem_with_elites_kept():
+    objective = quadratic(torch.tensor([0.3, -0.2, 0.5, 0.1]))
+    grad_cem = run(SearchConfig(20, 4, 8, grad_steps=1, lr=0.0, optimizer="sgd"), objective)
+    cem = run(SearchConfig(20, 4, 8, grad_steps=0, resample="bottom"), objective)
+    for key in ("action_sequence", "return", "mean", "std", "iteration_best_return"):
+        torch.testing.assert_close(grad_cem[key], cem[key], rtol=0, atol=0)
+
+
+def test_grad_cem_beats_cem_in_high_dimension_at_equal_budget():
+    # A smooth 20-D objective: CEM's population of 20 cannot resolve it in 10 iterations.
+    target = torch.linspace(-0.8, 0.8, 20)
+    objective = quadratic(target)
+    budget = dict(num_candidates=20, top_k=4, iterations=10)
+    gaps = []
+    for seed in range(5):
+        grad_cem = run(SearchConfig(**budget, grad_steps=1), objective, shape=(10, 20), seed=seed)
+        cem = run(SearchConfig(**budget, grad_steps=0, resample="all"), objective, (10, 20), seed)
+        gaps.append(float(grad_cem["return"] - cem["return"]))
+    assert min(gaps) > 0
+    assert sum(gaps) / len(gaps) > 10.0
+
+
+def test_returned_sequence_was_evaluated_and_is_the_best_seen():
+    objective = quadratic(torch.tensor([0.5, -0.5, 0.2, 0.0]))
+    for rank in ("rescore", "stale"):
+        plan = run(SearchConfig(16, 3, 6, rank=rank), objective)
+        torch.testing.assert_close(objective(plan["action_sequence"][None])[0], plan["return"])
+        assert plan["return"] >= plan["iteration_best_return"].max()
+
+
+def test_rank_modes_cost_and_batching():
+    objective = Counting(quadratic(torch.zeros(4)))
+    run(SearchConfig(10, 2, 5, rank="rescore"), objective, shape=(3, 2, 5, 4))
+    assert objective.calls == 10  # one gradient evaluation + one rescore per iteration
+    objective.calls = 0
+    plan = run(SearchConfig(10, 2, 5, rank="stale"), objective, shape=(3, 2, 5, 4))
+    assert objective.calls == 5
+    assert plan["action_sequence"].shape == (3, 2, 5, 4)
+    assert plan["iteration_best_return"].shape == (3, 2, 5)
+
+
+def test_grad_without_resampling_evaluates_once_more_at_the_end_only():
+    objective = Counting(quadratic(torch.zeros(4)))
+    run(SearchConfig(10, 1, 6, resample="none"), objective)
+    assert objective.calls == 7
+
+
+def test_top_k_one_gives_no_nan():
+    plan = run(SearchConfig(10, 1, 5, grad_steps=0, resample="all"), quadratic(torch.ones(4)))
+    assert torch.isfinite(plan["mean"]).all() and torch.isfinite(plan["std"]).all()
+    assert (plan["std"] == 0).all()
+    floored = run(SearchConfig(10, 1, 5, grad_steps=0, min_std=0.05), quadratic(torch.ones(4)))
+    assert (floored["std"] == 0.05).all()
+
+
+def test_bounds_are_respected_by_every_candidate():
+    seen = []
+
+    def objective(actions):
+        seen.append(actions.detach().clone())
+        return quadratic(torch.full((4,), 3.0))(actions)
+
+    low, high = -torch.ones(4), 0.5 * torch.ones(4)
+    plan = run(SearchConfig(12, 3, 4, lr=1.0, optimizer="sgd"), objective, low=low, high=high)
+    population = torch.cat(seen)
+    assert (population >= low).all() and (population <= high).all()
+    assert torch.allclose(plan["action_sequence"], high.expand(5, 4), atol=1e-3)
+
+
+def test_nan_returns_are_reported():
+    def objective(actions):
+        returns = quadratic(torch.zeros(4))(actions)
+        return torch.where(actions[..., 0, 0] > 0, torch.nan, returns)
+
+    with pytest.raises(FloatingPointError, match="NaN for"):
+        run(SearchConfig(10, 2, 3, grad_steps=0), objective)
+
+
+def test_objective_with_wrong_shape_is_reported():
+    with pytest.raises(ValueError, match=r"\[\*batch, G\]"):
+        run(SearchConfig(10, 2, 3, grad_steps=0), lambda actions: actions.sum(-1))
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(top_k=0), "top_k must be at least 1"),
+        (dict(top_k=10), "must be smaller than num_candidates"),
+        (dict(top_k=12), "must be smaller than num_candidates"),
+        (dict(iterations=0), "must be positive"),
+        (dict(grad_steps=-1), "grad_steps"),
+        (dict(rank="best"), "Unknown rank mode"),
+        (dict(max_grad_norm=0.0), "max_grad_norm"),
+        (dict(resample="none", grad_steps=0), "does nothing"),
+    ],
+)
+def test_bad_search_configs(kwargs, message):
+    base = dict(num_candidates=10, top_k=2, iterations=3)
+    with pytest.raises(ValueError, match=message):
+        SearchConfig(**{**base, **kwargs})
+
+
+@pytest.mark.parametrize("kind", ["sgd", "rmsprop", "adam"])
+def test_ascent_matches_torch_optimisers(kind):
+    torch.manual_seed(0)
+    start = torch.randn(2, 6, 5, 3, dtype=torch.float64)
+    grads = [torch.randn_like(start) for _ in range(4)]
+    ours, ascent = start.clone(), ActionAscent(kind, 0.05, start)
+    theirs = start.clone().requires_grad_(True)
+    optimiser = {"sgd": torch.optim.SGD, "rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}
+    reference = optimiser[kind]([theirs], lr=0.05, maximize=True)
+    for grad in grads:
+        ours = ascent.step(ours, grad)
+        theirs.grad = grad.clone()
+        reference.step()
+    torch.testing.assert_close(ours, theirs.detach(), rtol=1e-10, atol=1e-12)
+
+
+def test_ascent_reset_forgets_only_the_replaced_candidates():
+    start = torch.zeros(1, 4, 2, 1)
+    ascent = ActionAscent("adam", 0.1, start)
+    first = ascent.step(start, torch.ones_like(start))
+    ascent.reset(torch.tensor([[1, 3]]))
+    second = ascent.step(first, 2 * torch.ones_like(start)) - first
+    # Replaced candidates restart Adam's bias correction: their step is the first step again.
+    torch.testing.assert_close(second[:, [1, 3]], first[:, [1, 3]])
+    assert not torch.allclose(second[:, [0, 2]], first[:, [0, 2]])
+
+
+def test_gradient_clipping_bounds_each_time_step():
+    from gradcem_torchrl.planners.ascent import clip_per_step
+
+    grad = torch.tensor([[3.0, 4.0], [0.3, 0.4]])
+    clipped = clip_per_step(grad, 1.0)
+    torch.testing.assert_close(clipped.norm(dim=-1), torch.tensor([1.0, 0.5]), atol=1e-5, rtol=0)
