@@ -1,0 +1,26 @@
+# One command each: `make demo` (set up + main job), `make test` (set up + tests).
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test lint
+
+$(STAMP): pyproject.toml constraints.txt
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[dev]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: setup
+	$(PY) -m pipelines.toy --experiment dims --preset demo --out runs/demo-dims
+	$(PY) -m pipelines.toy --experiment obstacles --preset demo --out runs/demo-obstacles
+
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+test: lint
+	MPLBACKEND=Agg $(PY) -m pytest
