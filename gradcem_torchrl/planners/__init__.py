@@ -2,6 +2,7 @@
 
 from gradcem_torchrl.planners.ascent import ActionAscent
 from gradcem_torchrl.planners.base import SequencePlanner
+from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig, make_planner
 from gradcem_torchrl.planners.objective import DirectRollout, env_objective
 from gradcem_torchrl.planners.planners import CEMPlanner, GradCEMPlanner, GradPlanner
 from gradcem_torchrl.planners.search import (
@@ -12,6 +13,7 @@ from gradcem_torchrl.planners.search import (
 )
 
 __all__ = [
+    "PLANNER_NAMES",
     "ActionAscent",
     "CEMPlanner",
     "DirectRollout",
@@ -19,8 +21,10 @@ __all__ = [
     "GradPlanner",
     "NonDifferentiableObjectiveError",
     "Objective",
+    "PlannerConfig",
     "SearchConfig",
     "SequencePlanner",
     "env_objective",
+    "make_planner",
     "optimize_sequences",
 ]

@@ -1,0 +1,1 @@
+"""The paper's experiments as library functions; ``pipelines/`` holds their command lines."""

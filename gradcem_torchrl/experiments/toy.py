@@ -1,0 +1,166 @@
+"""Figure 3 of the paper: CEM vs Grad vs Grad+CEM on the point-mass toy environment.
+
+Fig. 3a sweeps the dimension ``D`` with one obstacle; Fig. 3b sweeps the obstacle grid
+size ``N`` (``N²`` hard-contact obstacles) at ``D = 2``. Each point is ``runs`` independent
+planning runs, batched: the planners plan for all runs at once (batch ``[runs]``), which
+is exactly ``runs`` separate runs with other random draws.
+
+Two ways to act (``mode``): ``open_loop`` plans once from the start and executes the
+whole plan (what the authors did); ``mpc`` replans at every step with a warm start and
+executes only the first action (receding horizon).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from gradcem_torchrl.envs import PointMassEnv
+from gradcem_torchrl.planners import PlannerConfig, make_planner
+
+__all__ = [
+    "CellResult",
+    "ToyConfig",
+    "execute",
+    "make_env",
+    "run_cell",
+    "run_experiment",
+    "sweep",
+]
+
+Experiment = Literal["dims", "obstacles"]
+Mode = Literal["open_loop", "mpc"]
+Variant = Literal["paper", "reference"]
+
+
+@dataclass(frozen=True)
+class ToyConfig:
+    """One Figure 3 experiment. Defaults are the paper's (T=10, G=20, K=4, J=1, H=50)."""
+
+    experiment: Experiment = "dims"
+    """``dims`` (Fig. 3a: single obstacle, sweep D) or ``obstacles`` (Fig. 3b: D=2, sweep N)."""
+    variant: Variant = "reference"
+    """``reference`` (the authors' released code) or ``paper`` (the paper's linear spring)."""
+    mode: Mode = "open_loop"
+    """``open_loop``: one plan per run, executed whole; ``mpc``: replan every step."""
+    dims: tuple[int, ...] = tuple(range(2, 21))
+    """D values of the ``dims`` experiment."""
+    grid_sizes: tuple[int, ...] = tuple(range(5, 11))
+    """N values of the ``obstacles`` experiment (N×N obstacles)."""
+    runs: int = 50
+    """Independent runs per point (the paper's seeds)."""
+    planners: tuple[str, ...] = ("cem", "grad", "gradcem")
+    """Planners compared, each with the budget ``planner``."""
+    planner: PlannerConfig = field(
+        default_factory=lambda: PlannerConfig(horizon=50, candidates=20, top_k=4, iterations=10)
+    )
+    """Shared budget and gradient settings; its ``name`` is replaced per planner."""
+    obstacle_seed: int = 0
+    """Seed of the obstacle-grid jitter."""
+    seed: int = 0
+    """Seed of the planners' sampling; each (point, planner) starts from it."""
+
+    def __post_init__(self) -> None:
+        if self.experiment not in ("dims", "obstacles"):
+            raise ValueError(f"Unknown experiment {self.experiment!r}: use 'dims' or 'obstacles'.")
+        if self.mode not in ("open_loop", "mpc"):
+            raise ValueError(f"Unknown mode {self.mode!r}: use 'open_loop' or 'mpc'.")
+        if self.runs < 1:
+            raise ValueError(f"runs must be positive, got {self.runs}.")
+        if not self.x_values:
+            raise ValueError(f"No {self.x_name} values to sweep.")
+        if not self.planners:
+            raise ValueError("No planners to compare.")
+
+    @property
+    def x_name(self) -> str:
+        return "dims" if self.experiment == "dims" else "grid_size"
+
+    @property
+    def x_values(self) -> tuple[int, ...]:
+        return self.dims if self.experiment == "dims" else self.grid_sizes
+
+
+@dataclass(frozen=True)
+class CellResult:
+    """The runs of one planner at one point of the sweep."""
+
+    planner: str
+    x: int
+    returns: list[float]
+    wall_time_s: float
+    positions: torch.Tensor = field(repr=False)
+    """Executed trajectories ``[runs, H + 1, D]``."""
+
+    def summary(self) -> dict[str, float | int | list[float]]:
+        returns = torch.tensor(self.returns, dtype=torch.float64)
+        std = float(returns.std(correction=0))
+        return {
+            "x": self.x,
+            "mean": float(returns.mean()),
+            "std": std,
+            "sem": std / len(self.returns) ** 0.5,
+            "wall_time_s": self.wall_time_s,
+            "returns": self.returns,
+        }
+
+
+def make_env(config: ToyConfig, x: int) -> PointMassEnv:
+    """The environment at point ``x`` of the sweep (D, or the grid size N)."""
+    horizon = config.planner.horizon
+    if config.experiment == "dims":
+        return PointMassEnv.single_obstacle(dims=x, variant=config.variant, horizon=horizon)
+    return PointMassEnv.obstacle_grid(
+        x, variant=config.variant, seed=config.obstacle_seed, horizon=horizon
+    )
+
+
+def execute(planner: torch.nn.Module, env: PointMassEnv, mode: Mode, runs: int) -> TensorDictBase:
+    """Runs ``runs`` episodes in the real environment; returns the rollout ``[runs, H]``."""
+    start = env.reset(TensorDict(batch_size=[runs]))
+    planner.reset()
+    with torch.no_grad():
+        if mode == "mpc":
+            return env.rollout(env.horizon, planner, auto_reset=False, tensordict=start)
+        planner(start.clone())
+        plan = planner.last_plan["action_sequence"]  # [runs, H, D]
+        steps = list(plan.unbind(-2))
+        return env.rollout(env.horizon, actions=steps, auto_reset=False, tensordict=start)
+
+
+def run_cell(config: ToyConfig, name: str, x: int) -> CellResult:
+    """All runs of planner ``name`` at point ``x``."""
+    env = make_env(config, x)
+    planner = make_planner(replace(config.planner, name=name, warm_start=config.mode == "mpc"), env)
+    torch.manual_seed(config.seed)
+    begin = time.perf_counter()
+    rollout = execute(planner, env, config.mode, config.runs)
+    wall = time.perf_counter() - begin
+    returns = rollout["next", "reward"].sum((-2, -1))  # [runs]
+    positions = torch.cat([rollout["position"][:, :1], rollout["next", "position"]], dim=1)
+    return CellResult(name, x, returns.tolist(), wall, positions)
+
+
+def sweep(config: ToyConfig) -> Iterator[tuple[str, int]]:
+    """The (planner, x) cells of an experiment, in run order."""
+    for x in config.x_values:
+        for name in config.planners:
+            yield name, x
+
+
+def run_experiment(
+    config: ToyConfig, on_cell: Callable[[CellResult], None] | None = None
+) -> list[CellResult]:
+    """Runs every cell of the experiment; ``on_cell`` sees each result as it arrives."""
+    results = []
+    for name, x in sweep(config):
+        result = run_cell(config, name, x)
+        results.append(result)
+        if on_cell is not None:
+            on_cell(result)
+    return results

@@ -1,0 +1,129 @@
+"""Figure 3 of Bharadhwaj et al. (L4DC 2020): CEM vs Grad vs Grad+CEM on the toy task.
+
+One command per figure::
+
+    python -m pipelines.toy --experiment dims --out runs/fig3a        # Fig. 3a
+    python -m pipelines.toy --experiment obstacles --out runs/fig3b   # Fig. 3b
+
+Writes ``results.json`` (per planner and x: mean, std, standard error and wall time of
+the total reward, plus the configuration), ``reward.png`` (the figure) and
+``trajectories.png`` (executed paths at the first x, as in Figs. 2 and 4).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import torch
+import torchrl
+from tqdm import tqdm
+
+from gradcem_torchrl import __version__
+from gradcem_torchrl.experiments.plots import plot_sweep, plot_trajectories
+from gradcem_torchrl.experiments.toy import CellResult, ToyConfig, make_env, run_experiment
+from gradcem_torchrl.planners import PLANNER_NAMES, PlannerConfig
+
+PAPER = ToyConfig()
+PRESETS: dict[str, ToyConfig] = {
+    "paper": PAPER,
+    # A few minutes on 2 CPU cores: every other D and N, 20 runs per point.
+    "demo": replace(PAPER, dims=(2, 5, 10, 15, 20), grid_sizes=(5, 7, 9), runs=20),
+    # Seconds: for tests and for checking an installation.
+    "debug": replace(
+        PAPER,
+        dims=(2, 3),
+        grid_sizes=(2, 3),
+        runs=3,
+        planner=PlannerConfig(horizon=10, candidates=6, top_k=2, iterations=2),
+    ),
+}
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    parser.add_argument("--experiment", choices=("dims", "obstacles"), default="dims")
+    parser.add_argument("--variant", choices=("reference", "paper"), default="reference")
+    parser.add_argument("--mode", choices=("open_loop", "mpc"), default="open_loop")
+    parser.add_argument("--dims", type=int, nargs="+", help="D values (Fig. 3a)")
+    parser.add_argument("--num-obstacles", type=int, nargs="+", help="grid sizes N (Fig. 3b)")
+    parser.add_argument("--seeds", type=int, help="runs per point")
+    parser.add_argument("--planners", nargs="+", choices=PLANNER_NAMES)
+    parser.add_argument("--optimizer", choices=("sgd", "rmsprop", "adam"))
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--rank", choices=("rescore", "stale"))
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    args = parser.parse_args(argv)
+    preset = PRESETS[args.preset]
+    gradient = {k: getattr(args, k) for k in ("optimizer", "lr", "rank")}
+    overrides = {
+        "dims": tuple(args.dims) if args.dims else None,
+        "grid_sizes": tuple(args.num_obstacles) if args.num_obstacles else None,
+        "runs": args.seeds,
+        "planners": tuple(args.planners) if args.planners else None,
+        "seed": args.seed,
+    }
+    config = replace(
+        preset,
+        experiment=args.experiment,
+        variant=args.variant,
+        mode=args.mode,
+        planner=replace(preset.planner, **{k: v for k, v in gradient.items() if v is not None}),
+        **{k: v for k, v in overrides.items() if v is not None},
+    )
+    return config, args.out
+
+
+def report(config: ToyConfig, results: list[CellResult]) -> dict:
+    """The JSON document of a finished experiment."""
+    summaries: dict[str, list] = {name: [] for name in config.planners}
+    for result in results:
+        summaries[result.planner].append(result.summary())
+    return {
+        "config": asdict(config),
+        "x_name": config.x_name,
+        "results": summaries,
+        "environment": {
+            "gradcem_torchrl": __version__,
+            "torch": torch.__version__,
+            "torchrl": torchrl.__version__,
+            "python": platform.python_version(),
+            "torch_threads": torch.get_num_threads(),
+        },
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    config, out = parse_args(argv)
+    out.mkdir(parents=True, exist_ok=True)
+    cells = len(config.x_values) * len(config.planners)
+    with tqdm(total=cells, desc=f"{config.experiment}/{config.mode}", unit="cell") as bar:
+
+        def on_cell(result: CellResult) -> None:
+            summary = result.summary()
+            bar.set_postfix_str(f"{result.planner}@{result.x}: {summary['mean']:.3f}")
+            bar.update()
+
+        results = run_experiment(config, on_cell)
+    document = report(config, results)
+    (out / "results.json").write_text(json.dumps(document, indent=2))
+    title = f"{config.experiment}, {config.variant} variant, {config.mode}, {config.runs} runs"
+    plot_sweep(document["results"], config.x_name, out / "reward.png", title=title)
+    first = config.x_values[0]
+    paths = {r.planner: r.positions for r in results if r.x == first}
+    plot_trajectories(make_env(config, first), paths, out / "trajectories.png")
+    for name, points in document["results"].items():
+        line = "  ".join(f"{p['x']}:{p['mean']:.3f}±{p['std']:.3f}" for p in points)
+        print(f"{name:>8}  {line}")
+    print(f"wrote {out / 'results.json'}, {out / 'reward.png'}, {out / 'trajectories.png'}")
+    return document
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,77 @@
+"""The Figure 3 pipelines end to end on the debug preset."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from gradcem_torchrl import PlannerConfig, PointMassEnv, make_planner
+from gradcem_torchrl.experiments.toy import ToyConfig, run_cell
+from pipelines import toy
+
+
+@pytest.mark.parametrize("experiment", ["dims", "obstacles"])
+@pytest.mark.parametrize("mode", ["open_loop", "mpc"])
+def test_each_figure_pipeline_runs_end_to_end(tmp_path, experiment, mode):
+    out = tmp_path / f"{experiment}-{mode}"
+    document = toy.main(
+        ["--preset", "debug", "--experiment", experiment, "--mode", mode, "--out", str(out)]
+    )
+    saved = json.loads((out / "results.json").read_text())
+    assert saved == json.loads(json.dumps(document))
+    x_values = [2, 3]
+    assert saved["x_name"] == ("dims" if experiment == "dims" else "grid_size")
+    assert set(saved["results"]) == {"cem", "grad", "gradcem"}
+    for points in saved["results"].values():
+        assert [p["x"] for p in points] == x_values
+        for point in points:
+            assert len(point["returns"]) == 3
+            assert point["sem"] == pytest.approx(point["std"] / 3**0.5)
+            assert point["wall_time_s"] > 0
+            assert all(r <= 0 for r in point["returns"])  # the reward is −‖p − 1‖²
+    assert saved["config"]["mode"] == mode
+    for image in ("reward.png", "trajectories.png"):
+        assert (out / image).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_overrides_the_preset_without_touching_it():
+    config, out = toy.parse_args(
+        ["--preset", "debug", "--dims", "4", "7", "--seeds", "2", "--lr", "0.3", "--out", "x"]
+    )
+    assert config.dims == (4, 7) and config.runs == 2 and config.planner.lr == 0.3
+    assert str(out) == "x"
+    assert toy.PRESETS["debug"].planner.lr == 0.1
+    assert toy.PRESETS["paper"].runs == 50 and toy.PRESETS["paper"].dims == tuple(range(2, 21))
+
+
+def test_reported_return_is_the_return_executed_in_the_environment():
+    config = ToyConfig(
+        dims=(3,), runs=4, planner=PlannerConfig(horizon=50, candidates=10, top_k=2, iterations=3)
+    )
+    result = run_cell(config, "gradcem", 3)
+    assert result.positions.shape == (4, 51, 3)
+    env = PointMassEnv.single_obstacle(dims=3)
+    final = result.positions[:, -2]  # the position the sparse reward is paid on (step H − 1)
+    expected = -((final - 1) ** 2).sum(-1)
+    assert result.returns == pytest.approx(expected.tolist(), abs=1e-5)
+    assert env.horizon == 50
+
+
+def test_bad_experiment_configs():
+    with pytest.raises(ValueError, match="Unknown experiment"):
+        ToyConfig(experiment="height")
+    with pytest.raises(ValueError, match="runs must be positive"):
+        ToyConfig(runs=0)
+    with pytest.raises(ValueError, match="No dims values"):
+        ToyConfig(dims=())
+    with pytest.raises(SystemExit):
+        toy.parse_args(["--experiment", "dims"])  # --out is required
+
+
+def test_factory_builds_each_planner_and_rejects_unknown_names():
+    env = PointMassEnv.single_obstacle(dims=2)
+    names = {n: type(make_planner(PlannerConfig(name=n), env)).__name__ for n in ("cem", "grad")}
+    assert names == {"cem": "CEMPlanner", "grad": "GradPlanner"}
+    with pytest.raises(ValueError, match="Unknown planner"):
+        make_planner(PlannerConfig(name="mppi"), env)
