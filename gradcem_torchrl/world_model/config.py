@@ -1,0 +1,65 @@
+"""Configuration of the PlaNet world model and its loss."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+__all__ = ["WorldModelConfig"]
+
+
+@dataclass(frozen=True)
+class WorldModelConfig:
+    """Sizes and loss settings of the PlaNet RSSM. Defaults are PlaNet's (Hafner et al., 2019)."""
+
+    observation: Literal["pixels", "vector"] = "pixels"
+    """What the encoder reads: 64×64 RGB ``pixels`` or a state ``vector``."""
+    observation_dim: int = 0
+    """Length of the state vector (``vector`` observations only)."""
+    action_dim: int = 1
+    """Length of the action vector."""
+    belief_size: int = 200
+    """Deterministic GRU belief."""
+    state_size: int = 30
+    """Stochastic state (diagonal Gaussian)."""
+    hidden_size: int = 200
+    """Hidden units of the transition, posterior and reward networks."""
+    embedding_size: int = 1024
+    """Encoder output (the convolutional encoder gives 1024 for 64×64 images)."""
+    cnn_channels: int = 32
+    """Channels of the first convolution (doubled per layer)."""
+    min_std: float = 0.1
+    """Lower bound of the prior and posterior standard deviations."""
+    free_nats: float = 3.0
+    """KL below this many nats per step is not penalised."""
+    kl_weight: float = 1.0
+    """Weight of the KL term."""
+    reward_weight: float = 1.0
+    """Weight of the reward-prediction term."""
+    bit_depth: int = 5
+    """Pixels are quantised to this many bits, plus uniform dequantisation noise in training."""
+
+    def __post_init__(self) -> None:
+        if self.observation not in ("pixels", "vector"):
+            raise ValueError(
+                f"Unknown observation kind {self.observation!r}: 'pixels' or 'vector'."
+            )
+        if self.observation == "vector" and self.observation_dim < 1:
+            raise ValueError("A vector world model needs observation_dim >= 1.")
+        if self.observation == "pixels" and self.embedding_size != 32 * self.cnn_channels:
+            raise ValueError(
+                f"The convolutional encoder gives {32 * self.cnn_channels} features for 64×64 "
+                f"images with cnn_channels={self.cnn_channels}; set embedding_size to that."
+            )
+        for name in ("action_dim", "belief_size", "state_size", "hidden_size", "embedding_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
+        if not 1 <= self.bit_depth <= 8:
+            raise ValueError(f"bit_depth must be in 1..8, got {self.bit_depth}.")
+        if self.min_std <= 0 or self.free_nats < 0:
+            raise ValueError("min_std must be positive and free_nats non-negative.")
+
+    @property
+    def observation_key(self) -> str:
+        """The key the encoder reads and the decoder reconstructs."""
+        return "pixels" if self.observation == "pixels" else "observation"

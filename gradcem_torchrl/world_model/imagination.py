@@ -1,0 +1,93 @@
+"""The latent imagination environment the planners plan in."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+from torchrl.data import Composite, TensorSpec, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+from gradcem_torchrl.world_model.model import PlaNetWorldModel
+
+__all__ = ["LatentImaginationEnv"]
+
+
+class _ImaginedStep(nn.Module):
+    """One imagined step: the prior's next state (its mean, or a sample) and the reward mean."""
+
+    def __init__(self, model: PlaNetWorldModel, sample: bool) -> None:
+        super().__init__()
+        self.model = model
+        self.sample = sample
+
+    def forward(self, state: Tensor, belief: Tensor, action: Tensor) -> tuple[Tensor, ...]:
+        mean, std, belief = self.model.transition(state, belief, action)
+        state = mean + torch.randn_like(std) * std if self.sample else mean
+        return state, belief, self.model.reward(state, belief)
+
+
+class LatentImaginationEnv(ModelBasedEnvBase):
+    """A batch-unlocked model-based env over PlaNet's prior and reward head.
+
+    Its state is the latent ``("state", "belief")``; a step follows the prior (its mean by
+    default, so planning is deterministic) and pays the reward head's mean, never a
+    sample. It never terminates. :meth:`rollout_returns` is the direct, differentiable
+    latent rollout that the planners call instead of ``env.rollout``; both give the
+    same returns.
+
+    Args:
+        model (PlaNetWorldModel): the world model.
+        action_spec (TensorSpec): the real environment's action spec.
+
+    Keyword Args:
+        sample (bool): follow samples of the prior instead of its means. Defaults to ``False``.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> from gradcem_torchrl.world_model import WorldModelConfig
+        >>> model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=3, action_dim=2))
+        >>> env = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (2,)))
+        >>> start = env.reset(TensorDict(batch_size=[5]))
+        >>> env.rollout(4, auto_reset=False, tensordict=start)["next", "reward"].shape
+        torch.Size([5, 4, 1])
+        >>> env.rollout_returns(start, torch.zeros(5, 7, 12, 2)).shape
+        torch.Size([5, 7])
+    """
+
+    def __init__(
+        self, model: PlaNetWorldModel, action_spec: TensorSpec, *, sample: bool = False
+    ) -> None:
+        step = TensorDictModule(
+            _ImaginedStep(model, sample),
+            in_keys=["state", "belief", "action"],
+            out_keys=["state", "belief", "reward"],
+        )
+        device = next(model.parameters()).device
+        super().__init__(step, device=device, batch_size=torch.Size([]))
+        self.model = model
+        self.sample = sample
+        config = model.config
+        latent = Composite(
+            state=Unbounded((config.state_size,), device=device),
+            belief=Unbounded((config.belief_size,), device=device),
+            device=device,
+        )
+        self.observation_spec = latent.clone()
+        self.state_spec = latent.clone()
+        self.action_spec = action_spec.clone().to(device)
+        self.reward_spec = Unbounded((1,), device=device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        batch = tensordict.batch_size if tensordict is not None else self.batch_size
+        start = self.state_spec.zero(batch)
+        if tensordict is not None:
+            start.update(tensordict.select(*self.state_spec.keys(), strict=False))
+        return TensorDict(start, batch_size=batch, device=self.device)
+
+    def rollout_returns(self, tensordict: TensorDictBase, actions: Tensor) -> Tensor:
+        """Returns ``[*batch, G]`` of ``actions [*batch, G, H, A]`` from ``tensordict``'s latent."""
+        return self.model.imagine_returns(
+            tensordict.get("state"), tensordict.get("belief"), actions, sample=self.sample
+        )

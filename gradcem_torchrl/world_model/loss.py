@@ -1,0 +1,56 @@
+"""PlaNet's world-model objective: KL with free nats, reconstruction and reward."""
+
+from __future__ import annotations
+
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torch.distributions import Normal, kl_divergence
+
+from gradcem_torchrl.world_model.model import PlaNetWorldModel
+
+__all__ = ["PlaNetLoss"]
+
+
+class PlaNetLoss(nn.Module):
+    """``KL(q ‖ p)`` clamped below at ``free_nats``, plus reconstruction and reward errors.
+
+    Reconstruction is the squared error summed over the observation's own dimensions
+    (pixels ``[3, 64, 64]`` or a vector ``[n]``) and averaged over batch and time; reward
+    prediction is the mean squared error. TorchRL's ``DreamerModelLoss`` computes the same
+    for pixels, but always sums over the last three dimensions, which is wrong for vector
+    observations, hence this small module.
+
+    Reference: Hafner et al., "Learning Latent Dynamics for Planning from Pixels", ICML 2019.
+
+    Args:
+        model (PlaNetWorldModel): the world model (its config holds the weights).
+
+    Examples:
+        >>> from gradcem_torchrl.world_model import WorldModelConfig
+        >>> model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=4, action_dim=1))
+        >>> batch = TensorDict({"action": torch.zeros(2, 5, 1),
+        ...     ("next", "observation"): torch.randn(2, 5, 4),
+        ...     ("next", "reward"): torch.zeros(2, 5, 1)}, [2, 5])
+        >>> losses = PlaNetLoss(model)(batch)
+        >>> sorted(losses.keys())
+        ['loss', 'loss_kl', 'loss_reconstruction', 'loss_reward']
+    """
+
+    def __init__(self, model: PlaNetWorldModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        config = self.model.config
+        td = self.model.observe(batch)
+        posterior = Normal(td["next", "posterior_mean"], td["next", "posterior_std"])
+        prior = Normal(td["next", "prior_mean"], td["next", "prior_std"])
+        kl = kl_divergence(posterior, prior).sum(-1).clamp_min(config.free_nats).mean()
+        obs = config.observation_key
+        event_dims = 3 if config.observation == "pixels" else 1
+        error = (td["next", f"reco_{obs}"] - td["next", obs]).pow(2)
+        reconstruction = error.flatten(-event_dims).sum(-1).mean()
+        reward = (td["next", "reward_prediction"] - td["next", "reward"]).pow(2).mean()
+        total = config.kl_weight * kl + reconstruction + config.reward_weight * reward
+        losses = {"loss": total, "loss_kl": kl, "loss_reconstruction": reconstruction}
+        return TensorDict({**losses, "loss_reward": reward}, batch_size=[])

@@ -1,0 +1,180 @@
+"""The PlaNet recurrent state-space model (RSSM), one verb per head."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import Tensor, nn
+from torchrl.modules import RSSMPosterior, RSSMRollout, WorldModelWrapper
+
+from gradcem_torchrl.world_model.config import WorldModelConfig
+from gradcem_torchrl.world_model.networks import (
+    LatentHead,
+    TransitionPrior,
+    make_decoder,
+    make_encoder,
+)
+
+__all__ = ["PlaNetWorldModel", "preprocess_pixels"]
+
+
+def preprocess_pixels(pixels: Tensor, bit_depth: int = 5, *, noise: bool = False) -> Tensor:
+    """PlaNet's observation preprocessing: ``uint8`` → ``bit_depth`` bits in ``[-0.5, 0.5)``.
+
+    With ``noise`` (training), uniform dequantisation noise of one quantisation step is
+    added. Float inputs are taken as already preprocessed and returned as they are.
+    """
+    if pixels.is_floating_point():
+        return pixels
+    levels = 2**bit_depth
+    quantised = torch.floor(pixels.float() / 2 ** (8 - bit_depth)) / levels - 0.5
+    if noise:
+        quantised = quantised + torch.rand_like(quantised) / levels
+    return quantised
+
+
+class PlaNetWorldModel(nn.Module):
+    """PlaNet's RSSM: encoder, GRU transition prior, posterior, decoder and reward head.
+
+    The verbs: :meth:`encode` an observation, :meth:`posterior` (filter a state from a
+    belief and an embedding), :meth:`transition` (the prior's next belief and state
+    distribution), :meth:`reward` (the reward head's mean), :meth:`observe` (run the
+    whole model over a ``[B, T]`` batch of sequences, as training does) and
+    :meth:`imagine_returns` (the direct latent rollout the planners use).
+
+    Keys of :meth:`observe` (TorchRL's Dreamer conventions): it reads ``action``,
+    ``("next", obs)`` and ``("next", "reward")`` and writes ``("next", "prior_mean")``,
+    ``("next", "prior_std")``, ``("next", "posterior_mean")``, ``("next", "posterior_std")``,
+    ``("next", "state")``, ``("next", "belief")``, ``("next", "reco_" + obs)`` and
+    ``("next", "reward_prediction")``, where ``obs`` is ``pixels`` or ``observation``.
+
+    Reference: Hafner et al., "Learning Latent Dynamics for Planning from Pixels", ICML 2019.
+
+    Args:
+        config (WorldModelConfig): sizes and loss settings.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=5, action_dim=2))
+        >>> batch = TensorDict({"action": torch.zeros(3, 8, 2),
+        ...     ("next", "observation"): torch.zeros(3, 8, 5),
+        ...     ("next", "reward"): torch.zeros(3, 8, 1)}, [3, 8])
+        >>> model.observe(batch)["next", "reco_observation"].shape
+        torch.Size([3, 8, 5])
+        >>> model.imagine_returns(torch.zeros(4, 30), torch.zeros(4, 200),
+        ...                       torch.zeros(4, 10, 12, 2)).shape
+        torch.Size([4, 10])
+    """
+
+    def __init__(self, config: WorldModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = make_encoder(config)
+        self.prior = TransitionPrior(config)
+        self.posterior_net = RSSMPosterior(
+            hidden_dim=config.hidden_size,
+            state_dim=config.state_size,
+            scale_lb=config.min_std,
+            rnn_hidden_dim=config.belief_size,
+            obs_embed_dim=config.embedding_size,
+        )
+        self.decoder = make_decoder(config)
+        self.reward_head = LatentHead(config, 1)
+        self.sequence_model = self._sequence_model()
+
+    def _sequence_model(self) -> WorldModelWrapper:
+        obs = self.config.observation_key
+        latent = [("next", "state"), ("next", "belief")]
+        encode = TensorDictModule(
+            self.encoder, in_keys=[("next", obs)], out_keys=[("next", "encoded_latents")]
+        )
+        rollout = RSSMRollout(
+            TensorDictModule(
+                self.prior,
+                in_keys=["state", "belief", "action"],
+                out_keys=[("next", "prior_mean"), ("next", "prior_std"), "_", ("next", "belief")],
+            ),
+            TensorDictModule(
+                self.posterior_net,
+                in_keys=[("next", "belief"), ("next", "encoded_latents")],
+                out_keys=[
+                    ("next", "posterior_mean"),
+                    ("next", "posterior_std"),
+                    ("next", "state"),
+                ],
+            ),
+        )
+        decode = TensorDictModule(self.decoder, in_keys=latent, out_keys=[("next", f"reco_{obs}")])
+        reward = TensorDictModule(
+            self.reward_head, in_keys=latent, out_keys=[("next", "reward_prediction")]
+        )
+        return WorldModelWrapper(TensorDictSequential(encode, rollout, decode), reward)
+
+    def encode(self, observation: Tensor) -> Tensor:
+        """Embeds a (preprocessed) observation: ``[*, 3, 64, 64]`` or ``[*, n]`` → ``[*, E]``."""
+        return self.encoder(observation)
+
+    def posterior(self, belief: Tensor, embedding: Tensor) -> tuple[Tensor, Tensor]:
+        """``q(s | b, o)``: mean and std of the state given the belief and an embedding."""
+        mean, std, _ = self.posterior_net(belief, embedding, noise=torch.zeros(()))
+        return mean, std
+
+    def transition(self, state: Tensor, belief: Tensor, action: Tensor) -> tuple[Tensor, ...]:
+        """``p(s' | s, a, b)``: the prior's mean and std and the next belief."""
+        return self.prior.step(state, belief, action)
+
+    def reward(self, state: Tensor, belief: Tensor) -> Tensor:
+        """The reward head's mean ``[*, 1]`` (never a sample)."""
+        return self.reward_head(state, belief)
+
+    def initial_belief(self, batch: torch.Size) -> Tensor:
+        """The belief after the zero state and action: where every episode starts (as PlaNet)."""
+        param = next(self.parameters())
+        zeros = param.new_zeros
+        state = zeros(*batch, self.config.state_size)
+        action = zeros(*batch, self.config.action_dim)
+        return self.transition(state, zeros(*batch, self.config.belief_size), action)[2]
+
+    def preprocess(self, observation: Tensor) -> Tensor:
+        """Quantised float pixels (dequantisation noise in training mode); vectors as they are."""
+        if self.config.observation != "pixels":
+            return observation
+        return preprocess_pixels(observation, self.config.bit_depth, noise=self.training)
+
+    def observe(self, batch: TensorDictBase) -> TensorDictBase:
+        """Runs encoder, RSSM, decoder and reward head over sequences ``[B, T]``.
+
+        Each sequence starts from the zero state and belief, as in PlaNet's training.
+        """
+        td = batch.copy()
+        key = ("next", self.config.observation_key)
+        td.set(key, self.preprocess(td.get(key)))
+        zeros = td.get("action").new_zeros
+        td.set("state", zeros(*td.batch_size, self.config.state_size))
+        td.set("belief", zeros(*td.batch_size, self.config.belief_size))
+        return self.sequence_model(td)
+
+    def imagine_returns(
+        self, state: Tensor, belief: Tensor, actions: Tensor, *, sample: bool = False
+    ) -> Tensor:
+        """Predicted returns of action sequences, differentiable w.r.t. the actions.
+
+        Args:
+            state (Tensor): ``[*batch, S]`` start state.
+            belief (Tensor): ``[*batch, B]`` start belief.
+            actions (Tensor): ``[*batch, G, H, A]``.
+            sample (bool): sample the prior's states instead of following its means.
+
+        Returns:
+            ``[*batch, G]``: the sum over ``H`` of the reward head's means.
+        """
+        candidates = actions.shape[-3]
+        state = state.unsqueeze(-2).expand(*state.shape[:-1], candidates, state.shape[-1])
+        belief = belief.unsqueeze(-2).expand(*belief.shape[:-1], candidates, belief.shape[-1])
+        total = actions.new_zeros(actions.shape[:-2])
+        for action in actions.unbind(-2):  # H × [*batch, G, A]
+            mean, std, belief = self.transition(state, belief, action)
+            state = mean + torch.randn_like(std) * std if sample else mean
+            total = total + self.reward(state, belief).squeeze(-1)
+        return total

@@ -1,0 +1,108 @@
+"""The PlaNet networks: transition prior, encoders, decoders and the reward head.
+
+TorchRL's :class:`~torchrl.modules.RSSMPosterior`, :class:`~torchrl.modules.ObsEncoder`
+and :class:`~torchrl.modules.ObsDecoder` are used as they are. The prior is our own
+:class:`TransitionPrior`: TorchRL's ``RSSMPrior`` feeds the belief into a
+``Linear(hidden, hidden)`` (so it only works with ``hidden_size == belief_size``) and calls
+``GRUCell`` on the raw input (so it only takes one batch dimension, while planning needs
+``[*batch, G]``).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict.nn.distributions import NormalParamExtractor
+from torch import Tensor, nn
+from torchrl.modules import MLP, ObsDecoder, ObsEncoder
+
+from gradcem_torchrl.world_model.config import WorldModelConfig
+
+__all__ = ["LatentHead", "TransitionPrior", "make_decoder", "make_encoder"]
+
+
+class TransitionPrior(nn.Module):
+    """``p(s' | s, a, b)``: the GRU belief update and the Gaussian prior over the next state.
+
+    Its ``forward`` has the signature of TorchRL's ``RSSMPrior`` so that
+    :class:`~torchrl.modules.RSSMRollout` can run it.
+
+    Args:
+        config (WorldModelConfig): the sizes and ``min_std``.
+
+    Examples:
+        >>> prior = TransitionPrior(WorldModelConfig(action_dim=2))
+        >>> mean, std, state, belief = prior(torch.zeros(4, 7, 30), torch.zeros(4, 7, 200),
+        ...                                  torch.zeros(4, 7, 2))
+        >>> mean.shape, belief.shape, bool((std >= 0.1).all())
+        (torch.Size([4, 7, 30]), torch.Size([4, 7, 200]), True)
+    """
+
+    def __init__(self, config: WorldModelConfig) -> None:
+        super().__init__()
+        self.embed = nn.Sequential(
+            nn.Linear(config.state_size + config.action_dim, config.hidden_size), nn.ELU()
+        )
+        self.rnn = nn.GRUCell(config.hidden_size, config.belief_size)
+        self.head = nn.Sequential(
+            nn.Linear(config.belief_size, config.hidden_size),
+            nn.ELU(),
+            nn.Linear(config.hidden_size, 2 * config.state_size),
+            NormalParamExtractor(scale_mapping="softplus", scale_lb=config.min_std),
+        )
+
+    def step(self, state: Tensor, belief: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The next belief and the prior's mean and std, for any leading batch shape."""
+        hidden = self.embed(torch.cat([state, action], dim=-1))
+        batch = hidden.shape[:-1]
+        belief = self.rnn(
+            hidden.reshape(-1, hidden.shape[-1]), belief.reshape(-1, belief.shape[-1])
+        )
+        belief = belief.reshape(*batch, -1)
+        mean, std = self.head(belief)
+        return mean, std, belief
+
+    def forward(
+        self, state: Tensor, belief: Tensor, action: Tensor, noise: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        mean, std, belief = self.step(state, belief, action)
+        noise = torch.randn_like(std) if noise is None else noise
+        return mean, std, mean + noise * std, belief
+
+
+class LatentHead(nn.Module):
+    """An MLP on the latent ``(state, belief)``: the reward head, or the vector decoder."""
+
+    def __init__(self, config: WorldModelConfig, out_features: int, depth: int = 2) -> None:
+        super().__init__()
+        self.mlp = MLP(
+            in_features=config.state_size + config.belief_size,
+            out_features=out_features,
+            num_cells=[config.hidden_size] * depth,
+            activation_class=nn.ReLU,
+        )
+
+    def forward(self, state: Tensor, belief: Tensor) -> Tensor:
+        return self.mlp(torch.cat([state, belief], dim=-1))
+
+
+def make_encoder(config: WorldModelConfig) -> nn.Module:
+    """Pixels ``[*, 3, 64, 64]`` or vectors ``[*, n]`` → embeddings ``[*, embedding_size]``."""
+    if config.observation == "pixels":
+        return ObsEncoder(channels=config.cnn_channels, num_layers=4, in_channels=3)
+    return MLP(
+        in_features=config.observation_dim,
+        out_features=config.embedding_size,
+        num_cells=[config.hidden_size, config.hidden_size],
+        activation_class=nn.ELU,
+    )
+
+
+def make_decoder(config: WorldModelConfig) -> nn.Module:
+    """``(state, belief)`` → the reconstructed observation."""
+    if config.observation == "pixels":
+        return ObsDecoder(
+            channels=config.cnn_channels,
+            num_layers=4,
+            latent_dim=config.state_size + config.belief_size,
+        )
+    return LatentHead(config, config.observation_dim)

@@ -1,0 +1,102 @@
+"""The acting policy in the real environment: filter, plan, explore, predict."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Unbounded
+from torchrl.envs import TensorDictPrimer
+from torchrl.envs.utils import ExplorationType, exploration_type
+from torchrl.modules.planners import MPCPlannerBase
+
+from gradcem_torchrl.world_model.model import PlaNetWorldModel
+
+__all__ = ["PlaNetPolicy"]
+
+
+class PlaNetPolicy(TensorDictModuleBase):
+    """PlaNet's actor: encoder → posterior → planner → Gaussian exploration → prior step.
+
+    At each real step it filters the state from the carried ``belief`` and the
+    observation (the posterior's mean), plans from the latent ``(state, belief)`` only
+    (never the pixels), adds ``N(0, noise²)`` exploration noise under TorchRL's RANDOM
+    exploration type (none under DETERMINISTIC, e.g. in evaluation), clamps to
+    ``[low, high]``, and writes the next belief to ``("next", "belief")``. The real env
+    carries ``belief`` from step to step with :meth:`make_tensordict_primer`; at episode
+    start (``is_init``, from :class:`~torchrl.envs.transforms.InitTracker`) the belief is
+    PlaNet's initial one.
+
+    Args:
+        model (PlaNetWorldModel): the world model.
+        planner (MPCPlannerBase): a planner over a
+            :class:`~gradcem_torchrl.world_model.LatentImaginationEnv` of ``model``.
+
+    Keyword Args:
+        exploration_noise (float): std of the Gaussian exploration noise. Defaults to ``0.3``.
+        action_key (NestedKey): where the action goes. Defaults to ``"action"``.
+
+    Examples:
+        >>> from gradcem_torchrl import CEMPlanner
+        >>> from gradcem_torchrl.world_model import LatentImaginationEnv, WorldModelConfig
+        >>> from torchrl.data import Bounded
+        >>> model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=3, action_dim=1))
+        >>> planner = CEMPlanner(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (1,))), 5, 2, 10, 2)
+        >>> policy = PlaNetPolicy(model, planner)
+        >>> td = TensorDict({"observation": torch.zeros(3), "belief": torch.zeros(200),
+        ...                  "is_init": torch.ones(1, dtype=torch.bool)})
+        >>> out = policy(td)
+        >>> out["action"].shape, out["next", "belief"].shape
+        (torch.Size([1]), torch.Size([200]))
+    """
+
+    def __init__(
+        self,
+        model: PlaNetWorldModel,
+        planner: MPCPlannerBase,
+        *,
+        exploration_noise: float = 0.3,
+        action_key: NestedKey = "action",
+    ) -> None:
+        super().__init__()
+        if exploration_noise < 0:
+            raise ValueError(f"exploration_noise must be non-negative, got {exploration_noise}.")
+        self.model = model
+        self.planner = planner
+        self.exploration_noise = exploration_noise
+        self.action_key = action_key
+        spec = planner.action_spec
+        self.register_buffer("_low", spec.space.low.clone(), persistent=False)
+        self.register_buffer("_high", spec.space.high.clone(), persistent=False)
+        obs = model.config.observation_key
+        self.in_keys = [obs, "belief", "is_init"]
+        self.out_keys = ["state", action_key, ("next", "belief")]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The transform that gives the real env a zero ``belief`` at reset and carries it."""
+        return TensorDictPrimer(
+            belief=Unbounded((self.model.config.belief_size,)), default_value=0.0
+        )
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        model = self.model
+        batch = tensordict.batch_size
+        belief = tensordict.get("belief")
+        started = tensordict.get("is_init", None)
+        if started is not None:
+            belief = torch.where(started, model.initial_belief(batch), belief)
+        observation = model.preprocess(tensordict.get(model.config.observation_key))
+        state, _ = model.posterior(belief, model.encode(observation))
+        latent = TensorDict({"state": state, "belief": belief}, batch_size=batch)
+        if started is not None:
+            latent.set("is_init", started)  # lets a warm-starting planner restart
+        action = self.planner(latent).get(self.planner.action_key)
+        if exploration_type() == ExplorationType.RANDOM and self.exploration_noise > 0:
+            action = action + self.exploration_noise * torch.randn_like(action)
+        action = torch.maximum(torch.minimum(action, self._high), self._low)
+        _, _, next_belief = model.transition(state, belief, action)
+        tensordict.set("state", state)
+        tensordict.set(self.action_key, action)
+        tensordict.set(("next", "belief"), next_belief)
+        return tensordict

@@ -1,0 +1,188 @@
+"""PlaNet world model: shapes, loss, latent imagination and the acting policy."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import DriftEnv
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import Bounded
+from torchrl.envs import CatTensors, Compose, InitTracker, TransformedEnv
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
+
+from gradcem_torchrl import CEMPlanner, GradCEMPlanner
+from gradcem_torchrl.planners import env_objective
+from gradcem_torchrl.world_model import (
+    LatentImaginationEnv,
+    PlaNetLoss,
+    PlaNetPolicy,
+    PlaNetWorldModel,
+    WorldModelConfig,
+    preprocess_pixels,
+)
+
+SMALL = dict(belief_size=16, state_size=6, hidden_size=24)
+
+
+def vector_model(obs_dim: int = 3, action_dim: int = 3, **kw) -> PlaNetWorldModel:
+    torch.manual_seed(0)
+    return PlaNetWorldModel(
+        WorldModelConfig("vector", observation_dim=obs_dim, action_dim=action_dim, **SMALL, **kw)
+    )
+
+
+def sequences(batch: int, time: int, obs_dim: int = 3, action_dim: int = 3) -> TensorDict:
+    torch.manual_seed(1)
+    obs = torch.randn(batch, time, obs_dim).cumsum(1) * 0.1
+    return TensorDict(
+        {
+            "action": torch.rand(batch, time, action_dim) * 2 - 1,
+            ("next", "observation"): obs,
+            ("next", "reward"): -obs.pow(2).sum(-1, keepdim=True),
+        },
+        [batch, time],
+    )
+
+
+def test_pixel_model_shapes_and_keys():
+    torch.manual_seed(0)
+    model = PlaNetWorldModel(WorldModelConfig(action_dim=2))
+    pixels = torch.randint(0, 256, (2, 4, 3, 64, 64), dtype=torch.uint8)
+    batch = TensorDict(
+        {"action": torch.zeros(2, 4, 2), ("next", "pixels"): pixels},
+        [2, 4],
+    )
+    batch["next", "reward"] = torch.zeros(2, 4, 1)
+    out = model.observe(batch)
+    shapes = {
+        "encoded_latents": (2, 4, 1024),
+        "belief": (2, 4, 200),
+        "state": (2, 4, 30),
+        "prior_std": (2, 4, 30),
+        "posterior_mean": (2, 4, 30),
+        "reco_pixels": (2, 4, 3, 64, 64),
+        "reward_prediction": (2, 4, 1),
+    }
+    for key, shape in shapes.items():
+        assert out["next", key].shape == shape, key
+    assert (out["next", "prior_std"] >= 0.1).all() and (out["next", "posterior_std"] >= 0.1).all()
+    assert torch.equal(batch["next", "pixels"], pixels)  # the input batch is left untouched
+
+
+def test_pixel_preprocessing_quantises_and_dequantises():
+    pixels = torch.arange(256, dtype=torch.uint8)
+    clean = preprocess_pixels(pixels, 5)
+    assert clean.min() == -0.5 and clean.max() == pytest.approx(0.5 - 1 / 32)
+    assert len(clean.unique()) == 32
+    noisy = preprocess_pixels(pixels, 5, noise=True)
+    assert ((noisy - clean) >= 0).all() and ((noisy - clean) < 1 / 32).all()
+
+
+def test_loss_is_finite_and_decreases_on_a_fixed_batch():
+    model = vector_model()
+    loss_fn = PlaNetLoss(model)
+    batch = sequences(8, 10)
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-4)
+    history = []
+    for _ in range(30):
+        losses = loss_fn(batch)
+        assert all(torch.isfinite(v) for v in losses.values())
+        optimiser.zero_grad()
+        losses["loss"].backward()
+        optimiser.step()
+        history.append(float((losses["loss_reconstruction"] + losses["loss_reward"]).detach()))
+    assert history[-1] < 0.7 * history[0]
+    assert float(losses["loss_kl"]) >= model.config.free_nats  # free nats floor the KL
+
+
+def test_direct_rollout_agrees_with_env_rollout_and_carries_gradients():
+    model = vector_model()
+    env = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,)))
+    check_env_specs(env)
+    start = TensorDict({"state": torch.randn(2, 6), "belief": torch.randn(2, 16)}, [2])
+    actions = (torch.rand(2, 5, 4, 3) * 2 - 1).requires_grad_(True)
+    direct = env.rollout_returns(start, actions)
+    (grad_direct,) = torch.autograd.grad(direct.sum(), actions)
+    rollout = env.rollout(
+        4, actions=list(actions.detach()[:, 0].unbind(-2)), auto_reset=False, tensordict=start
+    )
+    torch.testing.assert_close(direct[:, 0], rollout["next", "reward"].sum((-2, -1)))
+    assert grad_direct.abs().sum() > 0
+    # The generic objective (env.rollout) agrees in returns and gradients with the direct one.
+    from gradcem_torchrl.planners.objective import _RolloutObjective
+
+    generic = _RolloutObjective(env, start, ("next", "reward"), "action")(actions)
+    (grad_generic,) = torch.autograd.grad(generic.sum(), actions)
+    torch.testing.assert_close(direct, generic)
+    torch.testing.assert_close(grad_direct, grad_generic)
+    assert env_objective(env, start)(actions.detach()).shape == (2, 5)
+
+
+def test_planning_gives_model_parameters_no_grad():
+    model = vector_model()
+    planner = GradCEMPlanner(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,))), 5, 3, 10, 2)
+    start = TensorDict({"state": torch.randn(6), "belief": torch.randn(16)}, [])
+    planner(start)
+    assert all(p.grad is None for p in model.parameters())
+
+
+def real_env() -> TransformedEnv:
+    env = TransformedEnv(DriftEnv(), Compose(InitTracker()))
+    env.append_transform(CatTensors(["position"], "observation", del_keys=False))
+    return env
+
+
+@pytest.mark.parametrize("planner_cls", [GradCEMPlanner, CEMPlanner])
+def test_policy_runs_inside_a_collector_and_carries_the_belief(planner_cls):
+    model = vector_model()
+    planner = planner_cls(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,))), 4, 2, 8, 2)
+    policy = PlaNetPolicy(model, planner)
+    env = real_env()
+    env.append_transform(policy.make_tensordict_primer())
+    collector = Collector(env, policy, frames_per_batch=5, total_frames=5)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch["action"].shape == (5, 3) and (batch["action"].abs() <= 1).all()
+    assert batch["state"].shape == (5, 6)
+    # The belief of step t + 1 is the one the policy predicted at step t.
+    torch.testing.assert_close(batch["belief"][1:], batch["next", "belief"][:-1])
+    torch.testing.assert_close(batch["belief"][0], torch.zeros(16))
+
+
+def test_exploration_noise_only_under_random_exploration():
+    model = vector_model()
+    planner = CEMPlanner(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,))), 4, 2, 8, 2)
+    policy = PlaNetPolicy(model, planner, exploration_noise=0.3)
+    td = TensorDict({"observation": torch.zeros(3), "belief": torch.zeros(16)}, [])
+    actions = {}
+    for kind in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
+        with set_exploration_type(kind):
+            torch.manual_seed(0)
+            actions[kind] = policy(td.clone())["action"]
+    torch.manual_seed(0)
+    planned = planner(
+        TensorDict(
+            {
+                "state": model.posterior(torch.zeros(16), model.encode(torch.zeros(3)))[0],
+                "belief": torch.zeros(16),
+            },
+            [],
+        )
+    )["action"]
+    torch.testing.assert_close(actions[ExplorationType.DETERMINISTIC], planned)
+    assert not torch.equal(actions[ExplorationType.RANDOM], planned)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(observation="depth"), "Unknown observation kind"),
+        (dict(observation="vector"), "observation_dim"),
+        (dict(embedding_size=512), "embedding_size"),
+        (dict(bit_depth=9), "bit_depth"),
+    ],
+)
+def test_bad_world_model_configs(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        WorldModelConfig(**kwargs)
