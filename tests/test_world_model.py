@@ -178,11 +178,16 @@ def test_exploration_noise_only_under_random_exploration():
     "kwargs, message",
     [
         (dict(observation="depth"), "Unknown observation kind"),
-        (dict(observation="vector"), "observation_dim"),
-        (dict(embedding_size=512), "embedding_size"),
+        (dict(observation_dim=-1), "observation_dim"),
+        (dict(embedding_size=0), "embedding_size"),
         (dict(bit_depth=9), "bit_depth"),
     ],
 )
 def test_bad_world_model_configs(kwargs, message):
     with pytest.raises(ValueError, match=message):
         WorldModelConfig(**kwargs)
+
+
+def test_vector_model_needs_its_observation_size():
+    with pytest.raises(ValueError, match="observation_dim"):
+        PlaNetWorldModel(WorldModelConfig("vector"))

@@ -5,8 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from torch import nn
 from torchrl.envs import EnvBase
-from torchrl.modules.planners import MPCPlannerBase
+from torchrl.modules import ValueOperator
+from torchrl.modules.planners import CEMPlanner as TorchRLCEMPlanner
+from torchrl.modules.planners import MPCPlannerBase, MPPIPlanner
+from torchrl.objectives.value import TDLambdaEstimator
 
 from gradcem_torchrl.planners.ascent import GradientOptimizer
 from gradcem_torchrl.planners.planners import CEMPlanner, GradCEMPlanner, GradPlanner
@@ -14,8 +18,8 @@ from gradcem_torchrl.planners.search import Rank
 
 __all__ = ["PLANNER_NAMES", "PlannerConfig", "make_planner"]
 
-PlannerName = Literal["gradcem", "cem", "grad"]
-PLANNER_NAMES: tuple[str, ...] = ("gradcem", "cem", "grad")
+PlannerName = Literal["gradcem", "cem", "grad", "torchrl_cem", "torchrl_mppi"]
+PLANNER_NAMES: tuple[str, ...] = ("gradcem", "cem", "grad", "torchrl_cem", "torchrl_mppi")
 
 
 @dataclass(frozen=True)
@@ -23,7 +27,8 @@ class PlannerConfig:
     """A planner and its budget. Defaults are PlaNet's budget with the authors' gradient step."""
 
     name: PlannerName = "gradcem"
-    """``gradcem`` (Grad+CEM), ``cem`` or ``grad``."""
+    """``gradcem`` (Grad+CEM), ``cem``, ``grad``, or TorchRL's own ``torchrl_cem`` /
+    ``torchrl_mppi`` (for comparison; they ignore the gradient and warm-start settings)."""
     horizon: int = 12
     """H: planned steps."""
     iterations: int = 10
@@ -50,6 +55,8 @@ class PlannerConfig:
     """CEM only: keep the top K in the population instead of redrawing all G."""
     warm_start: bool = False
     """Start each call from the previous plan shifted by one step."""
+    mppi_temperature: float = 1.0
+    """``torchrl_mppi`` only: the temperature of the exponential weights."""
 
 
 def make_planner(config: PlannerConfig, env: EnvBase) -> MPCPlannerBase:
@@ -76,4 +83,20 @@ def make_planner(config: PlannerConfig, env: EnvBase) -> MPCPlannerBase:
         return CEMPlanner(*budget, **common, min_std=config.min_std, keep_elites=config.keep_elites)
     if config.name == "grad":
         return GradPlanner(*budget, **gradient, **common)
+    if config.name == "torchrl_cem":
+        return TorchRLCEMPlanner(*budget)
+    if config.name == "torchrl_mppi":
+        return MPPIPlanner(env, _zero_advantage(env), config.mppi_temperature, *budget[1:])
     raise ValueError(f"Unknown planner {config.name!r}: choose one of {PLANNER_NAMES}.")
+
+
+class _ZeroValue(nn.Module):
+    def forward(self, observation):
+        return observation.new_zeros(*observation.shape[:-1], 1)
+
+
+def _zero_advantage(env: EnvBase) -> TDLambdaEstimator:
+    """MPPI's advantage with no learned value: the lambda-return of the imagined rewards."""
+    key = next(iter(env.observation_spec.keys(True, True)))
+    value = ValueOperator(_ZeroValue(), in_keys=[key])
+    return TDLambdaEstimator(gamma=1.0, lmbda=1.0, value_network=value)

@@ -15,9 +15,10 @@ class WorldModelConfig:
     observation: Literal["pixels", "vector"] = "pixels"
     """What the encoder reads: 64×64 RGB ``pixels`` or a state ``vector``."""
     observation_dim: int = 0
-    """Length of the state vector (``vector`` observations only)."""
+    """Length of the state vector (``vector`` observations only; 0: not known yet, the
+    training pipeline fills it in from the environment)."""
     action_dim: int = 1
-    """Length of the action vector."""
+    """Length of the action vector (the training pipeline fills it in from the environment)."""
     belief_size: int = 200
     """Deterministic GRU belief."""
     state_size: int = 30
@@ -25,9 +26,9 @@ class WorldModelConfig:
     hidden_size: int = 200
     """Hidden units of the transition, posterior and reward networks."""
     embedding_size: int = 1024
-    """Encoder output (the convolutional encoder gives 1024 for 64×64 images)."""
+    """Output of the vector encoder (the convolutional encoder's is ``32·cnn_channels``)."""
     cnn_channels: int = 32
-    """Channels of the first convolution (doubled per layer)."""
+    """Channels of the first convolution (doubled per layer; 32 gives PlaNet's 1024)."""
     min_std: float = 0.1
     """Lower bound of the prior and posterior standard deviations."""
     free_nats: float = 3.0
@@ -44,20 +45,21 @@ class WorldModelConfig:
             raise ValueError(
                 f"Unknown observation kind {self.observation!r}: 'pixels' or 'vector'."
             )
-        if self.observation == "vector" and self.observation_dim < 1:
-            raise ValueError("A vector world model needs observation_dim >= 1.")
-        if self.observation == "pixels" and self.embedding_size != 32 * self.cnn_channels:
-            raise ValueError(
-                f"The convolutional encoder gives {32 * self.cnn_channels} features for 64×64 "
-                f"images with cnn_channels={self.cnn_channels}; set embedding_size to that."
-            )
-        for name in ("action_dim", "belief_size", "state_size", "hidden_size", "embedding_size"):
+        if self.observation_dim < 0:
+            raise ValueError(f"observation_dim must be non-negative, got {self.observation_dim}.")
+        names = ("action_dim", "belief_size", "state_size", "hidden_size", "embedding_size")
+        for name in (*names, "cnn_channels"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
         if not 1 <= self.bit_depth <= 8:
             raise ValueError(f"bit_depth must be in 1..8, got {self.bit_depth}.")
         if self.min_std <= 0 or self.free_nats < 0:
             raise ValueError("min_std must be positive and free_nats non-negative.")
+
+    @property
+    def embedding_dim(self) -> int:
+        """Encoder output size: ``32·cnn_channels`` for 64×64 pixels, else ``embedding_size``."""
+        return 32 * self.cnn_channels if self.observation == "pixels" else self.embedding_size
 
     @property
     def observation_key(self) -> str:

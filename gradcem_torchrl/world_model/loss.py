@@ -26,6 +26,7 @@ class PlaNetLoss(nn.Module):
         model (PlaNetWorldModel): the world model (its config holds the weights).
 
     Examples:
+        >>> import torch
         >>> from gradcem_torchrl.world_model import WorldModelConfig
         >>> model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=4, action_dim=1))
         >>> batch = TensorDict({"action": torch.zeros(2, 5, 1),

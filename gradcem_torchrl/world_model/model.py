@@ -69,6 +69,8 @@ class PlaNetWorldModel(nn.Module):
 
     def __init__(self, config: WorldModelConfig) -> None:
         super().__init__()
+        if config.observation == "vector" and config.observation_dim < 1:
+            raise ValueError("A vector world model needs observation_dim >= 1.")
         self.config = config
         self.encoder = make_encoder(config)
         self.prior = TransitionPrior(config)
@@ -77,7 +79,7 @@ class PlaNetWorldModel(nn.Module):
             state_dim=config.state_size,
             scale_lb=config.min_std,
             rnn_hidden_dim=config.belief_size,
-            obs_embed_dim=config.embedding_size,
+            obs_embed_dim=config.embedding_dim,
         )
         self.decoder = make_decoder(config)
         self.reward_head = LatentHead(config, 1)

@@ -1,0 +1,131 @@
+"""Builds the collaborators of a training run from its configuration."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+from tensordict import NestedKey
+from torchrl.collectors import Collector
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.modules.planners import MPCPlannerBase
+from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
+
+from gradcem_torchrl.envs import EnvConfig, make_env
+from gradcem_torchrl.planners import PlannerConfig, make_planner
+from gradcem_torchrl.training.config import LogConfig, ReplayConfig, TrainConfig
+from gradcem_torchrl.world_model import (
+    LatentImaginationEnv,
+    PlaNetPolicy,
+    PlaNetWorldModel,
+    WorldModelConfig,
+)
+
+__all__ = [
+    "TRAJ_KEY",
+    "build_collector",
+    "build_env",
+    "build_loggers",
+    "build_planner",
+    "build_replay_buffer",
+    "build_world_model",
+    "episode_steps",
+    "model_config_for",
+    "replay_keys",
+    "resolve_device",
+]
+
+TRAJ_KEY: NestedKey = ("collector", "traj_ids")
+
+
+def resolve_device(name: str | None) -> torch.device:
+    """``name``, or CUDA when available and ``name`` is ``None``."""
+    if name is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def build_env(config: EnvConfig, policy: PlaNetPolicy, *, seed: int) -> TransformedEnv:
+    """The real environment, with the policy's belief carried from step to step."""
+    env = make_env(dataclasses.replace(config, seed=seed))
+    if not isinstance(env, TransformedEnv):
+        env = TransformedEnv(env)
+    env.append_transform(policy.make_tensordict_primer())
+    return env
+
+
+def episode_steps(config: EnvConfig) -> int:
+    """Steps of one episode (the control tasks are fixed-length after action repeat)."""
+    return config.resolved().max_episode_steps
+
+
+def model_config_for(
+    config: WorldModelConfig, env_config: EnvConfig, env: EnvBase
+) -> WorldModelConfig:
+    """The world-model config with the observation kind and sizes of ``env`` filled in."""
+    action_dim = env.action_spec.shape[-1]
+    if env_config.from_pixels:
+        return dataclasses.replace(config, observation="pixels", action_dim=action_dim)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    return dataclasses.replace(
+        config, observation="vector", observation_dim=obs_dim, action_dim=action_dim
+    )
+
+
+def build_world_model(config: WorldModelConfig, device: torch.device) -> PlaNetWorldModel:
+    return PlaNetWorldModel(config).to(device)
+
+
+def build_planner(config: PlannerConfig, model: PlaNetWorldModel, env: EnvBase) -> MPCPlannerBase:
+    """A planner over the latent imagination env of ``model`` with ``env``'s action spec."""
+    return make_planner(config, LatentImaginationEnv(model, env.action_spec))
+
+
+def replay_keys(model_config: WorldModelConfig) -> list[NestedKey]:
+    """What the buffer stores: what training reads, and the trajectory id. Root pixels are
+    dropped: the model only encodes ``("next", obs)``, so storing both would double memory."""
+    obs = model_config.observation_key
+    return ["action", ("next", obs), ("next", "reward"), ("next", "done"), TRAJ_KEY]
+
+
+def build_replay_buffer(config: ReplayConfig, scratch_dir: Path | None) -> TensorDictReplayBuffer:
+    """Trajectory slices of ``sequence_length`` that never cross episodes."""
+    if config.memmap:
+        storage = LazyMemmapStorage(config.capacity, scratch_dir=scratch_dir)
+    else:
+        storage = LazyTensorStorage(config.capacity)
+    sampler = SliceSampler(slice_len=config.sequence_length, traj_key=TRAJ_KEY, strict_length=True)
+    return TensorDictReplayBuffer(
+        storage=storage,
+        sampler=sampler,
+        batch_size=config.batch_sequences * config.sequence_length,
+    )
+
+
+def build_collector(
+    env: EnvBase, policy: PlaNetPolicy, config: TrainConfig, *, episodes: int, random: int
+) -> Collector:
+    """Collects ``episodes`` whole episodes per batch; the first ``random`` are random."""
+    steps = episode_steps(config.env)
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=steps * config.collect.episodes_per_iteration,
+        total_frames=steps * episodes,
+        init_random_frames=steps * random,
+    )
+
+
+def build_loggers(config: LogConfig, run_dir: Path) -> list[Logger]:
+    """CSV always; TensorBoard when asked (with a clear error if it is not installed)."""
+    loggers: list[Logger] = [CSVLogger("logs", log_dir=str(run_dir))]
+    if config.tensorboard:
+        try:
+            loggers.append(TensorboardLogger("tensorboard", log_dir=str(run_dir)))
+        except ImportError as error:
+            raise ImportError(
+                "log.tensorboard=True needs the 'tensorboard' package: pip install tensorboard"
+            ) from error
+    return loggers

@@ -1,0 +1,190 @@
+"""Typed configuration of a training run: one dataclass per concern, and the presets."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from gradcem_torchrl.envs import EnvConfig
+from gradcem_torchrl.planners import PlannerConfig
+from gradcem_torchrl.world_model import WorldModelConfig
+
+__all__ = [
+    "PRESETS",
+    "CheckpointConfig",
+    "CollectConfig",
+    "EvalConfig",
+    "LogConfig",
+    "OptimConfig",
+    "ReplayConfig",
+    "TrainConfig",
+    "config_from_dict",
+]
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """How experience is gathered in the real environment."""
+
+    seed_episodes: int = 5
+    """Episodes of uniformly random actions before training starts (PlaNet: 5)."""
+    episodes_per_iteration: int = 1
+    """Episodes collected between two rounds of model updates (PlaNet: 1)."""
+    total_episodes: int = 1000
+    """Episodes to collect in the whole run, seed episodes included."""
+    exploration_noise: float = 0.3
+    """Std of the Gaussian noise added to planned actions while collecting."""
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """The replay buffer of trajectories."""
+
+    capacity: int = 1_000_000
+    """Transitions kept (oldest dropped first)."""
+    batch_sequences: int = 50
+    """Sequences per training batch."""
+    sequence_length: int = 50
+    """Steps per sequence; slices never cross episodes."""
+    memmap: bool = True
+    """Store on disk with memory-mapped tensors (large buffers); else in RAM."""
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """World-model optimisation (PlaNet's defaults)."""
+
+    lr: float = 1e-3
+    """Adam learning rate."""
+    eps: float = 1e-4
+    """Adam epsilon."""
+    grad_clip: float = 1000.0
+    """Gradient-norm clip."""
+    updates_per_iteration: int = 100
+    """Gradient updates after each collection round."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Deterministic evaluation episodes (no exploration noise)."""
+
+    every_episodes: int = 10
+    """Evaluate after every this many collected episodes (0: never)."""
+    episodes: int = 1
+    """Episodes per evaluation."""
+
+
+@dataclass(frozen=True)
+class CheckpointConfig:
+    """Checkpoints that resume a run exactly."""
+
+    every_episodes: int = 10
+    """Checkpoint after every this many collected episodes (0: only at the end)."""
+    keep_last: int = 2
+    """Checkpoints kept by rotation."""
+    include_buffer: bool = True
+    """Save the replay buffer too (needed to resume exactly; large for pixel runs)."""
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """Scalars to CSV and TensorBoard."""
+
+    tensorboard: bool = False
+    """Also write TensorBoard event files (needs the ``tensorboard`` package)."""
+    every_updates: int = 25
+    """Log the losses every this many updates."""
+    progress_bar: bool = True
+    """Show a progress bar over episodes."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A whole training run."""
+
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(task="cartpole-swingup"))
+    """The real environment."""
+    model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    """World-model sizes; observation kind and sizes are filled in from the env."""
+    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(warm_start=False))
+    """The planner and its budget (PlaNet: H=12, T=10, G=1000, K=100)."""
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    """Collection."""
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    """Replay buffer."""
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    """Optimisation."""
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    """Evaluation."""
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    """Checkpointing."""
+    log: LogConfig = field(default_factory=LogConfig)
+    """Logging."""
+    seed: int = 0
+    """Seeds torch, the environments and the replay sampler."""
+    device: str | None = None
+    """``cpu``, ``cuda``, ...; ``None`` picks CUDA when available."""
+
+    def __post_init__(self) -> None:
+        if self.collect.seed_episodes < 1:
+            raise ValueError("collect.seed_episodes must be at least 1 (the buffer starts empty).")
+        if self.collect.total_episodes < self.collect.seed_episodes:
+            raise ValueError("collect.total_episodes must include the seed episodes.")
+        if self.replay.sequence_length < 2:
+            raise ValueError("replay.sequence_length must be at least 2.")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+def config_from_dict(data: dict[str, Any]) -> TrainConfig:
+    """Rebuilds a :class:`TrainConfig` from :meth:`TrainConfig.to_dict` (e.g. a checkpoint's)."""
+    parts = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    kwargs = {}
+    for name, value in data.items():
+        if name not in parts:
+            raise ValueError(f"Unknown configuration section {name!r}.")
+        default = getattr(TrainConfig(), name)
+        kwargs[name] = type(default)(**value) if dataclasses.is_dataclass(default) else value
+    return TrainConfig(**kwargs)
+
+
+_PLANET = TrainConfig(
+    env=EnvConfig(task="cartpole-swingup", from_pixels=True),
+    planner=PlannerConfig(horizon=12, iterations=10, candidates=1000, top_k=100),
+)
+
+PRESETS: dict[str, TrainConfig] = {
+    # The paper's pixel setup (PlaNet sizes and budget).
+    "planet": _PLANET,
+    # Proprioceptive cartpole-swingup sized to learn on 2 CPU cores in about an hour.
+    "cpu": dataclasses.replace(
+        _PLANET,
+        env=EnvConfig(task="cartpole-swingup", from_pixels=False),
+        model=WorldModelConfig(belief_size=64, state_size=16, hidden_size=64, embedding_size=64),
+        planner=PlannerConfig(horizon=12, iterations=8, candidates=200, top_k=20),
+        collect=CollectConfig(seed_episodes=5, total_episodes=60),
+        replay=ReplayConfig(capacity=100_000, batch_sequences=32, sequence_length=32, memmap=False),
+        optim=OptimConfig(updates_per_iteration=50),
+        eval=EvalConfig(every_episodes=10, episodes=1),
+        checkpoint=CheckpointConfig(every_episodes=10, keep_last=2),
+    ),
+    # Seconds, end to end: collect, train, evaluate, checkpoint, resume.
+    "debug": dataclasses.replace(
+        _PLANET,
+        env=EnvConfig(task="cartpole-swingup", from_pixels=False, max_episode_steps=20),
+        model=WorldModelConfig(belief_size=16, state_size=4, hidden_size=16, embedding_size=16),
+        planner=PlannerConfig(horizon=4, iterations=2, candidates=12, top_k=3),
+        collect=CollectConfig(seed_episodes=2, total_episodes=4),
+        replay=ReplayConfig(capacity=1000, batch_sequences=4, sequence_length=8, memmap=True),
+        optim=OptimConfig(updates_per_iteration=3),
+        eval=EvalConfig(every_episodes=2, episodes=1),
+        checkpoint=CheckpointConfig(every_episodes=1, keep_last=2),
+        log=LogConfig(every_updates=1, progress_bar=False),
+    ),
+}

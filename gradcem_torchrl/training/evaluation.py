@@ -1,0 +1,52 @@
+"""Deterministic evaluation episodes, with the planner's latency."""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+__all__ = ["TimedPolicy", "evaluate"]
+
+
+class TimedPolicy:
+    """Wraps a policy and records the wall time of each call (one call = one action)."""
+
+    def __init__(self, policy: TensorDictModuleBase) -> None:
+        self.policy = policy
+        self.seconds: list[float] = []
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        begin = time.perf_counter()
+        out = self.policy(tensordict)
+        self.seconds.append(time.perf_counter() - begin)
+        return out
+
+
+def evaluate(
+    policy: TensorDictModuleBase, env: EnvBase, *, episodes: int, max_steps: int
+) -> tuple[dict[str, float], list[TensorDictBase]]:
+    """Runs ``episodes`` episodes without exploration noise.
+
+    Returns:
+        the metrics ``return_mean``, ``return_std``, ``planning_ms`` (per action) and the
+        episodes' rollouts (``[T]`` each).
+    """
+    timed = TimedPolicy(policy)
+    returns, rollouts = [], []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            rollout = env.rollout(max_steps, timed, break_when_any_done=True)
+            rollouts.append(rollout)
+            returns.append(float(rollout["next", "reward"].sum()))
+    values = torch.tensor(returns, dtype=torch.float64)
+    metrics = {
+        "return_mean": float(values.mean()),
+        "return_std": float(values.std(correction=0)),
+        "planning_ms": 1000.0 * sum(timed.seconds) / max(len(timed.seconds), 1),
+    }
+    return metrics, rollouts

@@ -1,0 +1,177 @@
+"""The training loop. It receives its collaborators instead of building them."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from torch import nn, optim
+from torchrl.data import ReplayBuffer
+from torchrl.record.loggers import Logger
+
+from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
+
+__all__ = ["LoopSettings", "Trainer"]
+
+Evaluator = Callable[[], dict[str, float]]
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """When the loop updates, logs, evaluates and checkpoints."""
+
+    updates_per_batch: int
+    """Gradient updates after each collected batch, once the seed episodes are in."""
+    seed_episodes: int
+    """Episodes collected before the first update."""
+    episodes_per_batch: int
+    """Episodes in one collected batch."""
+    sequences: int
+    """Sequences per training batch (the sampler returns them flat)."""
+    grad_clip: float
+    """Gradient-norm clip."""
+    log_every_updates: int = 25
+    """Loss logging period."""
+    eval_every_episodes: int = 0
+    """Evaluation period (0: never)."""
+    checkpoint_every_episodes: int = 0
+    """Checkpoint period (0: only at the end)."""
+
+
+class Trainer:
+    """PlaNet's loop: collect a batch of episodes, store it, update the model, repeat.
+
+    A checkpoint is written right after a batch is stored and before its updates (which
+    it records as pending), so a resumed run makes exactly the updates the killed run
+    was about to make, with the same samples.
+
+    Args:
+        collector (Iterable[TensorDictBase]): yields batches of whole episodes.
+        buffer (ReplayBuffer): the trajectory buffer; ``sample()`` gives flat slices.
+        model (nn.Module): what the checkpoints save (the world model).
+        loss (nn.Module): TensorDict in, TensorDict of losses (with ``"loss"``) out.
+        optimizer (optim.Optimizer): over the loss's parameters.
+        loggers (list[Logger]): scalar sinks.
+        checkpointer (RunCheckpointer, optional): where checkpoints go.
+        evaluator (callable, optional): runs evaluation episodes, returns metrics.
+        settings (LoopSettings): the schedule.
+        state (TrainState): the counters (restored ones when resuming).
+        store_keys (list[NestedKey]): the keys of a batch that go into the buffer.
+        on_batch (callable, optional): called with each batch and the state (progress bars).
+    """
+
+    def __init__(
+        self,
+        *,
+        collector: Iterable[TensorDictBase],
+        buffer: ReplayBuffer,
+        model: nn.Module,
+        loss: nn.Module,
+        optimizer: optim.Optimizer,
+        loggers: list[Logger],
+        settings: LoopSettings,
+        state: TrainState,
+        store_keys: list[NestedKey],
+        checkpointer: RunCheckpointer | None = None,
+        evaluator: Evaluator | None = None,
+        on_batch: Callable[[TensorDictBase, TrainState], None] | None = None,
+    ) -> None:
+        self.collector = collector
+        self.buffer = buffer
+        self.model = model
+        self.loss = loss
+        self.optimizer = optimizer
+        self.loggers = loggers
+        self.settings = settings
+        self.state = state
+        self.store_keys = store_keys
+        self.checkpointer = checkpointer
+        self.evaluator = evaluator
+        self.on_batch = on_batch
+        self.history: list[dict[str, float]] = []
+        """Every update's losses, in order (what the resume test compares)."""
+
+    def log(self, metrics: dict[str, float], step: int | None = None) -> None:
+        step = self.state.frames if step is None else step
+        for logger in self.loggers:
+            for name, value in metrics.items():
+                logger.log_scalar(name, value, step=step)
+
+    def update(self, count: int) -> None:
+        """``count`` gradient steps on freshly sampled sequences."""
+        self.loss.train()
+        for _ in range(count):
+            batch = self.buffer.sample().reshape(self.settings.sequences, -1)  # [B, T]
+            losses = self.loss(batch)
+            self.optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            params = [p for group in self.optimizer.param_groups for p in group["params"]]
+            grad_norm = nn.utils.clip_grad_norm_(params, self.settings.grad_clip)
+            self.optimizer.step()
+            values = {k: float(v.detach()) for k, v in losses.items()}
+            values["grad_norm"] = float(grad_norm)
+            self.history.append(values)
+            self.state.updates += 1
+            self.state.pending_updates -= 1
+            if self.state.updates % self.settings.log_every_updates == 0:
+                self.log({f"train/{k}": v for k, v in values.items()}, step=self.state.frames)
+
+    def store(self, batch: TensorDictBase, seconds: float) -> None:
+        """Adds a collected batch to the buffer and logs its episodes."""
+        flat = batch.reshape(-1)
+        present = set(flat.keys(include_nested=True, leaves_only=True))
+        missing = [key for key in self.store_keys if key not in present]
+        if missing:
+            raise KeyError(
+                f"The collected batch lacks {missing}: the environment does not give what "
+                "the world model trains on (pixels vs state observations?)."
+            )
+        self.buffer.extend(flat.select(*self.store_keys))
+        self.state.frames += flat.numel()
+        self.state.episodes += self.settings.episodes_per_batch
+        reward = flat.get(("next", "reward")).sum().item() / self.settings.episodes_per_batch
+        self.log(
+            {
+                "collect/episode_return": reward,
+                "collect/fps": flat.numel() / max(seconds, 1e-9),
+                "collect/episodes": float(self.state.episodes),
+            }
+        )
+
+    def run(self) -> TrainState:
+        """Finishes updates owed by a checkpoint, then collects and trains to the end."""
+        self.update(self.state.pending_updates)
+        started = time.perf_counter()
+        for batch in self.collector:
+            self.store(batch, time.perf_counter() - started)
+            if self.state.episodes >= self.settings.seed_episodes:
+                self.state.pending_updates = self.settings.updates_per_batch
+            self._maybe_checkpoint()
+            self.update(self.state.pending_updates)
+            self._maybe_evaluate()
+            if self.on_batch is not None:
+                self.on_batch(batch, self.state)
+            started = time.perf_counter()
+        if self.checkpointer is not None:
+            self._save()
+        return self.state
+
+    def _due(self, every: int) -> bool:
+        return every > 0 and self.state.episodes % every < self.settings.episodes_per_batch
+
+    def _maybe_checkpoint(self) -> None:
+        if self.checkpointer is not None and self._due(self.settings.checkpoint_every_episodes):
+            self._save()
+
+    def _save(self) -> None:
+        self.checkpointer.save(self.state, self.model, self.optimizer, self.buffer)
+
+    def _maybe_evaluate(self) -> None:
+        if self.evaluator is None or not self._due(self.settings.eval_every_episodes):
+            return
+        with torch.no_grad():
+            metrics = self.evaluator()
+        self.log({f"eval/{k}": v for k, v in metrics.items()})

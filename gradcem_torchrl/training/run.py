@@ -1,0 +1,134 @@
+"""A whole training run: build the collaborators, hand them to the loop."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from gradcem_torchrl.training import builders
+from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
+from gradcem_torchrl.training.config import TrainConfig
+from gradcem_torchrl.training.evaluation import evaluate
+from gradcem_torchrl.training.loop import LoopSettings, Trainer
+from gradcem_torchrl.world_model import PlaNetLoss, PlaNetPolicy, PlaNetWorldModel
+
+__all__ = ["Agent", "build_agent", "train"]
+
+
+@dataclass
+class Agent:
+    """A world model with its planner and acting policy, for a given real environment."""
+
+    model: PlaNetWorldModel
+    policy: PlaNetPolicy
+
+
+def build_agent(config: TrainConfig, *, exploration_noise: float | None = None) -> Agent:
+    """The world model, planner and policy for ``config`` (sizes read off a probe env)."""
+    from gradcem_torchrl.envs import make_env
+
+    device = builders.resolve_device(config.device)
+    probe = make_env(config.env)
+    model_config = builders.model_config_for(config.model, config.env, probe)
+    probe.close()
+    model = builders.build_world_model(model_config, device)
+    planner = builders.build_planner(config.planner, model, probe)
+    noise = config.collect.exploration_noise if exploration_noise is None else exploration_noise
+    return Agent(model, PlaNetPolicy(model, planner, exploration_noise=noise))
+
+
+def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Trainer:
+    """Trains (or, with ``resume``, continues) the run in ``run_dir``; returns the loop."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    agent = build_agent(config)
+    buffers = run_dir / "buffer"
+    session = buffers / f"session-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    buffer = builders.build_replay_buffer(config.replay, session)
+    optimizer = torch.optim.Adam(agent.model.parameters(), lr=config.optim.lr, eps=config.optim.eps)
+    checkpointer = RunCheckpointer(
+        run_dir / "checkpoints",
+        config.to_dict(),
+        keep_last=config.checkpoint.keep_last,
+        include_buffer=config.checkpoint.include_buffer,
+    )
+    state = checkpointer.read_state() if resume else TrainState()
+    (run_dir / "config.json").write_text(config.to_json())
+    remaining = config.collect.total_episodes - state.episodes
+    random = max(config.collect.seed_episodes - state.episodes, 0)
+    env = builders.build_env(config.env, agent.policy, seed=config.seed + state.episodes)
+    eval_env = builders.build_env(config.env, agent.policy, seed=config.seed + 10_000)
+    collector = builders.build_collector(
+        env, agent.policy, config, episodes=remaining, random=random
+    )
+    if resume:  # last: it restores the global RNG too
+        state = checkpointer.load_latest(agent.model, optimizer, buffer)
+        _remove_stale_buffers(buffers, keep=session)
+    trainer = Trainer(
+        collector=collector,
+        buffer=buffer,
+        model=agent.model,
+        loss=PlaNetLoss(agent.model),
+        optimizer=optimizer,
+        loggers=builders.build_loggers(config.log, run_dir),
+        settings=_settings(config),
+        state=state,
+        store_keys=builders.replay_keys(agent.model.config),
+        checkpointer=checkpointer,
+        evaluator=lambda: _evaluate(agent, eval_env, config),
+        on_batch=_progress(config, state, remaining),
+    )
+    try:
+        trainer.run()
+    finally:
+        collector.shutdown()
+    (run_dir / "state.json").write_text(json.dumps(trainer.state.as_dict()))
+    return trainer
+
+
+def _remove_stale_buffers(folder: Path, keep: Path) -> None:
+    """Earlier sessions' memory-mapped storage: superseded by the checkpoint just loaded."""
+    for stale in folder.glob("session-*"):
+        if stale != keep and stale.is_dir():
+            shutil.rmtree(stale)
+
+
+def _settings(config: TrainConfig) -> LoopSettings:
+    return LoopSettings(
+        updates_per_batch=config.optim.updates_per_iteration,
+        seed_episodes=config.collect.seed_episodes,
+        episodes_per_batch=config.collect.episodes_per_iteration,
+        sequences=config.replay.batch_sequences,
+        grad_clip=config.optim.grad_clip,
+        log_every_updates=config.log.every_updates,
+        eval_every_episodes=config.eval.every_episodes,
+        checkpoint_every_episodes=config.checkpoint.every_episodes,
+    )
+
+
+def _evaluate(agent: Agent, env, config: TrainConfig) -> dict[str, float]:
+    steps = builders.episode_steps(config.env)
+    metrics, _ = evaluate(agent.policy, env, episodes=config.eval.episodes, max_steps=steps)
+    return metrics
+
+
+def _progress(config: TrainConfig, state: TrainState, remaining: int):
+    if not config.log.progress_bar:
+        return None
+    bar = tqdm(total=config.collect.total_episodes, initial=state.episodes, unit="episode")
+
+    def on_batch(batch, state: TrainState) -> None:
+        bar.n = state.episodes
+        bar.set_postfix(frames=state.frames, updates=state.updates)
+        bar.refresh()
+        if state.episodes >= config.collect.total_episodes:
+            bar.close()
+
+    return on_batch

@@ -1,0 +1,72 @@
+"""Train a PlaNet world model and plan in it with Grad+CEM (or CEM, Grad, TorchRL's planners).
+
+    python -m pipelines.train --preset debug --run-dir runs/debug
+    python -m pipelines.train --preset cpu --run-dir runs/cpu            # ~1 h on 2 cores
+    python -m pipelines.train --preset cpu --run-dir runs/cpu --resume   # after a kill
+
+Writes ``RUN_DIR/config.json``, CSV logs under ``RUN_DIR/logs`` (TensorBoard with
+``--tensorboard``), rotated checkpoints under ``RUN_DIR/checkpoints`` and the replay
+buffer's memory-mapped storage under ``RUN_DIR/buffer``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from gradcem_torchrl.envs import KNOWN_TASKS, EnvConfig
+from gradcem_torchrl.planners import PLANNER_NAMES
+from gradcem_torchrl.training import PRESETS, TrainConfig, train
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, Path, bool]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    parser.add_argument("--run-dir", type=Path, required=True)
+    parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    parser.add_argument("--task", choices=KNOWN_TASKS, help="override the preset's task")
+    parser.add_argument("--pixels", action=argparse.BooleanOptionalAction, help="observe pixels")
+    parser.add_argument("--planner", choices=PLANNER_NAMES)
+    parser.add_argument("--episodes", type=int, help="total episodes, seed episodes included")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--device", help="cpu, cuda, ... (default: CUDA when available)")
+    parser.add_argument("--tensorboard", action="store_true")
+    args = parser.parse_args(argv)
+    return build_config(PRESETS[args.preset], args), args.run_dir, args.resume
+
+
+def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
+    """The preset with the command line's overrides (a new frozen config)."""
+    env = preset.env
+    if args.task is not None or args.pixels is not None:
+        env = EnvConfig(
+            task=args.task or env.task,
+            from_pixels=env.from_pixels if args.pixels is None else args.pixels,
+            image_size=env.image_size,
+            max_episode_steps=env.max_episode_steps,
+        )
+    planner = preset.planner
+    if args.planner is not None:
+        planner = dataclasses.replace(planner, name=args.planner)
+    collect = preset.collect
+    if args.episodes is not None:
+        collect = dataclasses.replace(collect, total_episodes=args.episodes)
+    log = dataclasses.replace(preset.log, tensorboard=args.tensorboard or preset.log.tensorboard)
+    overrides = {k: getattr(args, k) for k in ("seed", "device") if getattr(args, k) is not None}
+    return dataclasses.replace(
+        preset, env=env, planner=planner, collect=collect, log=log, **overrides
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    config, run_dir, resume = parse_args(argv)
+    trainer = train(config, run_dir, resume=resume)
+    state = trainer.state
+    print(f"done: {state.episodes} episodes, {state.frames} frames, {state.updates} updates")
+    print(f"run folder: {run_dir}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

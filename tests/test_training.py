@@ -1,0 +1,160 @@
+"""The training pipeline on the debug preset: collect, train, evaluate, checkpoint, resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from gradcem_torchrl.envs import EnvConfig
+from gradcem_torchrl.training import (
+    PRESETS,
+    CheckpointMismatchError,
+    RunCheckpointer,
+    build_agent,
+    config_from_dict,
+    train,
+)
+from gradcem_torchrl.training.builders import TRAJ_KEY, build_replay_buffer
+from gradcem_torchrl.training.config import ReplayConfig
+from pipelines import train as train_cli
+
+DEBUG = PRESETS["debug"]
+
+
+def test_debug_preset_end_to_end(tmp_path):
+    run = tmp_path / "run"
+    train_cli.main(["--preset", "debug", "--run-dir", str(run)])
+    state = json.loads((run / "state.json").read_text())
+    assert state == {"episodes": 4, "frames": 80, "updates": 9, "pending_updates": 0}
+    assert config_from_dict(json.loads((run / "config.json").read_text())) == DEBUG
+    scalars = run / "logs" / "scalars"
+    losses = (scalars / "train" / "loss.csv").read_text().splitlines()
+    assert len(losses) == 9
+    assert all(torch.isfinite(torch.tensor(float(line.split(",")[1]))) for line in losses)
+    assert len((scalars / "eval" / "return_mean.csv").read_text().splitlines()) == 2
+    assert (scalars / "eval" / "planning_ms.csv").exists()
+    checkpoints = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert checkpoints == ["checkpoint-000000000060", "checkpoint-000000000080"]  # keep_last=2
+
+
+class Killed(Exception):
+    """Stands in for SIGKILL right after a checkpoint is written."""
+
+
+def test_resumed_run_makes_the_same_next_updates(tmp_path, monkeypatch):
+    reference = train(DEBUG, tmp_path / "uninterrupted")
+    save = RunCheckpointer.save
+
+    def save_then_die(self, state, *args):
+        path = save(self, state, *args)
+        if state.episodes == 3:
+            raise Killed
+        return path
+
+    monkeypatch.setattr(RunCheckpointer, "save", save_then_die)
+    with pytest.raises(Killed):
+        train(DEBUG, tmp_path / "killed")
+    monkeypatch.setattr(RunCheckpointer, "save", save)
+    resumed = train(DEBUG, tmp_path / "killed", resume=True)
+    # Episode 3's checkpoint owed 3 updates: updates 4-6 of the uninterrupted run.
+    assert resumed.history[:3] == reference.history[3:6]
+    assert resumed.state.episodes == 4 and resumed.state.updates == 9
+
+
+def test_checkpoint_round_trip_restores_parameters(tmp_path):
+    agent = build_agent(DEBUG)
+    optimizer = torch.optim.Adam(agent.model.parameters())
+    buffer = build_replay_buffer(DEBUG.replay, tmp_path / "buffer")
+    buffer.extend(_fake_episodes(2, 10))
+    checkpointer = RunCheckpointer(tmp_path / "ckpt", DEBUG.to_dict())
+    from gradcem_torchrl.training import TrainState
+
+    checkpointer.save(TrainState(episodes=2, frames=20), agent.model, optimizer, buffer)
+    other = build_agent(dataclasses.replace(DEBUG, seed=1))
+    torch.manual_seed(123)
+    for p in other.model.parameters():
+        torch.nn.init.normal_(p)
+    other_buffer = build_replay_buffer(DEBUG.replay, tmp_path / "buffer2")
+    state = checkpointer.load_latest(
+        other.model, torch.optim.Adam(other.model.parameters()), other_buffer
+    )
+    assert state.frames == 20 and len(other_buffer) == 20
+    for a, b in zip(
+        agent.model.state_dict().values(), other.model.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b)
+
+
+def test_checkpoint_of_another_config_is_refused_and_changes_nothing(tmp_path):
+    agent = build_agent(DEBUG)
+    optimizer = torch.optim.Adam(agent.model.parameters())
+    RunCheckpointer(tmp_path, DEBUG.to_dict()).save(
+        __import__("gradcem_torchrl.training", fromlist=["TrainState"]).TrainState(),
+        agent.model,
+        optimizer,
+        None,
+    )
+    bigger = dataclasses.replace(DEBUG, model=dataclasses.replace(DEBUG.model, belief_size=32))
+    target = build_agent(bigger)
+    before = [p.clone() for p in target.model.parameters()]
+    with pytest.raises(CheckpointMismatchError, match="differs in: model"):
+        RunCheckpointer(tmp_path, bigger.to_dict()).load_latest(
+            target.model, torch.optim.Adam(target.model.parameters()), None
+        )
+    assert all(torch.equal(a, b) for a, b in zip(before, target.model.parameters(), strict=True))
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="No checkpoint to resume from"):
+        train(DEBUG, tmp_path / "empty", resume=True)
+
+
+def _fake_episodes(episodes: int, length: int) -> TensorDict:
+    total = episodes * length
+    traj = torch.arange(episodes).repeat_interleave(length)
+    step = torch.arange(length).repeat(episodes)
+    done = (step == length - 1).unsqueeze(-1)
+    return TensorDict(
+        {
+            "action": torch.zeros(total, 1),
+            ("next", "observation"): torch.stack([traj, step], -1).float(),
+            ("next", "reward"): torch.zeros(total, 1),
+            ("next", "done"): done,
+            TRAJ_KEY: traj,
+        },
+        [total],
+    )
+
+
+def test_replay_slices_never_cross_episodes(tmp_path):
+    config = ReplayConfig(capacity=200, batch_sequences=16, sequence_length=6, memmap=True)
+    buffer = build_replay_buffer(config, tmp_path / "buffer")
+    buffer.extend(_fake_episodes(5, 9))
+    for _ in range(20):
+        batch = buffer.sample().reshape(16, 6)
+        obs = batch["next", "observation"]
+        assert (obs[..., 0] == obs[:, :1, 0]).all()  # one trajectory per slice
+        assert (obs[:, 1:, 1] - obs[:, :-1, 1] == 1).all()  # consecutive steps
+        assert (batch[TRAJ_KEY] == obs[..., 0].long()).all()
+
+
+def test_cli_overrides_are_a_new_config():
+    config, run_dir, resume = train_cli.parse_args(
+        ["--preset", "debug", "--run-dir", "r", "--planner", "cem", "--episodes", "7", "--resume"]
+    )
+    assert config.planner.name == "cem" and config.collect.total_episodes == 7 and resume
+    assert PRESETS["debug"].planner.name == "gradcem"
+    assert str(run_dir) == "r"
+
+
+def test_bad_training_inputs():
+    with pytest.raises(ValueError, match="unknown task"):
+        EnvConfig(task="cartpole-fly")
+    with pytest.raises(ValueError, match="seed_episodes"):
+        dataclasses.replace(DEBUG, collect=dataclasses.replace(DEBUG.collect, seed_episodes=0))
+    with pytest.raises(ValueError, match="Unknown configuration section"):
+        config_from_dict({"envs": {}})
