@@ -4,8 +4,8 @@
     python -m pipelines.train --preset cpu --run-dir runs/cpu            # ~1 h on 2 cores
     python -m pipelines.train --preset cpu --run-dir runs/cpu --resume   # after a kill
 
-Writes ``RUN_DIR/config.json``, CSV logs under ``RUN_DIR/logs`` (TensorBoard with
-``--tensorboard``), rotated checkpoints under ``RUN_DIR/checkpoints`` and the replay
+Writes ``RUN_DIR/config.json``, CSV logs under ``RUN_DIR/logs`` and TensorBoard events under
+``RUN_DIR/tensorboard`` (``--no-tensorboard`` to skip), rotated checkpoints under ``RUN_DIR/checkpoints`` and the replay
 buffer's memory-mapped storage under ``RUN_DIR/buffer``.
 """
 
@@ -32,7 +32,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, Path, bool]:
     parser.add_argument("--episodes", type=int, help="total episodes, seed episodes included")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--device", help="cpu, cuda, ... (default: CUDA when available)")
-    parser.add_argument("--tensorboard", action="store_true")
+    parser.add_argument("--tensorboard", action=argparse.BooleanOptionalAction)
     args = parser.parse_args(argv)
     return build_config(PRESETS[args.preset], args), args.run_dir, args.resume
 
@@ -53,7 +53,9 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     collect = preset.collect
     if args.episodes is not None:
         collect = dataclasses.replace(collect, total_episodes=args.episodes)
-    log = dataclasses.replace(preset.log, tensorboard=args.tensorboard or preset.log.tensorboard)
+    log = preset.log
+    if args.tensorboard is not None:
+        log = dataclasses.replace(log, tensorboard=args.tensorboard)
     overrides = {k: getattr(args, k) for k in ("seed", "device") if getattr(args, k) is not None}
     return dataclasses.replace(
         preset, env=env, planner=planner, collect=collect, log=log, **overrides

@@ -92,8 +92,8 @@ class CheckpointConfig:
 class LogConfig:
     """Scalars to CSV and TensorBoard."""
 
-    tensorboard: bool = False
-    """Also write TensorBoard event files (needs the ``tensorboard`` package)."""
+    tensorboard: bool = True
+    """Also write TensorBoard event files under ``RUN_DIR/tensorboard``."""
     every_updates: int = 25
     """Log the losses every this many updates."""
     progress_bar: bool = True

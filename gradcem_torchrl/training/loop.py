@@ -61,6 +61,8 @@ class Trainer:
         state (TrainState): the counters (restored ones when resuming).
         store_keys (list[NestedKey]): the keys of a batch that go into the buffer.
         on_batch (callable, optional): called with each batch and the state (progress bars).
+        collect_metrics (callable, optional): extra metrics logged with each batch (e.g. the
+            policy's planning latency).
     """
 
     def __init__(
@@ -78,6 +80,7 @@ class Trainer:
         checkpointer: RunCheckpointer | None = None,
         evaluator: Evaluator | None = None,
         on_batch: Callable[[TensorDictBase, TrainState], None] | None = None,
+        collect_metrics: Callable[[], dict[str, float]] | None = None,
     ) -> None:
         self.collector = collector
         self.buffer = buffer
@@ -91,6 +94,7 @@ class Trainer:
         self.checkpointer = checkpointer
         self.evaluator = evaluator
         self.on_batch = on_batch
+        self.collect_metrics = collect_metrics
         self.history: list[dict[str, float]] = []
         """Every update's losses, in order (what the resume test compares)."""
 
@@ -133,13 +137,14 @@ class Trainer:
         self.state.frames += flat.numel()
         self.state.episodes += self.settings.episodes_per_batch
         reward = flat.get(("next", "reward")).sum().item() / self.settings.episodes_per_batch
-        self.log(
-            {
-                "collect/episode_return": reward,
-                "collect/fps": flat.numel() / max(seconds, 1e-9),
-                "collect/episodes": float(self.state.episodes),
-            }
-        )
+        metrics = {
+            "collect/episode_return": reward,
+            "collect/fps": flat.numel() / max(seconds, 1e-9),
+            "collect/episodes": float(self.state.episodes),
+        }
+        if self.collect_metrics is not None:
+            metrics.update(self.collect_metrics())
+        self.log({k: v for k, v in metrics.items() if v == v})  # NaN: nothing measured
 
     def run(self) -> TrainState:
         """Finishes updates owed by a checkpoint, then collects and trains to the end."""

@@ -84,6 +84,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         checkpointer=checkpointer,
         evaluator=lambda: _evaluate(agent, eval_env, config),
         on_batch=_progress(config, state, remaining),
+        collect_metrics=lambda: {"collect/planning_ms": agent.policy.pop_planning_ms()},
     )
     try:
         trainer.run()
@@ -116,6 +117,7 @@ def _settings(config: TrainConfig) -> LoopSettings:
 def _evaluate(agent: Agent, env, config: TrainConfig) -> dict[str, float]:
     steps = builders.episode_steps(config.env)
     metrics, _ = evaluate(agent.policy, env, episodes=config.eval.episodes, max_steps=steps)
+    agent.policy.pop_planning_ms()  # evaluation's planning is reported as eval/planning_ms
     return metrics
 
 

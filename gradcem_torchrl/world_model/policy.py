@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -68,6 +70,8 @@ class PlaNetPolicy(TensorDictModuleBase):
         spec = planner.action_spec
         self.register_buffer("_low", spec.space.low.clone(), persistent=False)
         self.register_buffer("_high", spec.space.high.clone(), persistent=False)
+        self.planning_seconds: list[float] = []
+        """Wall time of each planner call since the last :meth:`pop_planning_ms`."""
         obs = model.config.observation_key
         self.in_keys = [obs, "belief", "is_init"]
         self.out_keys = ["state", action_key, ("next", "belief")]
@@ -77,6 +81,11 @@ class PlaNetPolicy(TensorDictModuleBase):
         return TensorDictPrimer(
             belief=Unbounded((self.model.config.belief_size,)), default_value=0.0
         )
+
+    def pop_planning_ms(self) -> float:
+        """Mean planning time per call (ms) since the last call of this method, and reset."""
+        seconds, self.planning_seconds = self.planning_seconds, []
+        return 1000.0 * sum(seconds) / len(seconds) if seconds else float("nan")
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -91,7 +100,9 @@ class PlaNetPolicy(TensorDictModuleBase):
         latent = TensorDict({"state": state, "belief": belief}, batch_size=batch)
         if started is not None:
             latent.set("is_init", started)  # lets a warm-starting planner restart
+        begin = time.perf_counter()
         action = self.planner(latent).get(self.planner.action_key)
+        self.planning_seconds.append(time.perf_counter() - begin)
         if exploration_type() == ExplorationType.RANDOM and self.exploration_noise > 0:
             action = action + self.exploration_noise * torch.randn_like(action)
         action = torch.maximum(torch.minimum(action, self._high), self._low)
