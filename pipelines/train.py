@@ -4,9 +4,9 @@
     python -m pipelines.train --preset cpu --run-dir runs/cpu            # ~1 h on 2 cores
     python -m pipelines.train --preset cpu --run-dir runs/cpu --resume   # after a kill
 
-Writes ``RUN_DIR/config.json``, CSV logs under ``RUN_DIR/logs`` and TensorBoard events under
-``RUN_DIR/tensorboard`` (``--no-tensorboard`` to skip), rotated checkpoints under ``RUN_DIR/checkpoints`` and the replay
-buffer's memory-mapped storage under ``RUN_DIR/buffer``.
+Writes ``RUN_DIR/config.json``, CSV logs under ``RUN_DIR/logs``, TensorBoard events under
+``RUN_DIR/tensorboard`` (``--no-tensorboard`` to skip), rotated checkpoints under
+``RUN_DIR/checkpoints`` and the replay buffer's memory-mapped storage under ``RUN_DIR/buffer``.
 """
 
 from __future__ import annotations
