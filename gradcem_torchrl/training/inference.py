@@ -1,0 +1,59 @@
+"""Loading a trained agent from a checkpoint, for evaluation and planning."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from torchrl.checkpoint import Checkpoint, CheckpointRotation
+
+from gradcem_torchrl.planners import PlannerConfig
+from gradcem_torchrl.training.config import TrainConfig, config_from_dict
+from gradcem_torchrl.training.run import Agent, build_agent
+
+__all__ = ["find_checkpoint", "load_agent", "load_config"]
+
+
+def find_checkpoint(path: str | Path) -> Path:
+    """A checkpoint from a run folder, a ``checkpoints`` folder or a checkpoint itself."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"No such checkpoint or run folder: {path}")
+    if Checkpoint.is_checkpoint(path):
+        return path
+    for folder in (path / "checkpoints", path):
+        if folder.is_dir():
+            latest = CheckpointRotation(folder, keep_last=1_000_000).latest()
+            if latest is not None:
+                return latest
+    raise ValueError(f"{path} is neither a checkpoint nor a folder holding checkpoints.")
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """The training configuration stored in a checkpoint (see :func:`find_checkpoint`)."""
+    saved: dict[str, Any] = {}
+    Checkpoint(config=saved).load(find_checkpoint(path), components=["config"])
+    return config_from_dict(saved)
+
+
+def load_agent(
+    path: str | Path, *, planner: PlannerConfig | None = None, device: str | None = None
+) -> tuple[TrainConfig, Agent]:
+    """The configuration and trained world model of a checkpoint, with a planner.
+
+    Args:
+        path: a run folder, its ``checkpoints`` folder, or one checkpoint.
+        planner: plan with this instead of the run's planner (e.g. another budget).
+        device: where to load the model (default: the run's, else CUDA when available).
+    """
+    source = find_checkpoint(path)
+    config = load_config(source)
+    overrides: dict[str, Any] = {"device": device} if device is not None else {}
+    if planner is not None:
+        overrides["planner"] = planner
+    config = dataclasses.replace(config, **overrides)
+    agent = build_agent(config, exploration_noise=0.0)
+    Checkpoint(model=agent.model).load(source, components=["model"], map_location=device)
+    agent.model.eval()
+    return config, agent

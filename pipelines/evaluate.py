@@ -1,0 +1,79 @@
+"""Evaluate a trained checkpoint: K deterministic episodes with a chosen planner and budget.
+
+    python -m pipelines.evaluate checkpoints/cartpole-swingup --planner gradcem --episodes 5
+    python -m pipelines.evaluate runs/cpu --planner cem --candidates 1000 --frames strip.png
+
+Prints the mean ± std return and the planning time per action; ``--frames`` saves a frame
+strip (``.png``) or an animation (``.gif``) of the first episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from gradcem_torchrl.planners import PLANNER_NAMES
+from gradcem_torchrl.training import evaluate
+from gradcem_torchrl.training.builders import build_env, episode_steps
+from gradcem_torchrl.training.inference import find_checkpoint, load_agent, load_config
+
+BUDGET = ("horizon", "iterations", "candidates", "top_k", "grad_steps", "lr")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "checkpoint", type=Path, help="run folder, checkpoints folder or checkpoint"
+    )
+    parser.add_argument("--planner", choices=PLANNER_NAMES, help="default: the run's planner")
+    for name in BUDGET:
+        kind = float if name == "lr" else int
+        parser.add_argument(f"--{name.replace('_', '-')}", type=kind, dest=name)
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=12345, help="seed of the evaluation env")
+    parser.add_argument("--frames", type=Path, help="save frames of episode 1 (.png or .gif)")
+    parser.add_argument("--json", type=Path, help="also write the figures to this file")
+    parser.add_argument("--device")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    args = parse_args(argv)
+    source = find_checkpoint(args.checkpoint)
+    config = load_config(source)
+    changes = {name: getattr(args, name) for name in BUDGET if getattr(args, name) is not None}
+    if args.planner is not None:
+        changes["name"] = args.planner
+    planner = dataclasses.replace(config.planner, **changes)
+    config, agent = load_agent(source, planner=planner, device=args.device)
+    pixels = config.env.from_pixels or args.frames is not None  # frames need rendering
+    env_config = dataclasses.replace(config.env, from_pixels=pixels)
+    env = build_env(env_config, agent.policy, seed=args.seed)
+    torch.manual_seed(args.seed)
+    metrics, rollouts = evaluate(
+        agent.policy, env, episodes=args.episodes, max_steps=episode_steps(config.env)
+    )
+    print(
+        f"{planner.name} (H={planner.horizon}, T={planner.iterations}, G={planner.candidates}, "
+        f"K={planner.top_k}) on {config.env.task}, {args.episodes} episodes: "
+        f"return {metrics['return_mean']:.1f} ± {metrics['return_std']:.1f}, "
+        f"planning {metrics['planning_ms']:.1f} ms per action"
+    )
+    if args.frames is not None:
+        from gradcem_torchrl.logging.views import save_frames
+
+        save_frames(rollouts[0], args.frames)
+        print(f"wrote {args.frames}")
+    result = {**metrics, "planner": dataclasses.asdict(planner), "checkpoint": str(source)}
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
