@@ -1,0 +1,208 @@
+"""One entry point for the control tasks: :class:`EnvConfig` and :func:`make_env`.
+
+DeepMind Control Suite tasks (``"domain-task"``, through :mod:`gradcem_torchrl.envs.dmc`)
+and Gymnasium Pendulum / HalfCheetah (through :mod:`gradcem_torchrl.envs.gymnasium_envs`),
+from pixels or from states, with PlaNet's action repeat rendering only the last sub-step.
+``dm_control`` and ``gymnasium`` are imported only when an env of that kind is built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from tensordict.utils import NestedKey
+from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
+
+__all__ = [
+    "DMC_TASKS",
+    "GYMNASIUM_TASKS",
+    "IS_INIT_KEY",
+    "KNOWN_TASKS",
+    "OBSERVATION_KEY",
+    "PIXELS_KEY",
+    "STEP_COUNT_KEY",
+    "EnvConfig",
+    "make_env",
+]
+
+PIXELS_KEY: NestedKey = "pixels"
+"""uint8 ``[3, S, S]`` frames (``from_pixels`` only)."""
+OBSERVATION_KEY: NestedKey = "observation"
+"""float32 ``[n]`` state vector."""
+IS_INIT_KEY: str = "is_init"
+"""bool ``[1]``, ``True`` on the first step of an episode (InitTracker; a leaf str key)."""
+STEP_COUNT_KEY: str = "step_count"
+"""int64 ``[1]`` env steps since reset (StepCounter)."""
+
+DMC_ACTION_REPEAT = {
+    "cartpole": 8,
+    "reacher": 4,
+    "cheetah": 4,
+    "finger": 2,
+    "ball_in_cup": 4,
+    "walker": 2,
+}
+"""PlaNet's action repeat per DMC domain (Hafner et al. 2019, Table 1)."""
+
+DMC_TASKS = (
+    "cartpole-balance",
+    "cartpole-balance_sparse",
+    "cartpole-swingup",
+    "cartpole-swingup_sparse",
+    "reacher-easy",
+    "reacher-hard",
+    "cheetah-run",
+    "finger-spin",
+    "finger-turn_easy",
+    "finger-turn_hard",
+    "ball_in_cup-catch",
+    "walker-stand",
+    "walker-walk",
+    "walker-run",
+)
+"""DMC tasks of the PlaNet domains (all episodes 1000 physics steps)."""
+
+DMC_EPISODE_SUBSTEPS = 1000
+
+GYMNASIUM_TASKS = {
+    "pendulum": ("Pendulum-v1", 2, 200),
+    "halfcheetah": ("HalfCheetah-v5", 4, 1000),
+}
+"""Gymnasium tasks: name -> (Gymnasium id, default action repeat, Gymnasium's step limit)."""
+
+KNOWN_TASKS = (*DMC_TASKS, *GYMNASIUM_TASKS)
+
+
+def _check_int(name: str, value: object, minimum: int, optional: bool = False) -> None:
+    if optional and value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        kind = "None or an int" if optional else "an int"
+        raise ValueError(f"{name} must be {kind} >= {minimum}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Frozen description of a control environment (see :func:`make_env`).
+
+    Args:
+        task (str): ``"domain-task"`` for DMC (e.g. ``"cartpole-swingup"``, see
+            :data:`DMC_TASKS`) or ``"pendulum"`` / ``"halfcheetah"`` (Gymnasium).
+        from_pixels (bool): observe ``"pixels"`` (uint8 ``[3, S, S]``) as well as the state.
+        image_size (int): ``S``, the side of the square frames (``>= 1``).
+        action_repeat (int, optional): sub-steps per env step. ``None``: PlaNet's value for
+            DMC (cartpole 8, reacher 4, cheetah 4, finger 2, ball_in_cup 4, walker 2);
+            for the Gymnasium tasks, not in PlaNet's table, pendulum 2 and halfcheetah 4.
+        max_episode_steps (int, optional): episode length in env steps (after repeat).
+            ``None``: ``1000 // action_repeat`` for DMC, Gymnasium's limit (Pendulum 200,
+            HalfCheetah 1000) ``// action_repeat`` otherwise. Longer episodes are allowed
+            (the underlying limits are set to match).
+        seed (int): seed of the task's randomness (DMC task RNG / first Gymnasium reset).
+
+    Examples:
+        >>> cfg = EnvConfig("cartpole-swingup").resolved()
+        >>> cfg.action_repeat, cfg.max_episode_steps, cfg.backend
+        (8, 125, 'dmc')
+        >>> EnvConfig("pendulum", action_repeat=4).resolved().max_episode_steps
+        50
+    """
+
+    task: str = "cartpole-swingup"
+    """Task name: ``"domain-task"`` (DMC) or ``"pendulum"`` / ``"halfcheetah"``."""
+    from_pixels: bool = True
+    """Observe ``"pixels"`` (uint8 ``[3, S, S]``); the state ``"observation"`` is always there."""
+    image_size: int = 64
+    """Side ``S`` of the square rendered frames."""
+    action_repeat: int | None = None
+    """Sub-steps per env step; ``None`` picks the per-task default (PlaNet's for DMC)."""
+    max_episode_steps: int | None = None
+    """Episode length in env steps after repeat; ``None``: the task's limit // repeat."""
+    seed: int = 0
+    """Seed of the task's randomness."""
+
+    def __post_init__(self) -> None:
+        if self.task not in KNOWN_TASKS:
+            raise ValueError(f"unknown task {self.task!r}; known tasks: {', '.join(KNOWN_TASKS)}")
+        if not isinstance(self.from_pixels, bool):
+            raise ValueError(f"from_pixels must be a bool, got {self.from_pixels!r}")
+        _check_int("image_size", self.image_size, 1)
+        _check_int("action_repeat", self.action_repeat, 1, optional=True)
+        _check_int("max_episode_steps", self.max_episode_steps, 1, optional=True)
+        _check_int("seed", self.seed, 0)
+
+    @property
+    def backend(self) -> str:
+        """``"dmc"`` or ``"gymnasium"``."""
+        return "gymnasium" if self.task in GYMNASIUM_TASKS else "dmc"
+
+    def resolved(self) -> EnvConfig:
+        """A copy with ``action_repeat`` and ``max_episode_steps`` filled in."""
+        if self.backend == "dmc":
+            repeat = self.action_repeat or DMC_ACTION_REPEAT[self.task.split("-")[0]]
+            limit = DMC_EPISODE_SUBSTEPS
+        else:
+            _, default_repeat, limit = GYMNASIUM_TASKS[self.task]
+            repeat = self.action_repeat or default_repeat
+        steps = self.max_episode_steps or max(1, limit // repeat)
+        return dataclasses.replace(self, action_repeat=repeat, max_episode_steps=steps)
+
+
+def make_env(config: EnvConfig, device: torch.device | str | None = None) -> EnvBase:
+    """Builds the TorchRL env (batch size ``[]``) described by ``config``.
+
+    Keys: ``"observation"`` float32 ``[n]`` (the concatenated state vector, always present:
+    it is free), ``"pixels"`` uint8 ``[3, S, S]`` (``from_pixels`` only), ``"action"``
+    float32 in ``[-1, 1]``, ``"reward"`` float32 ``[1]`` (the sum over the repeated
+    sub-steps), ``"done"`` / ``"terminated"`` / ``"truncated"``, ``"step_count"`` (int64
+    ``[1]``, :class:`~torchrl.envs.StepCounter`, which truncates at ``max_episode_steps``)
+    and ``"is_init"`` (bool ``[1]``, :class:`~torchrl.envs.InitTracker`, ``True`` on the
+    first step of an episode so that planners can drop their warm start).
+
+    Pixels are rendered once per env step, after the last sub-step. Rendering uses
+    ``MUJOCO_GL=egl`` unless the variable was set before (see :mod:`.dmc`). DMC and
+    Gymnasium MuJoCo pixel envs can share a process; ``close()`` them before it exits, or
+    the EGL clean-up at exit prints harmless ``EGL_BAD_DISPLAY`` tracebacks.
+
+    Args:
+        config (EnvConfig): the task and its settings.
+        device (torch.device, optional): device of the output tensors. Defaults to CPU.
+
+    Examples:
+        >>> env = make_env(EnvConfig("cartpole-swingup", from_pixels=False, max_episode_steps=3))
+        >>> td = env.rollout(10)
+        >>> td["observation"].shape, td["next", "reward"].dtype, td["next", "truncated"][-1]
+        (torch.Size([3, 5]), torch.float32, tensor([True]))
+    """
+    cfg = config.resolved()
+    if cfg.backend == "dmc":
+        from gradcem_torchrl.envs.dmc import make_dmc_env
+
+        domain, task = cfg.task.split("-", 1)
+        base = make_dmc_env(
+            domain,
+            task,
+            action_repeat=cfg.action_repeat,
+            from_pixels=cfg.from_pixels,
+            image_size=cfg.image_size,
+            seed=cfg.seed,
+            device=device,
+        )
+    else:
+        from gradcem_torchrl.envs.gymnasium_envs import make_gymnasium_env
+
+        base = make_gymnasium_env(
+            GYMNASIUM_TASKS[cfg.task][0],
+            action_repeat=cfg.action_repeat,
+            max_episode_steps=cfg.max_episode_steps,
+            from_pixels=cfg.from_pixels,
+            image_size=cfg.image_size,
+            seed=cfg.seed,
+            device=device,
+        )
+    transforms = Compose(
+        StepCounter(max_steps=cfg.max_episode_steps, step_count_key=STEP_COUNT_KEY),
+        InitTracker(init_key=IS_INIT_KEY),
+    )
+    return TransformedEnv(base, transforms)
