@@ -158,3 +158,27 @@ def test_bad_training_inputs():
         dataclasses.replace(DEBUG, collect=dataclasses.replace(DEBUG.collect, seed_episodes=0))
     with pytest.raises(ValueError, match="Unknown configuration section"):
         config_from_dict({"envs": {}})
+
+
+def test_evaluate_a_trained_run_with_another_planner(tmp_path):
+    from pipelines import evaluate as evaluate_cli
+
+    run = tmp_path / "run"
+    train(DEBUG, run)
+    out = tmp_path / "eval.json"
+    result = evaluate_cli.main(
+        [str(run), "--planner", "cem", "--candidates", "20", "--episodes", "2", "--json", str(out)]
+    )
+    saved = json.loads(out.read_text())
+    assert saved["planner"]["name"] == "cem" and saved["planner"]["candidates"] == 20
+    assert saved["return_mean"] == pytest.approx(result["return_mean"])
+    assert saved["planning_ms"] > 0 and saved["return_std"] >= 0
+
+
+def test_evaluate_rejects_a_folder_without_checkpoints(tmp_path):
+    from pipelines import evaluate as evaluate_cli
+
+    with pytest.raises(ValueError, match="neither a checkpoint nor a folder"):
+        evaluate_cli.main([str(tmp_path)])
+    with pytest.raises(FileNotFoundError, match="No such checkpoint"):
+        evaluate_cli.main([str(tmp_path / "missing")])
