@@ -182,3 +182,24 @@ def test_evaluate_rejects_a_folder_without_checkpoints(tmp_path):
         evaluate_cli.main([str(tmp_path)])
     with pytest.raises(FileNotFoundError, match="No such checkpoint"):
         evaluate_cli.main([str(tmp_path / "missing")])
+
+
+def test_a_batch_without_the_model_keys_is_a_clear_error(tmp_path):
+    from gradcem_torchrl.training import LoopSettings, Trainer, TrainState
+
+    agent = build_agent(DEBUG)
+    trainer = Trainer(
+        collector=[],
+        buffer=build_replay_buffer(DEBUG.replay, tmp_path / "buffer"),
+        model=agent.model,
+        loss=torch.nn.Identity(),
+        optimizer=torch.optim.Adam(agent.model.parameters()),
+        loggers=[],
+        settings=LoopSettings(1, 1, 1, 4, 1.0),
+        state=TrainState(),
+        store_keys=["action", ("next", "pixels"), ("next", "reward")],
+    )
+    batch = _fake_episodes(1, 10)
+    with pytest.raises(KeyError, match=r"lacks \[\('next', 'pixels'\)\]"):
+        trainer.store(batch, seconds=1.0)
+    assert len(trainer.buffer) == 0
