@@ -1,0 +1,403 @@
+"""Episode logs back into TensorDicts of shape ``[T]`` in TorchRL layout, bit-exact."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import NestedKey, TensorDict
+from tqdm import tqdm
+
+from gradcem_torchrl.logging.config import RecorderConfig, from_json, to_json
+from gradcem_torchrl.logging.errors import (
+    EpisodeFormatError,
+    TruncatedEpisodeWarning,
+    TruncatedLogError,
+)
+from gradcem_torchrl.logging.layout import OBSERVATION, STEP, as_tuple
+from gradcem_torchrl.logging.scan import Message, ScanResult, scan_file
+from gradcem_torchrl.logging.schemas import (
+    DTYPES,
+    IMAGE_CHANNELS,
+    RAW_IMAGE,
+    TENSOR,
+    TENSOR_MAP,
+)
+from gradcem_torchrl.logging.schemas import RawImage as RawImageMessage
+from gradcem_torchrl.logging.schemas import Tensor as TensorMessage
+from gradcem_torchrl.logging.schemas import TensorMap as TensorMapMessage
+from gradcem_torchrl.logging.writer import FORMAT, PART_SUFFIX
+
+_SCHEMAS = (RAW_IMAGE, TENSOR, TENSOR_MAP)
+
+__all__ = [
+    "EpisodeLog",
+    "TopicInfo",
+    "list_episode_files",
+    "log_from_scan",
+    "read_episode",
+    "read_episode_log",
+    "read_episodes",
+]
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """One topic of an episode file."""
+
+    schema: str
+    messages: int
+    role: str
+    keys: list[tuple[str, ...]]
+
+
+@dataclass
+class EpisodeLog:
+    """An episode file, decoded."""
+
+    path: Path
+    data: TensorDict
+    """``[T]``: observations at the root and under ``"next"``, action, reward, done flags, and
+    the planner diagnostics."""
+    start: dict[str, Any]
+    """The ``episode_start`` metadata (values JSON-decoded)."""
+    end: dict[str, Any] | None
+    """The ``episode_end`` metadata; ``None`` when the writer crashed."""
+    attachments: dict[str, bytes] = field(default_factory=dict)
+    topics: dict[str, TopicInfo] = field(default_factory=dict)
+    complete: bool = True
+    """The file has its footer (closed or aborted, not crashed)."""
+
+    @property
+    def steps(self) -> int:
+        return self.data.batch_size[0]
+
+
+@dataclass(frozen=True)
+class _Entries:
+    """What a channel's metadata says it holds."""
+
+    role: str
+    schema: str
+    keys: list[tuple[str, ...]]
+    names: list[str]
+    shapes: list[tuple[int, ...]]
+    dtypes: list[str]
+    channels_first: bool = False
+
+
+def _stream_info(scan: ScanResult) -> list[tuple[int, _Entries]]:
+    streams = []
+    for channel_id, channel in sorted(scan.channels.items()):
+        meta = channel.metadata
+        if meta.get("role") not in (OBSERVATION, STEP) or "keys" not in meta:
+            continue  # a channel this package did not write: ignored
+        schema = scan.schemas.get(channel.schema_id)
+        if schema is None or schema.name not in _SCHEMAS or schema.encoding != "protobuf":
+            raise EpisodeFormatError(scan.path, f"topic {channel.topic} has no known schema")
+        try:
+            entries = _Entries(
+                meta["role"],
+                schema.name,
+                [tuple(k) for k in json.loads(meta["keys"])],
+                json.loads(meta["names"]),
+                [tuple(s) for s in json.loads(meta["shapes"])],
+                json.loads(meta["dtypes"]),
+                json.loads(meta.get("channels_first", "false")),
+            )
+        except (KeyError, TypeError, json.JSONDecodeError) as err:
+            raise EpisodeFormatError(scan.path, f"bad metadata of {channel.topic}: {err}") from err
+        if any(d not in DTYPES for d in entries.dtypes):
+            raise EpisodeFormatError(scan.path, f"unknown dtype in {entries.dtypes}")
+        streams.append((channel_id, entries))
+    start = scan.metadata_record("episode_start") or {}
+    if not streams and start.get("format") != to_json(FORMAT):
+        raise EpisodeFormatError(scan.path, "no episode topics: not an episode log of this package")
+    return streams  # empty for an episode that ended (or crashed) before its first step
+
+
+def _contiguous(messages: list[Message]) -> int:
+    for expected, message in enumerate(messages):
+        if message[0] != expected:
+            return expected
+    return len(messages)
+
+
+def _payloads(data: bytes, entries: _Entries) -> list[tuple[str, tuple, str, bytes]] | None:
+    """``(name, shape, dtype, bytes)`` per entry of one message, or ``None`` if malformed."""
+    if entries.schema == RAW_IMAGE:
+        image = RawImageMessage.FromString(data)
+        shape = (image.height, image.width, IMAGE_CHANNELS.get(image.encoding, 0))
+        if image.step != image.width * shape[2]:
+            return None
+        return [("", shape, "uint8", image.data)]
+    if entries.schema == TENSOR:
+        tensors = [TensorMessage.FromString(data)]
+    else:
+        tensors = TensorMapMessage.FromString(data).tensors
+    return [(t.name, tuple(t.shape), t.dtype, t.data) for t in tensors]
+
+
+def _decode(messages: list[Message], entries: _Entries, path: Path) -> list[torch.Tensor]:
+    """One ``[n, *shape]`` tensor per entry, bit-exact."""
+    shapes = entries.shapes
+    if entries.channels_first:  # the messages hold [H, W, C]
+        shapes = [(s[1], s[2], s[0]) for s in shapes]
+    expected = list(zip(entries.names, shapes, entries.dtypes, strict=True))
+    parts: list[list[bytes]] = [[] for _ in expected]
+    for sequence, _, _, data in messages:
+        payloads = _payloads(data, entries)
+        if payloads is None or [p[:3] for p in payloads] != expected:
+            raise EpisodeFormatError(
+                path, f"message {sequence} of {entries.keys} does not match its channel"
+            )
+        for part, payload in zip(parts, payloads, strict=True):
+            part.append(payload[3])
+    out = []
+    for part, shape, dtype in zip(parts, shapes, entries.dtypes, strict=True):
+        buffer = bytearray().join(part)  # one copy, writable
+        if buffer:
+            value = torch.frombuffer(buffer, dtype=DTYPES[dtype]).reshape(len(messages), *shape)
+        else:
+            value = torch.zeros((len(messages), *shape), dtype=DTYPES[dtype])
+        if entries.channels_first:
+            value = value.permute(0, 3, 1, 2).contiguous()
+        out.append(value)
+    return out
+
+
+def _metadata(scan: ScanResult, name: str) -> dict[str, Any] | None:
+    record = scan.metadata_record(name)
+    return None if record is None else from_json(record)
+
+
+def read_episode_log(
+    path: str | Path, *, validate_crcs: bool = True, strict: bool = False
+) -> EpisodeLog:
+    """Reads one episode file, with its metadata and attachments.
+
+    A file without footer (its writer crashed) yields its complete steps with a
+    :class:`TruncatedEpisodeWarning` saying how many were recovered.
+
+    Args:
+        path (str or Path): an episode ``.mcap`` (or ``.mcap.part``) file.
+        validate_crcs (bool): check the CRCs (a damaged chunk raises; never decoded silently).
+        strict (bool): raise :class:`TruncatedLogError` instead of warning on a missing footer.
+
+    Raises:
+        NotAnMcapFileError: empty or not MCAP.
+        CorruptLogError: a chunk or record failed its CRC or did not parse.
+        EpisodeFormatError: MCAP, but not an episode log of this package.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from gradcem_torchrl.logging import EpisodeWriter, RunInfo
+        >>> obs = torch.randn(6, 2)  # TorchRL layout: next obs at t = root obs at t + 1
+        >>> steps = TensorDict({"obs": obs[:-1], "action": torch.randn(5, 1),
+        ...     "next": {"obs": obs[1:], "reward": torch.ones(5, 1)}}, [5])
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     with EpisodeWriter(f"{tmp}/e.mcap", run=RunInfo("demo", seed=1)) as writer:
+        ...         writer.write(steps)
+        ...     log = read_episode_log(f"{tmp}/e.mcap")
+        >>> log.steps, log.start["seed"], log.end["return"], sorted(log.topics)
+        (5, 1, 5.0, ['/action', '/observation/obs', '/reward'])
+        >>> bool((log.data["next", "obs"] == steps["next", "obs"]).all())
+        True
+    """
+    path = Path(path)
+    scan = scan_file(path, validate_crcs=validate_crcs)
+    if not scan.complete and strict:
+        raise TruncatedLogError(path, "no footer: the writer crashed or is still writing")
+    log, dropped = log_from_scan(scan)
+    _warn_partial(scan, log.steps, dropped)
+    return log
+
+
+def log_from_scan(scan: ScanResult) -> tuple[EpisodeLog, int]:
+    """Decodes the complete steps of a scanned file.
+
+    Returns:
+        the episode and the number of messages left out (those of incomplete steps).
+    """
+    streams = _stream_info(scan)
+    counts = {cid: _contiguous(scan.messages.get(cid, [])) for cid, _ in streams}
+    step_counts = [counts[c] for c, e in streams if e.role == STEP]
+    obs_counts = [counts[c] - 1 for c, e in streams if e.role == OBSERVATION]
+    steps = max(0, min(step_counts + obs_counts, default=0))
+    data = TensorDict({}, batch_size=[steps])
+    topics, used = {}, 0
+    for channel_id, entries in streams:
+        messages = scan.messages.get(channel_id, [])
+        n = steps + 1 if entries.role == OBSERVATION else steps
+        used += n
+        for key, values in zip(
+            entries.keys, _decode(messages[:n], entries, scan.path), strict=True
+        ):
+            if entries.role == OBSERVATION:
+                data.set(key, values[:steps])
+                data.set(("next", *key), values[1:].clone())
+            else:
+                data.set(key, values)
+        topic = scan.channels[channel_id].topic
+        topics[topic] = TopicInfo(entries.schema, len(messages), entries.role, entries.keys)
+    _add_done(data)
+    log = EpisodeLog(
+        path=scan.path,
+        data=data,
+        start=_metadata(scan, "episode_start") or {},
+        end=_metadata(scan, "episode_end"),
+        attachments={a.name: a.data for a in scan.attachments},
+        topics=topics,
+        complete=scan.complete,
+    )
+    ours = sum(len(scan.messages.get(cid, [])) for cid, _ in streams)
+    return log, ours - used
+
+
+def _add_done(data: TensorDict) -> None:
+    config = RecorderConfig()
+    flags = [as_tuple(k) for k in (config.terminated_key, config.truncated_key)]
+    done = as_tuple(config.done_key)
+    present = [data.get(k) for k in flags if k in data.keys(include_nested=True)]
+    if done not in data.keys(include_nested=True) and present:
+        value = present[0].clone()
+        for other in present[1:]:
+            value |= other
+        data.set(done, value)
+
+
+def _warn_partial(scan: ScanResult, steps: int, dropped: int) -> None:
+    if not scan.complete:
+        warnings.warn(
+            f"{scan.path}: no MCAP footer (the writer crashed or is still writing): recovered "
+            f"{steps} complete steps from {scan.chunks} complete chunks; ignored {dropped} "
+            f"messages of incomplete steps and {scan.ignored_bytes} bytes of an incomplete "
+            f"record at offset {scan.stopped_at}. `python -m pipelines.replay recover` "
+            "rewrites it as a valid file.",
+            TruncatedEpisodeWarning,
+            stacklevel=3,
+        )
+    elif dropped:
+        warnings.warn(
+            f"{scan.path}: {steps} complete steps; ignored {dropped} messages of an incomplete "
+            "last step (the episode was aborted mid-step)",
+            TruncatedEpisodeWarning,
+            stacklevel=3,
+        )
+
+
+def read_episode(path: str | Path, **kwargs: Any) -> TensorDict:
+    """The ``[T]`` TensorDict of one episode file; see :func:`read_episode_log`.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from gradcem_torchrl.logging import EpisodeWriter, RunInfo
+        >>> obs = torch.randn(5, 3)  # TorchRL layout: next obs at t = root obs at t + 1
+        >>> steps = TensorDict({"obs": obs[:-1], "action": torch.randn(4, 1),
+        ...     "next": {"obs": obs[1:], "reward": torch.randn(4, 1)}}, [4])
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     with EpisodeWriter(f"{tmp}/e.mcap", run=RunInfo("demo")) as writer:
+        ...         writer.write(steps)
+        ...     data = read_episode(f"{tmp}/e.mcap")
+        >>> all(torch.equal(data[k], steps[k]) for k in steps.keys(True, True))
+        True
+    """
+    return read_episode_log(path, **kwargs).data
+
+
+def list_episode_files(path: str | Path, *, include_partial: bool = False) -> list[Path]:
+    """The episode files of a file or folder (searched recursively), in run/episode order.
+
+    Args:
+        path (str or Path): a file, or a folder of runs or of episodes.
+        include_partial (bool): also list ``.mcap.part`` files (crashed or aborted episodes).
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     list_episode_files(tmp)
+        []
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    if path.is_file():
+        return [path]
+    patterns = ["*.mcap", f"*.mcap{PART_SUFFIX}"] if include_partial else ["*.mcap"]
+    return sorted({p for pattern in patterns for p in path.rglob(pattern) if p.is_file()})
+
+
+def iter_episode_logs(
+    path: str | Path, *, include_partial: bool = False, progress: bool = False, **kwargs: Any
+) -> Iterator[EpisodeLog]:
+    """Reads the episodes of a file or folder one by one (see :func:`read_episode_log`).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from gradcem_torchrl.logging import EpisodeWriter, RunInfo
+        >>> obs = torch.randn(3, 1)
+        >>> steps = TensorDict({"obs": obs[:-1], "action": torch.randn(2, 1),
+        ...     "next": {"obs": obs[1:], "reward": torch.randn(2, 1)}}, [2])
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     with EpisodeWriter(f"{tmp}/run/episode_000000.mcap", run=RunInfo("run")) as w:
+        ...         w.write(steps)
+        ...     [(log.path.name, log.steps) for log in iter_episode_logs(tmp)]
+        [('episode_000000.mcap', 2)]
+    """
+    files = list_episode_files(path, include_partial=include_partial)
+    for file in tqdm(files, desc="episodes", unit="file", disable=not progress):
+        yield read_episode_log(file, **kwargs)
+
+
+def read_episodes(
+    path: str | Path,
+    *,
+    traj_key: NestedKey = ("collector", "traj_ids"),
+    include_partial: bool = False,
+    progress: bool = False,
+    **kwargs: Any,
+) -> TensorDict:
+    """Every episode of a file or folder, concatenated, with episode numbers as trajectory ids.
+
+    Args:
+        path (str or Path): a file or folder.
+        traj_key (NestedKey): where to store the episode number (0, 1, ... in file order).
+        include_partial (bool): also read ``.mcap.part`` files.
+        progress (bool): show a progress bar.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from gradcem_torchrl.logging import EpisodeWriter, RunInfo
+        >>> obs = torch.randn(4, 1)
+        >>> steps = TensorDict({"obs": obs[:-1], "action": torch.randn(3, 1),
+        ...     "next": {"obs": obs[1:], "reward": torch.randn(3, 1)}}, [3])
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     for i in range(2):
+        ...         with EpisodeWriter(f"{tmp}/e{i}.mcap", run=RunInfo("demo")) as w:
+        ...             w.write(steps)
+        ...     data = read_episodes(tmp)
+        >>> data["collector", "traj_ids"].tolist()
+        [0, 0, 0, 1, 1, 1]
+    """
+    parts = []
+    logs = iter_episode_logs(path, include_partial=include_partial, progress=progress, **kwargs)
+    for index, log in enumerate(logs):
+        data = log.data
+        if not log.steps:
+            continue
+        data.set(traj_key, torch.full((log.steps,), index, dtype=torch.int64))
+        if parts and set(parts[0].keys(True, True)) != set(data.keys(True, True)):
+            raise EpisodeFormatError(log.path, "its entries differ from the first episode's")
+        parts.append(data)
+    if not parts:
+        raise FileNotFoundError(f"{path}: no episode files")
+    return torch.cat(parts, 0)

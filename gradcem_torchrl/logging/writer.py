@@ -1,0 +1,296 @@
+"""One episode, step by step, into one crash-safe MCAP file."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+from tensordict import TensorDictBase
+
+from gradcem_torchrl import __version__
+from gradcem_torchrl.logging.config import RecorderConfig, RunInfo, json_float, to_json
+from gradcem_torchrl.logging.layout import OBSERVATION, StepLayout, Stream, as_tuple
+from gradcem_torchrl.logging.schemas import ENCODING, schema_data
+
+__all__ = ["FORMAT", "PART_SUFFIX", "EpisodeWriter", "episode_path"]
+
+FORMAT = "gradcem_torchrl.episode/1"
+PART_SUFFIX = ".part"
+_CHUNK_LIMIT = 32 * 2**20  # chunks close at flushes, this only caps memory
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+
+
+def episode_path(folder: str | Path, run_id: str, index: int, prefix: str = "episode") -> Path:
+    """Where episode ``index`` of a run goes: names sort by run, then episode.
+
+    Examples:
+        >>> episode_path("runs", "seed0", 7).as_posix()
+        'runs/seed0/episode_000007.mcap'
+    """
+    return Path(folder) / run_id / f"{prefix}_{index:06d}.mcap"
+
+
+class EpisodeWriter:
+    """Writes one episode to ``path`` as MCAP, from TensorDicts in TorchRL layout.
+
+    The file is written as ``path + ".part"`` and renamed to ``path`` by :meth:`close`; every
+    ``config.flush_every`` steps the current chunk is closed and flushed to the OS, so a crash
+    loses at most that many steps. Observations (and pixels) are logged once per step index
+    ``0..T`` from the root entry of the first step and the ``"next"`` entries of every step;
+    action, reward, done flags and planner diagnostics once per step ``0..T-1``.
+    Used as a context manager, an exception aborts the episode (:meth:`abort`).
+
+    Args:
+        path (str or Path): the final ``.mcap`` path; an existing file is never overwritten.
+        run (RunInfo): the run's metadata and config attachment.
+        episode (int): the episode's index, written into its metadata.
+        config (RecorderConfig, optional): keys, flush interval and control period.
+        start_time (int, optional): nanoseconds since the epoch of step 0; default: now.
+        extra (dict, optional): further ``episode_start`` metadata entries.
+        layout (StepLayout, optional): the streams to write; default: resolved from the first
+            :meth:`write`.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> obs = torch.randn(4, 2)  # next obs at step t = root obs at step t + 1
+        >>> steps = TensorDict({"obs": obs[:-1], "action": torch.randn(3, 1),
+        ...     "next": {"obs": obs[1:], "reward": torch.randn(3, 1),
+        ...              "done": torch.tensor([[False], [False], [True]])}}, [3])
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     with EpisodeWriter(f"{tmp}/episode.mcap", run=RunInfo("demo")) as writer:
+        ...         for step in steps.unbind(0):
+        ...             writer.write(step)
+        ...     writer.steps, writer.path.exists(), writer.part_path.exists()
+        (3, True, False)
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        run: RunInfo,
+        episode: int = 0,
+        config: RecorderConfig | None = None,
+        start_time: int | None = None,
+        extra: Mapping[str, object] | None = None,
+        layout: StepLayout | None = None,
+    ) -> None:
+        self.config = config or RecorderConfig()
+        self.path = Path(path)
+        self.part_path = self.path.with_name(self.path.name + PART_SUFFIX)
+        if self.path.exists():
+            raise FileExistsError(f"{self.path} exists: episode logs are never overwritten")
+        self.start_time = time.time_ns() if start_time is None else int(start_time)
+        self._period = round(self.config.control_period * 1e9)
+        self._layout = layout
+        self._steps = 0
+        self._return = 0.0
+        self._last_done: dict[str, bool] = {}
+        self._last_obs: dict[tuple, np.ndarray] = {}
+        self._channel_ids: dict[str, int] = {}  # per file: a layout may serve several files
+        self._closed = False
+        self._wall = time.perf_counter()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.part_path, "xb")  # noqa: SIM115 (closed by close/abort)
+        self._writer = Writer(
+            self._file,
+            chunk_size=_CHUNK_LIMIT,
+            compression=_COMPRESSION[self.config.compression],
+            enable_data_crcs=True,
+        )
+        self._writer.start(library=f"gradcem_torchrl/{__version__}")
+        start = run.start_metadata(
+            episode=episode,
+            format=FORMAT,
+            start_time_ns=self.start_time,
+            control_period_s=self.config.control_period,
+            **dict(extra or {}),
+        )
+        self._writer.add_metadata("episode_start", start)
+        attachment = run.config_attachment()
+        if attachment is not None:
+            name, media_type, data = attachment
+            self._writer.add_attachment(self.start_time, self.start_time, name, media_type, data)
+        self._writer.flush()
+
+    @property
+    def steps(self) -> int:
+        """Steps written so far."""
+        return self._steps
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def episode_return(self) -> float:
+        """Sum of the rewards written so far (in float64)."""
+        return self._return
+
+    def write(self, steps: TensorDictBase) -> None:
+        """Appends one step (batch ``[]``) or consecutive steps (batch ``[T]``).
+
+        Args:
+            steps (TensorDictBase): TorchRL layout: observations at the root and under
+                ``"next"``, the action, ``("next", "reward")`` and the done flags; optionally
+                the planner diagnostics sub-tensordict. Not modified.
+        """
+        if steps.batch_dims > 1:
+            raise ValueError(f"expected a batch [] or [T], got {tuple(steps.batch_size)}")
+        if self._layout is None:
+            self._layout = StepLayout(self.config, steps, batch_dims=steps.batch_dims)
+        arrays = self._layout.arrays(steps)
+        if steps.batch_dims == 0:  # one step: cheaper than steps.unsqueeze(0)
+            self.write_arrays({k: v[None] for k, v in arrays.items()}, 1)
+        else:
+            self.write_arrays(arrays, steps.batch_size[0])
+
+    def write_arrays(self, arrays: Mapping[tuple, np.ndarray], n: int) -> None:
+        """Appends ``n`` steps given as numpy arrays ``[n, ...]`` keyed like
+        :meth:`StepLayout.arrays` (the fast path of :class:`CollectorRecorder`)."""
+        if self._closed:
+            raise RuntimeError(f"{self.path}: the episode is closed")
+        if self._layout is None:
+            raise RuntimeError("write_arrays needs a layout: call write first or pass one")
+        if self._steps == 0 and n > 0:
+            self._register(arrays)
+        add, frame_id, period = self._writer.add_message, self.config.frame_id, self._period
+        ids = self._channel_ids
+        observations = [s for s in self._layout.streams if s.role == OBSERVATION]
+        step_streams = [s for s in self._layout.streams if s.role != OBSERVATION]
+        next_values = [arrays[("next", *s.keys[0])] for s in observations]
+        step_values = [[arrays[k] for k in s.keys] for s in step_streams]
+        self._check_layout(arrays, n, observations)
+        for i in range(n):
+            t = self._steps
+            now = self.start_time + t * period
+            for stream, members in zip(step_streams, step_values, strict=True):
+                data = stream.encode([m[i] for m in members], now, frame_id)
+                add(ids[stream.topic], now, data, now, t)
+            after = now + period
+            for stream, values in zip(observations, next_values, strict=True):
+                add(
+                    ids[stream.topic],
+                    after,
+                    stream.encode([values[i]], after, frame_id),
+                    after,
+                    t + 1,
+                )
+            self._steps = t + 1
+            if self._steps % self.config.flush_every == 0:
+                self._writer.flush()
+        self._track(arrays, n)
+
+    def _check_layout(
+        self, arrays: Mapping[tuple, np.ndarray], n: int, observations: list[Stream]
+    ) -> None:
+        """Only the ``"next"`` observations are logged after step 0: check that they are
+        the root observations of the following steps (TorchRL's layout), so nothing is lost."""
+        for stream in observations:
+            key = stream.keys[0]
+            root, after = arrays[key][:n], arrays[("next", *key)][:n]
+            previous = self._last_obs.get(key)
+            if not _equal(root[1:], after[:-1]) or (
+                previous is not None and n and not _equal(root[0], previous)
+            ):
+                raise ValueError(
+                    f"{self.path}: {key} at the root of a step differs from ('next', {key}) of "
+                    "the step before; episode logs expect TorchRL's layout (consecutive steps "
+                    "of one episode, as collectors return them)"
+                )
+            if n:
+                self._last_obs[key] = after[n - 1].copy()
+
+    def _register(self, arrays: Mapping[tuple, np.ndarray]) -> None:
+        """Registers schemas and channels, then writes the first observations (step 0)."""
+        assert self._layout is not None
+        schemas: dict[str, int] = {}
+        for stream in self._layout.streams:
+            if stream.schema not in schemas:
+                data = schema_data(stream.schema)
+                schemas[stream.schema] = self._writer.register_schema(stream.schema, ENCODING, data)
+            self._channel_ids[stream.topic] = self._writer.register_channel(
+                stream.topic, ENCODING, schemas[stream.schema], stream.channel_metadata()
+            )
+        now = self.start_time
+        for stream in self._layout.streams:
+            if stream.role == OBSERVATION:
+                data = stream.encode([arrays[stream.keys[0]][0]], now, self.config.frame_id)
+                self._writer.add_message(self._channel_ids[stream.topic], now, data, now, 0)
+
+    def _track(self, arrays: Mapping[tuple, np.ndarray], n: int) -> None:
+        config = self.config
+        if n == 0:
+            return
+        self._return += float(np.asarray(arrays[as_tuple(config.reward_key)][:n], np.float64).sum())
+        for name in ("terminated_key", "truncated_key", "done_key"):
+            key = getattr(config, name)
+            if key is not None and as_tuple(key) in arrays:
+                self._last_done[name[: -len("_key")]] = bool(arrays[as_tuple(key)][n - 1].any())
+
+    def close(self) -> Path:
+        """Writes the ``episode_end`` metadata and the index, then renames ``.part`` away.
+
+        Returns:
+            the final path.
+        """
+        if not self._closed:
+            self._finish(clean=True, reason="")
+            os.replace(self.part_path, self.path)
+        return self.path
+
+    def abort(self, reason: str = "aborted") -> Path:
+        """Finishes a valid, indexed file but keeps the ``.part`` name: the episode did not
+        close cleanly (``clean_close`` is false in its ``episode_end`` metadata).
+
+        Returns:
+            the ``.part`` path.
+        """
+        if not self._closed:
+            self._finish(clean=False, reason=reason)
+        return self.part_path
+
+    def _finish(self, *, clean: bool, reason: str) -> None:
+        end = {
+            "length": self._steps,
+            "return": json_float(self._return),
+            "clean_close": clean,
+            **self._last_done,
+            "wall_time_s": round(time.perf_counter() - self._wall, 3),
+        }
+        if reason:
+            end["reason"] = reason
+        self._writer.add_metadata("episode_end", {k: to_json(v) for k, v in end.items()})
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        self._closed = True
+
+    def __enter__(self) -> EpisodeWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        if exc is None:
+            self.close()
+        else:
+            self.abort(f"{type(exc).__name__}: {exc}")
+
+
+def _equal(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind in "fc")

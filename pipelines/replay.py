@@ -1,0 +1,153 @@
+"""Inspect, convert and repair MCAP episode logs.
+
+    python -m pipelines.replay summary runs/episodes            # episodes, steps, returns, topics
+    python -m pipelines.replay convert runs/episodes --out runs/buffer   # replay buffer, once
+    python -m pipelines.replay view runs/episodes/r/episode_000000.mcap --out strip.png  # or .gif
+    python -m pipelines.replay plot runs/episodes/r/episode_000000.mcap --out plot.png
+    python -m pipelines.replay recover runs/episodes/r/episode_000003.mcap.part
+
+Offline training loads the converted logs with
+:func:`gradcem_torchrl.logging.episodes_to_replay_buffer` (converts on first use, then maps
+the memmapped buffer back), e.g. with a ``SliceSampler(traj_key=("collector", "traj_ids"),
+strict_length=True)`` that never crosses episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+from tqdm import tqdm
+
+from gradcem_torchrl.logging import (
+    CorruptLogError,
+    EpisodeLogError,
+    TruncatedEpisodeWarning,
+    convert_to_buffer,
+    format_summary,
+    list_episode_files,
+    plot_episode,
+    recover_episode,
+    save_frames,
+    summarize,
+)
+from gradcem_torchrl.logging.scan import scan_file
+
+
+def _episode_file(path: Path, index: int) -> Path:
+    files = list_episode_files(path, include_partial=True)
+    if not files:
+        raise FileNotFoundError(f"{path}: no episode files")
+    if not -len(files) <= index < len(files):
+        raise IndexError(f"{path}: episode {index} of {len(files)}")
+    return files[index]
+
+
+def cmd_summary(args: argparse.Namespace) -> None:
+    print(format_summary(summarize(args.path, check=args.check, progress=True)))
+
+
+def cmd_convert(args: argparse.Namespace) -> None:
+    out = convert_to_buffer(
+        args.path,
+        args.out,
+        include_partial=args.include_partial,
+        overwrite=args.overwrite,
+        progress=True,
+    )
+    print(f"replay buffer in {out}")
+
+
+def cmd_view(args: argparse.Namespace) -> None:
+    file = _episode_file(args.path, args.episode)
+    out = save_frames(file, args.out, key=args.key, count=args.count, scale=args.scale)
+    print(f"{file} -> {out}")
+
+
+def cmd_plot(args: argparse.Namespace) -> None:
+    file = _episode_file(args.path, args.episode)
+    plot_episode(file, args.out)
+    print(f"{file} -> {args.out}")
+
+
+def _damaged(files: list[Path]) -> list[Path]:
+    """The files without footer, or failing validation."""
+    out = []
+    for file in files:
+        try:
+            if not scan_file(file).complete:
+                out.append(file)
+        except CorruptLogError:
+            out.append(file)
+    return out
+
+
+def cmd_recover(args: argparse.Namespace) -> None:
+    if args.path.is_dir():
+        if args.out is not None:
+            raise ValueError("--out names one file: give it with a file, not a folder")
+        files = _damaged(list_episode_files(args.path, include_partial=True))
+    else:
+        files = [args.path]
+    for file in tqdm(files, desc="recover", unit="file", disable=len(files) < 2):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", TruncatedEpisodeWarning)
+            report = recover_episode(file, args.out, overwrite=args.overwrite)
+        damage = f"; damage: {report.damage}" if report.damage else ""
+        print(
+            f"{file} -> {report.path}: {report.steps} complete steps kept, "
+            f"{report.dropped_messages} messages of incomplete steps dropped{damage}"
+        )
+    if not files:
+        print(f"{args.path}: nothing to recover")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("summary", help="episodes, steps, returns and topics of a file or folder")
+    p.add_argument("path", type=Path)
+    p.add_argument("--check", action="store_true", help="read and CRC-check every file")
+    p.set_defaults(func=cmd_summary)
+    p = sub.add_parser("convert", help="decode episodes into a memmapped replay buffer")
+    p.add_argument("path", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="buffer folder")
+    p.add_argument("--include-partial", action="store_true", help="also .mcap.part files")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_convert)
+    p = sub.add_parser("view", help="frame strip (.png) or animation (.gif) of the pixels")
+    p.add_argument("path", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="*.png or *.gif")
+    p.add_argument("--episode", type=int, default=0, help="which file of a folder")
+    p.add_argument("--key", default="pixels", help="the pixels entry")
+    p.add_argument("--count", type=int, default=8, help="frames in the strip")
+    p.add_argument("--scale", type=int, default=2, help="integer upscaling")
+    p.set_defaults(func=cmd_view)
+    p = sub.add_parser("plot", help="reward and actions over time")
+    p.add_argument("path", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="image file, e.g. plot.png")
+    p.add_argument("--episode", type=int, default=0, help="which file of a folder")
+    p.set_defaults(func=cmd_plot)
+    p = sub.add_parser("recover", help="rewrite a crashed or damaged file as a valid one")
+    p.add_argument("path", type=Path, help="a file, or a folder (every damaged file in it)")
+    p.add_argument("--out", type=Path, help="output file (default: X.mcap.part -> X.mcap)")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_recover)
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs one subcommand; returns the exit status (1 with a message on bad input)."""
+    args = parse_args(argv)
+    try:
+        args.func(args)
+    except (EpisodeLogError, OSError, IndexError, KeyError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
