@@ -3,6 +3,8 @@
     python -m pipelines.train --preset debug --run-dir runs/debug
     python -m pipelines.train --preset cpu --run-dir runs/cpu            # ~1 h on 2 cores
     python -m pipelines.train --preset cpu --run-dir runs/cpu --resume   # after a kill
+    python -m pipelines.train --preset cpu --run-dir runs/offline \
+        --offline runs/cpu/episodes --updates 2000                       # from MCAP logs
 
 Writes ``RUN_DIR/config.json``, CSV logs under ``RUN_DIR/logs``, TensorBoard events under
 ``RUN_DIR/tensorboard`` (``--no-tensorboard`` to skip), rotated checkpoints under
@@ -19,9 +21,10 @@ from pathlib import Path
 from gradcem_torchrl.envs import KNOWN_TASKS, EnvConfig
 from gradcem_torchrl.planners import PLANNER_NAMES
 from gradcem_torchrl.training import PRESETS, TrainConfig, train
+from gradcem_torchrl.training.offline import train_offline
 
 
-def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, Path, bool]:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     parser.add_argument("--run-dir", type=Path, required=True)
@@ -33,8 +36,10 @@ def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, Path, bool]:
     parser.add_argument("--seed", type=int)
     parser.add_argument("--device", help="cpu, cuda, ... (default: CUDA when available)")
     parser.add_argument("--tensorboard", action=argparse.BooleanOptionalAction)
-    args = parser.parse_args(argv)
-    return build_config(PRESETS[args.preset], args), args.run_dir, args.resume
+    parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
+    parser.add_argument("--updates", type=int, default=1000, help="offline: total updates")
+    parser.add_argument("--checkpoint-every", type=int, default=250, help="offline: updates")
+    return parser.parse_args(argv)
 
 
 def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
@@ -63,8 +68,19 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
 
 
 def main(argv: list[str] | None = None) -> None:
-    config, run_dir, resume = parse_args(argv)
-    trainer = train(config, run_dir, resume=resume)
+    args = parse_args(argv)
+    config, run_dir = build_config(PRESETS[args.preset], args), args.run_dir
+    if args.offline is not None:
+        trainer = train_offline(
+            config,
+            args.offline,
+            run_dir,
+            updates=args.updates,
+            checkpoint_every=args.checkpoint_every,
+            resume=args.resume,
+        )
+    else:
+        trainer = train(config, run_dir, resume=args.resume)
     state = trainer.state
     print(f"done: {state.episodes} episodes, {state.frames} frames, {state.updates} updates")
     print(f"run folder: {run_dir}")

@@ -39,6 +39,12 @@ def test_debug_preset_end_to_end(tmp_path):
     assert (scalars / "eval" / "planning_ms.csv").exists()
     checkpoints = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert checkpoints == ["checkpoint-000000000060", "checkpoint-000000000080"]  # keep_last=2
+    logged = sorted(p.name for p in (run / "episodes" / "run").iterdir())
+    assert logged == [f"episode_{i:06d}.mcap" for i in range(4)] + [
+        "eval_000000.mcap",
+        "eval_000001.mcap",
+    ]
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
 
 
 class Killed(Exception):
@@ -143,12 +149,13 @@ def test_replay_slices_never_cross_episodes(tmp_path):
 
 
 def test_cli_overrides_are_a_new_config():
-    config, run_dir, resume = train_cli.parse_args(
+    args = train_cli.parse_args(
         ["--preset", "debug", "--run-dir", "r", "--planner", "cem", "--episodes", "7", "--resume"]
     )
-    assert config.planner.name == "cem" and config.collect.total_episodes == 7 and resume
+    config = train_cli.build_config(PRESETS["debug"], args)
+    assert config.planner.name == "cem" and config.collect.total_episodes == 7 and args.resume
     assert PRESETS["debug"].planner.name == "gradcem"
-    assert str(run_dir) == "r"
+    assert str(args.run_dir) == "r"
 
 
 def test_bad_training_inputs():
@@ -203,3 +210,32 @@ def test_a_batch_without_the_model_keys_is_a_clear_error(tmp_path):
     with pytest.raises(KeyError, match=r"lacks \[\('next', 'pixels'\)\]"):
         trainer.store(batch, seconds=1.0)
     assert len(trainer.buffer) == 0
+
+
+def test_episode_logs_match_the_buffer_and_do_not_change_training(tmp_path):
+    from gradcem_torchrl.logging import read_episode
+
+    recorded = train(DEBUG, tmp_path / "recorded")
+    silent = dataclasses.replace(DEBUG, record=dataclasses.replace(DEBUG.record, enabled=False))
+    unrecorded = train(silent, tmp_path / "silent")
+    assert recorded.history == unrecorded.history
+    assert not (tmp_path / "silent" / "episodes").exists()
+    episode = read_episode(tmp_path / "recorded" / "episodes" / "recorded" / "episode_000003.mcap")
+    stored = recorded.buffer[:]
+    last = stored[stored[TRAJ_KEY] == stored[TRAJ_KEY].max()]
+    assert torch.equal(episode["next", "observation"], last["next", "observation"])
+    assert torch.equal(episode["action"], last["action"])
+    assert episode["planner", "action_sequence"].shape == (20, 4, 1)  # H=4, A=1
+
+
+def test_offline_training_from_logged_episodes(tmp_path):
+    from gradcem_torchrl.training.offline import train_offline
+
+    train(DEBUG, tmp_path / "online")
+    logs = tmp_path / "online" / "episodes"
+    trainer = train_offline(DEBUG, logs, tmp_path / "offline", updates=6, checkpoint_every=3)
+    assert trainer.state.updates == 6 and len(trainer.history) == 6
+    assert len(trainer.buffer) == 6 * 20  # four collected and two evaluation episodes
+    assert all(torch.isfinite(torch.tensor(h["loss"])) for h in trainer.history)
+    more = train_offline(DEBUG, logs, tmp_path / "offline", updates=8, resume=True)
+    assert more.state.updates == 8 and len(more.history) == 2

@@ -93,7 +93,7 @@ def test_loss_is_finite_and_decreases_on_a_fixed_batch():
         optimiser.step()
         history.append(float((losses["loss_reconstruction"] + losses["loss_reward"]).detach()))
     assert history[-1] < 0.7 * history[0]
-    assert float(losses["loss_kl"]) >= model.config.free_nats  # free nats floor the KL
+    assert float(losses["loss_kl"].detach()) >= model.config.free_nats  # free nats floor the KL
 
 
 def test_direct_rollout_agrees_with_env_rollout_and_carries_gradients():

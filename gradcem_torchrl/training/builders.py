@@ -14,6 +14,7 @@ from torchrl.modules.planners import MPCPlannerBase
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 
 from gradcem_torchrl.envs import EnvConfig, make_env
+from gradcem_torchrl.logging import RecorderConfig
 from gradcem_torchrl.planners import PlannerConfig, make_planner
 from gradcem_torchrl.training.config import LogConfig, ReplayConfig, TrainConfig
 from gradcem_torchrl.world_model import (
@@ -33,6 +34,7 @@ __all__ = [
     "build_world_model",
     "episode_steps",
     "model_config_for",
+    "recorder_config",
     "replay_keys",
     "resolve_device",
 ]
@@ -129,3 +131,12 @@ def build_loggers(config: LogConfig, run_dir: Path) -> list[Logger]:
                 "log.tensorboard=True needs the 'tensorboard' package: pip install tensorboard"
             ) from error
     return loggers
+
+
+def recorder_config(config: TrainConfig, run_dir: Path) -> RecorderConfig:
+    """The episode-log settings with the folder inside ``run_dir`` and the env's pixels key."""
+    return dataclasses.replace(
+        config.record,
+        folder=str(run_dir / config.record.folder),
+        pixels_key="pixels" if config.env.from_pixels else None,
+    )

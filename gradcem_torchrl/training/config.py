@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from gradcem_torchrl.envs import EnvConfig
+from gradcem_torchrl.logging import RecorderConfig
 from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.world_model import WorldModelConfig
 
@@ -122,6 +123,11 @@ class TrainConfig:
     """Checkpointing."""
     log: LogConfig = field(default_factory=LogConfig)
     """Logging."""
+    record: RecorderConfig = field(
+        default_factory=lambda: RecorderConfig(observation_keys=("observation",))
+    )
+    """MCAP episode logs of every collected and evaluation episode (``folder`` is relative
+    to the run folder; ``enabled=False`` switches them off)."""
     seed: int = 0
     """Seeds torch, the environments and the replay sampler."""
     device: str | None = None
@@ -150,8 +156,16 @@ def config_from_dict(data: dict[str, Any]) -> TrainConfig:
         if name not in parts:
             raise ValueError(f"Unknown configuration section {name!r}.")
         default = getattr(TrainConfig(), name)
-        kwargs[name] = type(default)(**value) if dataclasses.is_dataclass(default) else value
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = type(default)(**{k: _tuples(v) for k, v in value.items()})
+        else:
+            kwargs[name] = value
     return TrainConfig(**kwargs)
+
+
+def _tuples(value: Any) -> Any:
+    """JSON lists back to the tuples the dataclasses hold (NestedKeys, key lists)."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
 
 
 _PLANET = TrainConfig(

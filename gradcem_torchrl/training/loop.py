@@ -12,6 +12,7 @@ from torch import nn, optim
 from torchrl.data import ReplayBuffer
 from torchrl.record.loggers import Logger
 
+from gradcem_torchrl.logging import CollectorRecorder
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
 
 __all__ = ["LoopSettings", "Trainer"]
@@ -63,6 +64,8 @@ class Trainer:
         on_batch (callable, optional): called with each batch and the state (progress bars).
         collect_metrics (callable, optional): extra metrics logged with each batch (e.g. the
             policy's planning latency).
+        recorder (CollectorRecorder, optional): writes every collected episode to MCAP
+            (it only reads the batches).
     """
 
     def __init__(
@@ -81,6 +84,7 @@ class Trainer:
         evaluator: Evaluator | None = None,
         on_batch: Callable[[TensorDictBase, TrainState], None] | None = None,
         collect_metrics: Callable[[], dict[str, float]] | None = None,
+        recorder: CollectorRecorder | None = None,
     ) -> None:
         self.collector = collector
         self.buffer = buffer
@@ -95,6 +99,7 @@ class Trainer:
         self.evaluator = evaluator
         self.on_batch = on_batch
         self.collect_metrics = collect_metrics
+        self.recorder = recorder
         self.history: list[dict[str, float]] = []
         """Every update's losses, in order (what the resume test compares)."""
 
@@ -119,7 +124,7 @@ class Trainer:
             values["grad_norm"] = float(grad_norm)
             self.history.append(values)
             self.state.updates += 1
-            self.state.pending_updates -= 1
+            self.state.pending_updates = max(self.state.pending_updates - 1, 0)
             if self.state.updates % self.settings.log_every_updates == 0:
                 self.log({f"train/{k}": v for k, v in values.items()}, step=self.state.frames)
 
@@ -133,6 +138,8 @@ class Trainer:
                 f"The collected batch lacks {missing}: the environment does not give what "
                 "the world model trains on (pixels vs state observations?)."
             )
+        if self.recorder is not None:
+            self.recorder.record(batch)
         self.buffer.extend(flat.select(*self.store_keys))
         self.state.frames += flat.numel()
         self.state.episodes += self.settings.episodes_per_batch

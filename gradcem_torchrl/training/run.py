@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -12,6 +14,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from gradcem_torchrl.logging import CollectorRecorder, RunInfo
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
 from gradcem_torchrl.training.config import TrainConfig
@@ -19,7 +22,7 @@ from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.loop import LoopSettings, Trainer
 from gradcem_torchrl.world_model import PlaNetLoss, PlaNetPolicy, PlaNetWorldModel
 
-__all__ = ["Agent", "build_agent", "train"]
+__all__ = ["Agent", "build_agent", "loop_settings", "train"]
 
 
 @dataclass
@@ -61,37 +64,54 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     )
     state = checkpointer.read_state() if resume else TrainState()
     (run_dir / "config.json").write_text(config.to_json())
-    remaining = config.collect.total_episodes - state.episodes
-    random = max(config.collect.seed_episodes - state.episodes, 0)
     env = builders.build_env(config.env, agent.policy, seed=config.seed + state.episodes)
     eval_env = builders.build_env(config.env, agent.policy, seed=config.seed + 10_000)
     collector = builders.build_collector(
-        env, agent.policy, config, episodes=remaining, random=random
+        env,
+        agent.policy,
+        config,
+        episodes=config.collect.total_episodes - state.episodes,
+        random=max(config.collect.seed_episodes - state.episodes, 0),
     )
     if resume:  # last: it restores the global RNG too
         state = checkpointer.load_latest(agent.model, optimizer, buffer)
         _remove_stale_buffers(buffers, keep=session)
-    trainer = Trainer(
-        collector=collector,
-        buffer=buffer,
-        model=agent.model,
-        loss=PlaNetLoss(agent.model),
-        optimizer=optimizer,
-        loggers=builders.build_loggers(config.log, run_dir),
-        settings=_settings(config),
-        state=state,
-        store_keys=builders.replay_keys(agent.model.config),
-        checkpointer=checkpointer,
-        evaluator=lambda: _evaluate(agent, eval_env, config),
-        on_batch=_progress(config, state, remaining),
-        collect_metrics=lambda: {"collect/planning_ms": agent.policy.pop_planning_ms()},
-    )
-    try:
+    record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
+    with contextlib.ExitStack() as stack:
+        stack.callback(collector.shutdown)
+        episodes = stack.enter_context(CollectorRecorder(record, info))
+        evaluations = stack.enter_context(CollectorRecorder(record, info, prefix="eval"))
+        trainer = Trainer(
+            collector=collector,
+            buffer=buffer,
+            model=agent.model,
+            loss=PlaNetLoss(agent.model),
+            optimizer=optimizer,
+            loggers=builders.build_loggers(config.log, run_dir),
+            settings=loop_settings(config),
+            state=state,
+            store_keys=builders.replay_keys(agent.model.config),
+            checkpointer=checkpointer,
+            evaluator=lambda: _evaluate(agent, eval_env, config, evaluations),
+            on_batch=_progress(config, state),
+            collect_metrics=lambda: {"collect/planning_ms": agent.policy.pop_planning_ms()},
+            recorder=episodes,
+        )
         trainer.run()
-    finally:
-        collector.shutdown()
     (run_dir / "state.json").write_text(json.dumps(trainer.state.as_dict()))
     return trainer
+
+
+def _run_info(config: TrainConfig, run_dir: Path) -> RunInfo:
+    return RunInfo(
+        run_dir.name,
+        env=config.env.backend,
+        task=config.env.task,
+        planner=config.planner.name,
+        planner_settings=dataclasses.asdict(config.planner),
+        seed=config.seed,
+        config=config.to_dict(),
+    )
 
 
 def _remove_stale_buffers(folder: Path, keep: Path) -> None:
@@ -101,7 +121,8 @@ def _remove_stale_buffers(folder: Path, keep: Path) -> None:
             shutil.rmtree(stale)
 
 
-def _settings(config: TrainConfig) -> LoopSettings:
+def loop_settings(config: TrainConfig) -> LoopSettings:
+    """The loop's schedule from a run's configuration."""
     return LoopSettings(
         updates_per_batch=config.optim.updates_per_iteration,
         seed_episodes=config.collect.seed_episodes,
@@ -114,14 +135,18 @@ def _settings(config: TrainConfig) -> LoopSettings:
     )
 
 
-def _evaluate(agent: Agent, env, config: TrainConfig) -> dict[str, float]:
+def _evaluate(
+    agent: Agent, env, config: TrainConfig, recorder: CollectorRecorder
+) -> dict[str, float]:
     steps = builders.episode_steps(config.env)
-    metrics, _ = evaluate(agent.policy, env, episodes=config.eval.episodes, max_steps=steps)
+    metrics, rollouts = evaluate(agent.policy, env, episodes=config.eval.episodes, max_steps=steps)
     agent.policy.pop_planning_ms()  # evaluation's planning is reported as eval/planning_ms
+    for rollout in rollouts:
+        recorder.record(rollout)
     return metrics
 
 
-def _progress(config: TrainConfig, state: TrainState, remaining: int):
+def _progress(config: TrainConfig, state: TrainState):
     if not config.log.progress_bar:
         return None
     bar = tqdm(total=config.collect.total_episodes, initial=state.episodes, unit="episode")

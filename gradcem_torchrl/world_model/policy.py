@@ -37,6 +37,10 @@ class PlaNetPolicy(TensorDictModuleBase):
     Keyword Args:
         exploration_noise (float): std of the Gaussian exploration noise. Defaults to ``0.3``.
         action_key (NestedKey): where the action goes. Defaults to ``"action"``.
+        diagnostics_key (NestedKey or None): where the planner's last plan goes (planned
+            ``action_sequence``, predicted ``return``, per-iteration best and mean returns),
+            for the episode logs; ``None`` or a planner without ``last_plan``: nothing.
+            Defaults to ``"planner"``.
 
     Examples:
         >>> from gradcem_torchrl import CEMPlanner
@@ -59,6 +63,7 @@ class PlaNetPolicy(TensorDictModuleBase):
         *,
         exploration_noise: float = 0.3,
         action_key: NestedKey = "action",
+        diagnostics_key: NestedKey | None = "planner",
     ) -> None:
         super().__init__()
         if exploration_noise < 0:
@@ -67,6 +72,7 @@ class PlaNetPolicy(TensorDictModuleBase):
         self.planner = planner
         self.exploration_noise = exploration_noise
         self.action_key = action_key
+        self.diagnostics_key = diagnostics_key
         spec = planner.action_spec
         self.register_buffer("_low", spec.space.low.clone(), persistent=False)
         self.register_buffer("_high", spec.space.high.clone(), persistent=False)
@@ -110,4 +116,8 @@ class PlaNetPolicy(TensorDictModuleBase):
         tensordict.set("state", state)
         tensordict.set(self.action_key, action)
         tensordict.set(("next", "belief"), next_belief)
+        plan = getattr(self.planner, "last_plan", None)
+        if self.diagnostics_key is not None and plan is not None:
+            keys = ("action_sequence", "return", "iteration_best_return", "iteration_mean_return")
+            tensordict.set(self.diagnostics_key, plan.select(*keys))
         return tensordict
