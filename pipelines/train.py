@@ -36,6 +36,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int)
     parser.add_argument("--device", help="cpu, cuda, ... (default: CUDA when available)")
     parser.add_argument("--tensorboard", action=argparse.BooleanOptionalAction)
+    parser.add_argument(
+        "--record", action=argparse.BooleanOptionalAction, help="MCAP episode logs (default on)"
+    )
     parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
     parser.add_argument("--updates", type=int, default=1000, help="offline: total updates")
     parser.add_argument("--checkpoint-every", type=int, default=250, help="offline: updates")
@@ -62,6 +65,8 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     if args.tensorboard is not None:
         log = dataclasses.replace(log, tensorboard=args.tensorboard)
     overrides = {k: getattr(args, k) for k in ("seed", "device") if getattr(args, k) is not None}
+    if args.record is not None:
+        overrides["record"] = dataclasses.replace(preset.record, enabled=args.record)
     return dataclasses.replace(
         preset, env=env, planner=planner, collect=collect, log=log, **overrides
     )

@@ -156,6 +156,9 @@ def test_cli_overrides_are_a_new_config():
     assert config.planner.name == "cem" and config.collect.total_episodes == 7 and args.resume
     assert PRESETS["debug"].planner.name == "gradcem"
     assert str(args.run_dir) == "r"
+    assert config.record.enabled
+    args = train_cli.parse_args(["--preset", "debug", "--run-dir", "r", "--no-record"])
+    assert not train_cli.build_config(PRESETS["debug"], args).record.enabled
 
 
 def test_bad_training_inputs():
