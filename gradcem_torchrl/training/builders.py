@@ -16,7 +16,8 @@ from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 from gradcem_torchrl.envs import EnvConfig, make_env
 from gradcem_torchrl.logging import RecorderConfig
 from gradcem_torchrl.planners import PlannerConfig, make_planner
-from gradcem_torchrl.training.config import LogConfig, ReplayConfig, TrainConfig
+from gradcem_torchrl.training.checkpointing import RunCheckpointer
+from gradcem_torchrl.training.config import LogConfig, OptimConfig, ReplayConfig, TrainConfig
 from gradcem_torchrl.world_model import (
     LatentImaginationEnv,
     PlaNetPolicy,
@@ -26,9 +27,11 @@ from gradcem_torchrl.world_model import (
 
 __all__ = [
     "TRAJ_KEY",
+    "build_checkpointer",
     "build_collector",
     "build_env",
     "build_loggers",
+    "build_optimizer",
     "build_planner",
     "build_replay_buffer",
     "build_world_model",
@@ -139,4 +142,22 @@ def recorder_config(config: TrainConfig, run_dir: Path) -> RecorderConfig:
         config.record,
         folder=str(run_dir / config.record.folder),
         pixels_key="pixels" if config.env.from_pixels else None,
+    )
+
+
+def build_optimizer(config: OptimConfig, model: torch.nn.Module) -> torch.optim.Adam:
+    """PlaNet's Adam over the world model's parameters."""
+    return torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps)
+
+
+def build_checkpointer(
+    config: TrainConfig, run_dir: Path, *, include_buffer: bool | None = None
+) -> RunCheckpointer:
+    """Rotated checkpoints under ``run_dir/checkpoints`` that carry the whole config."""
+    keep = config.checkpoint.include_buffer if include_buffer is None else include_buffer
+    return RunCheckpointer(
+        run_dir / "checkpoints",
+        config.to_dict(),
+        keep_last=config.checkpoint.keep_last,
+        include_buffer=keep,
     )

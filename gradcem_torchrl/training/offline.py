@@ -9,7 +9,7 @@ from torchrl.data import SliceSampler
 
 from gradcem_torchrl.logging import episodes_to_replay_buffer
 from gradcem_torchrl.training import builders
-from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
+from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.loop import Trainer
 from gradcem_torchrl.training.run import build_agent, loop_settings
@@ -53,13 +53,9 @@ def train_offline(
     buffer = episodes_to_replay_buffer(
         episodes, run_dir / "buffer", sampler=sampler, batch_size=batch
     )
-    optimizer = torch.optim.Adam(agent.model.parameters(), lr=config.optim.lr, eps=config.optim.eps)
-    checkpointer = RunCheckpointer(
-        run_dir / "checkpoints",
-        config.to_dict(),
-        keep_last=config.checkpoint.keep_last,
-        include_buffer=False,  # the buffer is the logs, converted again at will
-    )
+    optimizer = builders.build_optimizer(config.optim, agent.model)
+    # No buffer in the checkpoints: the buffer is the logs, converted again at will.
+    checkpointer = builders.build_checkpointer(config, run_dir, include_buffer=False)
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
     trainer = Trainer(
         collector=[],

@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from gradcem_torchrl.logging import CollectorRecorder, RunInfo
 from gradcem_torchrl.training import builders
-from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
+from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.loop import LoopSettings, Trainer
@@ -55,13 +55,8 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     buffers = run_dir / "buffer"
     session = buffers / f"session-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     buffer = builders.build_replay_buffer(config.replay, session)
-    optimizer = torch.optim.Adam(agent.model.parameters(), lr=config.optim.lr, eps=config.optim.eps)
-    checkpointer = RunCheckpointer(
-        run_dir / "checkpoints",
-        config.to_dict(),
-        keep_last=config.checkpoint.keep_last,
-        include_buffer=config.checkpoint.include_buffer,
-    )
+    optimizer = builders.build_optimizer(config.optim, agent.model)
+    checkpointer = builders.build_checkpointer(config, run_dir)
     state = checkpointer.read_state() if resume else TrainState()
     (run_dir / "config.json").write_text(config.to_json())
     env = builders.build_env(config.env, agent.policy, seed=config.seed + state.episodes)
