@@ -242,3 +242,17 @@ def test_offline_training_from_logged_episodes(tmp_path):
     assert all(torch.isfinite(torch.tensor(h["loss"])) for h in trainer.history)
     more = train_offline(DEBUG, logs, tmp_path / "offline", updates=8, resume=True)
     assert more.state.updates == 8 and len(more.history) == 2
+
+
+def test_exported_checkpoint_is_small_and_evaluates(tmp_path):
+    from pipelines import evaluate as evaluate_cli
+    from pipelines import export
+
+    train(DEBUG, tmp_path / "run")
+    out = export.main([str(tmp_path / "run"), str(tmp_path / "shipped")])
+    components = sorted(p.name.split("-", 1)[1] for p in (out / "components").iterdir())
+    assert components == ["config", "model", "state"]
+    result = evaluate_cli.main([str(out), "--episodes", "1"])
+    assert result["checkpoint"] == str(out)
+    with pytest.raises(SystemExit, match="exists"):
+        export.main([str(tmp_path / "run"), str(out)])

@@ -12,7 +12,7 @@ from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.training.config import TrainConfig, config_from_dict
 from gradcem_torchrl.training.run import Agent, build_agent
 
-__all__ = ["find_checkpoint", "load_agent", "load_config"]
+__all__ = ["export_checkpoint", "find_checkpoint", "load_agent", "load_config"]
 
 
 def find_checkpoint(path: str | Path) -> Path:
@@ -57,3 +57,16 @@ def load_agent(
     Checkpoint(model=agent.model).load(source, components=["model"], map_location=device)
     agent.model.eval()
     return config, agent
+
+
+def export_checkpoint(source: str | Path, out: str | Path) -> Path:
+    """Writes the world model, config and counters of a run's checkpoint to ``out``.
+
+    No optimiser, replay buffer or RNG: a small checkpoint to ship and evaluate
+    (:func:`load_agent` reads it); resuming training needs the full one.
+    """
+    source = find_checkpoint(source)
+    config, agent = load_agent(source)
+    state: dict[str, Any] = {}
+    Checkpoint(state=state).load(source, components=["state"])
+    return Checkpoint(model=agent.model, config=config.to_dict(), state=state).save(out)

@@ -1,0 +1,29 @@
+"""Export a run's world model and config as a small checkpoint to ship or share.
+
+python -m pipelines.export runs/cpu checkpoints/cartpole-swingup
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from gradcem_torchrl.training.inference import export_checkpoint
+
+
+def main(argv: list[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("source", type=Path, help="run folder, checkpoints folder or checkpoint")
+    parser.add_argument("out", type=Path, help="the new checkpoint folder (must not exist)")
+    args = parser.parse_args(argv)
+    if args.out.exists():
+        raise SystemExit(f"{args.out} exists: choose a new folder (nothing was written).")
+    out = export_checkpoint(args.source, args.out)
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    print(f"wrote {out} ({size / 1e6:.2f} MB)")
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
