@@ -71,6 +71,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         print(f"wrote {args.frames}")
     result = {**metrics, "planner": dataclasses.asdict(planner), "checkpoint": str(source)}
     if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))
     return result
 
