@@ -15,8 +15,12 @@ $(STAMP): pyproject.toml constraints.txt
 setup: $(STAMP)
 
 demo: setup
-	$(PY) -m pipelines.toy --experiment dims --preset demo --out runs/demo-dims
-	$(PY) -m pipelines.toy --experiment obstacles --preset demo --out runs/demo-obstacles
+	$(PY) -m pipelines.evaluate checkpoints/cartpole-swingup --planner gradcem --episodes 1 \
+		--frames runs/demo/gradcem-episode.png --json runs/demo/gradcem.json
+	$(PY) -m pipelines.evaluate checkpoints/cartpole-swingup --planner cem --episodes 1 \
+		--json runs/demo/cem.json
+	$(PY) -m pipelines.toy --experiment dims --preset demo --out runs/demo/toy-dims
+	$(PY) -m pipelines.toy --experiment obstacles --preset demo --out runs/demo/toy-obstacles
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -256,3 +256,26 @@ def test_exported_checkpoint_is_small_and_evaluates(tmp_path):
     assert result["checkpoint"] == str(out)
     with pytest.raises(SystemExit, match="exists"):
         export.main([str(tmp_path / "run"), str(out)])
+
+
+def test_the_shipped_checkpoint_loads_and_plans():
+    from pathlib import Path
+
+    from torchrl.checkpoint import Checkpoint
+
+    from gradcem_torchrl.training import evaluate
+    from gradcem_torchrl.training.builders import build_env
+    from gradcem_torchrl.training.inference import load_agent
+
+    shipped = Path(__file__).parents[1] / "checkpoints" / "cartpole-swingup"
+    config, agent = load_agent(shipped)
+    for section in ("env", "model", "planner", "collect", "replay", "optim", "seed"):
+        assert getattr(config, section) == getattr(PRESETS["cpu"], section), section
+    state: dict = {}
+    Checkpoint(state=state).load(shipped, components=["state"])
+    assert state["episodes"] == 60 and state["updates"] == 2800
+    env = build_env(config.env, agent.policy, seed=0)
+    metrics, rollouts = evaluate(agent.policy, env, episodes=1, max_steps=4)
+    env.close()
+    assert rollouts[0].batch_size == (4,) and metrics["planning_ms"] > 0
+    assert rollouts[0]["planner", "action_sequence"].shape == (4, 12, 1)
