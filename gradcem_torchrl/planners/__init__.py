@@ -3,7 +3,12 @@
 from gradcem_torchrl.planners.ascent import ActionAscent
 from gradcem_torchrl.planners.base import SequencePlanner
 from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig, make_planner
-from gradcem_torchrl.planners.objective import DirectRollout, env_objective
+from gradcem_torchrl.planners.objective import (
+    DirectRollout,
+    RolloutReturns,
+    compiled_rollout,
+    env_objective,
+)
 from gradcem_torchrl.planners.planners import CEMPlanner, GradCEMPlanner, GradPlanner
 from gradcem_torchrl.planners.search import (
     NonDifferentiableObjectiveError,
@@ -22,8 +27,10 @@ __all__ = [
     "NonDifferentiableObjectiveError",
     "Objective",
     "PlannerConfig",
+    "RolloutReturns",
     "SearchConfig",
     "SequencePlanner",
+    "compiled_rollout",
     "env_objective",
     "make_planner",
     "optimize_sequences",

@@ -34,19 +34,31 @@ def clip_per_step(grad: Tensor, max_norm: float) -> Tensor:
     return grad * (max_norm / (norm + 1e-6)).clamp(max=1.0)
 
 
-def scatter_candidates(population: Tensor, index: Tensor, values: Tensor | float) -> Tensor:
-    """Writes ``values`` into the candidates ``index`` of ``population`` (out of place).
+def scatter_candidates(
+    population: Tensor, index: Tensor, values: Tensor | float, *, inplace: bool = False
+) -> Tensor:
+    """Writes ``values`` into the candidates ``index`` of ``population``.
 
     Args:
         population (Tensor): ``[*batch, G, *rest]``, candidates on dim ``len(batch)``.
         index (Tensor): ``[*batch, n]`` candidate indices.
         values (Tensor or float): ``[*batch, n, *rest]`` or a scalar.
+
+    Keyword Args:
+        inplace (bool): write into ``population`` itself. Defaults to ``False`` (a copy).
+
+    Examples:
+        >>> population = torch.zeros(2, 4, 3)
+        >>> scatter_candidates(population, torch.tensor([[1], [3]]), 1.0).sum((0, 2))
+        tensor([0., 3., 0., 3.])
     """
     dim = index.dim() - 1
     rest = population.shape[dim + 1 :]
     index = index.reshape(*index.shape, *(1,) * len(rest)).expand(*index.shape, *rest)
     if not isinstance(values, Tensor):
         values = torch.full(index.shape, values, dtype=population.dtype, device=population.device)
+    if inplace:
+        return population.scatter_(dim, index, values)
     return population.scatter(dim, index, values)
 
 
@@ -79,28 +91,36 @@ class ActionAscent:
         # Adam's step counter per candidate, so replaced candidates restart their bias correction.
         self._count = torch.zeros_like(like[..., :1, :1]) if kind == "adam" else None
 
-    def step(self, actions: Tensor, grad: Tensor) -> Tensor:
-        """Returns the actions moved along ``grad`` (ascent). Updates the internal state."""
+    def step(self, actions: Tensor, grad: Tensor, *, inplace: bool = False) -> Tensor:
+        """Returns the actions moved along ``grad`` (ascent). Updates the internal state.
+
+        With ``inplace``, ``actions`` itself is moved and returned.
+        """
+        update = self._update(grad)
+        return actions.add_(update) if inplace else actions + update
+
+    def _update(self, grad: Tensor) -> Tensor:
         if self.kind == "sgd":
-            return actions + self.lr * grad
-        self._square_avg = self._square_avg.lerp(grad.square(), 1 - self._beta2)
+            return self.lr * grad
+        self._square_avg.lerp_(grad.square(), 1 - self._beta2)
         if self.kind == "rmsprop":
-            return actions + self.lr * grad / (self._square_avg.sqrt() + _EPS)
+            return self.lr * grad / (self._square_avg.sqrt() + _EPS)
         beta1, beta2 = _ADAM_BETAS
-        self._count = self._count + 1
-        self._exp_avg = self._exp_avg.lerp(grad, 1 - beta1)
+        self._count.add_(1)
+        self._exp_avg.lerp_(grad, 1 - beta1)
         step_size = self.lr / (1 - beta1**self._count)
         denom = self._square_avg.sqrt() / (1 - beta2**self._count).sqrt() + _EPS
-        return actions + step_size * self._exp_avg / denom
+        return step_size * self._exp_avg / denom
 
     def reset(self, index: Tensor | None = None) -> None:
         """Forgets the state of the candidates ``index`` (``[*batch, n]``), or of all."""
-        for name in ("_square_avg", "_exp_avg", "_count"):
-            state = getattr(self, name)
+        for state in (self._square_avg, self._exp_avg, self._count):
             if state is None:
                 continue
-            fresh = state.zero_() if index is None else scatter_candidates(state, index, 0.0)
-            setattr(self, name, fresh)
+            if index is None:
+                state.zero_()
+            else:
+                scatter_candidates(state, index, 0.0, inplace=True)
 
     @property
     def _beta2(self) -> float:

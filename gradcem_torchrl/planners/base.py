@@ -11,7 +11,7 @@ from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
-from gradcem_torchrl.planners.objective import env_objective
+from gradcem_torchrl.planners.objective import RolloutReturns, compiled_rollout, env_objective
 from gradcem_torchrl.planners.search import SearchConfig, optimize_sequences
 
 __all__ = ["SequencePlanner"]
@@ -38,6 +38,8 @@ class SequencePlanner(MPCPlannerBase):
         reward_key: NestedKey = ("next", "reward"),
         action_key: NestedKey = "action",
         reset_key: NestedKey = "is_init",
+        compile: bool = False,
+        compile_mode: str | None = None,
     ) -> None:
         if planning_horizon < 1:
             raise ValueError(
@@ -65,6 +67,10 @@ class SequencePlanner(MPCPlannerBase):
         self.register_buffer("_low", low, persistent=False)
         self.register_buffer("_high", high, persistent=False)
         self.register_buffer("_centre", centre, persistent=False)
+        # A compiled direct rollout, or None (eager). Not ``self.compile``: nn.Module has one.
+        self._rollout: RolloutReturns | None = (
+            compiled_rollout(env, mode=compile_mode) if compile else None
+        )
         self._previous_mean: Tensor | None = None
         self.last_plan: TensorDict | None = None
         """The last call's plan: ``action_sequence``, ``return``, ``mean``, ``std``, and the
@@ -90,7 +96,11 @@ class SequencePlanner(MPCPlannerBase):
     def planning(self, tensordict: TensorDictBase) -> Tensor:
         mean, std = self._initial_distribution(tensordict)
         objective = env_objective(
-            self.env, tensordict, reward_key=self.reward_key, action_key=self.action_key
+            self.env,
+            tensordict,
+            reward_key=self.reward_key,
+            action_key=self.action_key,
+            rollout=self._rollout,
         )
         plan = optimize_sequences(objective, mean, std, self.search, low=self._low, high=self._high)
         self.last_plan = plan

@@ -57,6 +57,10 @@ class PlannerConfig:
     """Start each call from the previous plan shifted by one step."""
     mppi_temperature: float = 1.0
     """``torchrl_mppi`` only: the temperature of the exponential weights."""
+    compile: bool = False
+    """Our planners only: score through ``torch.compile`` of the env's direct rollout."""
+    compile_mode: str | None = None
+    """The ``torch.compile`` mode (``"reduce-overhead"``: CUDA graphs on a GPU)."""
 
 
 def make_planner(config: PlannerConfig, env: EnvBase) -> MPCPlannerBase:
@@ -69,7 +73,12 @@ def make_planner(config: PlannerConfig, env: EnvBase) -> MPCPlannerBase:
         'CEMPlanner'
     """
     budget = (env, config.horizon, config.iterations, config.candidates, config.top_k)
-    common = dict(init_std=config.init_std, warm_start=config.warm_start)
+    common = dict(
+        init_std=config.init_std,
+        warm_start=config.warm_start,
+        compile=config.compile,
+        compile_mode=config.compile_mode,
+    )
     gradient = dict(
         grad_steps=config.grad_steps,
         optimizer=config.optimizer,

@@ -9,16 +9,20 @@ costs TensorDict overhead per imagined step but works for every environment.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import torch
 from tensordict import NestedKey, TensorDictBase
-from torch import Tensor
+from torch import Tensor, nn
 from torchrl.envs import EnvBase
 
 from gradcem_torchrl.planners.search import Objective
 
-__all__ = ["DirectRollout", "env_objective"]
+__all__ = ["DirectRollout", "RolloutReturns", "compiled_rollout", "env_objective"]
+
+RolloutReturns = Callable[[TensorDictBase, Tensor], Tensor]
+"""Maps a start state (batch ``[*batch]``) and actions ``[*batch, G, H, A]`` to ``[*batch, G]``."""
 
 
 @runtime_checkable
@@ -36,6 +40,7 @@ def env_objective(
     *,
     reward_key: NestedKey = ("next", "reward"),
     action_key: NestedKey = "action",
+    rollout: RolloutReturns | None = None,
 ) -> Objective:
     """The objective ``actions [*batch, G, H, A] -> returns [*batch, G]`` from a start state.
 
@@ -44,14 +49,74 @@ def env_objective(
         tensordict (TensorDictBase): the start state, batch ``[*batch]``.
         reward_key (NestedKey): where :meth:`~torchrl.envs.EnvBase.rollout` writes rewards.
         action_key (NestedKey): where the precomputed actions are written.
+        rollout (RolloutReturns, optional): scores with this instead of the env (e.g.
+            :func:`compiled_rollout` of ``env``).
 
     Returns:
         a callable from action sequences to returns; rewards after the first ``done`` of a
         rollout are not counted.
+
+    Examples:
+        >>> from gradcem_torchrl.envs import PointMassEnv
+        >>> env = PointMassEnv.single_obstacle(dims=2)
+        >>> env_objective(env, env.reset())(torch.zeros(5, 50, 2)).shape
+        torch.Size([5])
     """
+    if rollout is not None:
+        return lambda actions: rollout(tensordict, actions)
     if isinstance(env, DirectRollout):
         return lambda actions: env.rollout_returns(tensordict, actions)
     return _RolloutObjective(env, tensordict, reward_key, action_key)
+
+
+def compiled_rollout(env: EnvBase, *, mode: str | None = None) -> RolloutReturns:
+    """``env.rollout_returns`` compiled with :func:`torch.compile` (``dynamic=False``).
+
+    The env's parameters enter the compiled graph detached, so its backward computes the
+    gradient w.r.t. the actions only (a compiled backward cannot prune parameter gradients
+    the way :func:`torch.autograd.grad` does in eager mode). The first call with a new shape
+    compiles (tens of seconds on CPU), and so does the first gradient through it; later
+    calls reuse the graphs. Returns and action-gradients match the eager rollout up to
+    float rounding. ``mode="reduce-overhead"`` adds CUDA graphs on a GPU: each call then
+    marks a new step, so outputs must not be kept across calls (the search consumes them
+    at once).
+
+    Args:
+        env (EnvBase): an environment with a direct rollout (:class:`DirectRollout`).
+
+    Keyword Args:
+        mode (str, optional): the :func:`torch.compile` mode; ``None`` is its default.
+    """
+    if not isinstance(env, DirectRollout):
+        raise ValueError(
+            f"A compiled planning path needs an environment with a rollout_returns method; "
+            f"{type(env).__name__} only has env.rollout. Use compile=False."
+        )
+    module = _DirectRolloutModule(env)
+
+    def functional(params: dict[str, Tensor], tensordict: TensorDictBase, actions: Tensor):
+        return torch.func.functional_call(module, params, (tensordict, actions))
+
+    compiled = torch.compile(functional, dynamic=False, mode=mode)
+
+    def run(tensordict: TensorDictBase, actions: Tensor) -> Tensor:
+        if mode == "reduce-overhead":
+            torch.compiler.cudagraph_mark_step_begin()
+        params = {name: param.detach() for name, param in module.named_parameters()}
+        return compiled(params, tensordict, actions)
+
+    return run
+
+
+class _DirectRolloutModule(nn.Module):
+    """``env.rollout_returns`` as a module's ``forward``, for :func:`torch.func.functional_call`."""
+
+    def __init__(self, env: EnvBase) -> None:
+        super().__init__()
+        self.env = env
+
+    def forward(self, tensordict: TensorDictBase, actions: Tensor) -> Tensor:
+        return self.env.rollout_returns(tensordict, actions)
 
 
 class _RolloutObjective:

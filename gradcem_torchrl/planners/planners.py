@@ -67,6 +67,12 @@ class GradCEMPlanner(SequencePlanner):
         action_key (NestedKey): where the action is written. Defaults to ``"action"``.
         reset_key (NestedKey): the episode-start flag read for warm starts. Defaults to
             ``"is_init"`` (:class:`~torchrl.envs.transforms.InitTracker`).
+        compile (bool): score through :func:`torch.compile` of the env's direct rollout
+            (``rollout_returns``; see :func:`~gradcem_torchrl.planners.compiled_rollout`).
+            The first calls compile; results match the eager path up to float rounding.
+            Defaults to ``False``.
+        compile_mode (str, optional): the :func:`torch.compile` mode, e.g.
+            ``"reduce-overhead"`` for CUDA graphs on a GPU. Defaults to ``None`` (its default).
 
     Examples:
         >>> import torch
@@ -100,6 +106,8 @@ class GradCEMPlanner(SequencePlanner):
         reward_key: NestedKey = ("next", "reward"),
         action_key: NestedKey = "action",
         reset_key: NestedKey = "is_init",
+        compile: bool = False,
+        compile_mode: str | None = None,
     ) -> None:
         if grad_steps < 1:
             raise ValueError(
@@ -127,6 +135,8 @@ class GradCEMPlanner(SequencePlanner):
             reward_key=reward_key,
             action_key=action_key,
             reset_key=reset_key,
+            compile=compile,
+            compile_mode=compile_mode,
         )
 
 
@@ -156,8 +166,8 @@ class CEMPlanner(SequencePlanner):
         keep_elites (bool): keep the top K in the population and redraw only the bottom
             ``G - K`` (Grad+CEM with ``lr=0`` is exactly this). Defaults to ``False``: all
             G are redrawn, as in classic CEM.
-        init_std, min_std, warm_start, bounds, reward_key, action_key, reset_key: as in
-            :class:`GradCEMPlanner`.
+        init_std, min_std, warm_start, bounds, reward_key, action_key, reset_key, compile,
+            compile_mode: as in :class:`GradCEMPlanner`.
 
     Examples:
         >>> import torch
@@ -184,6 +194,8 @@ class CEMPlanner(SequencePlanner):
         reward_key: NestedKey = ("next", "reward"),
         action_key: NestedKey = "action",
         reset_key: NestedKey = "is_init",
+        compile: bool = False,
+        compile_mode: str | None = None,
     ) -> None:
         search = SearchConfig(
             num_candidates=num_candidates,
@@ -203,6 +215,8 @@ class CEMPlanner(SequencePlanner):
             reward_key=reward_key,
             action_key=action_key,
             reset_key=reset_key,
+            compile=compile,
+            compile_mode=compile_mode,
         )
 
 
@@ -224,9 +238,9 @@ class GradPlanner(SequencePlanner):
 
     Keyword Args:
         grad_steps, optimizer, lr, max_grad_norm, rank, init_std, warm_start, bounds,
-            reward_key, action_key, reset_key: as in :class:`GradCEMPlanner`. With
-            ``rank="rescore"`` the final sequences are evaluated once more after the last
-            step; with ``"stale"`` they are not.
+            reward_key, action_key, reset_key, compile, compile_mode: as in
+            :class:`GradCEMPlanner`. With ``rank="rescore"`` the final sequences are
+            evaluated once more after the last step; with ``"stale"`` they are not.
 
     Examples:
         >>> import torch
@@ -256,6 +270,8 @@ class GradPlanner(SequencePlanner):
         reward_key: NestedKey = ("next", "reward"),
         action_key: NestedKey = "action",
         reset_key: NestedKey = "is_init",
+        compile: bool = False,
+        compile_mode: str | None = None,
     ) -> None:
         if grad_steps < 1:
             raise ValueError(f"GradPlanner needs grad_steps >= 1, got {grad_steps}.")
@@ -280,4 +296,6 @@ class GradPlanner(SequencePlanner):
             reward_key=reward_key,
             action_key=action_key,
             reset_key=reset_key,
+            compile=compile,
+            compile_mode=compile_mode,
         )

@@ -37,6 +37,7 @@ Objective = Callable[[Tensor], Tensor]
 
 Resample = Literal["bottom", "all", "none"]
 Rank = Literal["rescore", "stale"]
+_Clamp = Callable[[Tensor], Tensor]
 
 
 class NonDifferentiableObjectiveError(RuntimeError):
@@ -133,6 +134,16 @@ def optimize_sequences(
         ``[*batch, H, A]`` (the final distribution; for Grad, the mean is the best sequence),
         and ``iteration_best_return`` / ``iteration_mean_return`` ``[*batch, T]``.
 
+    Raises:
+        FloatingPointError: when the objective returned NaN; NaNs are counted on the device
+            and reported once the search is over, so that a GPU never waits for the host.
+        NonDifferentiableObjectiveError: when gradient steps are asked of an objective that
+            does not depend differentiably on the actions.
+
+    Runs under ``torch.no_grad()`` except for the gradient steps, which differentiate
+    w.r.t. the actions only; the population is sampled, stepped, clamped and resampled
+    in place.
+
     Examples:
         >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
         <torch._C.Generator object at ...>
@@ -143,7 +154,14 @@ def optimize_sequences(
         >>> plan["action_sequence"].shape, bool(plan["return"] > -0.01)
         (torch.Size([3, 2]), True)
     """
-    clamp = _bounds(low, high)
+    with torch.no_grad():  # only the gradient steps record a graph (see _Scorer)
+        return _search(_Scorer(objective), mean, std, config, _bounds(low, high))
+
+
+def _search(
+    scorer: _Scorer, mean: Tensor, std: Tensor, config: SearchConfig, clamp: _Clamp
+) -> TensorDict:
+    """The loop of :func:`optimize_sequences`; populations are updated in place."""
     num_candidates, horizon_dims = config.num_candidates, mean.shape[-2:]
     batch_dims = mean.dim() - 2
     # Sample phase: the initial population, [*batch, G, H, A].
@@ -158,16 +176,16 @@ def optimize_sequences(
         returns = None
         # Gradient phase: J ascent steps on every candidate.
         for _ in range(config.grad_steps):
-            returns, grad = _value_and_grad(objective, actions)
+            returns, grad = scorer.value_and_grad(actions)
             best.update(actions, returns)
             if config.max_grad_norm is not None:
                 grad = clip_per_step(grad, config.max_grad_norm)
-            actions = clamp(ascent.step(actions, grad))
+            actions = clamp(ascent.step(actions, grad, inplace=True))
         # Score phase: rank by fresh returns (Algorithm 1) or by the pre-step ones.
         last = iteration == config.iterations - 1
         needs_ranking = config.resample != "none" or last
         if returns is None or (config.rank == "rescore" and needs_ranking):
-            returns = _evaluate(objective, actions)
+            returns = scorer.evaluate(actions)
             best.update(actions, returns)
         history.append(torch.stack([returns.amax(-1), returns.mean(-1)], -1))
         # Refit phase: the Gaussian follows the top K.
@@ -177,6 +195,7 @@ def optimize_sequences(
             mean = elites.mean(-3)
             std = elites.std(-3, correction=0).clamp_min(config.min_std)
             replace = order[..., config.top_k :] if config.resample == "bottom" else None
+    scorer.raise_on_nan()
     stats = torch.stack(history, -2)  # [*batch, T, 2]
     return TensorDict(
         {
@@ -209,7 +228,7 @@ class _RunningBest:
 def _sample(mean: Tensor, std: Tensor, n: int) -> Tensor:
     """``n`` draws per batch entry: ``[*batch, H, A]`` → ``[*batch, n, H, A]``."""
     noise = torch.randn(*mean.shape[:-2], n, *mean.shape[-2:], dtype=mean.dtype, device=mean.device)
-    return mean.unsqueeze(-3) + std.unsqueeze(-3) * noise
+    return noise.mul_(std.unsqueeze(-3)).add_(mean.unsqueeze(-3))
 
 
 def _resample(
@@ -217,7 +236,7 @@ def _resample(
     mean: Tensor,
     std: Tensor,
     replace: Tensor | None,
-    clamp: Callable[[Tensor], Tensor],
+    clamp: _Clamp,
     ascent: ActionAscent | None,
 ) -> Tensor:
     """Resample phase: redraws the candidates ``replace`` (or all) from the Gaussian."""
@@ -228,7 +247,7 @@ def _resample(
     if ascent is not None:
         ascent.reset(replace)
     fresh = clamp(_sample(mean, std, replace.shape[-1]))  # [*batch, G - K, H, A]
-    return scatter_candidates(actions, replace, fresh)
+    return scatter_candidates(actions, replace, fresh, inplace=True)
 
 
 def _gather(actions: Tensor, index: Tensor) -> Tensor:
@@ -237,42 +256,58 @@ def _gather(actions: Tensor, index: Tensor) -> Tensor:
     return actions.gather(index.dim() - 1, expanded)
 
 
-def _checked(returns: Tensor, actions: Tensor) -> Tensor:
-    if returns.shape != actions.shape[:-2]:
-        raise ValueError(
-            f"The objective returned shape {tuple(returns.shape)} for actions of shape "
-            f"{tuple(actions.shape)}; expected {tuple(actions.shape[:-2])} ([*batch, G])."
-        )
-    if torch.isnan(returns).any():
-        bad = int(torch.isnan(returns).sum())
-        raise FloatingPointError(
-            f"The objective returned NaN for {bad} of {returns.numel()} action sequences; "
-            "check the model (or the environment) for diverging states."
-        )
-    return returns
+class _Scorer:
+    """Calls the objective, checks its shape, and counts NaN returns on the device.
 
+    NaNs are reported once, at the end of the search, so that an accelerator is not made to
+    wait for the host after every evaluation.
+    """
 
-def _evaluate(objective: Objective, actions: Tensor) -> Tensor:
-    with torch.no_grad():
-        return _checked(objective(actions), actions)
+    def __init__(self, objective: Objective) -> None:
+        self._objective = objective
+        self._nan_count: Tensor | None = None
+        self._scored = 0
 
+    def evaluate(self, actions: Tensor) -> Tensor:
+        return self._checked(self._objective(actions), actions)
 
-def _value_and_grad(objective: Objective, actions: Tensor) -> tuple[Tensor, Tensor]:
-    """Returns and their gradient w.r.t. the actions only (model parameters get no ``.grad``)."""
-    with torch.enable_grad():
-        leaf = actions.detach().requires_grad_(True)
-        returns = objective(leaf)
-        if not returns.requires_grad:
-            raise NonDifferentiableObjectiveError(
-                "The planning objective's returns do not depend differentiably on the actions: "
-                "a gradient planner (GradCEMPlanner, GradPlanner) needs an environment whose "
-                "step is differentiable. Use CEMPlanner for non-differentiable environments."
+    def value_and_grad(self, actions: Tensor) -> tuple[Tensor, Tensor]:
+        """Returns and their gradient w.r.t. the actions only (parameters get no ``.grad``)."""
+        with torch.enable_grad():
+            leaf = actions.detach().requires_grad_(True)
+            returns = self._objective(leaf)
+            if not returns.requires_grad:
+                raise NonDifferentiableObjectiveError(
+                    "The planning objective's returns do not depend differentiably on the "
+                    "actions: a gradient planner (GradCEMPlanner, GradPlanner) needs an "
+                    "environment whose step is differentiable. Use CEMPlanner for "
+                    "non-differentiable environments."
+                )
+            (grad,) = torch.autograd.grad(returns.sum(), leaf)
+        return self._checked(returns.detach(), actions), grad
+
+    def raise_on_nan(self) -> None:
+        if self._nan_count is not None and bool(self._nan_count):
+            raise FloatingPointError(
+                f"The objective returned NaN for {int(self._nan_count)} of {self._scored} "
+                "evaluated action sequences; check the model (or the environment) for "
+                "diverging states."
             )
-        (grad,) = torch.autograd.grad(returns.sum(), leaf)
-    return _checked(returns.detach(), actions), grad
+
+    def _checked(self, returns: Tensor, actions: Tensor) -> Tensor:
+        if returns.shape != actions.shape[:-2]:
+            raise ValueError(
+                f"The objective returned shape {tuple(returns.shape)} for actions of shape "
+                f"{tuple(actions.shape)}; expected {tuple(actions.shape[:-2])} ([*batch, G])."
+            )
+        count = returns.isnan().sum()
+        self._nan_count = count if self._nan_count is None else self._nan_count + count
+        self._scored += returns.numel()
+        return returns
 
 
-def _bounds(low: Tensor | None, high: Tensor | None) -> Callable[[Tensor], Tensor]:
+def _bounds(low: Tensor | None, high: Tensor | None) -> _Clamp:
+    """Clamps a population in place (populations are the search's own tensors)."""
     if low is None and high is None:
         return lambda actions: actions
-    return lambda actions: actions.clamp(low, high)
+    return lambda actions: actions.clamp_(low, high)

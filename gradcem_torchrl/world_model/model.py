@@ -213,21 +213,23 @@ class PlaNetWorldModel(nn.Module):
 class _RewardSum:
     """Sums the reward head over imagined steps, running it on several steps at once.
 
-    Latents are held back until ``max_rows`` of them wait (so that no-grad planning at
-    large populations keeps a bounded peak memory), then scored in one batched call.
+    Latents are held back until ``max_rows`` of them wait, then scored in one batched
+    call: few calls at small populations, where per-call overhead dominates, and a bounded
+    peak memory at large ones.
     """
 
-    def __init__(self, head: nn.Module, zeros: Tensor, max_rows: int = 1 << 16) -> None:
+    max_rows: int = 4096
+
+    def __init__(self, head: nn.Module, zeros: Tensor) -> None:
         self._head = head
         self._total = zeros  # [*batch, G]
-        self._max_rows = max_rows
         self._states: list[Tensor] = []
         self._beliefs: list[Tensor] = []
 
     def add(self, state: Tensor, belief: Tensor) -> None:
         self._states.append(state)
         self._beliefs.append(belief)
-        if len(self._states) * state[..., 0].numel() >= self._max_rows:
+        if len(self._states) * state[..., 0].numel() >= self.max_rows:
             self._flush()
 
     def total(self) -> Tensor:

@@ -1,0 +1,49 @@
+"""Planner benchmarks: latency against TorchRL's planners, and quality per compute."""
+
+from gradcem_torchrl.benchmarks.latency import (
+    BASELINE,
+    LATENCY_PLANNERS,
+    LatencyCase,
+    ModelSize,
+    grid,
+    latent_planning_env,
+    measure_case,
+    planner_config,
+    random_start,
+)
+from gradcem_torchrl.benchmarks.quality import (
+    QualitySweep,
+    matched_budgets,
+    observed_latents,
+    pareto_front,
+    sweep_quality,
+    time_to_target,
+)
+from gradcem_torchrl.benchmarks.timing import (
+    machine_info,
+    median_ms,
+    peak_memory_bytes,
+    time_interleaved,
+)
+
+__all__ = [
+    "BASELINE",
+    "LATENCY_PLANNERS",
+    "LatencyCase",
+    "ModelSize",
+    "QualitySweep",
+    "grid",
+    "latent_planning_env",
+    "machine_info",
+    "matched_budgets",
+    "measure_case",
+    "median_ms",
+    "observed_latents",
+    "pareto_front",
+    "peak_memory_bytes",
+    "planner_config",
+    "random_start",
+    "sweep_quality",
+    "time_interleaved",
+    "time_to_target",
+]

@@ -1,0 +1,210 @@
+"""Latency of one planning call: our planners against TorchRL's, on one latent model.
+
+Every planner plans in the same :class:`~gradcem_torchrl.world_model.LatentImaginationEnv`
+(a PlaNet-sized RSSM with random weights by default: latency does not depend on what
+the weights learned), from the same start latent, under ``torch.no_grad()`` as inside a
+collector. Calls are timed round-robin (:func:`time_interleaved`) and each figure is also
+given as a ratio to TorchRL's ``CEMPlanner`` measured in the same rounds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded
+from torchrl.modules.planners import MPCPlannerBase
+
+from gradcem_torchrl.benchmarks.timing import median_ms, peak_memory_bytes, time_interleaved
+from gradcem_torchrl.planners import PlannerConfig, make_planner
+from gradcem_torchrl.world_model import LatentImaginationEnv, PlaNetWorldModel, WorldModelConfig
+
+__all__ = [
+    "BASELINE",
+    "LATENCY_PLANNERS",
+    "LatencyCase",
+    "ModelSize",
+    "grid",
+    "latent_planning_env",
+    "measure_case",
+    "planner_config",
+    "random_start",
+]
+
+BASELINE = "torchrl_cem"
+LATENCY_PLANNERS: tuple[str, ...] = ("gradcem", "cem", "grad", "torchrl_cem", "torchrl_mppi")
+"""Planner names of :func:`~gradcem_torchrl.planners.make_planner`; ``name+compile`` (our
+planners only) scores through :func:`torch.compile`, ``name+cudagraphs`` adds CUDA graphs."""
+
+
+@dataclass(frozen=True)
+class ModelSize:
+    """Sizes of the latent model; the defaults are PlaNet's."""
+
+    belief: int = 200
+    state: int = 30
+    hidden: int = 200
+
+
+@dataclass(frozen=True)
+class LatencyCase:
+    """One planning budget and problem size. ``top_k`` is a tenth of G (at least 2), as PlaNet."""
+
+    candidates: int
+    horizon: int = 12
+    action_dim: int = 6
+    batch: int = 1
+    iterations: int = 10
+
+    @property
+    def top_k(self) -> int:
+        return max(2, self.candidates // 10)
+
+    @property
+    def label(self) -> str:
+        return f"G={self.candidates} H={self.horizon} A={self.action_dim} B={self.batch}"
+
+
+def grid(
+    candidates: Iterable[int],
+    horizons: Iterable[int],
+    action_dims: Iterable[int],
+    batches: Iterable[int],
+    iterations: int = 10,
+) -> list[LatencyCase]:
+    """Every combination of the given sizes, cheapest first.
+
+    Examples:
+        >>> [case.label for case in grid([10, 100], [12], [1], [1])]
+        ['G=10 H=12 A=1 B=1', 'G=100 H=12 A=1 B=1']
+    """
+    cases = [
+        LatencyCase(g, h, a, b, iterations)
+        for g, h, a, b in itertools.product(candidates, horizons, action_dims, batches)
+    ]
+    return sorted(cases, key=lambda c: (c.candidates * c.horizon * c.batch, c.action_dim))
+
+
+def latent_planning_env(
+    action_dim: int,
+    size: ModelSize = ModelSize(),
+    *,
+    device: torch.device | str = "cpu",
+    seed: int = 0,
+) -> LatentImaginationEnv:
+    """A latent imagination env over a randomly initialised PlaNet RSSM, actions in ``[-1, 1]``.
+
+    Examples:
+        >>> env = latent_planning_env(2, ModelSize(16, 6, 24))
+        >>> sorted(env.observation_spec.keys())
+        ['belief', 'state']
+    """
+    torch.manual_seed(seed)
+    config = WorldModelConfig(
+        "vector",
+        observation_dim=4,
+        action_dim=action_dim,
+        belief_size=size.belief,
+        state_size=size.state,
+        hidden_size=size.hidden,
+        embedding_size=size.hidden,
+    )
+    model = PlaNetWorldModel(config).to(device).eval()
+    return LatentImaginationEnv(model, Bounded(-1.0, 1.0, (action_dim,), device=device))
+
+
+def random_start(env: LatentImaginationEnv, batch: int, *, seed: int = 0) -> TensorDictBase:
+    """A start latent ``[batch]``: a standard-normal state and a belief in ``(-1, 1)``."""
+    config = env.model.config
+    generator = torch.Generator().manual_seed(seed)
+    state = torch.randn(batch, config.state_size, generator=generator)
+    belief = torch.rand(batch, config.belief_size, generator=generator) * 2 - 1
+    return TensorDict({"state": state, "belief": belief}, [batch]).to(env.device)
+
+
+def planner_config(spec: str, case: LatencyCase) -> PlannerConfig:
+    """The :class:`PlannerConfig` of ``name`` or ``name+compile`` / ``name+cudagraphs``.
+
+    Examples:
+        >>> planner_config("cem+compile", LatencyCase(100)).compile
+        True
+    """
+    name, _, variant = spec.partition("+")
+    if variant not in ("", "compile", "cudagraphs"):
+        raise ValueError(
+            f"Unknown planner variant {spec!r}: use NAME, NAME+compile or +cudagraphs."
+        )
+    if variant and name.startswith("torchrl"):
+        raise ValueError(f"{spec!r}: only our planners have a compiled path.")
+    return PlannerConfig(
+        name=name,  # type: ignore[arg-type]
+        horizon=case.horizon,
+        iterations=case.iterations,
+        candidates=case.candidates,
+        top_k=case.top_k,
+        compile=bool(variant),
+        compile_mode="reduce-overhead" if variant == "cudagraphs" else None,
+    )
+
+
+def measure_case(
+    case: LatencyCase,
+    planners: Sequence[str] = LATENCY_PLANNERS,
+    *,
+    size: ModelSize = ModelSize(),
+    device: torch.device | str = "cpu",
+    repeats: int = 3,
+    warmup: int = 1,
+    memory: bool = True,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """Milliseconds per planning call (median), ratio to TorchRL CEM, and peak memory.
+
+    Returns:
+        one row per planner: the case's fields, ``planner``, ``ms`` (median), ``ms_all``
+        (every repeat), ``ratio`` (to the median of :data:`BASELINE`, when it was timed)
+        and ``peak_mb`` (``None`` without ``memory``).
+
+    Examples:
+        >>> rows = measure_case(LatencyCase(10, 3, 1, iterations=2), ["cem", "torchrl_cem"],
+        ...                     size=ModelSize(16, 6, 24), repeats=1, memory=False)
+        >>> [(row["planner"], row["ratio"] > 0) for row in rows]
+        [('cem', True), ('torchrl_cem', True)]
+    """
+    env = latent_planning_env(case.action_dim, size, device=device, seed=seed)
+    start = random_start(env, case.batch, seed=seed)
+    built = {spec: make_planner(planner_config(spec, case), env) for spec in planners}
+    calls = {spec: _planning_call(planner, start) for spec, planner in built.items()}
+    seconds = time_interleaved(calls, repeats=repeats, warmup=warmup, device=device)
+    peaks = (
+        {spec: peak_memory_bytes(call, device) for spec, call in calls.items()} if memory else {}
+    )
+    base = median_ms(seconds[BASELINE]) if BASELINE in seconds else None
+    rows = []
+    for spec in planners:
+        ms = median_ms(seconds[spec])
+        rows.append(
+            {
+                **dataclasses.asdict(case),
+                "top_k": case.top_k,
+                "planner": spec,
+                "ms": ms,
+                "ms_all": [1000.0 * s for s in seconds[spec]],
+                "ratio": ms / base if base else None,
+                "peak_mb": peaks[spec] / 2**20 if spec in peaks else None,
+            }
+        )
+    return rows
+
+
+def _planning_call(planner: MPCPlannerBase, start: TensorDictBase) -> Callable[[], Any]:
+    def call() -> Any:
+        with torch.no_grad():  # as inside a collector
+            return planner(start.clone())
+
+    return call

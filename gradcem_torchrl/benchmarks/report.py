@@ -1,0 +1,203 @@
+"""Markdown tables and PNG figures of the planner benchmarks (matplotlib Figure API)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from matplotlib.figure import Figure
+
+from gradcem_torchrl.benchmarks.quality import pareto_front
+
+__all__ = [
+    "latency_table",
+    "matched_table",
+    "memory_table",
+    "plot_latency",
+    "plot_quality",
+    "quality_table",
+    "target_table",
+]
+
+LABELS = {
+    "gradcem": "Grad+CEM",
+    "cem": "CEM",
+    "grad": "Grad",
+    "torchrl_cem": "TorchRL CEM",
+    "torchrl_mppi": "TorchRL MPPI",
+}
+
+
+def label(spec: str) -> str:
+    """``gradcem+compile`` → ``Grad+CEM (compile)``."""
+    name, _, variant = spec.partition("+")
+    return LABELS.get(name, name) + (f" ({variant})" if variant else "")
+
+
+def latency_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """One line per case: ms per call and the ratio to TorchRL CEM per planner.
+
+    Examples:
+        >>> rows = [dict(candidates=10, horizon=12, action_dim=1, batch=1, planner=p, ms=m,
+        ...              ratio=r, peak_mb=1.0) for p, m, r in [("cem", 1.0, 0.5),
+        ...              ("torchrl_cem", 2.0, 1.0)]]
+        >>> print(latency_table(rows).splitlines()[2])
+        | 10 | 12 | 1 | 1 | 1.0 (0.50×) | 2.0 (1.00×) |
+    """
+    planners = list(dict.fromkeys(row["planner"] for row in rows))
+    keys = ("candidates", "horizon", "action_dim", "batch")
+    lines = [
+        "| G | H | A | envs | " + " | ".join(label(p) for p in planners) + " |",
+        "|---|---|---|---|" + "---|" * len(planners),
+    ]
+    for case in dict.fromkeys(tuple(row[k] for k in keys) for row in rows):
+        cells = {row["planner"]: row for row in rows if tuple(row[k] for k in keys) == case}
+        values = [_latency_cell(cells.get(p)) for p in planners]
+        lines.append("| " + " | ".join(str(v) for v in case) + " | " + " | ".join(values) + " |")
+    return "\n".join(lines)
+
+
+def _latency_cell(row: Mapping[str, Any] | None) -> str:
+    if row is None:
+        return "–"
+    ratio = f" ({row['ratio']:.2f}×)" if row.get("ratio") is not None else ""
+    return f"{row['ms']:.1f}{ratio}"
+
+
+def memory_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Peak memory (MB) per case and planner."""
+    planners = list(dict.fromkeys(row["planner"] for row in rows))
+    keys = ("candidates", "horizon", "action_dim", "batch")
+    lines = [
+        "| G | H | A | envs | " + " | ".join(label(p) for p in planners) + " |",
+        "|---|---|---|---|" + "---|" * len(planners),
+    ]
+    for case in dict.fromkeys(tuple(row[k] for k in keys) for row in rows):
+        cells = {row["planner"]: row for row in rows if tuple(row[k] for k in keys) == case}
+        values = [
+            f"{cells[p]['peak_mb']:.1f}" if p in cells and cells[p]["peak_mb"] is not None else "–"
+            for p in planners
+        ]
+        lines.append("| " + " | ".join(str(v) for v in case) + " | " + " | ".join(values) + " |")
+    return "\n".join(lines)
+
+
+def quality_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Mean ± std return and ms per planner, G and T."""
+    lines = ["| planner | G | T | return | ms |", "|---|---|---|---|---|"]
+    for row in rows:
+        lines.append(
+            f"| {label(row['planner'])} | {row['candidates']} | {row['iterations']} | "
+            f"{row['return_mean']:.3f} ± {row['return_std']:.3f} | {row['ms']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def target_table(results: Sequence[Mapping[str, Any]]) -> str:
+    """Time to reach each target return, per planner (and the budget that does it)."""
+    lines = ["| target (fraction) | planner | ms | G | T | return |", "|---|---|---|---|---|---|"]
+    for r in results:
+        reached = r["ms"] is not None
+        lines.append(
+            f"| {r['target']:.3f} ({r['fraction']:.2f}) | {label(r['planner'])} | "
+            + (
+                f"{r['ms']:.1f} | {r['candidates']} | {r['iterations']} | {r['return_mean']:.3f} |"
+                if reached
+                else "not reached | – | – | – |"
+            )
+        )
+    return "\n".join(lines)
+
+
+def matched_table(results: Sequence[Mapping[str, Any]]) -> str:
+    """Grad+CEM at its smallest G against CEM at its largest, per T."""
+    if not results:
+        return "(no Grad+CEM / CEM pair in the sweep)"
+    first = results[0]
+    small, large = first["gradcem_candidates"], first["cem_candidates"]
+    lines = [
+        f"| T | Grad+CEM G={small}: return | ms | CEM G={large}: return | ms | matches |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r['iterations']} | {r['gradcem_return']:.3f} | {r['gradcem_ms']:.1f} | "
+            f"{r['cem_return']:.3f} | {r['cem_ms']:.1f} | {'yes' if r['matches'] else 'no'} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_latency(rows: Sequence[Mapping[str, Any]], path: str | Path, *, title: str = "") -> Path:
+    """ms per call (top) and the ratio to TorchRL CEM (bottom) against G, one column per
+    (H, A, envs) with at least two G values."""
+    groups: dict[tuple, list[Mapping[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault((row["horizon"], row["action_dim"], row["batch"]), []).append(row)
+    panels = [k for k, v in groups.items() if len({r["candidates"] for r in v}) > 1] or list(groups)
+    fig = Figure(figsize=(4.5 * len(panels), 7.0))
+    for column, key in enumerate(panels):
+        top = fig.add_subplot(2, len(panels), column + 1)
+        bottom = fig.add_subplot(2, len(panels), len(panels) + column + 1, sharex=top)
+        for planner in dict.fromkeys(r["planner"] for r in groups[key]):
+            mine = sorted((r for r in groups[key] if r["planner"] == planner), key=_by_g)
+            xs = [r["candidates"] for r in mine]
+            top.plot(xs, [r["ms"] for r in mine], marker="o", label=label(planner))
+            if all(r.get("ratio") is not None for r in mine):
+                bottom.plot(xs, [r["ratio"] for r in mine], marker="o", label=label(planner))
+        top.set_yscale("log")
+        top.set_ylabel("ms per planning call")
+        top.set_title(f"H={key[0]}, A={key[1]}, envs={key[2]}")
+        bottom.axhline(1.0, color="grey", linestyle="--", linewidth=1)
+        bottom.set_ylabel("time / TorchRL CEM time")
+        bottom.set_xlabel("candidates G")
+        for ax in (top, bottom):
+            ax.set_xscale("log")
+            ax.grid(alpha=0.3, which="both")
+        top.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _by_g(row: Mapping[str, Any]) -> int:
+    return row["candidates"]
+
+
+def plot_quality(
+    panels: Mapping[str, Sequence[Mapping[str, Any]]], path: str | Path, *, title: str = ""
+) -> Path:
+    """Return of the plan against planning time: every budget (dots) and each planner's
+    Pareto front (line), one panel per environment."""
+    fig = Figure(figsize=(4.5 * len(panels), 3.8))
+    for index, (name, rows) in enumerate(panels.items()):
+        ax = fig.add_subplot(1, len(panels), index + 1)
+        for planner in dict.fromkeys(r["planner"] for r in rows):
+            mine = [r for r in rows if r["planner"] == planner]
+            dots = ax.scatter([r["ms"] for r in mine], [r["return_mean"] for r in mine], s=10)
+            front = pareto_front(rows, planner)
+            ax.step(
+                [r["ms"] for r in front],
+                [r["return_mean"] for r in front],
+                where="post",
+                color=dots.get_facecolor()[0],
+                label=label(planner),
+            )
+        ax.set_xscale("log")
+        ax.set_xlabel("ms per planning call")
+        ax.set_ylabel("return of the plan")
+        ax.set_title(name)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    return path

@@ -1,0 +1,286 @@
+"""Planner benchmarks: latency against TorchRL's planners, and quality per compute.
+
+    python -m pipelines.bench_planners --preset cpu --threads 1 --out runs/bench-cpu \\
+        --checkpoint checkpoints/cartpole-swingup
+    python -m pipelines.bench_planners --preset quick --out /tmp/bench        # seconds (CI)
+
+On a GPU, the issue's full latency grid (eager), then the PlaNet budget with the compiled
+paths (``+compile``: torch.compile of the rollout; ``+cudagraphs``: mode
+"reduce-overhead", i.e. CUDA graphs; the first calls compile, in the warm-up round)::
+
+    python -m pipelines.bench_planners --preset planet --device cuda --what latency \\
+        --out runs/bench-gpu
+    python -m pipelines.bench_planners --preset planet --device cuda --what latency \\
+        --out runs/bench-gpu-compile --candidates 1000 --horizons 12 --action-dims 1 \\
+        --batches 1 --planners cem gradcem torchrl_cem cem+compile gradcem+compile \\
+        cem+cudagraphs gradcem+cudagraphs
+
+Latency (``--what latency``): ms per planning call of Grad+CEM, CEM and Grad against
+TorchRL's CEMPlanner and MPPIPlanner on one PlaNet-sized latent model with random
+weights, timed round-robin (median of ``--repeats``), each as a ratio to TorchRL's CEM
+measured in the same rounds, and peak memory per call. Quality (``--what quality``): the
+return of the plan against the planning time over a sweep of G and T, on the toy
+point-mass env at several D and on a world model (``--checkpoint``; without it, a
+randomly initialised one). Writes ``latency.json`` / ``quality.json``, ``latency.png`` /
+``quality.png`` and ``summary.md`` (also printed) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from gradcem_torchrl.benchmarks import (
+    LATENCY_PLANNERS,
+    LatencyCase,
+    ModelSize,
+    QualitySweep,
+    grid,
+    latent_planning_env,
+    machine_info,
+    matched_budgets,
+    measure_case,
+    observed_latents,
+    random_start,
+    report,
+    sweep_quality,
+    time_to_target,
+)
+from gradcem_torchrl.envs import PointMassEnv
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What a preset measures."""
+
+    size: ModelSize = field(default_factory=ModelSize)
+    cases: tuple[LatencyCase, ...] = ()
+    planners: tuple[str, ...] = LATENCY_PLANNERS
+    repeats: int = 3
+    warmup: int = 1
+    memory: bool = True
+    toy_dims: tuple[int, ...] = (2, 10, 20)
+    toy_horizon: int = 50
+    world_horizon: int = 12
+    sweep: QualitySweep = field(default_factory=QualitySweep)
+
+
+_CPU_CASES = (
+    *grid([10, 100, 300, 1000], [12], [6], [1]),  # population, at PlaNet's H
+    *grid([100, 1000], [12], [1, 20], [1]),  # action dimension (G=1000: the PlaNet budget)
+    *grid([10, 100, 300], [30], [6], [1]),  # long horizon
+    *grid([10, 100], [12], [6], [8]),  # 8 envs planned as one batch
+)
+_TINY = ModelSize(belief=16, state=6, hidden=24)
+PRESETS: dict[str, BenchConfig] = {
+    # Seconds: a tiny model and sweep, for CI and for checking an installation.
+    "quick": BenchConfig(
+        size=_TINY,
+        cases=tuple(grid([10], [4], [1], [1, 2], iterations=2)),
+        repeats=1,
+        toy_dims=(2,),
+        toy_horizon=10,
+        world_horizon=4,
+        sweep=QualitySweep(candidates=(10, 20), iterations=(1, 2), runs=2),
+    ),
+    # About 15 min of latency and 15 min of quality on 2 CPU cores (1 thread).
+    "cpu": BenchConfig(cases=tuple(dict.fromkeys(_CPU_CASES))),
+    # The issue's full grid; meant for a GPU.
+    "planet": BenchConfig(
+        cases=tuple(grid([10, 100, 300, 1000], [12, 30], [1, 6, 20], [1, 8])),
+        repeats=5,
+        sweep=QualitySweep(runs=16),
+    ),
+}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    parser.add_argument("--what", nargs="+", choices=("latency", "quality"))
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--threads", type=int, help="torch threads (default: 1 on CPU, torch's on CUDA)"
+    )
+    parser.add_argument("--repeats", type=int, help="timed rounds per latency case")
+    parser.add_argument("--planners", nargs="+", help="latency: NAME, NAME+compile, ...")
+    parser.add_argument("--candidates", type=int, nargs="+", help="latency grid: G values")
+    parser.add_argument("--horizons", type=int, nargs="+", help="latency grid: H values")
+    parser.add_argument("--action-dims", type=int, nargs="+", help="latency grid: A values")
+    parser.add_argument("--batches", type=int, nargs="+", help="latency grid: env batches")
+    parser.add_argument("--no-memory", action="store_true", help="skip peak memory")
+    parser.add_argument("--checkpoint", type=Path, help="world model for the quality sweep")
+    parser.add_argument("--toy-dims", type=int, nargs="+")
+    parser.add_argument("--runs", type=int, help="quality: planning calls per point")
+    parser.add_argument("--seed", type=int, default=0)
+    return parser.parse_args(argv)
+
+
+def resolve(args: argparse.Namespace) -> BenchConfig:
+    """The preset with the command line's overrides."""
+    config = PRESETS[args.preset]
+    changes: dict[str, Any] = {}
+    sizes = (args.candidates, args.horizons, args.action_dims, args.batches)
+    if any(s is not None for s in sizes):
+        base = config.cases[0] if config.cases else LatencyCase(1000)
+        defaults = ([base.candidates], [base.horizon], [base.action_dim], [base.batch])
+        picked = [s if s is not None else d for s, d in zip(sizes, defaults, strict=True)]
+        changes["cases"] = tuple(grid(*picked, iterations=base.iterations))
+    for name in ("repeats", "planners", "toy_dims"):
+        value = getattr(args, name)
+        if value is not None:
+            changes[name] = tuple(value) if isinstance(value, list) else value
+    if args.no_memory:
+        changes["memory"] = False
+    if args.runs is not None:
+        changes["sweep"] = dataclasses.replace(config.sweep, runs=args.runs)
+    return dataclasses.replace(config, **changes)
+
+
+def run_latency(config: BenchConfig, device: torch.device, seed: int) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    for index, case in enumerate(config.cases):
+        print(f"[latency {index + 1}/{len(config.cases)}] {case.label}", file=sys.stderr)
+        found = measure_case(
+            case,
+            config.planners,
+            size=config.size,
+            device=device,
+            repeats=config.repeats,
+            warmup=config.warmup,
+            memory=config.memory,
+            seed=seed,
+        )
+        for row in found:
+            ratio = f" ({row['ratio']:.2f}x)" if row["ratio"] is not None else ""
+            print(f"    {row['planner']:>20s} {row['ms']:10.1f} ms{ratio}", file=sys.stderr)
+        rows.extend(found)
+    return rows
+
+
+def run_quality(
+    config: BenchConfig, device: torch.device, checkpoint: Path | None, seed: int
+) -> dict[str, dict[str, Any]]:
+    panels: dict[str, dict[str, Any]] = {}
+    for dims in config.toy_dims:
+        print(f"[quality] toy point mass D={dims}", file=sys.stderr)
+        env = PointMassEnv.single_obstacle(dims=dims, horizon=config.toy_horizon, device=device)
+        rows = sweep_quality(
+            env, env.reset().unsqueeze(0), config.toy_horizon, config.sweep, seed=seed
+        )
+        panels[f"toy D={dims}"] = _analysed(rows, {"env": "point_mass", "dims": dims})
+    name, env, starts, horizon, source = _world_model(config, device, checkpoint, seed)
+    print(f"[quality] {name}", file=sys.stderr)
+    rows = sweep_quality(env, starts, horizon, config.sweep, seed=seed)
+    panels[name] = _analysed(rows, {"env": "world_model", "source": source})
+    return panels
+
+
+def _world_model(config: BenchConfig, device: torch.device, checkpoint: Path | None, seed: int):
+    """The planning env, start latents and horizon of the world-model quality sweep."""
+    runs = config.sweep.runs
+    if checkpoint is None:
+        env = latent_planning_env(1, config.size, device=device, seed=seed)
+        starts = random_start(env, runs, seed=seed)
+        return "world model (random weights)", env, starts, config.world_horizon, "random"
+    from gradcem_torchrl.envs import make_env
+    from gradcem_torchrl.training.inference import find_checkpoint, load_agent
+
+    source = find_checkpoint(checkpoint)
+    train_config, agent = load_agent(source, device=str(device))
+    real_env = make_env(train_config.env)
+    starts = observed_latents(agent.model, real_env, runs, seed=seed).to(device)
+    real_env.close()
+    env = agent.policy.planner.env
+    title = f"world model ({train_config.env.task})"
+    return title, env, starts, train_config.planner.horizon, str(source)
+
+
+def _analysed(rows: list[dict[str, Any]], about: dict[str, Any]) -> dict[str, Any]:
+    return {
+        **about,
+        "rows": rows,
+        "time_to_target": time_to_target(rows),
+        "gradcem_small_vs_cem_large": matched_budgets(rows),
+    }
+
+
+def summarise(latency: list | None, quality: dict | None, info: dict[str, Any]) -> str:
+    """The markdown summary: machine, latency and memory tables, quality findings."""
+    lines = [
+        f"Measured on {info['device_name']} ({info['device']}), torch {info['torch']} with "
+        f"{info['torch_threads']} thread(s), torchrl {info['torchrl']}; command: "
+        f"`{info['command']}`.",
+        "",
+    ]
+    if latency:
+        lines += ["### Latency: ms per planning call (ratio to TorchRL CEM, same rounds)", ""]
+        lines += [report.latency_table(latency), ""]
+        if any(row["peak_mb"] is not None for row in latency):
+            lines += ["### Peak memory per call (MB)", f"Method: {info['memory_method']}.", ""]
+            lines += [report.memory_table(latency), ""]
+    for name, panel in (quality or {}).items():
+        lines += [f"### Quality per compute: {name}", "", report.quality_table(panel["rows"]), ""]
+        lines += [
+            "Time to reach a target return:",
+            "",
+            report.target_table(panel["time_to_target"]),
+        ]
+        lines += ["", report.matched_table(panel["gradcem_small_vs_cem_large"]), ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Runs the benchmarks of ``argv`` (see the module docstring); returns every result."""
+    args = parse_args(argv)
+    args.argv = list(argv if argv is not None else sys.argv[1:])
+    config = resolve(args)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device is available.")
+    threads = torch.get_num_threads()
+    # On a shared CPU, several threads mostly measure the scheduler: one by default.
+    wanted = args.threads if args.threads is not None else (1 if device.type == "cpu" else None)
+    if wanted is not None:
+        torch.set_num_threads(wanted)
+    try:
+        return _run(args, config, device)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(args: argparse.Namespace, config: BenchConfig, device: torch.device) -> dict[str, Any]:
+    what = args.what or ["latency", "quality"]
+    info = machine_info(device)
+    info["command"] = f"python -m pipelines.bench_planners {' '.join(args.argv)}"
+    args.out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, Any] = {"machine": info, "preset": args.preset}
+    if "latency" in what:
+        results["latency"] = run_latency(config, device, args.seed)
+        _write(args.out / "latency.json", {"machine": info, "rows": results["latency"]})
+        report.plot_latency(results["latency"], args.out / "latency.png", title=info["device_name"])
+    if "quality" in what:
+        results["quality"] = run_quality(config, device, args.checkpoint, args.seed)
+        _write(args.out / "quality.json", {"machine": info, "panels": results["quality"]})
+        panels = {name: panel["rows"] for name, panel in results["quality"].items()}
+        report.plot_quality(panels, args.out / "quality.png")
+    summary = summarise(results.get("latency"), results.get("quality"), info)
+    (args.out / "summary.md").write_text(summary + "\n")
+    print(summary)
+    return results
+
+
+def _write(path: Path, data: dict[str, Any]) -> None:
+    path.write_text(json.dumps(data, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,255 @@
+"""The fast planning path, the compiled path and the planner benchmarks."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from conftest import DriftEnv
+from tensordict import TensorDict
+from torchrl.data import Bounded
+
+from gradcem_torchrl import GradCEMPlanner
+from gradcem_torchrl.benchmarks import (
+    LatencyCase,
+    ModelSize,
+    QualitySweep,
+    latent_planning_env,
+    matched_budgets,
+    measure_case,
+    peak_memory_bytes,
+    time_interleaved,
+    time_to_target,
+)
+from gradcem_torchrl.planners import (
+    ActionAscent,
+    SearchConfig,
+    compiled_rollout,
+    env_objective,
+    optimize_sequences,
+)
+from gradcem_torchrl.planners.objective import _RolloutObjective
+from gradcem_torchrl.world_model import LatentImaginationEnv, PlaNetWorldModel, WorldModelConfig
+from gradcem_torchrl.world_model import model as model_module
+from gradcem_torchrl.world_model.networks import gru_update
+from pipelines import bench_planners
+
+TINY = ModelSize(belief=16, state=6, hidden=24)
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny ops with several threads on a busy machine mostly wait for the scheduler."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def tiny_env(action_dim: int = 3) -> LatentImaginationEnv:
+    return latent_planning_env(action_dim, TINY, seed=0)
+
+
+def start(batch: tuple[int, ...]) -> TensorDict:
+    torch.manual_seed(1)
+    latent = {"state": torch.randn(*batch, TINY.state), "belief": torch.rand(*batch, TINY.belief)}
+    return TensorDict(latent, batch_size=batch)
+
+
+def stepwise_returns(model: PlaNetWorldModel, td: TensorDict, actions: torch.Tensor):
+    """The reference: one full prior step and one reward-head call per imagined step."""
+    candidates = actions.shape[-3]
+    state = td["state"].unsqueeze(-2).expand(*actions.shape[:-2], TINY.state)
+    belief = td["belief"].unsqueeze(-2).expand(*actions.shape[:-2], TINY.belief)
+    total = torch.zeros(actions.shape[:-2])
+    for action in actions.unbind(-2):
+        state, _, belief = model.transition(state, belief, action)
+        total = total + model.reward(state, belief).squeeze(-1)
+    assert total.shape[-1] == candidates
+    return total
+
+
+@pytest.mark.parametrize("batch", [(), (2,), (2, 3)])
+def test_fast_path_matches_env_rollout_and_stepwise_in_returns_and_gradients(batch):
+    env = tiny_env()
+    td = start(batch)
+    actions = (torch.rand(*batch, 5, 7, 3) * 2 - 1).requires_grad_(True)
+    direct = env.rollout_returns(td, actions)
+    generic = _RolloutObjective(env, td, ("next", "reward"), "action")(actions)
+    reference = stepwise_returns(env.model, td, actions)
+    grads = [torch.autograd.grad(r.sum(), actions)[0] for r in (direct, generic, reference)]
+    for other, grad in zip((generic, reference), grads[1:], strict=True):
+        torch.testing.assert_close(direct, other, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(grads[0], grad, rtol=1e-5, atol=1e-7)
+    assert grads[0].abs().sum() > 0
+
+
+def test_fast_path_bounds_memory_by_scoring_rewards_in_chunks(monkeypatch):
+    env = tiny_env()
+    td = start((2,))
+    actions = torch.rand(2, 6, 9, 3) * 2 - 1
+    with torch.no_grad():
+        whole = env.rollout_returns(td, actions)
+        monkeypatch.setattr(model_module._RewardSum, "max_rows", 12)  # every step: 2 × 6 rows
+        chunked = env.rollout_returns(td, actions)
+    torch.testing.assert_close(whole, chunked, rtol=1e-6, atol=1e-7)
+
+
+def test_gru_update_broadcasts_a_shared_hidden_state():
+    cell = torch.nn.GRUCell(4, 3)
+    x, h = torch.randn(6, 4), torch.randn(1, 3)
+    igates = torch.nn.functional.linear(x, cell.weight_ih, cell.bias_ih)
+    hgates = torch.nn.functional.linear(h, cell.weight_hh, cell.bias_hh)
+    torch.testing.assert_close(gru_update(igates, hgates, h), cell(x, h.expand(6, 3)))
+
+
+def test_prior_mean_is_the_transition_mean():
+    model = tiny_env().model
+    state, belief, action = torch.randn(4, 6), torch.randn(4, 16), torch.randn(4, 3)
+    mean, _, next_belief = model.transition(state, belief, action)
+    torch.testing.assert_close(model.prior.mean(next_belief), mean)
+
+
+def test_sampled_imagination_keeps_its_random_stream():
+    env = LatentImaginationEnv(tiny_env().model, Bounded(-1.0, 1.0, (3,)), sample=True)
+    td, actions = start((2,)), torch.rand(2, 4, 5, 3)
+    torch.manual_seed(3)
+    first = env.rollout_returns(td, actions)
+    torch.manual_seed(3)
+    torch.testing.assert_close(first, env.rollout_returns(td, actions), rtol=0, atol=0)
+    assert not torch.allclose(first, tiny_env().rollout_returns(td, actions))
+
+
+def test_search_leaves_its_inputs_alone_and_in_place_ascent_is_the_same_step():
+    mean, std = torch.zeros(3, 4, 2), torch.ones(3, 4, 2)
+    config = SearchConfig(12, 3, 4, grad_steps=1, optimizer="adam")
+    optimize_sequences(lambda a: -(a**2).sum((-2, -1)), mean, std, config, low=-0.5 * std[0, 0])
+    assert (mean == 0).all() and (std == 1).all()
+    actions, grad = torch.randn(5, 4, 2), torch.randn(5, 4, 2)
+    for kind in ("sgd", "rmsprop", "adam"):
+        copy = actions.clone()
+        out_of_place = ActionAscent(kind, 0.1, actions).step(actions, grad)
+        in_place = ActionAscent(kind, 0.1, copy).step(copy, grad, inplace=True)
+        assert in_place is copy
+        torch.testing.assert_close(out_of_place, in_place, rtol=0, atol=0)
+
+
+def test_nan_returns_are_counted_over_the_whole_search():
+    def objective(actions):
+        return torch.where(actions[..., 0, 0] > 0, torch.nan, -(actions**2).sum((-2, -1)))
+
+    with pytest.raises(FloatingPointError, match=r"NaN for \d+ of 60 evaluated"):
+        optimize_sequences(
+            objective, torch.zeros(4, 2), torch.ones(4, 2), SearchConfig(20, 4, 3, 0)
+        )
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+def test_compiled_rollout_and_planner_match_eager(one_thread):
+    # A two-step horizon keeps the three compilations (forward with and without grad,
+    # backward) to well under a minute on CPU.
+    env = tiny_env(action_dim=2)
+    td = start((2,))
+    actions = (torch.rand(2, 6, 2, 2) * 2 - 1).requires_grad_(True)
+    compiled = compiled_rollout(env)
+    eager_returns = env.rollout_returns(td, actions)
+    compiled_returns = compiled(td, actions)
+    torch.testing.assert_close(compiled_returns, eager_returns, rtol=1e-5, atol=1e-6)
+    grads = [torch.autograd.grad(r.sum(), actions)[0] for r in (eager_returns, compiled_returns)]
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-4, atol=1e-6)
+    plans = []
+    for compile_ in (False, True):
+        planner = GradCEMPlanner(env, 2, 3, 6, 2, compile=compile_)
+        planner._rollout = compiled if compile_ else None  # reuse the graphs compiled above
+        torch.manual_seed(0)
+        planner(td.clone())
+        plans.append(planner.last_plan)
+    for key in ("return", "action_sequence", "iteration_best_return"):
+        torch.testing.assert_close(plans[1][key], plans[0][key], rtol=1e-4, atol=1e-5)
+
+
+def test_compiling_needs_a_direct_rollout():
+    with pytest.raises(ValueError, match="rollout_returns"):
+        compiled_rollout(DriftEnv())
+    objective = env_objective(DriftEnv(), DriftEnv().reset(), rollout=lambda td, a: a.sum((-2, -1)))
+    assert objective(torch.ones(4, 3, 3)).tolist() == [9.0] * 4
+
+
+def test_timing_and_memory_helpers():
+    times = time_interleaved({"a": lambda: None, "b": lambda: None}, repeats=4, warmup=0)
+    assert {name: len(t) for name, t in times.items()} == {"a": 4, "b": 4}
+    assert peak_memory_bytes(lambda: torch.empty(1 << 20).fill_(1.0)) >= 4 << 20
+
+
+def test_latency_case_measures_every_planner_against_torchrl_cem(one_thread):
+    case = LatencyCase(8, horizon=3, action_dim=2, batch=2, iterations=2)
+    rows = measure_case(case, size=TINY, repeats=2, memory=True)
+    assert [row["planner"] for row in rows] == [
+        "gradcem",
+        "cem",
+        "grad",
+        "torchrl_cem",
+        "torchrl_mppi",
+    ]
+    baseline = next(row for row in rows if row["planner"] == "torchrl_cem")
+    assert baseline["ratio"] == pytest.approx(1.0)
+    assert all(row["ms"] > 0 and row["peak_mb"] >= 0 and len(row["ms_all"]) == 2 for row in rows)
+
+
+def test_quality_analysis():
+    def row(planner, candidates, iterations, ms, ret):
+        return dict(
+            planner=planner,
+            candidates=candidates,
+            iterations=iterations,
+            ms=ms,
+            return_mean=ret,
+            return_sem=0.01,
+        )
+
+    rows = [
+        row("cem", 10, 1, 1.0, -5.0),
+        row("cem", 100, 1, 9.0, -2.0),
+        row("gradcem", 10, 1, 3.0, -1.0),
+        row("gradcem", 100, 1, 20.0, -1.5),
+    ]
+    reached = {(r["fraction"], r["planner"]): r["ms"] for r in time_to_target(rows, [0.5, 1.0])}
+    assert reached == {
+        (0.5, "cem"): 9.0,
+        (0.5, "gradcem"): 3.0,
+        (1.0, "cem"): None,
+        (1.0, "gradcem"): 3.0,
+    }
+    (matched,) = matched_budgets(rows)
+    assert matched["gradcem_candidates"] == 10 and matched["cem_candidates"] == 100
+    assert matched["matches"] and matched["difference"] == pytest.approx(1.0)
+
+
+def test_benchmark_script_runs_in_a_tiny_configuration(tmp_path):
+    threads = torch.get_num_threads()
+    results = bench_planners.main(
+        ["--preset", "quick", "--out", str(tmp_path), "--runs", "2", "--repeats", "1"]
+    )
+    assert torch.get_num_threads() == threads  # restored
+    assert results["machine"]["torch_threads"] == 1
+    assert {row["planner"] for row in results["latency"]} >= {"cem", "torchrl_cem"}
+    assert set(results["quality"]) == {"toy D=2", "world model (random weights)"}
+    for name in ("latency.json", "quality.json", "latency.png", "quality.png", "summary.md"):
+        assert (tmp_path / name).stat().st_size > 0
+    saved = json.loads((tmp_path / "quality.json").read_text())
+    assert saved["panels"]["toy D=2"]["time_to_target"]
+    assert "ratio to TorchRL CEM" in (tmp_path / "summary.md").read_text()
+
+
+def test_benchmark_presets_and_overrides():
+    args = bench_planners.parse_args(
+        ["--out", "x", "--candidates", "10", "100", "--horizons", "30", "--planners", "cem"]
+    )
+    config = bench_planners.resolve(args)
+    assert [c.label for c in config.cases] == ["G=10 H=30 A=6 B=1", "G=100 H=30 A=6 B=1"]
+    assert config.planners == ("cem",)
+    full = bench_planners.PRESETS["planet"].cases
+    assert len(full) == 4 * 2 * 3 * 2 and LatencyCase(1000, 12, 1, 1) in full
+    assert QualitySweep().top_k(1000) == 100
+    assert WorldModelConfig().belief_size == bench_planners.PRESETS["cpu"].size.belief
