@@ -90,7 +90,23 @@ def render_point_mass(
     else:
         fig = ax.figure
     lo, hi = _extent(env, groups)
+    _draw_reward_field(env, ax, lo, hi, resolution)
+    _draw_obstacles_and_goal(env, ax)
+    _draw_paths(ax, groups)
+    if any(label is not None for label in groups):
+        ax.legend(loc="lower right", fontsize="small")
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(lo, hi)
+    ax.set_aspect("equal")
+    ax.set_xlabel("dim 0")
+    ax.set_ylabel("dim 1")
+    if title is not None:
+        ax.set_title(title)
+    return fig, ax
 
+
+def _draw_reward_field(env: PointMassEnv, ax: Axes, lo: float, hi: float, resolution: int) -> None:
+    """``-‖p - 1_D‖²`` on dims 0-1, the other dims held at the goal value 1."""
     axis = torch.linspace(lo, hi, resolution, dtype=torch.float64)
     grid_x, grid_y = torch.meshgrid(axis, axis, indexing="xy")
     points = torch.ones(resolution, resolution, env.dims, dtype=torch.float64)
@@ -98,14 +114,19 @@ def render_point_mass(
     reward = -(points - 1.0).pow(2).sum(-1)
     mesh = ax.pcolormesh(grid_x.numpy(), grid_y.numpy(), reward.numpy(), cmap="coolwarm")
     ax.contour(grid_x.numpy(), grid_y.numpy(), reward.numpy(), cmap="seismic", linewidths=0.5)
-    fig.colorbar(mesh, ax=ax, fraction=0.046, pad=0.04, label="reward")
+    ax.figure.colorbar(mesh, ax=ax, fraction=0.046, pad=0.04, label="reward")
 
+
+def _draw_obstacles_and_goal(env: PointMassEnv, ax: Axes) -> None:
     for centre in env.centres.detach().cpu().double().numpy():
         ax.add_patch(
             Circle(tuple(centre), env.radius, facecolor=(0.2, 1.0, 0.2, 0.35), edgecolor="lime")
         )
     ax.plot([1.0], [1.0], marker="*", color="gold", markeredgecolor="k", markersize=14, ls="")
 
+
+def _draw_paths(ax: Axes, groups: Mapping[str | None, np.ndarray]) -> None:
+    """Black paths, or one colour and legend entry per labelled group."""
     for i, (label, paths) in enumerate(groups.items()):
         colour = "k" if label is None else f"C{i}"
         for j, path in enumerate(paths):
@@ -118,16 +139,6 @@ def render_point_mass(
                 markersize=1.5,
                 label=label if j == 0 else None,
             )
-    if any(label is not None for label in groups):
-        ax.legend(loc="lower right", fontsize="small")
-    ax.set_xlim(lo, hi)
-    ax.set_ylim(lo, hi)
-    ax.set_aspect("equal")
-    ax.set_xlabel("dim 0")
-    ax.set_ylabel("dim 1")
-    if title is not None:
-        ax.set_title(title)
-    return fig, ax
 
 
 def save_figure(fig: Figure, path: str | Path, *, dpi: int = 100) -> Path:
