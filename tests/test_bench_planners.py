@@ -31,8 +31,8 @@ from gradcem_torchrl.planners import (
 )
 from gradcem_torchrl.planners.objective import _RolloutObjective
 from gradcem_torchrl.world_model import LatentImaginationEnv, PlaNetWorldModel, WorldModelConfig
-from gradcem_torchrl.world_model import model as model_module
-from gradcem_torchrl.world_model.networks import gru_update
+from gradcem_torchrl.world_model import rollout as rollout_module
+from gradcem_torchrl.world_model.rollout import fast_elu, fast_tanh
 from pipelines import bench_planners
 
 TINY = ModelSize(belief=16, state=6, hidden=24)
@@ -91,24 +91,25 @@ def test_fast_path_bounds_memory_by_scoring_rewards_in_chunks(monkeypatch):
     actions = torch.rand(2, 6, 9, 3) * 2 - 1
     with torch.no_grad():
         whole = env.rollout_returns(td, actions)
-        monkeypatch.setattr(model_module._RewardSum, "max_rows", 12)  # every step: 2 × 6 rows
+        monkeypatch.setattr(rollout_module._RewardSum, "max_rows", 12)  # every step: 2 × 6 rows
         chunked = env.rollout_returns(td, actions)
     torch.testing.assert_close(whole, chunked, rtol=1e-6, atol=1e-7)
 
 
-def test_gru_update_broadcasts_a_shared_hidden_state():
-    cell = torch.nn.GRUCell(4, 3)
-    x, h = torch.randn(6, 4), torch.randn(1, 3)
-    igates = torch.nn.functional.linear(x, cell.weight_ih, cell.bias_ih)
-    hgates = torch.nn.functional.linear(h, cell.weight_hh, cell.bias_hh)
-    torch.testing.assert_close(gru_update(igates, hgates, h), cell(x, h.expand(6, 3)))
-
-
-def test_prior_mean_is_the_transition_mean():
-    model = tiny_env().model
-    state, belief, action = torch.randn(4, 6), torch.randn(4, 16), torch.randn(4, 3)
-    mean, _, next_belief = model.transition(state, belief, action)
-    torch.testing.assert_close(model.prior.mean(next_belief), mean)
+@pytest.mark.parametrize(
+    "fast, exact", [(fast_elu, torch.nn.functional.elu), (fast_tanh, torch.tanh)]
+)
+def test_fast_activations_match_aten_in_value_and_gradient(fast, exact):
+    x = torch.linspace(-12, 12, 601, dtype=torch.float64).requires_grad_()
+    torch.testing.assert_close(fast(x), exact(x), rtol=1e-12, atol=1e-12)
+    torch.autograd.gradcheck(fast, (x,))
+    (grad,) = torch.autograd.grad(fast(x).sum(), x)
+    (reference,) = torch.autograd.grad(exact(x).sum(), x)
+    torch.testing.assert_close(grad, reference, rtol=1e-10, atol=1e-12)
+    with torch.no_grad():  # the graph-free path, in place on temporaries only
+        y = x.float()
+        torch.testing.assert_close(fast(y), exact(y), rtol=1e-6, atol=1e-6)
+        assert torch.equal(y, x.float())
 
 
 def test_sampled_imagination_keeps_its_random_stream():

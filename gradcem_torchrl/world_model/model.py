@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import Tensor, nn
@@ -13,10 +12,10 @@ from gradcem_torchrl.world_model.config import WorldModelConfig
 from gradcem_torchrl.world_model.networks import (
     LatentHead,
     TransitionPrior,
-    gru_update,
     make_decoder,
     make_encoder,
 )
+from gradcem_torchrl.world_model.rollout import latent_returns
 
 __all__ = ["PlaNetWorldModel", "preprocess_pixels"]
 
@@ -164,12 +163,10 @@ class PlaNetWorldModel(nn.Module):
     ) -> Tensor:
         """Predicted returns of action sequences, differentiable w.r.t. the actions.
 
-        Following the prior's means (the default), this is the planners' fast path: the
-        start latent is not expanded over candidates (the first GRU step broadcasts it),
-        the prior's std is never computed, the GRU gates reuse ``W_hh b`` computed once
-        per step (none after the last one), and the reward head runs on many steps' latents
-        at once. It gives the returns of stepping :meth:`transition` and :meth:`reward`
-        one step at a time, up to float rounding.
+        Following the prior's means (the default), this is the planners' fast path,
+        :func:`~gradcem_torchrl.world_model.rollout.latent_returns`: a few fused matrix
+        products per imagined step and no TensorDict. It gives the returns of stepping
+        :meth:`transition` and :meth:`reward` one step at a time, up to float rounding.
 
         Args:
             state (Tensor): ``[*batch, S]`` start state.
@@ -182,20 +179,7 @@ class PlaNetWorldModel(nn.Module):
         """
         if sample:
             return self._imagine_sampled(state, belief, actions)
-        rnn = self.prior.rnn
-        candidates, horizon = actions.shape[-3], actions.shape[-2]
-        state = state.unsqueeze(-2).expand(*state.shape[:-1], candidates, state.shape[-1])
-        belief = belief.unsqueeze(-2)  # [*batch, 1, B]: shared until the first step
-        hgates = F.linear(belief, rnn.weight_hh, rnn.bias_hh)
-        rewards = _RewardSum(self.reward_head, actions.new_zeros(actions.shape[:-2]))
-        for step, action in enumerate(actions.unbind(-2)):  # H × [*batch, G, A]
-            igates = F.linear(self.prior.rnn_input(state, action), rnn.weight_ih, rnn.bias_ih)
-            belief = gru_update(igates, hgates, belief)
-            if step + 1 < horizon:
-                hgates = F.linear(belief, rnn.weight_hh, rnn.bias_hh)
-            state = self.prior.mean(belief)
-            rewards.add(state, belief)
-        return rewards.total()
+        return latent_returns(self, state, belief, actions)
 
     def _imagine_sampled(self, state: Tensor, belief: Tensor, actions: Tensor) -> Tensor:
         """:meth:`imagine_returns` along sampled prior states, one full step at a time."""
@@ -208,37 +192,3 @@ class PlaNetWorldModel(nn.Module):
             state = mean + torch.randn_like(std) * std
             total = total + self.reward(state, belief).squeeze(-1)
         return total
-
-
-class _RewardSum:
-    """Sums the reward head over imagined steps, running it on several steps at once.
-
-    Latents are held back until ``max_rows`` of them wait, then scored in one batched
-    call: few calls at small populations, where per-call overhead dominates, and a bounded
-    peak memory at large ones.
-    """
-
-    max_rows: int = 4096
-
-    def __init__(self, head: nn.Module, zeros: Tensor) -> None:
-        self._head = head
-        self._total = zeros  # [*batch, G]
-        self._states: list[Tensor] = []
-        self._beliefs: list[Tensor] = []
-
-    def add(self, state: Tensor, belief: Tensor) -> None:
-        self._states.append(state)
-        self._beliefs.append(belief)
-        if len(self._states) * state[..., 0].numel() >= self.max_rows:
-            self._flush()
-
-    def total(self) -> Tensor:
-        self._flush()
-        return self._total
-
-    def _flush(self) -> None:
-        if not self._states:
-            return
-        states, beliefs = torch.stack(self._states), torch.stack(self._beliefs)
-        self._total = self._total + self._head(states, beliefs).squeeze(-1).sum(0)
-        self._states, self._beliefs = [], []

@@ -11,37 +11,13 @@ and :class:`~torchrl.modules.ObsDecoder` are used as they are. The prior is our 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from tensordict.nn.distributions import NormalParamExtractor
 from torch import Tensor, nn
 from torchrl.modules import MLP, ObsDecoder, ObsEncoder
 
 from gradcem_torchrl.world_model.config import WorldModelConfig
 
-__all__ = ["LatentHead", "TransitionPrior", "gru_update", "make_decoder", "make_encoder"]
-
-
-def gru_update(igates: Tensor, hgates: Tensor, hidden: Tensor) -> Tensor:
-    """The gate arithmetic of :class:`torch.nn.GRUCell`, in ATen's order of operations.
-
-    ``igates = W_ih x + b_ih`` and ``hgates = W_hh h + b_hh`` (``[..., 3B]``, gates
-    ``r, z, n``) broadcast against each other and ``hidden`` (``[..., B]``), so a hidden
-    state shared by many inputs can stay un-expanded.
-
-    Examples:
-        >>> cell = nn.GRUCell(4, 3)
-        >>> x, h = torch.randn(5, 4), torch.randn(5, 3)
-        >>> gates = (F.linear(x, cell.weight_ih, cell.bias_ih),
-        ...          F.linear(h, cell.weight_hh, cell.bias_hh))
-        >>> torch.allclose(gru_update(*gates, h), cell(x, h))
-        True
-    """
-    i_r, i_z, i_n = igates.chunk(3, -1)
-    h_r, h_z, h_n = hgates.chunk(3, -1)
-    reset = (h_r + i_r).sigmoid()
-    update = (h_z + i_z).sigmoid()
-    new = (i_n + h_n * reset).tanh()
-    return (hidden - new) * update + new
+__all__ = ["LatentHead", "TransitionPrior", "make_decoder", "make_encoder"]
 
 
 class TransitionPrior(nn.Module):
@@ -88,12 +64,6 @@ class TransitionPrior(nn.Module):
     def rnn_input(self, state: Tensor, action: Tensor) -> Tensor:
         """The GRU's input ``[*, hidden]``: the embedding of ``(state, action)``."""
         return self.embed(torch.cat([state, action], dim=-1))
-
-    def mean(self, belief: Tensor) -> Tensor:
-        """The prior's mean ``[*, S]`` of a belief, without computing its std."""
-        first, activation, last = self.head[0], self.head[1], self.head[2]
-        size = last.out_features // 2  # NormalParamExtractor: the first half is the mean
-        return F.linear(activation(first(belief)), last.weight[:size], last.bias[:size])
 
     def forward(
         self, state: Tensor, belief: Tensor, action: Tensor, noise: Tensor | None = None
