@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import torch
@@ -19,6 +20,7 @@ from gradcem_torchrl.benchmarks import (
     matched_budgets,
     measure_case,
     peak_memory_bytes,
+    planner_spec,
     time_interleaved,
     time_to_target,
 )
@@ -254,3 +256,23 @@ def test_benchmark_presets_and_overrides():
     assert len(full) == 4 * 2 * 3 * 2 and LatencyCase(1000, 12, 1, 1) in full
     assert QualitySweep().top_k(1000) == 100
     assert WorldModelConfig().belief_size == bench_planners.PRESETS["cpu"].size.belief
+
+
+def test_planner_specs_name_variants_and_refuse_bad_ones():
+    config = planner_spec("gradcem+stale+compile", candidates=100, top_k=10, iterations=3)
+    assert (config.name, config.rank, config.compile, config.iterations) == (
+        "gradcem",
+        "stale",
+        True,
+        3,
+    )
+    assert planner_spec("cem+cudagraphs").compile_mode == "reduce-overhead"
+    assert planner_spec("cem").rank == "rescore" and not planner_spec("cem").compile
+    for bad, message in [
+        ("cem+fast", "Unknown planner variant 'fast'"),
+        ("ilqr", "Unknown planner 'ilqr'"),
+        ("torchrl_cem+compile", "TorchRL's planners have no variants"),
+        ("cem+stale", "only Grad+CEM ranks"),
+    ]:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            planner_spec(bad)

@@ -19,6 +19,7 @@ from gradcem_torchrl.benchmarks.quality import (
     sweep_quality,
     time_to_target,
 )
+from gradcem_torchrl.benchmarks.specs import VARIANTS, planner_spec
 from gradcem_torchrl.benchmarks.timing import (
     machine_info,
     median_ms,
@@ -29,6 +30,7 @@ from gradcem_torchrl.benchmarks.timing import (
 __all__ = [
     "BASELINE",
     "LATENCY_PLANNERS",
+    "VARIANTS",
     "LatencyCase",
     "ModelSize",
     "QualitySweep",
@@ -42,6 +44,7 @@ __all__ = [
     "pareto_front",
     "peak_memory_bytes",
     "planner_config",
+    "planner_spec",
     "random_start",
     "sweep_quality",
     "time_interleaved",

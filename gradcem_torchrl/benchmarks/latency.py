@@ -20,6 +20,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded
 from torchrl.modules.planners import MPCPlannerBase
 
+from gradcem_torchrl.benchmarks.specs import planner_spec
 from gradcem_torchrl.benchmarks.timing import median_ms, peak_memory_bytes, time_interleaved
 from gradcem_torchrl.planners import PlannerConfig, make_planner
 from gradcem_torchrl.world_model import LatentImaginationEnv, PlaNetWorldModel, WorldModelConfig
@@ -38,8 +39,9 @@ __all__ = [
 
 BASELINE = "torchrl_cem"
 LATENCY_PLANNERS: tuple[str, ...] = ("gradcem", "cem", "grad", "torchrl_cem", "torchrl_mppi")
-"""Planner names of :func:`~gradcem_torchrl.planners.make_planner`; ``name+compile`` (our
-planners only) scores through :func:`torch.compile`, ``name+cudagraphs`` adds CUDA graphs."""
+"""Planner names of :func:`~gradcem_torchrl.planners.make_planner`; our planners also take
+the variants of :data:`~gradcem_torchrl.benchmarks.specs.VARIANTS` (``gradcem+stale``,
+``cem+compile``, ...)."""
 
 
 @dataclass(frozen=True)
@@ -128,27 +130,18 @@ def random_start(env: LatentImaginationEnv, batch: int, *, seed: int = 0) -> Ten
 
 
 def planner_config(spec: str, case: LatencyCase) -> PlannerConfig:
-    """The :class:`PlannerConfig` of ``name`` or ``name+compile`` / ``name+cudagraphs``.
+    """The :class:`PlannerConfig` of a spec (``name``, ``name+compile``, ...) at a case's budget.
 
     Examples:
         >>> planner_config("cem+compile", LatencyCase(100)).compile
         True
     """
-    name, _, variant = spec.partition("+")
-    if variant not in ("", "compile", "cudagraphs"):
-        raise ValueError(
-            f"Unknown planner variant {spec!r}: use NAME, NAME+compile or +cudagraphs."
-        )
-    if variant and name.startswith("torchrl"):
-        raise ValueError(f"{spec!r}: only our planners have a compiled path.")
-    return PlannerConfig(
-        name=name,  # type: ignore[arg-type]
+    return planner_spec(
+        spec,
         horizon=case.horizon,
         iterations=case.iterations,
         candidates=case.candidates,
         top_k=case.top_k,
-        compile=bool(variant),
-        compile_mode="reduce-overhead" if variant == "cudagraphs" else None,
     )
 
 

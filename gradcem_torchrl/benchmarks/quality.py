@@ -20,8 +20,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
+from gradcem_torchrl.benchmarks.specs import planner_spec
 from gradcem_torchrl.benchmarks.timing import synchronize
-from gradcem_torchrl.planners import PlannerConfig, make_planner
+from gradcem_torchrl.planners import make_planner
 from gradcem_torchrl.world_model import PlaNetWorldModel
 
 __all__ = [
@@ -40,7 +41,8 @@ class QualitySweep:
 
     candidates: tuple[int, ...] = (10, 30, 100, 300, 1000)
     iterations: tuple[int, ...] = (1, 2, 5, 10, 20)
-    planners: tuple[str, ...] = ("cem", "gradcem", "grad")
+    planners: tuple[str, ...] = ("cem", "gradcem", "gradcem+stale", "grad")
+    """Planner specs (:func:`~gradcem_torchrl.benchmarks.specs.planner_spec`)."""
     runs: int = 8
     """Independent planning calls per point (different seeds and, if given, starts)."""
     top_k_fraction: float = 0.1
@@ -87,8 +89,8 @@ def sweep_quality(
     for name in sweep.planners:
         for candidates in sweep.candidates:
             for iterations in sweep.iterations:
-                config = PlannerConfig(
-                    name=name,  # type: ignore[arg-type]
+                config = planner_spec(
+                    name,
                     horizon=horizon,
                     iterations=iterations,
                     candidates=candidates,

@@ -1,0 +1,48 @@
+"""Planner specs of the benchmarks: ``NAME`` or ``NAME+VARIANT[+VARIANT]``."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from gradcem_torchrl.planners import PLANNER_NAMES, PlannerConfig
+
+__all__ = ["VARIANTS", "planner_spec"]
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "compile": {"compile": True},
+    "cudagraphs": {"compile": True, "compile_mode": "reduce-overhead"},
+    "stale": {"rank": "stale"},
+}
+"""What each variant changes in the :class:`~gradcem_torchrl.planners.PlannerConfig`:
+``compile`` scores through :func:`torch.compile`, ``cudagraphs`` adds CUDA graphs, and
+``stale`` ranks Grad+CEM's candidates by their returns before the gradient step (the
+authors' code) instead of rescoring them."""
+
+
+def planner_spec(spec: str, **budget: Any) -> PlannerConfig:
+    """The :class:`PlannerConfig` of a spec, with the budget's fields (``horizon``, ...).
+
+    Examples:
+        >>> config = planner_spec("gradcem+stale+compile", candidates=100, top_k=10)
+        >>> config.name, config.rank, config.compile, config.candidates
+        ('gradcem', 'stale', True, 100)
+    """
+    name, *variants = spec.split("+")
+    if name not in PLANNER_NAMES:
+        raise ValueError(f"Unknown planner {name!r} in {spec!r}: choose one of {PLANNER_NAMES}.")
+    unknown = [variant for variant in variants if variant not in VARIANTS]
+    if unknown:
+        raise ValueError(
+            f"Unknown planner variant {unknown[0]!r} in {spec!r}: use NAME+"
+            + " or NAME+".join(VARIANTS)
+            + "."
+        )
+    if variants and name.startswith("torchrl"):
+        raise ValueError(f"{spec!r}: TorchRL's planners have no variants.")
+    if "stale" in variants and name != "gradcem":
+        raise ValueError(f"{spec!r}: only Grad+CEM ranks, so only it has a stale variant.")
+    overrides: dict[str, Any] = {}
+    for variant in variants:
+        overrides.update(VARIANTS[variant])
+    return dataclasses.replace(PlannerConfig(name=name), **budget, **overrides)  # type: ignore[arg-type]
