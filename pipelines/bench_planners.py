@@ -4,16 +4,11 @@
         --checkpoint checkpoints/cartpole-swingup
     python -m pipelines.bench_planners --preset quick --out /tmp/bench        # seconds (CI)
 
-On a GPU, the issue's full latency grid (eager), then the PlaNet budget with the compiled
-paths (``+compile``: torch.compile of the rollout; ``+cudagraphs``: mode
-"reduce-overhead", i.e. CUDA graphs; the first calls compile, in the warm-up round)::
-
-    python -m pipelines.bench_planners --preset planet --device cuda --what latency \\
-        --out runs/bench-gpu
-    python -m pipelines.bench_planners --preset planet --device cuda --what latency \\
-        --out runs/bench-gpu-compile --candidates 1000 --horizons 12 --action-dims 1 \\
-        --batches 1 --planners cem gradcem torchrl_cem cem+compile gradcem+compile \\
-        cem+cudagraphs gradcem+cudagraphs
+On a GPU, ``pipelines/bench_gpu.sh run`` runs the issue's full latency grid (eager), then
+the PlaNet budget with the compiled paths (``+compile``: torch.compile of the rollout;
+``+cudagraphs``: mode "reduce-overhead", i.e. CUDA graphs; the first calls compile, in the
+warm-up round). Planner specs are ``NAME[+VARIANT...]``, e.g. ``gradcem+stale`` (see
+:func:`gradcem_torchrl.benchmarks.planner_spec`).
 
 Latency (``--what latency``): ms per planning call of Grad+CEM, CEM and Grad against
 TorchRL's CEMPlanner and MPPIPlanner on one PlaNet-sized latent model with random
