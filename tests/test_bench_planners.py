@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -276,3 +277,15 @@ def test_planner_specs_name_variants_and_refuse_bad_ones():
     ]:
         with pytest.raises(ValueError, match=re.escape(message)):
             planner_spec(bad)
+
+
+def test_prepared_gpu_script_names_valid_planners_and_options():
+    script = (Path(__file__).parents[1] / "pipelines" / "bench_gpu.sh").read_text()
+    commands = script.replace("\\\n", " ").split("python3 -m pipelines.bench_planners")[1:]
+    assert len(commands) == 2
+    for command in commands:
+        argv = command.split("\n")[0].replace('"$out', "out").replace('"', "").split()
+        args = bench_planners.parse_args(argv)
+        assert args.device == "cuda" and args.what == ["latency"]
+        for spec in args.planners:
+            planner_spec(spec)
