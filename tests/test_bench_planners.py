@@ -102,17 +102,16 @@ def test_fast_path_bounds_memory_by_scoring_rewards_in_chunks(monkeypatch):
 @pytest.mark.parametrize(
     "fast, exact", [(fast_elu, torch.nn.functional.elu), (fast_tanh, torch.tanh)]
 )
-def test_fast_activations_match_aten_in_value_and_gradient(fast, exact):
-    x = torch.linspace(-12, 12, 601, dtype=torch.float64).requires_grad_()
-    torch.testing.assert_close(fast(x), exact(x), rtol=1e-12, atol=1e-12)
-    torch.autograd.gradcheck(fast, (x,))
+def test_fast_activations_match_aten_with_and_without_a_graph(fast, exact):
+    x = torch.linspace(-12, 12, 601).requires_grad_()
     (grad,) = torch.autograd.grad(fast(x).sum(), x)
     (reference,) = torch.autograd.grad(exact(x).sum(), x)
-    torch.testing.assert_close(grad, reference, rtol=1e-10, atol=1e-12)
-    with torch.no_grad():  # the graph-free path, in place on temporaries only
-        y = x.float()
-        torch.testing.assert_close(fast(y), exact(y), rtol=1e-6, atol=1e-6)
-        assert torch.equal(y, x.float())
+    torch.testing.assert_close(grad, reference, rtol=0, atol=0)
+    with torch.no_grad():  # the exp/sigmoid path, in place on its temporaries only
+        for dtype, tolerance in [(torch.float64, 1e-12), (torch.float32, 1e-6)]:
+            y = x.detach().to(dtype)
+            torch.testing.assert_close(fast(y), exact(y), rtol=tolerance, atol=tolerance)
+            assert torch.equal(y, x.detach().to(dtype))
 
 
 def test_sampled_imagination_keeps_its_random_stream():

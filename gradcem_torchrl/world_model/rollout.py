@@ -11,16 +11,15 @@ are all that is left once the population is large:
 - the GRU's reset and update gates accumulate ``W_i x`` and ``W_h h`` in one buffer
   (``addmm_``), and the new belief is one ``lerp``;
 - the prior's std, and ``W_h h`` after the last step, are never computed;
-- ELU and tanh are computed from ``exp`` and ``sigmoid`` (:func:`fast_elu`,
-  :func:`fast_tanh`): about twice as fast as ATen's CPU kernels, with backward passes that
-  reuse the outputs;
+- without a graph (every planner's scoring), ELU and tanh are computed from ``exp`` and
+  ``sigmoid`` (:func:`fast_elu`, :func:`fast_tanh`), about twice as fast as ATen's CPU
+  kernels;
 - the reward head runs on many steps' latents at once.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -29,76 +28,43 @@ from torch import Tensor, nn
 __all__ = ["fast_elu", "fast_tanh", "latent_returns"]
 
 
-def _elu(x: Tensor) -> Tensor:
-    return torch.exp(x.clamp(max=0)).sub_(1).add_(x.clamp(min=0))
-
-
-def _tanh(x: Tensor) -> Tensor:
-    return torch.sigmoid(x * 2).mul_(2).sub_(1)
-
-
-class _ELU(torch.autograd.Function):
-    """``elu(x) = exp(min(x, 0)) - 1 + max(x, 0)``, whose derivative is ``min(y, 0) + 1``."""
-
-    forward = staticmethod(_elu)
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Tensor], output: Tensor) -> None:
-        ctx.save_for_backward(output)
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> Tensor:
-        (y,) = ctx.saved_tensors
-        return grad * y.clamp(max=0).add_(1)
-
-
-class _Tanh(torch.autograd.Function):
-    """``tanh(x) = 2 sigmoid(2x) - 1``, whose derivative is ``1 - y²``."""
-
-    forward = staticmethod(_tanh)
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Tensor], output: Tensor) -> None:
-        ctx.save_for_backward(output)
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> Tensor:
-        (y,) = ctx.saved_tensors
-        return grad * (1 - y * y)
-
-
 def fast_elu(x: Tensor) -> Tensor:
-    """:func:`torch.nn.functional.elu` (``alpha=1``) from ``exp``, differentiable.
+    """:func:`torch.nn.functional.elu` (``alpha=1``), from ``exp`` when no graph is recorded.
+
+    ``exp(min(x, 0)) - 1 + max(x, 0)`` in place on its temporaries is about twice as fast
+    as ATen's CPU kernel; with a graph, ATen's ``elu`` is used, whose backward is one op.
 
     Examples:
         >>> x = torch.linspace(-4, 4, 9)
         >>> torch.allclose(fast_elu(x), F.elu(x))
         True
     """
-    return _ELU.apply(x) if _needs_grad(x) else _elu(x)
+    if _records_graph(x):
+        return F.elu(x)
+    return torch.exp(x.clamp(max=0)).sub_(1).add_(x.clamp(min=0))
 
 
 def fast_tanh(x: Tensor) -> Tensor:
-    """:func:`torch.tanh` from ``sigmoid``, differentiable.
+    """:func:`torch.tanh`, from ``sigmoid`` when no graph is recorded (as :func:`fast_elu`).
 
     Examples:
         >>> x = torch.linspace(-4, 4, 9)
         >>> torch.allclose(fast_tanh(x), torch.tanh(x), atol=1e-6)
         True
     """
-    return _Tanh.apply(x) if _needs_grad(x) else _tanh(x)
+    if _records_graph(x):
+        return torch.tanh(x)
+    return torch.sigmoid(x * 2).mul_(2).sub_(1)
 
 
-def _needs_grad(x: Tensor) -> bool:
-    # Function.apply costs ~80 µs on CPU, as much as the op on 20k elements: skip it when
-    # no graph is recorded (the no-grad scoring of every planner).
+def _records_graph(x: Tensor) -> bool:
     return x.requires_grad and torch.is_grad_enabled()
 
 
 @dataclass(frozen=True)
 class _Weights:
-    """The model's weights, split and joined the way the fused step uses them (no copies
-    but the column splits, a few kB)."""
+    """The model's weights, split and joined the way the fused step uses them: views, but
+    for the copied column splits (200 kB at PlaNet's sizes) and the joined gate bias."""
 
     embed_state: Tensor  # [hidden, S]
     embed_action: Tensor  # [hidden, A]
