@@ -20,10 +20,14 @@ are all that is left once the population is large:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+if TYPE_CHECKING:
+    from gradcem_torchrl.world_model.model import PlaNetWorldModel
 
 __all__ = ["fast_elu", "fast_tanh", "latent_returns"]
 
@@ -86,7 +90,7 @@ class _Weights:
     reward_rest: tuple[nn.Module, ...]  # the reward head's layers after its first
 
     @classmethod
-    def of(cls, model: nn.Module) -> _Weights:
+    def of(cls, model: PlaNetWorldModel) -> _Weights:
         prior, reward = model.prior, model.reward_head.mlp
         embed, rnn, last = prior.embed[0], prior.rnn, prior.head[2]
         states, beliefs = model.config.state_size, model.config.belief_size
@@ -113,7 +117,9 @@ class _Weights:
         )
 
 
-def latent_returns(model: nn.Module, state: Tensor, belief: Tensor, actions: Tensor) -> Tensor:
+def latent_returns(
+    model: PlaNetWorldModel, state: Tensor, belief: Tensor, actions: Tensor
+) -> Tensor:
     """Predicted returns of action sequences along the prior's means, differentiable.
 
     Args:
