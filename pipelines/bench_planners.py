@@ -222,6 +222,15 @@ def summarise(latency: list | None, quality: dict | None, info: dict[str, Any]) 
         if any(row["peak_mb"] is not None for row in latency):
             lines += ["### Peak memory per call (MB)", f"Method: {info['memory_method']}.", ""]
             lines += [report.memory_table(latency), ""]
+        if any(row.get("matmul_ms") is not None for row in latency):
+            lines += [
+                "### Time in matrix products (ms per call; over TorchRL CEM's time)",
+                "The model's matrix products are the same for every planner: their time over",
+                "TorchRL CEM's is the floor of a planner's ratio on this machine.",
+                "",
+                report.matmul_table(latency),
+                "",
+            ]
     for name, panel in (quality or {}).items():
         lines += [f"### Quality per compute: {name}", "", report.quality_table(panel["rows"]), ""]
         lines += [

@@ -22,6 +22,7 @@ from gradcem_torchrl.benchmarks import (
     measure_case,
     peak_memory_bytes,
     planner_spec,
+    profile_call,
     time_interleaved,
     time_to_target,
 )
@@ -183,6 +184,10 @@ def test_timing_and_memory_helpers():
     times = time_interleaved({"a": lambda: None, "b": lambda: None}, repeats=4, warmup=0)
     assert {name: len(t) for name, t in times.items()} == {"a": 4, "b": 4}
     assert peak_memory_bytes(lambda: torch.empty(1 << 20).fill_(1.0)) >= 4 << 20
+    a = torch.randn(64, 64)
+    assert profile_call(lambda: a.relu().sum())["matmul_ms"] == 0.0
+    matmuls = profile_call(lambda: [torch.addmm(a, a, a), a @ a, torch.bmm(a[None], a[None])])
+    assert matmuls["matmul_ms"] > 0
 
 
 def test_latency_case_measures_every_planner_against_torchrl_cem(one_thread):
@@ -198,6 +203,8 @@ def test_latency_case_measures_every_planner_against_torchrl_cem(one_thread):
     baseline = next(row for row in rows if row["planner"] == "torchrl_cem")
     assert baseline["ratio"] == pytest.approx(1.0)
     assert all(row["ms"] > 0 and row["peak_mb"] >= 0 and len(row["ms_all"]) == 2 for row in rows)
+    assert baseline["matmul_ratio"] == pytest.approx(baseline["matmul_ms"] / baseline["ms"])
+    assert all(row["matmul_ms"] > 0 for row in rows)
 
 
 def test_quality_analysis():
@@ -242,7 +249,8 @@ def test_benchmark_script_runs_in_a_tiny_configuration(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
     saved = json.loads((tmp_path / "quality.json").read_text())
     assert saved["panels"]["toy D=2"]["time_to_target"]
-    assert "ratio to TorchRL CEM" in (tmp_path / "summary.md").read_text()
+    summary = (tmp_path / "summary.md").read_text()
+    assert "ratio to TorchRL CEM" in summary and "Time in matrix products" in summary
 
 
 def test_benchmark_presets_and_overrides():

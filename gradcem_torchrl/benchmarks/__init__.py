@@ -24,6 +24,7 @@ from gradcem_torchrl.benchmarks.timing import (
     machine_info,
     median_ms,
     peak_memory_bytes,
+    profile_call,
     time_interleaved,
 )
 
@@ -45,6 +46,7 @@ __all__ = [
     "peak_memory_bytes",
     "planner_config",
     "planner_spec",
+    "profile_call",
     "random_start",
     "sweep_quality",
     "time_interleaved",

@@ -21,7 +21,7 @@ from torchrl.data import Bounded
 from torchrl.modules.planners import MPCPlannerBase
 
 from gradcem_torchrl.benchmarks.specs import planner_spec
-from gradcem_torchrl.benchmarks.timing import median_ms, peak_memory_bytes, time_interleaved
+from gradcem_torchrl.benchmarks.timing import median_ms, profile_call, time_interleaved
 from gradcem_torchrl.planners import PlannerConfig, make_planner
 from gradcem_torchrl.world_model import LatentImaginationEnv, PlaNetWorldModel, WorldModelConfig
 
@@ -161,7 +161,10 @@ def measure_case(
     Returns:
         one row per planner: the case's fields, ``planner``, ``ms`` (median), ``ms_all``
         (every repeat), ``ratio`` (to the median of :data:`BASELINE`, when it was timed)
-        and ``peak_mb`` (``None`` without ``memory``).
+        and, from one more call under the profiler (all ``None`` without ``memory``),
+        ``peak_mb``, ``matmul_ms`` (its time in matrix products; CPU only) and
+        ``matmul_ratio`` (that time over the baseline's median): a floor for the ratio,
+        since every planner here computes the same model's products.
 
     Examples:
         >>> rows = measure_case(LatencyCase(10, 3, 1, iterations=2), ["cem", "torchrl_cem"],
@@ -174,9 +177,7 @@ def measure_case(
     built = {spec: make_planner(planner_config(spec, case), env) for spec in planners}
     calls = {spec: _planning_call(planner, start) for spec, planner in built.items()}
     seconds = time_interleaved(calls, repeats=repeats, warmup=warmup, device=device)
-    peaks = (
-        {spec: peak_memory_bytes(call, device) for spec, call in calls.items()} if memory else {}
-    )
+    profiles = {spec: profile_call(call, device) for spec, call in calls.items()} if memory else {}
     base = median_ms(seconds[BASELINE]) if BASELINE in seconds else None
     rows = []
     for spec in planners:
@@ -189,10 +190,21 @@ def measure_case(
                 "ms": ms,
                 "ms_all": [1000.0 * s for s in seconds[spec]],
                 "ratio": ms / base if base else None,
-                "peak_mb": peaks[spec] / 2**20 if spec in peaks else None,
+                **_profiled(profiles.get(spec), base),
             }
         )
     return rows
+
+
+def _profiled(found: dict[str, Any] | None, base: float | None) -> dict[str, Any]:
+    if found is None:
+        return {"peak_mb": None, "matmul_ms": None, "matmul_ratio": None}
+    matmul = found["matmul_ms"]
+    return {
+        "peak_mb": found["peak_bytes"] / 2**20,
+        "matmul_ms": matmul,
+        "matmul_ratio": matmul / base if matmul is not None and base else None,
+    }
 
 
 def _planning_call(planner: MPCPlannerBase, start: TensorDictBase) -> Callable[[], Any]:

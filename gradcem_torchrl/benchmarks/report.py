@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +13,7 @@ from gradcem_torchrl.benchmarks.quality import pareto_front
 __all__ = [
     "latency_table",
     "matched_table",
+    "matmul_table",
     "memory_table",
     "plot_latency",
     "plot_quality",
@@ -45,28 +46,42 @@ def latency_table(rows: Sequence[Mapping[str, Any]]) -> str:
         >>> print(latency_table(rows).splitlines()[2])
         | 10 | 12 | 1 | 1 | 1.0 (0.50×) | 2.0 (1.00×) |
     """
-    planners = list(dict.fromkeys(row["planner"] for row in rows))
-    keys = ("candidates", "horizon", "action_dim", "batch")
-    lines = [
-        "| G | H | A | envs | " + " | ".join(label(p) for p in planners) + " |",
-        "|---|---|---|---|" + "---|" * len(planners),
-    ]
-    for case in dict.fromkeys(tuple(row[k] for k in keys) for row in rows):
-        cells = {row["planner"]: row for row in rows if tuple(row[k] for k in keys) == case}
-        values = [_latency_cell(cells.get(p)) for p in planners]
-        lines.append("| " + " | ".join(str(v) for v in case) + " | " + " | ".join(values) + " |")
-    return "\n".join(lines)
-
-
-def _latency_cell(row: Mapping[str, Any] | None) -> str:
-    if row is None:
-        return "–"
-    ratio = f" ({row['ratio']:.2f}×)" if row.get("ratio") is not None else ""
-    return f"{row['ms']:.1f}{ratio}"
+    return _case_table(rows, _latency_cell)
 
 
 def memory_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """Peak memory (MB) per case and planner."""
+    return _case_table(
+        rows, lambda row: "–" if row.get("peak_mb") is None else f"{row['peak_mb']:.1f}"
+    )
+
+
+def matmul_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """ms in matrix products per case and planner, and that time over TorchRL CEM's.
+
+    Examples:
+        >>> rows = [dict(candidates=10, horizon=12, action_dim=1, batch=1, planner="cem",
+        ...              matmul_ms=3.0, matmul_ratio=0.4)]
+        >>> print(matmul_table(rows).splitlines()[2])
+        | 10 | 12 | 1 | 1 | 3.0 (0.40×) |
+    """
+    return _case_table(rows, _matmul_cell)
+
+
+def _latency_cell(row: Mapping[str, Any]) -> str:
+    ratio = f" ({row['ratio']:.2f}×)" if row.get("ratio") is not None else ""
+    return f"{row['ms']:.1f}{ratio}"
+
+
+def _matmul_cell(row: Mapping[str, Any]) -> str:
+    if row.get("matmul_ms") is None:
+        return "–"
+    ratio = f" ({row['matmul_ratio']:.2f}×)" if row.get("matmul_ratio") is not None else ""
+    return f"{row['matmul_ms']:.1f}{ratio}"
+
+
+def _case_table(rows: Sequence[Mapping[str, Any]], cell: Callable[[Mapping], str]) -> str:
+    """A markdown table: one line per case (G, H, A, envs), one column per planner."""
     planners = list(dict.fromkeys(row["planner"] for row in rows))
     keys = ("candidates", "horizon", "action_dim", "batch")
     lines = [
@@ -75,10 +90,7 @@ def memory_table(rows: Sequence[Mapping[str, Any]]) -> str:
     ]
     for case in dict.fromkeys(tuple(row[k] for k in keys) for row in rows):
         cells = {row["planner"]: row for row in rows if tuple(row[k] for k in keys) == case}
-        values = [
-            f"{cells[p]['peak_mb']:.1f}" if p in cells and cells[p]["peak_mb"] is not None else "–"
-            for p in planners
-        ]
+        values = [cell(cells[p]) if p in cells else "–" for p in planners]
         lines.append("| " + " | ".join(str(v) for v in case) + " | " + " | ".join(values) + " |")
     return "\n".join(lines)
 

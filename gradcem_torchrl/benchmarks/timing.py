@@ -15,7 +15,15 @@ from typing import Any
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-__all__ = ["machine_info", "median_ms", "peak_memory_bytes", "synchronize", "time_interleaved"]
+__all__ = [
+    "MATMUL_OPS",
+    "machine_info",
+    "median_ms",
+    "peak_memory_bytes",
+    "profile_call",
+    "synchronize",
+    "time_interleaved",
+]
 
 MEMORY_METHOD = {
     "cpu": "torch.profiler CPU memory events: the peak of the running sum of the bytes "
@@ -77,12 +85,35 @@ def median_ms(seconds: list[float]) -> float:
     return 1000.0 * statistics.median(seconds)
 
 
+MATMUL_OPS = frozenset(
+    {"aten::addmm", "aten::addmm_", "aten::mm", "aten::bmm", "aten::baddbmm", "aten::addbmm"}
+)
+"""The matrix-product kernels whose self time :func:`profile_call` sums (the bias copies
+that ``addmm`` starts with are child ops, not counted)."""
+
+
 def peak_memory_bytes(call: Callable[[], Any], device: torch.device | str = "cpu") -> int:
     """Peak extra memory that torch allocates during one ``call`` (see ``MEMORY_METHOD``).
 
     Examples:
         >>> peak_memory_bytes(lambda: torch.zeros(1000, 1000).sum()) >= 4_000_000
         True
+    """
+    return profile_call(call, device)["peak_bytes"]
+
+
+def profile_call(call: Callable[[], Any], device: torch.device | str = "cpu") -> dict[str, Any]:
+    """One profiled ``call``: its peak extra memory and, on CPU, its time in matrix products.
+
+    Returns:
+        ``peak_bytes`` (see ``MEMORY_METHOD``) and ``matmul_ms``: the self CPU time of the
+        :data:`MATMUL_OPS` (``None`` on CUDA).
+
+    Examples:
+        >>> a = torch.randn(300, 300)
+        >>> found = profile_call(lambda: (a @ a).relu())
+        >>> found["matmul_ms"] > 0, found["peak_bytes"] >= 300 * 300 * 4
+        (True, True)
     """
     device = torch.device(device)
     if device.type == "cuda":
@@ -91,7 +122,8 @@ def peak_memory_bytes(call: Callable[[], Any], device: torch.device | str = "cpu
         torch.cuda.reset_peak_memory_stats(device)
         call()
         synchronize(device)
-        return max(0, torch.cuda.max_memory_allocated(device) - before)
+        peak = max(0, torch.cuda.max_memory_allocated(device) - before)
+        return {"peak_bytes": peak, "matmul_ms": None}
     prof = profile(activities=[ProfilerActivity.CPU], profile_memory=True)
     with _quiet_stderr():  # kineto prints a line at each start and stop
         prof.start()
@@ -109,7 +141,8 @@ def peak_memory_bytes(call: Callable[[], Any], device: torch.device | str = "cpu
     for _, nbytes in sorted(events):
         running += nbytes
         peak = max(peak, running)
-    return peak
+    matmul_us = sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMUL_OPS)
+    return {"peak_bytes": peak, "matmul_ms": matmul_us / 1000.0}
 
 
 @contextlib.contextmanager
