@@ -225,8 +225,8 @@ def summarise(latency: list | None, quality: dict | None, info: dict[str, Any]) 
         if any(row.get("matmul_ms") is not None for row in latency):
             lines += [
                 "### Time in matrix products (ms per call; over TorchRL CEM's time)",
-                "The model's matrix products are the same for every planner: their time over",
-                "TorchRL CEM's is the floor of a planner's ratio on this machine.",
+                "A planner's matrix products are fixed by its budget (our CEM computes the same",
+                "ones as TorchRL's): their time over TorchRL CEM's is the floor of its ratio.",
                 "",
                 report.matmul_table(latency),
                 "",

@@ -163,8 +163,8 @@ def measure_case(
         (every repeat), ``ratio`` (to the median of :data:`BASELINE`, when it was timed)
         and, from one more call under the profiler (all ``None`` without ``memory``),
         ``peak_mb``, ``matmul_ms`` (its time in matrix products; CPU only) and
-        ``matmul_ratio`` (that time over the baseline's median): a floor for the ratio,
-        since every planner here computes the same model's products.
+        ``matmul_ratio`` (that time over the baseline's median: the lowest ratio the
+        planner's arithmetic allows; CEM computes the same products as TorchRL's CEM).
 
     Examples:
         >>> rows = measure_case(LatencyCase(10, 3, 1, iterations=2), ["cem", "torchrl_cem"],
