@@ -12,8 +12,8 @@ are all that is left once the population is large:
   (``addmm_``), and the new belief is one ``lerp``;
 - the prior's std, and ``W_h h`` after the last step, are never computed;
 - without a graph (every planner's scoring), ELU and tanh are computed from ``exp`` and
-  ``sigmoid`` (:func:`fast_elu`, :func:`fast_tanh`), about twice as fast as ATen's CPU
-  kernels;
+  ``sigmoid`` (:func:`fast_elu`, :func:`fast_tanh`), faster than ATen's CPU kernels
+  (ELU 2.3×, tanh 1.7× on 1000×200 floats, one thread of the benchmarks' AMD EPYC);
 - the reward head runs on many steps' latents at once.
 """
 
@@ -35,8 +35,9 @@ __all__ = ["fast_elu", "fast_tanh", "latent_returns"]
 def fast_elu(x: Tensor) -> Tensor:
     """:func:`torch.nn.functional.elu` (``alpha=1``), from ``exp`` when no graph is recorded.
 
-    ``exp(min(x, 0)) - 1 + max(x, 0)`` in place on its temporaries is about twice as fast
-    as ATen's CPU kernel; with a graph, ATen's ``elu`` is used, whose backward is one op.
+    ``exp(min(x, 0)) - 1 + max(x, 0)`` in place on its temporaries is faster than ATen's
+    CPU kernel (see the module docstring); with a graph, ATen's ``elu`` is used, whose
+    backward is one op.
 
     Examples:
         >>> x = torch.linspace(-4, 4, 9)
