@@ -87,6 +87,9 @@ def test_fast_path_matches_env_rollout_and_stepwise_in_returns_and_gradients(bat
         torch.testing.assert_close(direct, other, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(grads[0], grad, rtol=1e-5, atol=1e-7)
     assert grads[0].abs().sum() > 0
+    with torch.no_grad():  # how the planners score: the exp/sigmoid activations
+        scored = env.rollout_returns(td, actions)
+    torch.testing.assert_close(scored, reference.detach(), rtol=1e-5, atol=1e-6)
 
 
 def test_fast_path_bounds_memory_by_scoring_rewards_in_chunks(monkeypatch):
