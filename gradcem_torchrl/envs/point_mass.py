@@ -9,120 +9,18 @@ gradients of the return with respect to the actions.
 from __future__ import annotations
 
 import dataclasses
-import math
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from gradcem_torchrl.envs.point_mass_config import PointMassConfig
+
 __all__ = ["PointMassConfig", "PointMassEnv"]
 
-VARIANTS = ("reference", "paper")
-OBSTACLE_SETTINGS = ("single", "grid")
 _DIST_EPS = 1e-6  # guards the division by the distance to the centre
 _POW_EPS = 1e-16  # the released code adds it before ``pow(0.3)`` (see PointMassEnv)
-
-
-@dataclass(frozen=True)
-class PointMassConfig:
-    """Frozen description of a point-mass task.
-
-    Args:
-        dims (int): dimension ``D`` of the position, velocity and action (``>= 2``).
-        variant (str): ``"reference"`` (the authors' released code: sparse reward,
-            ``F = k·c·(pen/d + 1e-16)^0.3``) or ``"paper"`` (the text of Section 4.1:
-            a linear spring ``F = k·pen·c/d``). Defaults to ``"reference"``.
-        obstacles (str): ``"single"`` (centre ``(0.5, 0.5)``, radius 0.5) or ``"grid"``
-            (``N×N`` jittered centres on ``linspace(-0.7, 1.3, N)``, radius ``0.8/N``).
-        grid_size (int): ``N`` for the grid setting (``>= 1``). Defaults to 5.
-        hard_contact (bool): ``paper`` variant only: spring constant ×10 (400 instead
-            of 40). The reference variant has no such switch (its grid setting already
-            uses the "hard" ``k = 300``), so ``True`` raises. Defaults to ``False``.
-        horizon (int): ``H``, episode length; ``dt = 2.5 / H`` and the sparse reward is
-            paid when the step count reaches ``H - 1``. Defaults to 50.
-        seed (int): seed of the grid jitter (a local generator; the global RNG is untouched).
-        mass (float): the point mass ``m``. Defaults to 1.
-
-    Reference: Bharadhwaj et al., "Model-Predictive Control via Cross-Entropy and
-    Gradient-Based Optimization", L4DC 2020, Section 4.1.
-
-    Examples:
-        >>> cfg = PointMassConfig(dims=3, obstacles="grid", grid_size=4)
-        >>> cfg.obstacle_centres().shape, cfg.radius, cfg.stiffness, cfg.dt
-        (torch.Size([16, 2]), 0.2, 300.0, 0.05)
-    """
-
-    dims: int = 2
-    variant: str = "reference"
-    obstacles: str = "single"
-    grid_size: int = 5
-    hard_contact: bool = False
-    horizon: int = 50
-    seed: int = 0
-    mass: float = 1.0
-
-    def __post_init__(self) -> None:
-        for name in ("dims", "grid_size", "horizon", "seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ValueError(f"{name} must be an int, got {value!r}")
-        if self.dims < 2:
-            raise ValueError(f"dims must be >= 2 (obstacles act on dims 0-1), got {self.dims}")
-        if self.variant not in VARIANTS:
-            raise ValueError(f"unknown variant {self.variant!r}; expected one of {VARIANTS}")
-        if self.obstacles not in OBSTACLE_SETTINGS:
-            raise ValueError(
-                f"unknown obstacles {self.obstacles!r}; expected one of {OBSTACLE_SETTINGS}"
-            )
-        if self.grid_size < 1:
-            raise ValueError(f"grid_size must be >= 1, got {self.grid_size}")
-        if self.horizon < 2:
-            raise ValueError(f"horizon must be >= 2 (reward is paid at H-1), got {self.horizon}")
-        if not isinstance(self.mass, (int, float)) or not math.isfinite(self.mass):
-            raise ValueError(f"mass must be a finite number, got {self.mass!r}")
-        if self.mass <= 0:
-            raise ValueError(f"mass must be > 0, got {self.mass}")
-        if self.hard_contact and self.variant == "reference":
-            raise ValueError(
-                "hard_contact is only defined for variant='paper'; the reference grid "
-                "setting already uses the stiff k=300 of the released code"
-            )
-
-    @property
-    def dt(self) -> float:
-        """Integration step ``2.5 / H``."""
-        return 2.5 / self.horizon
-
-    @property
-    def radius(self) -> float:
-        """Obstacle radius: 0.5 (single) or ``0.8 / N`` (grid)."""
-        return 0.5 if self.obstacles == "single" else 0.8 / self.grid_size
-
-    @property
-    def stiffness(self) -> float:
-        """Contact constant ``k`` (40 / 300 reference; 40 or 400 if hard, paper)."""
-        if self.variant == "reference":
-            return 40.0 if self.obstacles == "single" else 300.0
-        return 400.0 if self.hard_contact else 40.0
-
-    def obstacle_centres(self) -> torch.Tensor:
-        """Obstacle centres in dims 0-1, float32 on CPU, shape ``[M, 2]`` (``M = N²`` for grid).
-
-        Grid centres are ordered with dim 0 as the outer loop, each coordinate jittered
-        independently by ``U(-0.1/N, 0.1/N)`` drawn from ``torch.Generator().manual_seed(seed)``.
-        (The released code draws from the global numpy RNG and, through a loop quirk,
-        accumulates the dim-0 jitter along each column; that layout is not reproduced.)
-        """
-        if self.obstacles == "single":
-            return torch.tensor([[0.5, 0.5]])
-        n = self.grid_size
-        axis = torch.linspace(-0.7, 1.3, n, dtype=torch.float64)
-        grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), dim=-1).reshape(-1, 2)
-        gen = torch.Generator().manual_seed(self.seed)
-        jitter = (torch.rand(grid.shape, generator=gen, dtype=torch.float64) * 2 - 1) * (0.1 / n)
-        return (grid + jitter).to(torch.float32)
 
 
 class PointMassEnv(EnvBase):
