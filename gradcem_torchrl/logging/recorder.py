@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from types import TracebackType
 
 import numpy as np
 from tensordict import TensorDictBase
 
 from gradcem_torchrl.logging.config import RecorderConfig, RunInfo
 from gradcem_torchrl.logging.layout import StepLayout, as_tuple, take
-from gradcem_torchrl.logging.writer import EpisodeWriter, episode_path
+from gradcem_torchrl.logging.writer import CloseOrAbort, EpisodeWriter, episode_path
 
 __all__ = ["CollectorRecorder"]
 
@@ -27,7 +26,7 @@ def _segments(traj: np.ndarray, done: np.ndarray, valid: np.ndarray) -> list[tup
     return [(int(a), int(b)) for a, b in zip(starts, stops, strict=True) if valid[a]]
 
 
-class CollectorRecorder:
+class CollectorRecorder(CloseOrAbort):
     """Writes the episodes of a collector's batches, one MCAP file each.
 
     A batch is a TensorDict of batch ``[T]`` (one environment) or ``[*envs, T]`` (time last,
@@ -172,17 +171,3 @@ class CollectorRecorder:
         paths = [writer.abort(reason) for writer in self._open.values()]
         self._open.clear()
         return paths
-
-    def __enter__(self) -> CollectorRecorder:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        if exc is None:
-            self.close()
-        else:
-            self.abort(f"{type(exc).__name__}: {exc}")

@@ -7,6 +7,7 @@ import time
 from collections.abc import Mapping
 from pathlib import Path
 from types import TracebackType
+from typing import Self
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -17,7 +18,7 @@ from gradcem_torchrl.logging.config import RecorderConfig, RunInfo, json_float, 
 from gradcem_torchrl.logging.layout import OBSERVATION, StepLayout, Stream, as_tuple
 from gradcem_torchrl.logging.schemas import ENCODING, schema_data
 
-__all__ = ["FORMAT", "PART_SUFFIX", "EpisodeWriter", "episode_path"]
+__all__ = ["FORMAT", "PART_SUFFIX", "CloseOrAbort", "EpisodeWriter", "episode_path"]
 
 FORMAT = "gradcem_torchrl.episode/1"
 PART_SUFFIX = ".part"
@@ -39,7 +40,32 @@ def episode_path(folder: str | Path, run_id: str, index: int, prefix: str = "epi
     return Path(folder) / run_id / f"{prefix}_{index:06d}.mcap"
 
 
-class EpisodeWriter:
+class CloseOrAbort:
+    """The ``with`` protocol of the log writers: :meth:`close` on a clean exit, and
+    :meth:`abort` (the file stays a ``.part``) when an exception leaves the block."""
+
+    def close(self) -> object:
+        raise NotImplementedError
+
+    def abort(self, reason: str) -> object:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        if exc is None:
+            self.close()
+        else:
+            self.abort(f"{type(exc).__name__}: {exc}")
+
+
+class EpisodeWriter(CloseOrAbort):
     """Writes one episode to ``path`` as MCAP, from TensorDicts in TorchRL layout.
 
     The file is written as ``path + ".part"`` and renamed to ``path`` by :meth:`close`; every
@@ -276,20 +302,6 @@ class EpisodeWriter:
         os.fsync(self._file.fileno())
         self._file.close()
         self._closed = True
-
-    def __enter__(self) -> EpisodeWriter:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        if exc is None:
-            self.close()
-        else:
-            self.abort(f"{type(exc).__name__}: {exc}")
 
 
 def _equal(a: np.ndarray, b: np.ndarray) -> bool:
