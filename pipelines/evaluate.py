@@ -17,12 +17,11 @@ from pathlib import Path
 
 import torch
 
-from gradcem_torchrl.planners import PLANNER_NAMES
+from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 from gradcem_torchrl.training import evaluate
 from gradcem_torchrl.training.builders import build_env, episode_steps
 from gradcem_torchrl.training.inference import find_checkpoint, load_agent, load_config
-
-BUDGET = ("horizon", "iterations", "candidates", "top_k", "grad_steps", "lr")
+from gradcem_torchrl.training.prediction import PredictionReport, prediction_report
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -30,26 +29,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "checkpoint", type=Path, help="run folder, checkpoints folder or checkpoint"
     )
-    parser.add_argument("--planner", choices=PLANNER_NAMES, help="default: the run's planner")
-    for name in BUDGET:
-        kind = float if name == "lr" else int
-        parser.add_argument(f"--{name.replace('_', '-')}", type=kind, dest=name)
+    add_planner_arguments(parser)
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=12345, help="seed of the evaluation env")
     parser.add_argument("--frames", type=Path, help="save frames of episode 1 (.png or .gif)")
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
     parser.add_argument("--device")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    return args
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
     args = parse_args(argv)
     source = find_checkpoint(args.checkpoint)
     config = load_config(source)
-    changes = {name: getattr(args, name) for name in BUDGET if getattr(args, name) is not None}
-    if args.planner is not None:
-        changes["name"] = args.planner
-    planner = dataclasses.replace(config.planner, **changes)
+    planner = planner_from_args(config.planner, args)
     config, agent = load_agent(source, planner=planner, device=args.device)
     pixels = config.env.from_pixels or args.frames is not None  # frames need rendering
     env_config = dataclasses.replace(config.env, from_pixels=pixels)
@@ -64,12 +60,27 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         f"return {metrics['return_mean']:.1f} ± {metrics['return_std']:.1f}, "
         f"planning {metrics['planning_ms']:.1f} ms per action"
     )
+    result = {
+        **metrics,
+        "returns": [float(rollout["next", "reward"].sum()) for rollout in rollouts],
+        "planner": dataclasses.asdict(planner),
+        "checkpoint": str(source),
+    }
+    if ("planner", "return") in rollouts[0].keys(True):
+        reports = [prediction_report(rollout, planner.horizon) for rollout in rollouts]
+        prediction = PredictionReport.merge(reports).summary()
+        print(
+            f"predicted {planner.horizon}-step return {prediction['predicted_mean']:.1f}, "
+            f"real {prediction['realized_mean']:.1f} (gap {prediction['gap_mean']:+.1f}) "
+            f"over {prediction['steps']} steps"
+        )
+        result["prediction"] = prediction
+        result["prediction_per_episode"] = [report.to_dict() for report in reports]
     if args.frames is not None:
         from gradcem_torchrl.logging.views import save_frames
 
         save_frames(rollouts[0], args.frames)
         print(f"wrote {args.frames}")
-    result = {**metrics, "planner": dataclasses.asdict(planner), "checkpoint": str(source)}
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))

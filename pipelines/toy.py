@@ -24,9 +24,11 @@ import torchrl
 from tqdm import tqdm
 
 from gradcem_torchrl import __version__
+from gradcem_torchrl.envs.point_mass_config import LAYOUTS
 from gradcem_torchrl.experiments.plots import plot_sweep, plot_trajectories
 from gradcem_torchrl.experiments.toy import CellResult, ToyConfig, make_env, run_experiment
 from gradcem_torchrl.planners import PLANNER_NAMES, PlannerConfig
+from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 
 PAPER = ToyConfig()
 PRESETS: dict[str, ToyConfig] = {
@@ -54,27 +56,26 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     parser.add_argument("--num-obstacles", type=int, nargs="+", help="grid sizes N (Fig. 3b)")
     parser.add_argument("--seeds", type=int, help="runs per point")
     parser.add_argument("--planners", nargs="+", choices=PLANNER_NAMES)
-    parser.add_argument("--optimizer", choices=("sgd", "rmsprop", "adam"))
-    parser.add_argument("--lr", type=float)
-    parser.add_argument("--rank", choices=("rescore", "stale"))
+    parser.add_argument("--layout", choices=LAYOUTS, help="obstacle-grid jitter (Fig. 3b)")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--out", type=Path, required=True, help="output folder")
+    add_planner_arguments(parser, name=False)
     args = parser.parse_args(argv)
     preset = PRESETS[args.preset]
-    gradient = {k: getattr(args, k) for k in ("optimizer", "lr", "rank")}
     overrides = {
         "dims": tuple(args.dims) if args.dims else None,
         "grid_sizes": tuple(args.num_obstacles) if args.num_obstacles else None,
         "runs": args.seeds,
         "planners": tuple(args.planners) if args.planners else None,
         "seed": args.seed,
+        "layout": args.layout,
     }
     config = replace(
         preset,
         experiment=args.experiment,
         variant=args.variant,
         mode=args.mode,
-        planner=replace(preset.planner, **{k: v for k, v in gradient.items() if v is not None}),
+        planner=planner_from_args(preset.planner, args),
         **{k: v for k, v in overrides.items() if v is not None},
     )
     return config, args.out

@@ -7,10 +7,11 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["OBSTACLE_SETTINGS", "VARIANTS", "PointMassConfig"]
+__all__ = ["LAYOUTS", "OBSTACLE_SETTINGS", "VARIANTS", "PointMassConfig"]
 
 VARIANTS = ("reference", "paper")
 OBSTACLE_SETTINGS = ("single", "grid")
+LAYOUTS = ("seeded", "authors")
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,9 @@ class PointMassConfig:
             paid when the step count reaches ``H - 1``. Defaults to 50.
         seed (int): seed of the grid jitter (a local generator; the global RNG is untouched).
         mass (float): the point mass ``m``. Defaults to 1.
+        layout (str): how the grid jitter is drawn: ``"seeded"`` (independently per centre
+            from a torch generator seeded with ``seed``) or ``"authors"`` (the released
+            code's loop, see :meth:`obstacle_centres`). Defaults to ``"seeded"``.
 
     Reference: Bharadhwaj et al., "Model-Predictive Control via Cross-Entropy and
     Gradient-Based Optimization", L4DC 2020, Section 4.1.
@@ -50,6 +54,7 @@ class PointMassConfig:
     horizon: int = 50
     seed: int = 0
     mass: float = 1.0
+    layout: str = "seeded"
 
     def __post_init__(self) -> None:
         for name in ("dims", "grid_size", "horizon", "seed"):
@@ -72,6 +77,8 @@ class PointMassConfig:
             raise ValueError(f"mass must be a finite number, got {self.mass!r}")
         if self.mass <= 0:
             raise ValueError(f"mass must be > 0, got {self.mass}")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"unknown layout {self.layout!r}; expected one of {LAYOUTS}")
         if self.hard_contact and self.variant == "reference":
             raise ValueError(
                 "hard_contact is only defined for variant='paper'; the reference grid "
@@ -98,16 +105,34 @@ class PointMassConfig:
     def obstacle_centres(self) -> torch.Tensor:
         """Obstacle centres in dims 0-1, float32 on CPU, shape ``[M, 2]`` (``M = N²`` for grid).
 
-        Grid centres are ordered with dim 0 as the outer loop, each coordinate jittered
-        independently by ``U(-0.1/N, 0.1/N)`` drawn from ``torch.Generator().manual_seed(seed)``.
-        (The released code draws from the global numpy RNG and, through a loop quirk,
-        accumulates the dim-0 jitter along each column; that layout is not reproduced.)
+        Grid centres are ordered with dim 0 as the outer loop. With ``layout="seeded"`` each
+        coordinate is jittered independently by ``U(-0.1/N, 0.1/N)`` drawn from
+        ``torch.Generator().manual_seed(seed)``. With ``layout="authors"`` the released
+        code's loop is replayed: draws from NumPy's legacy RNG seeded with ``seed`` (their
+        ``np.random.seed(0)``), dim 0 then dim 1 per centre, and, through the loop's
+        reassignment of its own variable, the dim-0 jitter accumulates along each column.
         """
         if self.obstacles == "single":
             return torch.tensor([[0.5, 0.5]])
         n = self.grid_size
+        if self.layout == "authors":
+            return _authors_layout(n, self.seed)
         axis = torch.linspace(-0.7, 1.3, n, dtype=torch.float64)
         grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), dim=-1).reshape(-1, 2)
         gen = torch.Generator().manual_seed(self.seed)
         jitter = (torch.rand(grid.shape, generator=gen, dtype=torch.float64) * 2 - 1) * (0.1 / n)
         return (grid + jitter).to(torch.float32)
+
+
+def _authors_layout(n: int, seed: int) -> torch.Tensor:
+    """The grid of ``NavigateGTEnv`` (github.com/homangab/gradcem, ``mpc/test_energy.py``)."""
+    import numpy as np
+
+    rng = np.random.RandomState(seed)  # the stream np.random.seed(seed) gives the global RNG
+    centres = []
+    for x_pos in np.linspace(-0.7, 1.3, n):
+        for y_pos in np.linspace(-0.7, 1.3, n):
+            x_pos = x_pos + rng.uniform(-0.1 / n, 0.1 / n)
+            y_pos = y_pos + rng.uniform(-0.1 / n, 0.1 / n)
+            centres.append([x_pos, y_pos])
+    return torch.tensor(centres, dtype=torch.float64).to(torch.float32)

@@ -62,6 +62,9 @@ class ToyConfig:
     """Shared budget and gradient settings; its ``name`` is replaced per planner."""
     obstacle_seed: int = 0
     """Seed of the obstacle-grid jitter."""
+    layout: str = "seeded"
+    """Obstacle-grid jitter: ``seeded`` (per centre, torch generator) or ``authors`` (the
+    released code's accumulating jitter from NumPy's RNG seeded with ``obstacle_seed``)."""
     seed: int = 0
     """Seed of the planners' sampling; each (point, planner) starts from it."""
 
@@ -116,7 +119,11 @@ def make_env(config: ToyConfig, x: int) -> PointMassEnv:
     if config.experiment == "dims":
         return PointMassEnv.single_obstacle(dims=x, variant=config.variant, horizon=horizon)
     return PointMassEnv.obstacle_grid(
-        x, variant=config.variant, seed=config.obstacle_seed, horizon=horizon
+        x,
+        variant=config.variant,
+        seed=config.obstacle_seed,
+        layout=config.layout,
+        horizon=horizon,
     )
 
 

@@ -62,6 +62,16 @@ def scatter_candidates(
     return population.scatter(dim, index, values)
 
 
+def _take(state: Tensor | None, index: Tensor) -> Tensor | None:
+    """The candidates ``index`` (``[*batch, n]``) of a state ``[*batch, G, ...]``, a copy."""
+    if state is None:
+        return None
+    dim = index.dim() - 1
+    rest = state.shape[dim + 1 :]
+    expanded = index.reshape(*index.shape, *(1,) * len(rest)).expand(*index.shape, *rest)
+    return state.gather(dim, expanded)
+
+
 class ActionAscent:
     """Per-candidate gradient-ascent optimiser over action sequences ``[*batch, G, H, A]``.
 
@@ -91,26 +101,50 @@ class ActionAscent:
         # Adam's step counter per candidate, so replaced candidates restart their bias correction.
         self._count = torch.zeros_like(like[..., :1, :1]) if kind == "adam" else None
 
-    def step(self, actions: Tensor, grad: Tensor, *, inplace: bool = False) -> Tensor:
+    def step(
+        self,
+        actions: Tensor,
+        grad: Tensor,
+        *,
+        index: Tensor | None = None,
+        inplace: bool = False,
+    ) -> Tensor:
         """Returns the actions moved along ``grad`` (ascent). Updates the internal state.
 
+        With ``index`` (``[*batch, n]``), ``actions`` and ``grad`` are ``[*batch, n, H, A]``:
+        the candidates ``index`` of the population, whose state alone is used and updated.
         With ``inplace``, ``actions`` itself is moved and returned.
         """
-        update = self._update(grad)
+        if index is None:
+            update = self._update(grad, self._square_avg, self._exp_avg, self._count)
+        else:
+            full = (self._square_avg, self._exp_avg, self._count)
+            parts = [_take(state, index) for state in full]
+            update = self._update(grad, *parts)
+            for state, part in zip(full, parts, strict=True):
+                if state is not None:
+                    scatter_candidates(state, index, part, inplace=True)
         return actions.add_(update) if inplace else actions + update
 
-    def _update(self, grad: Tensor) -> Tensor:
+    def _update(
+        self,
+        grad: Tensor,
+        square_avg: Tensor | None,
+        exp_avg: Tensor | None,
+        count: Tensor | None,
+    ) -> Tensor:
+        """The step for ``grad``; updates the given state tensors in place."""
         if self.kind == "sgd":
             return self.lr * grad
-        self._square_avg.lerp_(grad.square(), 1 - self._beta2)
+        square_avg.lerp_(grad.square(), 1 - self._beta2)
         if self.kind == "rmsprop":
-            return self.lr * grad / (self._square_avg.sqrt() + _EPS)
+            return self.lr * grad / (square_avg.sqrt() + _EPS)
         beta1, beta2 = _ADAM_BETAS
-        self._count.add_(1)
-        self._exp_avg.lerp_(grad, 1 - beta1)
-        step_size = self.lr / (1 - beta1**self._count)
-        denom = self._square_avg.sqrt() / (1 - beta2**self._count).sqrt() + _EPS
-        return step_size * self._exp_avg / denom
+        count.add_(1)
+        exp_avg.lerp_(grad, 1 - beta1)
+        step_size = self.lr / (1 - beta1**count)
+        denom = square_avg.sqrt() / (1 - beta2**count).sqrt() + _EPS
+        return step_size * exp_avg / denom
 
     def reset(self, index: Tensor | None = None) -> None:
         """Forgets the state of the candidates ``index`` (``[*batch, n]``), or of all."""

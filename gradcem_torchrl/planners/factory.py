@@ -14,7 +14,7 @@ from torchrl.objectives.value import TDLambdaEstimator
 
 from gradcem_torchrl.planners.ascent import GradientOptimizer
 from gradcem_torchrl.planners.planners import CEMPlanner, GradCEMPlanner, GradPlanner
-from gradcem_torchrl.planners.search import Rank
+from gradcem_torchrl.planners.search import ActOn, Rank
 
 __all__ = ["PLANNER_NAMES", "PlannerConfig", "make_planner"]
 
@@ -53,6 +53,14 @@ class PlannerConfig:
     """Floor of the refitted standard deviation (CEM and Grad+CEM)."""
     keep_elites: bool = False
     """CEM only: keep the top K in the population instead of redrawing all G."""
+    act_on: ActOn = "best"
+    """``best``: the best evaluated sequence; ``final``: what the authors' code acts on
+    (CEM: the final mean; Grad, Grad+CEM: the first-ranked slot after its last step)."""
+    grad_top: int | None = None
+    """Grad+CEM: gradient steps on all G (``None``, Algorithm 1) or on the scored best M."""
+    reset_redrawn: bool = True
+    """Grad+CEM: redrawn candidates start with fresh optimiser state (``False``: the
+    authors' code, which keeps the replaced slot's state)."""
     warm_start: bool = False
     """Start each call from the previous plan shifted by one step."""
     mppi_temperature: float = 1.0
@@ -75,6 +83,7 @@ def make_planner(config: PlannerConfig, env: EnvBase) -> MPCPlannerBase:
     budget = (env, config.horizon, config.iterations, config.candidates, config.top_k)
     common = dict(
         init_std=config.init_std,
+        act_on=config.act_on,
         warm_start=config.warm_start,
         compile=config.compile,
         compile_mode=config.compile_mode,
@@ -87,7 +96,14 @@ def make_planner(config: PlannerConfig, env: EnvBase) -> MPCPlannerBase:
         rank=config.rank,
     )
     if config.name == "gradcem":
-        return GradCEMPlanner(*budget, **gradient, **common, min_std=config.min_std)
+        return GradCEMPlanner(
+            *budget,
+            **gradient,
+            **common,
+            min_std=config.min_std,
+            grad_top=config.grad_top,
+            reset_redrawn=config.reset_redrawn,
+        )
     if config.name == "cem":
         return CEMPlanner(*budget, **common, min_std=config.min_std, keep_elites=config.keep_elites)
     if config.name == "grad":

@@ -129,12 +129,20 @@ class _RolloutObjective:
         reward_key: NestedKey,
         action_key: NestedKey,
     ) -> None:
-        keys = {*env.observation_spec.keys(True, True), *env.state_spec.keys(True, True)}
+        keys = {
+            *env.observation_spec.keys(True, True),
+            *env.state_spec.keys(True, True),
+            *env.done_keys,  # TorchRL's rollout reads them at the start (maybe_reset)
+        }
         # Only the planning env's own keys are expanded over candidates (never pixels).
         self._start = tensordict.select(*keys, strict=False)
         self._env = env
         self._reward_key = reward_key
         self._action_key = action_key
+        # Every "done" entry of the env, nested ones included (as TorchRL's planners mask).
+        self._done_keys = [
+            ("next", *_as_tuple(key)) for key in env.done_keys if _as_tuple(key)[-1] == "done"
+        ]
 
     def __call__(self, actions: Tensor) -> Tensor:
         batch_dims = self._start.batch_dims
@@ -148,13 +156,31 @@ class _RolloutObjective:
             auto_reset=False,
             break_when_any_done=False,
         )
-        reward = rollout.get(self._reward_key)  # [*batch, G, H, 1]
-        done = rollout.get(("next", "done"), None)
+        reward = rollout.get(self._reward_key)  # [*batch, G, H, ...]
+        reward = reward.reshape(*reward.shape[: batch_dims + 2], -1)  # [*batch, G, H, r]
+        done = _any_done(rollout, self._done_keys, batch_dims + 2)  # [*batch, G, H] or None
         if done is not None:
             # Keep the reward of the first done step, drop the ones after it.
-            done = done.expand_as(reward).long()
-            reward = torch.where(done.cumsum(batch_dims + 1) > done, 0.0, reward)
+            done = done.long()
+            after = done.cumsum(batch_dims + 1) > done
+            reward = torch.where(after.unsqueeze(-1), 0.0, reward)
         return reward.flatten(batch_dims + 1).sum(-1)
+
+
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def _any_done(rollout: TensorDictBase, keys: list[NestedKey], dims: int) -> Tensor | None:
+    """The logical or of the ``done`` entries, each reduced to its first ``dims`` dims."""
+    flags = [rollout.get(key, None) for key in keys]
+    flags = [flag.reshape(*flag.shape[:dims], -1).any(-1) for flag in flags if flag is not None]
+    if not flags:
+        return None
+    done = flags[0]
+    for flag in flags[1:]:
+        done = done | flag
+    return done
 
 
 class _Sequence:

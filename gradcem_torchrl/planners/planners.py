@@ -11,7 +11,7 @@ from torchrl.envs import EnvBase
 
 from gradcem_torchrl.planners.ascent import GradientOptimizer
 from gradcem_torchrl.planners.base import Bounds, SequencePlanner
-from gradcem_torchrl.planners.search import Rank, SearchConfig
+from gradcem_torchrl.planners.search import ActOn, Rank, SearchConfig
 
 __all__ = ["CEMPlanner", "GradCEMPlanner", "GradPlanner"]
 
@@ -42,6 +42,9 @@ class GradCEMPlanner(SequencePlanner):
         optim_steps (int): T, the search iterations.
         num_candidates (int): G, the population size.
         top_k (int): K, the elites the Gaussian is refitted to (``1 <= K < G``).
+        reward_key (NestedKey): the reward key of ``env.rollout``. Defaults to
+            ``("next", "reward")``.
+        action_key (NestedKey): where the action is written. Defaults to ``"action"``.
 
     Keyword Args:
         grad_steps (int): J, gradient steps per iteration. Defaults to ``1``.
@@ -56,15 +59,22 @@ class GradCEMPlanner(SequencePlanner):
             ``"rescore"``.
         init_std (float): the initial standard deviation. Defaults to ``1.0``.
         min_std (float): lower bound of the refitted standard deviation. Defaults to ``0``.
+        act_on (str): ``"best"`` acts on the best sequence whose return was evaluated;
+            ``"final"`` on what the authors' code acts on (the slot ranked first last, after
+            its last gradient step). Defaults to ``"best"``.
+        grad_top (int, optional): ``None`` takes the gradient steps on all G candidates, as
+            Algorithm 1 does; ``M`` scores the population first and steps only its best M
+            (one forward pass over G and J gradient passes over M per iteration). Defaults
+            to ``None``.
+        reset_redrawn (bool): redrawn candidates start with fresh optimiser state;
+            ``False`` keeps the replaced slot's state, as the authors' code does. Defaults
+            to ``True``.
         warm_start (bool): start each call from the previous call's final mean shifted by
             one step (reset with :meth:`reset`, or per batch entry where the input's
             ``reset_key`` is ``True``). Defaults to ``False``.
         bounds (str): ``"clamp"`` keeps every candidate inside a bounded action spec;
             ``"none"`` leaves bounds to the environment (the returned action is still
             projected onto the spec). Defaults to ``"clamp"``.
-        reward_key (NestedKey): the reward key of ``env.rollout``. Defaults to
-            ``("next", "reward")``.
-        action_key (NestedKey): where the action is written. Defaults to ``"action"``.
         reset_key (NestedKey): the episode-start flag read for warm starts. Defaults to
             ``"is_init"`` (:class:`~torchrl.envs.transforms.InitTracker`).
         compile (bool): score through :func:`torch.compile` of the env's direct rollout
@@ -93,6 +103,8 @@ class GradCEMPlanner(SequencePlanner):
         optim_steps: int,
         num_candidates: int,
         top_k: int,
+        reward_key: NestedKey = ("next", "reward"),
+        action_key: NestedKey = "action",
         *,
         grad_steps: int = 1,
         optimizer: GradientOptimizer = "rmsprop",
@@ -101,10 +113,11 @@ class GradCEMPlanner(SequencePlanner):
         rank: Rank = "rescore",
         init_std: float = 1.0,
         min_std: float = 0.0,
+        act_on: ActOn = "best",
+        grad_top: int | None = None,
+        reset_redrawn: bool = True,
         warm_start: bool = False,
         bounds: Bounds = "clamp",
-        reward_key: NestedKey = ("next", "reward"),
-        action_key: NestedKey = "action",
         reset_key: NestedKey = "is_init",
         compile: bool = False,
         compile_mode: str | None = None,
@@ -124,6 +137,9 @@ class GradCEMPlanner(SequencePlanner):
             lr=lr,
             max_grad_norm=max_grad_norm,
             min_std=min_std,
+            act_on=act_on,
+            grad_top=grad_top,
+            reset_redrawn=reset_redrawn,
         )
         super().__init__(
             env,
@@ -161,13 +177,17 @@ class CEMPlanner(SequencePlanner):
         optim_steps (int): T, the search iterations.
         num_candidates (int): G, the population size.
         top_k (int): K, the elites (``1 <= K < G``).
+        reward_key, action_key (NestedKey): as in :class:`GradCEMPlanner`.
 
     Keyword Args:
         keep_elites (bool): keep the top K in the population and redraw only the bottom
             ``G - K`` (Grad+CEM with ``lr=0`` is exactly this). Defaults to ``False``: all
             G are redrawn, as in classic CEM.
-        init_std, min_std, warm_start, bounds, reward_key, action_key, reset_key, compile,
-            compile_mode: as in :class:`GradCEMPlanner`.
+        act_on (str): ``"best"`` acts on the best evaluated sequence; ``"final"`` on the
+            final refitted mean, never evaluated, as TorchRL's ``CEMPlanner``, PlaNet and
+            the authors' code do. Defaults to ``"best"``.
+        init_std, min_std, warm_start, bounds, reset_key, compile, compile_mode: as in
+            :class:`GradCEMPlanner`.
 
     Examples:
         >>> import torch
@@ -185,14 +205,15 @@ class CEMPlanner(SequencePlanner):
         optim_steps: int,
         num_candidates: int,
         top_k: int,
+        reward_key: NestedKey = ("next", "reward"),
+        action_key: NestedKey = "action",
         *,
         keep_elites: bool = False,
         init_std: float = 1.0,
         min_std: float = 0.0,
+        act_on: ActOn = "best",
         warm_start: bool = False,
         bounds: Bounds = "clamp",
-        reward_key: NestedKey = ("next", "reward"),
-        action_key: NestedKey = "action",
         reset_key: NestedKey = "is_init",
         compile: bool = False,
         compile_mode: str | None = None,
@@ -204,6 +225,7 @@ class CEMPlanner(SequencePlanner):
             grad_steps=0,
             resample="bottom" if keep_elites else "all",
             min_std=min_std,
+            act_on=act_on,
         )
         super().__init__(
             env,
@@ -234,11 +256,14 @@ class GradPlanner(SequencePlanner):
         planning_horizon (int): H, the length of the planned sequences.
         optim_steps (int): T, the iterations.
         num_candidates (int): G, the independent starts.
-        top_k (int, optional): accepted for drop-in compatibility with CEM planners; unused.
+        top_k (int, optional): accepted for drop-in compatibility with the CEM planners'
+            positional signature and otherwise unused (Grad keeps every start); when given,
+            it must still be a valid ``1 <= top_k < num_candidates``.
+        reward_key, action_key (NestedKey): as in :class:`GradCEMPlanner`.
 
     Keyword Args:
-        grad_steps, optimizer, lr, max_grad_norm, rank, init_std, warm_start, bounds,
-            reward_key, action_key, reset_key, compile, compile_mode: as in
+        grad_steps, optimizer, lr, max_grad_norm, rank, init_std, act_on, warm_start, bounds,
+            reset_key, compile, compile_mode: as in
             :class:`GradCEMPlanner`. With ``rank="rescore"`` the final sequences are
             evaluated once more after the last step; with ``"stale"`` they are not.
 
@@ -258,6 +283,8 @@ class GradPlanner(SequencePlanner):
         optim_steps: int,
         num_candidates: int,
         top_k: int | None = None,
+        reward_key: NestedKey = ("next", "reward"),
+        action_key: NestedKey = "action",
         *,
         grad_steps: int = 1,
         optimizer: GradientOptimizer = "rmsprop",
@@ -265,16 +292,20 @@ class GradPlanner(SequencePlanner):
         max_grad_norm: float | None = 1.0,
         rank: Rank = "rescore",
         init_std: float = 1.0,
+        act_on: ActOn = "best",
         warm_start: bool = False,
         bounds: Bounds = "clamp",
-        reward_key: NestedKey = ("next", "reward"),
-        action_key: NestedKey = "action",
         reset_key: NestedKey = "is_init",
         compile: bool = False,
         compile_mode: str | None = None,
     ) -> None:
         if grad_steps < 1:
             raise ValueError(f"GradPlanner needs grad_steps >= 1, got {grad_steps}.")
+        if top_k is not None and not 1 <= top_k < num_candidates:
+            raise ValueError(
+                f"top_k ({top_k}) must be None or between 1 and num_candidates - 1 "
+                f"({num_candidates - 1}); GradPlanner does not use it."
+            )
         search = SearchConfig(
             num_candidates=num_candidates,
             top_k=1,
@@ -285,6 +316,7 @@ class GradPlanner(SequencePlanner):
             optimizer=optimizer,
             lr=lr,
             max_grad_norm=max_grad_norm,
+            act_on=act_on,
         )
         super().__init__(
             env,

@@ -37,6 +37,7 @@ Objective = Callable[[Tensor], Tensor]
 
 Resample = Literal["bottom", "all", "none"]
 Rank = Literal["rescore", "stale"]
+ActOn = Literal["best", "final"]
 _Clamp = Callable[[Tensor], Tensor]
 
 
@@ -70,6 +71,20 @@ class SearchConfig:
     """Per-time-step clip on the action-gradient norm; ``None`` disables clipping."""
     min_std: float = 0.0
     """Lower bound of the refitted standard deviation."""
+    act_on: ActOn = "best"
+    """``best``: the best sequence whose return was evaluated during the search (Algorithm
+    1's "highest model return"). ``final``: what the authors' code acts on: for CEM the
+    final refitted mean, for Grad and Grad+CEM the slot ranked first by the last ranking,
+    after its last (with ``rank="stale"``: unevaluated) gradient step."""
+    grad_top: int | None = None
+    """``None``: the gradient steps are taken on all G candidates (Algorithm 1). ``M``: the
+    population is scored first and only its best M take the J steps (then are rescored, or
+    keep their pre-step returns with ``rank="stale"``): per iteration one forward pass over G
+    and J gradient passes over M, instead of J gradient passes over G."""
+    reset_redrawn: bool = True
+    """Redrawn candidates start with fresh optimiser state. ``False`` keeps the state of
+    the slot they replace, as the authors' single ``torch.optim.RMSprop`` over the whole
+    population does."""
 
     def __post_init__(self) -> None:
         if self.top_k < 1:
@@ -102,6 +117,15 @@ class SearchConfig:
             raise ValueError(f"max_grad_norm must be positive or None, got {self.max_grad_norm}.")
         if self.min_std < 0:
             raise ValueError(f"min_std must be non-negative, got {self.min_std}.")
+        if self.grad_top is not None and not 1 <= self.grad_top <= self.num_candidates:
+            raise ValueError(
+                f"grad_top must be between 1 and num_candidates ({self.num_candidates}) or "
+                f"None, got {self.grad_top}."
+            )
+        if self.grad_top is not None and self.grad_steps == 0:
+            raise ValueError("grad_top needs gradient steps (grad_steps >= 1).")
+        if self.act_on not in ("best", "final"):
+            raise ValueError(f"Unknown act_on {self.act_on!r}: use 'best' or 'final'.")
 
 
 def optimize_sequences(
@@ -131,7 +155,7 @@ def optimize_sequences(
     Returns:
         a TensorDict of batch ``[*batch]`` with ``action_sequence`` ``[*batch, H, A]`` (the best
         evaluated sequence), ``return`` ``[*batch]`` (its return), ``mean`` and ``std``
-        ``[*batch, H, A]`` (the final distribution; for Grad, the mean is the best sequence),
+        ``[*batch, H, A]`` (the final distribution; for Grad, the mean is the acted sequence),
         and ``iteration_best_return`` / ``iteration_mean_return`` ``[*batch, T]``.
 
     Raises:
@@ -172,19 +196,18 @@ def _search(
     replace: Tensor | None = None  # [*batch, G - K] candidates to redraw, or None: all
     for iteration in range(config.iterations):
         if iteration > 0 and config.resample != "none":
-            actions = _resample(actions, mean, std, replace, clamp, ascent)
-        returns = None
-        # Gradient phase: J ascent steps on every candidate.
-        for _ in range(config.grad_steps):
-            returns, grad = scorer.value_and_grad(actions)
-            best.update(actions, returns)
-            if config.max_grad_norm is not None:
-                grad = clip_per_step(grad, config.max_grad_norm)
-            actions = clamp(ascent.step(actions, grad, inplace=True))
+            reset = ascent if config.reset_redrawn else None
+            actions = _resample(actions, mean, std, replace, clamp, reset)
+        # Gradient phase: J ascent steps on every candidate (or on the scored best M).
+        if config.grad_top is None:
+            returns = _ascend(scorer, actions, None, config, clamp, ascent, best)
+        else:
+            returns = _ascend_top(scorer, actions, config, clamp, ascent, best)
         # Score phase: rank by fresh returns (Algorithm 1) or by the pre-step ones.
         last = iteration == config.iterations - 1
         needs_ranking = config.resample != "none" or last
-        if returns is None or (config.rank == "rescore" and needs_ranking):
+        rescored = config.grad_top is not None and config.rank == "rescore"
+        if returns is None or (config.rank == "rescore" and needs_ranking and not rescored):
             returns = scorer.evaluate(actions)
             best.update(actions, returns)
         history.append(torch.stack([returns.amax(-1), returns.mean(-1)], -1))
@@ -197,17 +220,81 @@ def _search(
             replace = order[..., config.top_k :] if config.resample == "bottom" else None
     scorer.raise_on_nan()
     stats = torch.stack(history, -2)  # [*batch, T, 2]
+    acted, acted_return = best.actions, best.returns
+    if config.act_on == "final":
+        acted = _final_sequence(actions, returns, mean, config)
+        # Scored once, for the diagnostics only: the choice above never looked at it.
+        acted_return = scorer.evaluate(acted.unsqueeze(-3)).squeeze(-1)
+        scorer.raise_on_nan()
     return TensorDict(
         {
-            "action_sequence": best.actions,
-            "return": best.returns,
-            "mean": mean if config.resample != "none" else best.actions,
+            "action_sequence": acted,
+            "return": acted_return,
+            "mean": mean if config.resample != "none" else acted,
             "std": std,
             "iteration_best_return": stats[..., 0],
             "iteration_mean_return": stats[..., 1],
         },
         batch_size=mean.shape[:batch_dims],
     )
+
+
+def _ascend(
+    scorer: _Scorer,
+    actions: Tensor,
+    index: Tensor | None,
+    config: SearchConfig,
+    clamp: _Clamp,
+    ascent: ActionAscent | None,
+    best: _RunningBest,
+) -> Tensor | None:
+    """J gradient steps on ``actions`` in place (the candidates ``index`` of the population,
+    or all); returns the returns before the last step (``None`` without gradient steps)."""
+    returns = None
+    for _ in range(config.grad_steps):
+        returns, grad = scorer.value_and_grad(actions)
+        best.update(actions, returns)
+        if config.max_grad_norm is not None:
+            grad = clip_per_step(grad, config.max_grad_norm)
+        clamp(ascent.step(actions, grad, index=index, inplace=True))
+    return returns
+
+
+def _ascend_top(
+    scorer: _Scorer,
+    actions: Tensor,
+    config: SearchConfig,
+    clamp: _Clamp,
+    ascent: ActionAscent,
+    best: _RunningBest,
+) -> Tensor:
+    """Scores all G, takes the J steps on the best ``grad_top`` only, writes them back.
+
+    Returns the population's returns ``[*batch, G]``: the stepped candidates' rescored ones
+    (``rank="rescore"``) or their pre-step ones (``"stale"``).
+    """
+    returns = scorer.evaluate(actions)  # [*batch, G]
+    best.update(actions, returns)
+    top = returns.topk(config.grad_top, dim=-1).indices  # [*batch, M]
+    chosen = _gather(actions, top)  # [*batch, M, H, A], a copy
+    chosen_returns = _ascend(scorer, chosen, top, config, clamp, ascent, best)
+    if config.rank == "rescore":
+        chosen_returns = scorer.evaluate(chosen)
+        best.update(chosen, chosen_returns)
+    scatter_candidates(actions, top, chosen, inplace=True)
+    return returns.scatter(-1, top, chosen_returns)
+
+
+def _final_sequence(actions: Tensor, returns: Tensor, mean: Tensor, config: SearchConfig) -> Tensor:
+    """What the authors' code acts on (``act_on="final"``), ``[*batch, H, A]``.
+
+    CEM: the last refitted mean. Grad and Grad+CEM: the slot with the highest last ranking
+    return, as it is now (after its last gradient step).
+    """
+    if config.grad_steps == 0:
+        return mean
+    first = returns.argmax(dim=-1, keepdim=True)  # [*batch, 1]
+    return _gather(actions, first).squeeze(-3)
 
 
 class _RunningBest:

@@ -1,0 +1,179 @@
+"""Named planner settings (``default``, ``authors``, ``paper``) and their command-line flags.
+
+A setting fixes *how* a planner searches (gradient rule, ranking, what it acts on, warm
+start); the budget (H, T, G, K) stays the caller's. The same names work in the planners'
+Python API (:func:`planner_settings`), in :class:`PlannerConfig` (:func:`with_settings`)
+and on every pipeline's command line (``--settings NAME``, see
+:func:`add_planner_arguments`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import typing
+from typing import Any
+
+from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig
+
+__all__ = [
+    "SETTINGS",
+    "SETTING_FIELDS",
+    "add_planner_arguments",
+    "planner_from_args",
+    "planner_settings",
+    "with_settings",
+]
+
+SETTING_FIELDS: tuple[str, ...] = (
+    "optimizer",
+    "lr",
+    "max_grad_norm",
+    "rank",
+    "act_on",
+    "grad_top",
+    "reset_redrawn",
+    "warm_start",
+    "init_std",
+    "min_std",
+)
+"""The :class:`PlannerConfig` fields a setting fixes; every setting names all of them."""
+
+_DEFAULTS = {name: PlannerConfig.__dataclass_fields__[name].default for name in SETTING_FIELDS}
+
+SETTINGS: dict[str, dict[str, Any]] = {
+    # The library's defaults, chosen on the tuning data only (README, "Receding horizon").
+    "default": _DEFAULTS,
+    # The authors' released code (github.com/homangab/gradcem, mpc/*.py), exactly: one
+    # RMSprop (lr 0.1) over the whole population whose state survives redraws, each time
+    # step's gradient clipped to norm 1, ranking by the returns computed before the step,
+    # and acting on CEM's final mean / Grad's and Grad+CEM's first-ranked slot after one
+    # more, unevaluated, step. No warm start.
+    "authors": {
+        "optimizer": "rmsprop",
+        "lr": 0.1,
+        "max_grad_norm": 1.0,
+        "rank": "stale",
+        "act_on": "final",
+        "grad_top": None,
+        "reset_redrawn": False,
+        "warm_start": False,
+        "init_std": 1.0,
+        "min_std": 0.0,
+    },
+    # The paper's text (Section 3, Algorithm 1): plain gradient steps ("via SGD", lr 0.1 as
+    # in the authors' commented-out SGD line, clipped as in their code), rescoring after the
+    # step, acting on the highest evaluated model return. No warm start.
+    "paper": {
+        "optimizer": "sgd",
+        "lr": 0.1,
+        "max_grad_norm": 1.0,
+        "rank": "rescore",
+        "act_on": "best",
+        "grad_top": None,
+        "reset_redrawn": True,
+        "warm_start": False,
+        "init_std": 1.0,
+        "min_std": 0.0,
+    },
+}
+"""Each named setting: a value for every field of :data:`SETTING_FIELDS`."""
+
+
+def planner_settings(name: str) -> dict[str, Any]:
+    """The fields of the setting ``name``, as keyword arguments of the planners.
+
+    Examples:
+        >>> from gradcem_torchrl import GradCEMPlanner, PointMassEnv
+        >>> env = PointMassEnv.single_obstacle(dims=2)
+        >>> planner = GradCEMPlanner(env, 50, 10, 20, 4, **planner_settings("authors"))
+        >>> planner.search.rank, planner.search.act_on, planner.search.reset_redrawn
+        ('stale', 'final', False)
+    """
+    if name not in SETTINGS:
+        raise ValueError(f"Unknown planner settings {name!r}: choose one of {sorted(SETTINGS)}.")
+    return dict(SETTINGS[name])
+
+
+def with_settings(config: PlannerConfig, name: str) -> PlannerConfig:
+    """``config`` with the setting ``name`` (its budget and planner name unchanged).
+
+    Examples:
+        >>> with_settings(PlannerConfig(candidates=50), "paper").optimizer
+        'sgd'
+    """
+    return dataclasses.replace(config, **planner_settings(name))
+
+
+_SKIPPED = ("name", "compile", "compile_mode", "mppi_temperature")
+
+
+def add_planner_arguments(parser: argparse.ArgumentParser, *, name: bool = True) -> None:
+    """Adds ``--planner``, ``--settings`` and one flag per :class:`PlannerConfig` field.
+
+    Flags are the field names (``--top-k`` for ``top_k``); ``none`` sets an optional field
+    to ``None`` (``--max-grad-norm none``). Read them back with :func:`planner_from_args`.
+    ``name=False`` leaves out ``--planner`` (for pipelines that compare several planners).
+    """
+    group = parser.add_argument_group("planner")
+    if name:
+        group.add_argument("--planner", choices=PLANNER_NAMES, help="default: the run's planner")
+    group.add_argument(
+        "--settings",
+        choices=sorted(SETTINGS),
+        help="named planner settings, applied before the flags below",
+    )
+    hints = typing.get_type_hints(PlannerConfig)
+    for field in dataclasses.fields(PlannerConfig):
+        if field.name in _SKIPPED:
+            continue
+        flag = "--" + field.name.replace("_", "-")
+        kind = hints[field.name]
+        choices = typing.get_args(kind) if typing.get_origin(kind) is typing.Literal else None
+        if kind is bool:
+            group.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction)
+        elif choices:
+            group.add_argument(flag, dest=field.name, choices=choices)
+        elif kind in (int, float):
+            group.add_argument(flag, dest=field.name, type=kind)
+        else:  # int | None, float | None
+            (inner,) = (arg for arg in typing.get_args(kind) if arg is not type(None))
+            group.add_argument(
+                flag,
+                dest=field.name,
+                type=_optional(inner),
+                metavar=f"{inner.__name__.upper()}|none",
+            )
+
+
+def planner_from_args(base: PlannerConfig, args: argparse.Namespace) -> PlannerConfig:
+    """``base`` with ``--settings``, then every planner flag given on the command line."""
+    config = base if args.settings is None else with_settings(base, args.settings)
+    changes: dict[str, Any] = {}
+    if getattr(args, "planner", None) is not None:
+        changes["name"] = args.planner
+    for field in dataclasses.fields(PlannerConfig):
+        value = getattr(args, field.name, None)
+        if field.name not in _SKIPPED and value is not None:
+            changes[field.name] = None if value == _NONE else value
+    return dataclasses.replace(config, **changes)
+
+
+_NONE = "none"
+
+
+def _optional(kind: type) -> typing.Callable[[str], Any]:
+    """An argparse type: ``kind`` or the word ``none``."""
+
+    def parse(text: str) -> Any:
+        if text.lower() == _NONE:
+            return _NONE
+        try:
+            return kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected {kind.__name__} or 'none', got {text!r}"
+            ) from None
+
+    parse.__name__ = kind.__name__
+    return parse

@@ -1,0 +1,103 @@
+"""Receding-horizon control on a trained model: real return against planning time per action.
+
+    python -m pipelines.bench_control checkpoints/cartpole-swingup --out runs/control \\
+        --specs cem gradcem gradcem@authors "gradcem:candidates=60" --episodes 10
+
+Evaluates each planner spec (``NAME[@SETTINGS][:FIELD=VALUE,...]``, see
+:mod:`gradcem_torchrl.benchmarks.control`) for ``--episodes`` deterministic episodes, two
+one-thread processes at once, caching each result under ``OUT/runs`` (rerun the command
+after an interruption), then times every spec's planning call in this one process against
+the first spec. Writes ``OUT/control.json``, ``OUT/control.md`` (also printed) and
+``OUT/control.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from gradcem_torchrl.benchmarks.control import (
+    control_rows,
+    control_table,
+    parse_control_spec,
+    plot_control,
+    run_episodes,
+    time_specs,
+)
+from gradcem_torchrl.benchmarks.timing import machine_info
+
+DEFAULT_SPECS = ("cem", "gradcem", "gradcem@authors", "gradcem@paper", "cem:warm_start=true")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument(
+        "--specs",
+        nargs="+",
+        default=list(DEFAULT_SPECS),
+        help="planner specs; the first is the timing baseline",
+    )
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=12345, help="seed of the evaluation env")
+    parser.add_argument("--jobs", type=int, default=2, help="evaluations at once")
+    parser.add_argument(
+        "--timing-repeats",
+        type=int,
+        default=5,
+        help="rounds of the one-process timing (0: skip it)",
+    )
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.jobs < 1 or args.timing_repeats < 0:
+        parser.error("--episodes and --jobs must be positive, --timing-repeats non-negative")
+    try:
+        args.specs = [parse_control_spec(text) for text in args.specs]
+    except ValueError as error:
+        parser.error(str(error))
+    return args
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    args = parse_args(argv)
+    with tqdm(total=len(args.specs), unit="spec", desc="episodes") as bar:
+
+        def on_result(spec, result, cached) -> None:
+            bar.set_postfix_str(f"{spec.text}: {result['return_mean']:.1f}")
+            bar.update()
+
+        results = run_episodes(
+            args.checkpoint,
+            args.specs,
+            args.out,
+            episodes=args.episodes,
+            seed=args.seed,
+            jobs=args.jobs,
+            on_result=on_result,
+        )
+    timing = None
+    if args.timing_repeats:
+        timing = time_specs(args.checkpoint, args.specs, repeats=args.timing_repeats)
+    rows = control_rows(args.specs, results, timing)
+    table = control_table(rows)
+    document = {
+        "machine": machine_info(),
+        "checkpoint": str(args.checkpoint),
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "rows": rows,
+    }
+    (args.out / "control.json").write_text(json.dumps(document, indent=2))
+    (args.out / "control.md").write_text(table + "\n")
+    plot_control(rows, args.out / "control.png")
+    print(f"{document['machine']['device_name']}, {args.episodes} episodes per spec")
+    print(table)
+    return rows
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,85 @@
+"""TorchRL's own planner-test bodies, with our planners substituted for its CEMPlanner."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.modules.planners import CEMPlanner as TorchRLCEMPlanner
+
+from gradcem_torchrl.planners import CEMPlanner, GradCEMPlanner, GradPlanner
+
+PLANNERS = [TorchRLCEMPlanner, CEMPlanner, GradCEMPlanner, GradPlanner]
+
+
+class NestedDoneEnv(EnvBase):
+    """A drift env whose only done flags are nested under ``"agent"``; done past 0.5."""
+
+    batch_locked = False
+
+    def __init__(self) -> None:
+        super().__init__(batch_size=())
+        self.observation_spec = Composite(position=Unbounded((2,)))
+        self.action_spec = Bounded(-1.0, 1.0, (2,))
+        self.reward_spec = Unbounded((1,))
+        flag = Categorical(2, shape=(1,), dtype=torch.bool)
+        self.done_spec = Composite(agent=Composite(done=flag, terminated=flag.clone()))
+
+    def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        batch = tensordict.batch_size if tensordict is not None else self.batch_size
+        done = torch.zeros(*batch, 1, dtype=torch.bool)
+        return TensorDict(
+            {"position": torch.zeros(*batch, 2), "agent": {"done": done, "terminated": done}},
+            batch_size=batch,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        position = tensordict["position"] + 0.3 * tensordict["action"]
+        done = position[..., :1] > 0.5
+        return TensorDict(
+            {
+                "position": position,
+                "reward": -(position - 1.0).pow(2).sum(-1, keepdim=True),
+                "agent": {"done": done, "terminated": done.clone()},
+            },
+            batch_size=tensordict.batch_size,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        torch.manual_seed(seed)
+
+
+@pytest.mark.parametrize("planner_class", PLANNERS)
+def test_torchrl_positional_signature(planner_class):
+    env = NestedDoneEnv()
+    planner = planner_class(env, 5, 2, 10, 2, ("next", "reward"), "action")
+    td = planner(env.reset())
+    assert td["action"].shape == (2,)
+    assert planner.action_key == "action"
+
+
+@pytest.mark.parametrize("planner_class", PLANNERS)
+def test_an_env_whose_only_done_key_is_nested_plans(planner_class):
+    env = NestedDoneEnv()
+    torch.manual_seed(0)
+    planner = planner_class(env, 4, 3, 16, 4)
+    action = planner(env.reset().expand(3).clone())["action"]
+    assert action.shape == (3, 2) and bool(action.isfinite().all())
+
+
+def test_nested_done_masks_the_rewards_after_it():
+    from gradcem_torchrl.planners import env_objective
+
+    env = NestedDoneEnv()
+    objective = env_objective(env, env.reset())
+    actions = torch.ones(1, 4, 2)  # positions 0.3, 0.6 (done), 0.9, 1.2
+    per_step = [-((0.3 * k - 1.0) ** 2) * 2 for k in (1, 2, 3, 4)]
+    assert float(objective(actions)[0]) == pytest.approx(sum(per_step[:2]), rel=1e-5)
+
+
+@pytest.mark.parametrize("top_k", [0, 10, 11])
+def test_grad_planner_rejects_nonsense_top_k(top_k):
+    with pytest.raises(ValueError, match=r"top_k \(\d+\) must be None or between 1"):
+        GradPlanner(NestedDoneEnv(), 5, 2, 10, top_k)

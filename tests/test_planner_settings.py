@@ -1,0 +1,268 @@
+"""Named planner settings, the authors' semantics, gradient steps on the best M, CLI flags."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from gradcem_torchrl.envs import PointMassConfig
+from gradcem_torchrl.planners import ActionAscent, PlannerConfig, SearchConfig, optimize_sequences
+from gradcem_torchrl.planners.settings import (
+    SETTING_FIELDS,
+    SETTINGS,
+    add_planner_arguments,
+    planner_from_args,
+    planner_settings,
+    with_settings,
+)
+
+TARGET = torch.tensor([0.5, -0.5, 0.2])
+
+
+def objective(actions: torch.Tensor) -> torch.Tensor:
+    return -((actions - TARGET) ** 2).sum((-2, -1))
+
+
+def search(config: SearchConfig, seed: int = 0, shape=(4, 3)):
+    torch.manual_seed(seed)
+    return optimize_sequences(objective, torch.zeros(shape), torch.ones(shape), config)
+
+
+def test_every_setting_names_every_field_with_a_valid_value():
+    assert set(SETTINGS) == {"default", "authors", "paper"}
+    for name, values in SETTINGS.items():
+        assert set(values) == set(SETTING_FIELDS), name
+        config = with_settings(PlannerConfig(name="gradcem", candidates=20, top_k=4), name)
+        SearchConfig(20, 4, 3, **{k: getattr(config, k) for k in _SEARCH_FIELDS})
+
+
+_SEARCH_FIELDS = ("optimizer", "lr", "max_grad_norm", "rank", "act_on", "grad_top", "min_std")
+
+
+def test_default_setting_is_the_config_defaults_and_the_documented_choice():
+    config = PlannerConfig()
+    assert {k: getattr(config, k) for k in SETTING_FIELDS} == SETTINGS["default"]
+    # The tuned defaults (README, "Receding horizon on a learned model").
+    assert (config.optimizer, config.lr, config.rank, config.warm_start) == (
+        "adam",
+        0.03,
+        "rescore",
+        True,
+    )
+
+
+def test_authors_and_paper_settings_are_what_their_sources_say():
+    authors = planner_settings("authors")
+    assert authors["optimizer"] == "rmsprop" and authors["lr"] == 0.1
+    assert authors["max_grad_norm"] == 1.0 and authors["rank"] == "stale"
+    assert authors["act_on"] == "final" and authors["reset_redrawn"] is False
+    assert authors["warm_start"] is False and authors["grad_top"] is None
+    paper = planner_settings("paper")
+    assert paper["optimizer"] == "sgd" and paper["rank"] == "rescore"
+    assert paper["act_on"] == "best" and paper["grad_top"] is None
+    with pytest.raises(ValueError, match="Unknown planner settings 'nope'"):
+        planner_settings("nope")
+
+
+def test_settings_keep_the_budget():
+    config = with_settings(PlannerConfig(horizon=7, iterations=3, candidates=30, top_k=5), "paper")
+    assert (config.horizon, config.iterations, config.candidates, config.top_k) == (7, 3, 30, 5)
+
+
+def test_final_cem_acts_on_the_last_mean_and_reports_its_return():
+    config = SearchConfig(20, 4, 5, grad_steps=0, resample="all", act_on="final")
+    plan = search(config)
+    torch.testing.assert_close(plan["action_sequence"], plan["mean"])
+    torch.testing.assert_close(plan["return"], objective(plan["mean"].unsqueeze(-3)).squeeze(-1))
+
+
+def test_final_gradcem_acts_on_the_first_ranked_slot_after_its_unevaluated_step():
+    # Replays the authors' loop by hand: the acted sequence is the argmax of the last stale
+    # returns, moved by one more RMSprop step that was never scored.
+    config = SearchConfig(
+        10, 3, 1, rank="stale", act_on="final", reset_redrawn=False, max_grad_norm=None
+    )
+    torch.manual_seed(0)
+    start = torch.randn(10, 4, 3)  # what _sample draws from N(0, 1) with this seed
+    leaf = start.clone().requires_grad_(True)
+    returns = objective(leaf)
+    (grad,) = torch.autograd.grad(returns.sum(), leaf)
+    stepped = ActionAscent("rmsprop", 0.1, start).step(start, grad)
+    expected = stepped[returns.argmax()]
+    plan = search(config)
+    torch.testing.assert_close(plan["action_sequence"], expected)
+    assert not torch.allclose(plan["action_sequence"], start[returns.argmax()])
+
+
+def test_best_acts_on_an_evaluated_sequence_final_may_not():
+    for act_on in ("best", "final"):
+        plan = search(SearchConfig(16, 3, 4, rank="stale", act_on=act_on))
+        torch.testing.assert_close(
+            plan["return"], objective(plan["action_sequence"].unsqueeze(-3)).squeeze(-1)
+        )
+    best = search(SearchConfig(16, 3, 4, rank="stale"))
+    assert best["return"] >= best["iteration_best_return"].max() - 1e-6
+
+
+class Recording:
+    """An objective that records the population shapes it is asked to score."""
+
+    def __init__(self) -> None:
+        self.shapes: list[tuple[int, ...]] = []
+        self.graph: list[bool] = []
+
+    def __call__(self, actions: torch.Tensor) -> torch.Tensor:
+        self.shapes.append(tuple(actions.shape))
+        self.graph.append(actions.requires_grad)
+        return objective(actions)
+
+
+def test_grad_top_steps_only_the_best_m_of_a_full_scoring():
+    recorder = Recording()
+    torch.manual_seed(0)
+    config = SearchConfig(20, 4, 3, grad_top=5, optimizer="adam", lr=0.05)
+    optimize_sequences(recorder, torch.zeros(4, 3), torch.ones(4, 3), config)
+    # Per iteration: score all 20 (no graph), one gradient pass on 5, rescore the 5.
+    assert recorder.shapes == [(20, 4, 3), (5, 4, 3), (5, 4, 3)] * 3
+    assert recorder.graph == [False, True, False] * 3
+
+
+def test_grad_top_moves_exactly_the_best_m_candidates():
+    torch.manual_seed(0)
+    population = torch.randn(12, 4, 3)
+    returns = objective(population)
+    top = returns.topk(4).indices
+    seen: list[torch.Tensor] = []
+
+    def spy(actions: torch.Tensor) -> torch.Tensor:
+        seen.append(actions.detach().clone())
+        return objective(actions)
+
+    torch.manual_seed(0)
+    config = SearchConfig(12, 3, 1, grad_top=4, optimizer="sgd", lr=0.1, max_grad_norm=None)
+    optimize_sequences(spy, torch.zeros(4, 3), torch.ones(4, 3), config)
+    torch.testing.assert_close(seen[0], population)
+    torch.testing.assert_close(seen[1], population[top])  # the stepped ones, before the step
+    grad = -2 * (population[top] - TARGET)
+    torch.testing.assert_close(seen[2], population[top] + 0.1 * grad)
+
+
+def test_grad_top_keeps_per_candidate_optimiser_state():
+    # Adam state of candidate i follows candidate i: stepping a subset twice equals two
+    # steps of a one-candidate optimiser.
+    population = torch.zeros(5, 2, 1)
+    ascent = ActionAscent("adam", 0.1, population)
+    index = torch.tensor([3])
+    part = population[index].clone()
+    for grad in (1.0, -0.5):
+        part = ascent.step(part, torch.full_like(part, grad), index=index)
+    reference = ActionAscent("adam", 0.1, torch.zeros(1, 2, 1))
+    alone = torch.zeros(1, 2, 1)
+    for grad in (1.0, -0.5):
+        alone = reference.step(alone, torch.full_like(alone, grad))
+    torch.testing.assert_close(part, alone)
+    assert torch.equal(ascent._square_avg[[0, 1, 2, 4]], torch.zeros(4, 2, 1))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(grad_top=0), "grad_top must be between 1"),
+        (dict(grad_top=21), "grad_top must be between 1"),
+        (dict(grad_top=3, grad_steps=0, resample="all"), "grad_top needs gradient steps"),
+        (dict(act_on="mean"), "Unknown act_on 'mean'"),
+    ],
+)
+def test_bad_new_search_options_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        SearchConfig(20, 4, 3, **kwargs)
+
+
+def redrawn_first_steps(reset_redrawn: bool) -> torch.Tensor:
+    """|step| of the candidates redrawn before iteration 2, in that iteration (RMSprop 0.1)."""
+    seen: list[torch.Tensor] = []
+
+    def spy(actions: torch.Tensor) -> torch.Tensor:
+        seen.append(actions.detach().clone())
+        return objective(actions)
+
+    torch.manual_seed(0)
+    config = SearchConfig(12, 3, 2, max_grad_norm=None, reset_redrawn=reset_redrawn)
+    optimize_sequences(spy, torch.zeros(4, 3), torch.ones(4, 3), config)
+    # Calls: gradient pass, rescoring, per iteration.
+    before, after, ranked = seen[2], seen[3], seen[1]
+    redrawn = (before != ranked).flatten(1).any(-1)
+    assert int(redrawn.sum()) == 12 - 3
+    return (after - before)[redrawn].abs()
+
+
+def test_redrawn_candidates_take_rmsprops_fresh_first_step_unless_state_is_kept():
+    # RMSprop's first step is lr / sqrt(1 - alpha) = 1 per coordinate, whatever the gradient.
+    torch.testing.assert_close(redrawn_first_steps(True), torch.ones(9, 4, 3), rtol=0, atol=1e-4)
+    kept = redrawn_first_steps(False)
+    assert float((kept - 1).abs().mean()) > 0.1
+
+
+def parse(argv: list[str], base: PlannerConfig | None = None, **kwargs) -> PlannerConfig:
+    parser = argparse.ArgumentParser()
+    add_planner_arguments(parser, **kwargs)
+    return planner_from_args(base or PlannerConfig(), parser.parse_args(argv))
+
+
+def test_cli_flags_are_the_field_names_and_apply_after_settings():
+    config = parse(["--settings", "authors", "--lr", "0.02", "--grad-top", "7", "--warm-start"])
+    assert (config.rank, config.lr, config.grad_top, config.warm_start) == ("stale", 0.02, 7, True)
+    assert parse(["--max-grad-norm", "none"]).max_grad_norm is None
+    assert parse(["--grad-top", "none"], PlannerConfig(grad_top=3)).grad_top is None
+    assert parse(["--planner", "cem"]).name == "cem"
+    base = PlannerConfig(candidates=33)
+    assert parse([], base) == base
+
+
+def test_cli_rejects_bad_values_with_the_flag_name(capsys):
+    with pytest.raises(SystemExit):
+        parse(["--grad-top", "many"])
+    assert "--grad-top" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse(["--planner", "cem"], name=False)
+
+
+def test_authors_layout_replays_their_loop_exactly():
+    for n in (5, 7):
+        np.random.seed(0)
+        expected = []
+        for x in np.linspace(-0.7, 1.3, n):
+            for y in np.linspace(-0.7, 1.3, n):
+                x = x + np.random.uniform(-0.1 / n, 0.1 / n)
+                y = y + np.random.uniform(-0.1 / n, 0.1 / n)
+                expected.append([x, y])
+        config = PointMassConfig(obstacles="grid", grid_size=n, layout="authors")
+        np.testing.assert_array_equal(
+            config.obstacle_centres().numpy(), np.asarray(expected, dtype=np.float32)
+        )
+    seeded = PointMassConfig(obstacles="grid", grid_size=5).obstacle_centres()
+    assert not torch.allclose(
+        seeded, PointMassConfig(obstacles="grid", grid_size=5, layout="authors").obstacle_centres()
+    )
+
+
+def test_origin_inside_an_obstacle_for_the_grids_the_readme_names():
+    def inside(layout: str) -> list[int]:
+        sizes = []
+        for n in range(5, 11):
+            config = PointMassConfig(obstacles="grid", grid_size=n, layout=layout)
+            if bool((config.obstacle_centres().norm(dim=-1) < config.radius).any()):
+                sizes.append(n)
+        return sizes
+
+    assert inside("seeded") == [7, 9, 10]
+    assert inside("authors") == [6, 7, 9, 10]
+
+
+def test_unknown_layout_is_named():
+    with pytest.raises(ValueError, match="unknown layout 'grid'"):
+        dataclasses.replace(PointMassConfig(), layout="grid")
