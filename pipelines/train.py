@@ -18,8 +18,8 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from gradcem_torchrl.envs import KNOWN_TASKS, EnvConfig
-from gradcem_torchrl.planners import PLANNER_NAMES
+from gradcem_torchrl.envs import KNOWN_TASKS
+from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 from gradcem_torchrl.training import PRESETS, TrainConfig, train
 from gradcem_torchrl.training.offline import train_offline
 
@@ -31,7 +31,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     parser.add_argument("--task", choices=KNOWN_TASKS, help="override the preset's task")
     parser.add_argument("--pixels", action=argparse.BooleanOptionalAction, help="observe pixels")
-    parser.add_argument("--planner", choices=PLANNER_NAMES)
     parser.add_argument("--episodes", type=int, help="total episodes, seed episodes included")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--device", help="cpu, cuda, ... (default: CUDA when available)")
@@ -42,22 +41,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
     parser.add_argument("--updates", type=int, default=1000, help="offline: total updates")
     parser.add_argument("--checkpoint-every", type=int, default=250, help="offline: updates")
+    add_planner_arguments(parser)
     return parser.parse_args(argv)
 
 
 def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     """The preset with the command line's overrides (a new frozen config)."""
-    env = preset.env
-    if args.task is not None or args.pixels is not None:
-        env = EnvConfig(
-            task=args.task or env.task,
-            from_pixels=env.from_pixels if args.pixels is None else args.pixels,
-            image_size=env.image_size,
-            max_episode_steps=env.max_episode_steps,
-        )
-    planner = preset.planner
-    if args.planner is not None:
-        planner = dataclasses.replace(planner, name=args.planner)
+    env_changes = {"task": args.task, "from_pixels": args.pixels}
+    env = dataclasses.replace(preset.env, **{k: v for k, v in env_changes.items() if v is not None})
+    planner = planner_from_args(preset.planner, args)
     collect = preset.collect
     if args.episodes is not None:
         collect = dataclasses.replace(collect, total_episodes=args.episodes)

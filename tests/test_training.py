@@ -161,6 +161,19 @@ def test_cli_overrides_are_a_new_config():
     assert not train_cli.build_config(PRESETS["debug"], args).record.enabled
 
 
+def test_cli_env_overrides_keep_the_presets_other_env_fields():
+    preset = dataclasses.replace(
+        PRESETS["debug"], env=dataclasses.replace(PRESETS["debug"].env, action_repeat=4)
+    )
+    args = train_cli.parse_args(
+        ["--run-dir", "r", "--pixels", "--task", "reacher-easy", "--settings", "authors"]
+    )
+    config = train_cli.build_config(preset, args)
+    assert config.env == dataclasses.replace(preset.env, task="reacher-easy", from_pixels=True)
+    assert config.env.action_repeat == 4
+    assert config.planner.rank == "stale" and config.planner.candidates == preset.planner.candidates
+
+
 def test_bad_training_inputs():
     with pytest.raises(ValueError, match="unknown task"):
         EnvConfig(task="cartpole-fly")

@@ -10,65 +10,44 @@ Recording: :class:`EpisodeWriter` (one episode from TensorDicts), :class:`Collec
 (a collector's batches, split into episodes). Replay: :func:`read_episode`,
 :func:`read_episodes`, :func:`convert_to_buffer` / :func:`load_replay_buffer`,
 :func:`summarize`, :func:`save_frames`, :func:`plot_episode`, :func:`recover_episode`.
+
+Names are loaded on first use: ``gradcem_torchrl.logging.errors`` alone loads no reader,
+no replay buffer and no matplotlib.
 """
 
-from gradcem_torchrl.logging.buffer import (
-    convert_to_buffer,
-    episodes_to_replay_buffer,
-    load_replay_buffer,
-)
-from gradcem_torchrl.logging.config import RecorderConfig, RunInfo, package_versions
-from gradcem_torchrl.logging.errors import (
-    CorruptLogError,
-    EpisodeFormatError,
-    EpisodeLogError,
-    NotAnMcapFileError,
-    TruncatedEpisodeWarning,
-    TruncatedLogError,
-)
-from gradcem_torchrl.logging.reader import (
-    EpisodeLog,
-    TopicInfo,
-    iter_episode_logs,
-    list_episode_files,
-    read_episode,
-    read_episode_log,
-    read_episodes,
-)
-from gradcem_torchrl.logging.recorder import CollectorRecorder
-from gradcem_torchrl.logging.recover import RecoveryReport, recover_episode
-from gradcem_torchrl.logging.summary import EpisodeSummary, format_summary, summarize
-from gradcem_torchrl.logging.views import plot_episode, save_frames
-from gradcem_torchrl.logging.writer import EpisodeWriter, episode_path
+from gradcem_torchrl._lazy import lazy_exports
 
-__all__ = [
-    "CollectorRecorder",
-    "CorruptLogError",
-    "EpisodeFormatError",
-    "EpisodeLog",
-    "EpisodeLogError",
-    "EpisodeSummary",
-    "EpisodeWriter",
-    "NotAnMcapFileError",
-    "RecorderConfig",
-    "RecoveryReport",
-    "RunInfo",
-    "TopicInfo",
-    "TruncatedEpisodeWarning",
-    "TruncatedLogError",
-    "convert_to_buffer",
-    "episode_path",
-    "episodes_to_replay_buffer",
-    "format_summary",
-    "iter_episode_logs",
-    "list_episode_files",
-    "load_replay_buffer",
-    "package_versions",
-    "plot_episode",
-    "read_episode",
-    "read_episode_log",
-    "read_episodes",
-    "recover_episode",
-    "save_frames",
-    "summarize",
-]
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        "convert_to_buffer": "gradcem_torchrl.logging.buffer",
+        "episodes_to_replay_buffer": "gradcem_torchrl.logging.buffer",
+        "load_replay_buffer": "gradcem_torchrl.logging.buffer",
+        "RecorderConfig": "gradcem_torchrl.logging.config",
+        "RunInfo": "gradcem_torchrl.logging.config",
+        "package_versions": "gradcem_torchrl.logging.config",
+        "CorruptLogError": "gradcem_torchrl.logging.errors",
+        "EpisodeFormatError": "gradcem_torchrl.logging.errors",
+        "EpisodeLogError": "gradcem_torchrl.logging.errors",
+        "NotAnMcapFileError": "gradcem_torchrl.logging.errors",
+        "TruncatedEpisodeWarning": "gradcem_torchrl.logging.errors",
+        "TruncatedLogError": "gradcem_torchrl.logging.errors",
+        "EpisodeLog": "gradcem_torchrl.logging.reader",
+        "TopicInfo": "gradcem_torchrl.logging.reader",
+        "iter_episode_logs": "gradcem_torchrl.logging.reader",
+        "list_episode_files": "gradcem_torchrl.logging.reader",
+        "read_episode": "gradcem_torchrl.logging.reader",
+        "read_episode_log": "gradcem_torchrl.logging.reader",
+        "read_episodes": "gradcem_torchrl.logging.reader",
+        "CollectorRecorder": "gradcem_torchrl.logging.recorder",
+        "RecoveryReport": "gradcem_torchrl.logging.recover",
+        "recover_episode": "gradcem_torchrl.logging.recover",
+        "EpisodeSummary": "gradcem_torchrl.logging.summary",
+        "format_summary": "gradcem_torchrl.logging.summary",
+        "summarize": "gradcem_torchrl.logging.summary",
+        "plot_episode": "gradcem_torchrl.logging.views",
+        "save_frames": "gradcem_torchrl.logging.views",
+        "EpisodeWriter": "gradcem_torchrl.logging.writer",
+        "episode_path": "gradcem_torchrl.logging.writer",
+    },
+)

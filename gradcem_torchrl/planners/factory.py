@@ -107,7 +107,7 @@ def make_planner(config: PlannerConfig, env: EnvBase) -> MPCPlannerBase:
     if config.name == "cem":
         return CEMPlanner(*budget, **common, min_std=config.min_std, keep_elites=config.keep_elites)
     if config.name == "grad":
-        return GradPlanner(*budget, **gradient, **common)
+        return GradPlanner(*budget[:4], **gradient, **common)  # Grad has no elites
     if config.name == "torchrl_cem":
         return TorchRLCEMPlanner(*budget)
     if config.name == "torchrl_mppi":

@@ -1,0 +1,39 @@
+"""Importing one part of the package loads only that part."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+HEAVY = ("torch", "torchrl", "matplotlib", "dm_control", "gymnasium")
+
+
+def loaded_after(statement: str) -> list[str]:
+    code = f"import sys, json; {statement}; print(json.dumps(sorted(sys.modules)))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.splitlines()[-1])
+
+
+@pytest.mark.parametrize("module", ["gradcem_torchrl", "gradcem_torchrl.logging.errors"])
+def test_light_imports_load_nothing_heavy(module):
+    modules = loaded_after(f"import {module}")
+    assert [name for name in HEAVY if name in modules] == []
+
+
+def test_the_planners_load_no_environment_suite_or_matplotlib():
+    modules = loaded_after("import gradcem_torchrl.planners")
+    assert "torchrl" in modules
+    assert [name for name in ("matplotlib", "dm_control", "gymnasium") if name in modules] == []
+
+
+def test_root_names_resolve_lazily_and_unknown_names_are_named():
+    import gradcem_torchrl
+    from gradcem_torchrl.planners import GradCEMPlanner
+
+    assert gradcem_torchrl.GradCEMPlanner is GradCEMPlanner
+    assert "GradCEMPlanner" in dir(gradcem_torchrl) and gradcem_torchrl.__version__ == "0.1.0"
+    with pytest.raises(AttributeError, match="no attribute 'Planner'"):
+        _ = gradcem_torchrl.Planner
