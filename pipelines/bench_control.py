@@ -8,7 +8,8 @@ Evaluates each planner spec (``NAME[@SETTINGS][:FIELD=VALUE,...]``, see
 one-thread processes at once, caching each result under ``OUT/runs`` (rerun the command
 after an interruption), then times every spec's planning call in this one process against
 the first spec. Writes ``OUT/control.json``, ``OUT/control.md`` (also printed) and
-``OUT/control.png``.
+``OUT/control.png`` (return against time) and ``OUT/prediction.png`` (predicted against
+real H-step returns, step by step).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from gradcem_torchrl.benchmarks.control import (
     control_table,
     parse_control_spec,
     plot_control,
+    plot_prediction,
     run_episodes,
     time_specs,
 )
@@ -94,6 +96,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     (args.out / "control.json").write_text(json.dumps(document, indent=2))
     (args.out / "control.md").write_text(table + "\n")
     plot_control(rows, args.out / "control.png")
+    plot_prediction(args.specs, results, args.out / "prediction.png")
     print(f"{document['machine']['device_name']}, {args.episodes} episodes per spec")
     print(table)
     return rows

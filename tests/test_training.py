@@ -119,6 +119,17 @@ def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
         train(DEBUG, tmp_path / "empty", resume=True)
 
 
+def test_a_fresh_run_never_mixes_with_an_existing_one_and_resume_needs_more_episodes(tmp_path):
+    run = tmp_path / "run"
+    train(DEBUG, run)
+    files = sorted(str(path) for path in run.rglob("*") if "buffer" not in path.parts)
+    with pytest.raises(FileExistsError, match="already holds a training run"):
+        train(DEBUG, run)
+    with pytest.raises(ValueError, match="has collected 4 episodes already"):
+        train(DEBUG, run, resume=True)  # total_episodes = 4: nothing left to collect
+    assert sorted(str(path) for path in run.rglob("*") if "buffer" not in path.parts) == files
+
+
 def _fake_episodes(episodes: int, length: int) -> TensorDict:
     total = episodes * length
     traj = torch.arange(episodes).repeat_interleave(length)

@@ -32,6 +32,7 @@ __all__ = [
     "control_table",
     "parse_control_spec",
     "plot_control",
+    "plot_prediction",
     "run_episodes",
     "time_specs",
 ]
@@ -284,6 +285,40 @@ def plot_control(rows: Sequence[dict[str, Any]], path: Path, *, title: str = "")
     ax.set_ylabel("real episode return")
     ax.set_title(title or "receding-horizon control: return against time per action")
     ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_prediction(
+    specs: Sequence[ControlSpec], results: dict[str, dict[str, Any]], path: Path
+) -> None:
+    """Predicted against real H-step return at every step, one panel per spec."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [spec for spec in specs if results.get(spec.text, {}).get("prediction_per_episode")]
+    if not shown:
+        return
+    columns = min(len(shown), 4)
+    rows = -(-len(shown) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 3.0 * rows), squeeze=False)
+    for ax, spec in zip(axes.flat, shown, strict=False):
+        episodes = results[spec.text]["prediction_per_episode"]
+        predicted = [value for episode in episodes for value in episode["predicted"]]
+        realized = [value for episode in episodes for value in episode["realized"]]
+        ax.scatter(realized, predicted, s=2, alpha=0.3)
+        low, high = min(realized + predicted), max(realized + predicted)
+        ax.plot([low, high], [low, high], color="k", linewidth=0.8)
+        gap = results[spec.text]["prediction"]["gap_mean"]
+        ax.set_title(f"{spec.text}\ngap {gap:+.1f}", fontsize=6)
+        ax.set_xlabel("real H-step return", fontsize=7)
+        ax.set_ylabel("predicted", fontsize=7)
+        ax.tick_params(labelsize=6)
+    for ax in list(axes.flat)[len(shown) :]:
+        ax.axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)

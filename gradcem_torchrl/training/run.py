@@ -48,7 +48,18 @@ def build_agent(config: TrainConfig, *, exploration_noise: float | None = None) 
 
 
 def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Trainer:
-    """Trains (or, with ``resume``, continues) the run in ``run_dir``; returns the loop."""
+    """Trains (or, with ``resume``, continues) the run in ``run_dir``; returns the loop.
+
+    Raises:
+        FileExistsError: a fresh run (no ``resume``) in a folder that holds a run already:
+            the two runs' checkpoints, logs and episodes would mix.
+        ValueError: ``resume`` with a total of episodes the run has already collected.
+    """
+    if not resume and (run_dir / "config.json").exists():
+        raise FileExistsError(
+            f"{run_dir} already holds a training run: pass resume=True (--resume) to continue "
+            "it, or choose another run folder."
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     agent = build_agent(config)
@@ -58,6 +69,12 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     optimizer = builders.build_optimizer(config.optim, agent.model)
     checkpointer = builders.build_checkpointer(config, run_dir)
     state = checkpointer.read_state() if resume else TrainState()
+    if state.episodes >= config.collect.total_episodes:
+        raise ValueError(
+            f"The run in {run_dir} has collected {state.episodes} episodes already; ask for "
+            f"more than that in total (collect.total_episodes / --episodes, got "
+            f"{config.collect.total_episodes})."
+        )
     (run_dir / "config.json").write_text(config.to_json())
     env = builders.build_env(config.env, agent.policy, seed=config.seed + state.episodes)
     eval_env = builders.build_env(config.env, agent.policy, seed=config.seed + 10_000)
