@@ -266,3 +266,41 @@ def test_origin_inside_an_obstacle_for_the_grids_the_readme_names():
 def test_unknown_layout_is_named():
     with pytest.raises(ValueError, match="unknown layout 'grid'"):
         dataclasses.replace(PointMassConfig(), layout="grid")
+
+
+def test_a_nan_action_gradient_with_finite_returns_is_reported():
+    def masked_sqrt(actions: torch.Tensor) -> torch.Tensor:
+        # Finite returns, but the untaken branch's sqrt of a negative number poisons the
+        # gradient wherever an action is negative.
+        safe = torch.where(actions > 0, actions.sqrt(), torch.zeros_like(actions))
+        return safe.sum((-2, -1))
+
+    with pytest.raises(FloatingPointError, match="action-gradient .* NaN or infinite"):
+        search_with(masked_sqrt, SearchConfig(10, 3, 2))
+
+
+def search_with(fn, config: SearchConfig):
+    torch.manual_seed(0)
+    return optimize_sequences(fn, torch.zeros(4, 3), torch.ones(4, 3), config)
+
+
+@pytest.mark.parametrize("grad_steps", [0, 1])
+def test_all_minus_inf_returns_are_reported_not_a_zero_plan(grad_steps):
+    def hopeless(actions: torch.Tensor) -> torch.Tensor:
+        return actions.sum((-2, -1)) * 0 - torch.inf
+
+    resample = "all" if grad_steps == 0 else "bottom"
+    with pytest.raises(FloatingPointError, match="return of -inf"):
+        search_with(hopeless, SearchConfig(10, 3, 2, grad_steps=grad_steps, resample=resample))
+
+
+def test_an_objective_of_parameters_only_is_not_differentiable_in_the_actions():
+    from gradcem_torchrl.planners import NonDifferentiableObjectiveError
+
+    weight = torch.nn.Parameter(torch.ones(()))
+
+    def parameters_only(actions: torch.Tensor) -> torch.Tensor:
+        return weight * torch.ones(actions.shape[:-2])
+
+    with pytest.raises(NonDifferentiableObjectiveError, match="do not depend on the actions"):
+        search_with(parameters_only, SearchConfig(10, 3, 2))

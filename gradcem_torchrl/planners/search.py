@@ -219,6 +219,11 @@ def _search(
             std = elites.std(-3, correction=0).clamp_min(config.min_std)
             replace = order[..., config.top_k :] if config.resample == "bottom" else None
     scorer.raise_on_nan()
+    if bool((best.returns == -torch.inf).any()):
+        raise FloatingPointError(
+            "Every evaluated action sequence had a return of -inf (or the objective's states "
+            "diverged): there is no plan to act on."
+        )
     stats = torch.stack(history, -2)  # [*batch, T, 2]
     acted, acted_return = best.actions, best.returns
     if config.act_on == "final":
@@ -344,16 +349,19 @@ def _gather(actions: Tensor, index: Tensor) -> Tensor:
 
 
 class _Scorer:
-    """Calls the objective, checks its shape, and counts NaN returns on the device.
+    """Calls the objective, checks its shape, and counts NaN returns and non-finite
+    action-gradients on the device.
 
-    NaNs are reported once, at the end of the search, so that an accelerator is not made to
+    They are reported once, at the end of the search, so that an accelerator is not made to
     wait for the host after every evaluation.
     """
 
     def __init__(self, objective: Objective) -> None:
         self._objective = objective
         self._nan_count: Tensor | None = None
+        self._bad_grad_count: Tensor | None = None
         self._scored = 0
+        self._graded = 0
 
     def evaluate(self, actions: Tensor) -> Tensor:
         return self._checked(self._objective(actions), actions)
@@ -370,15 +378,32 @@ class _Scorer:
                     "environment whose step is differentiable. Use CEMPlanner for "
                     "non-differentiable environments."
                 )
-            (grad,) = torch.autograd.grad(returns.sum(), leaf)
+            (grad,) = torch.autograd.grad(returns.sum(), leaf, allow_unused=True)
+        if grad is None:  # the returns depend on parameters, not on the actions
+            raise NonDifferentiableObjectiveError(
+                "The planning objective's returns do not depend on the actions (their graph "
+                "reaches other tensors only): a gradient planner needs returns that are a "
+                "differentiable function of the actions."
+            )
+        bad = grad.isfinite().logical_not_().sum()
+        self._bad_grad_count = bad if self._bad_grad_count is None else self._bad_grad_count + bad
+        self._graded += grad.numel()
         return self._checked(returns.detach(), actions), grad
 
     def raise_on_nan(self) -> None:
+        """Raises :class:`FloatingPointError` for NaN returns or non-finite gradients seen."""
         if self._nan_count is not None and bool(self._nan_count):
             raise FloatingPointError(
                 f"The objective returned NaN for {int(self._nan_count)} of {self._scored} "
                 "evaluated action sequences; check the model (or the environment) for "
                 "diverging states."
+            )
+        if self._bad_grad_count is not None and bool(self._bad_grad_count):
+            raise FloatingPointError(
+                f"The action-gradient of the objective was NaN or infinite in "
+                f"{int(self._bad_grad_count)} of {self._graded} entries although the returns "
+                "were not NaN (e.g. sqrt or log in a masked torch.where branch); the gradient "
+                "steps would have moved the plans to NaN."
             )
 
     def _checked(self, returns: Tensor, actions: Tensor) -> Tensor:
