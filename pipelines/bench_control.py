@@ -31,6 +31,7 @@ from gradcem_torchrl.benchmarks.control import (
     time_specs,
 )
 from gradcem_torchrl.benchmarks.timing import machine_info
+from pipelines.cli_types import non_negative_int, positive_int
 
 DEFAULT_SPECS = ("cem", "gradcem", "gradcem@authors", "gradcem@paper", "cem:warm_start=true")
 
@@ -45,18 +46,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=list(DEFAULT_SPECS),
         help="planner specs; the first is the timing baseline",
     )
-    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--episodes", type=positive_int, default=10)
     parser.add_argument("--seed", type=int, default=12345, help="seed of the evaluation env")
-    parser.add_argument("--jobs", type=int, default=2, help="evaluations at once")
+    parser.add_argument("--jobs", type=positive_int, default=2, help="evaluations at once")
     parser.add_argument(
         "--timing-repeats",
-        type=int,
+        type=non_negative_int,
         default=5,
         help="rounds of the one-process timing (0: skip it)",
     )
     args = parser.parse_args(argv)
-    if args.episodes < 1 or args.jobs < 1 or args.timing_repeats < 0:
-        parser.error("--episodes and --jobs must be positive, --timing-repeats non-negative")
     try:
         args.specs = [parse_control_spec(text) for text in args.specs]
     except ValueError as error:

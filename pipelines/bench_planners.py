@@ -49,6 +49,7 @@ from gradcem_torchrl.benchmarks import (
     time_to_target,
 )
 from gradcem_torchrl.envs import PointMassEnv
+from pipelines.cli_types import positive_int
 
 
 @dataclass(frozen=True)
@@ -103,18 +104,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--device", default="cpu")
     parser.add_argument(
-        "--threads", type=int, help="torch threads (default: 1 on CPU, torch's on CUDA)"
+        "--threads", type=positive_int, help="torch threads (default: 1 on CPU, torch's on CUDA)"
     )
-    parser.add_argument("--repeats", type=int, help="timed rounds per latency case")
+    parser.add_argument("--repeats", type=positive_int, help="timed rounds per latency case")
     parser.add_argument("--planners", nargs="+", help="latency: NAME, NAME+compile, ...")
-    parser.add_argument("--candidates", type=int, nargs="+", help="latency grid: G values")
-    parser.add_argument("--horizons", type=int, nargs="+", help="latency grid: H values")
-    parser.add_argument("--action-dims", type=int, nargs="+", help="latency grid: A values")
-    parser.add_argument("--batches", type=int, nargs="+", help="latency grid: env batches")
+    parser.add_argument("--candidates", type=positive_int, nargs="+", help="latency grid: G values")
+    parser.add_argument("--horizons", type=positive_int, nargs="+", help="latency grid: H values")
+    parser.add_argument(
+        "--action-dims", type=positive_int, nargs="+", help="latency grid: A values"
+    )
+    parser.add_argument("--batches", type=positive_int, nargs="+", help="latency grid: env batches")
     parser.add_argument("--no-memory", action="store_true", help="skip peak memory")
     parser.add_argument("--checkpoint", type=Path, help="world model for the quality sweep")
     parser.add_argument("--toy-dims", type=int, nargs="+")
-    parser.add_argument("--runs", type=int, help="quality: planning calls per point")
+    parser.add_argument("--runs", type=positive_int, help="quality: planning calls per point")
     parser.add_argument("--seed", type=int, default=0)
     return parser.parse_args(argv)
 

@@ -22,6 +22,7 @@ from gradcem_torchrl.training import evaluate
 from gradcem_torchrl.training.builders import build_env, episode_steps
 from gradcem_torchrl.training.inference import find_checkpoint, load_agent, load_config
 from gradcem_torchrl.training.prediction import PredictionReport, prediction_report
+from pipelines.cli_types import positive_int
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -30,15 +31,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "checkpoint", type=Path, help="run folder, checkpoints folder or checkpoint"
     )
     add_planner_arguments(parser)
-    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--episodes", type=positive_int, default=5)
     parser.add_argument("--seed", type=int, default=12345, help="seed of the evaluation env")
     parser.add_argument("--frames", type=Path, help="save frames of episode 1 (.png or .gif)")
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
     parser.add_argument("--device")
-    args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error(f"--episodes must be at least 1, got {args.episodes}")
-    return args
+    return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:

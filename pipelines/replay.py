@@ -34,6 +34,7 @@ from gradcem_torchrl.logging import (
     summarize,
 )
 from gradcem_torchrl.logging.scan import scan_file
+from pipelines.cli_types import positive_int
 
 
 def _episode_file(path: Path, index: int) -> Path:
@@ -122,8 +123,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, required=True, help="*.png or *.gif")
     p.add_argument("--episode", type=int, default=0, help="which file of a folder")
     p.add_argument("--key", default="pixels", help="the pixels entry")
-    p.add_argument("--count", type=int, default=8, help="frames in the strip")
-    p.add_argument("--scale", type=int, default=2, help="integer upscaling")
+    p.add_argument("--count", type=positive_int, default=8, help="frames in the strip")
+    p.add_argument("--scale", type=positive_int, default=2, help="integer upscaling")
     p.set_defaults(func=cmd_view)
     p = sub.add_parser("plot", help="reward and actions over time")
     p.add_argument("path", type=Path)

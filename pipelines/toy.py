@@ -27,9 +27,11 @@ from gradcem_torchrl import __version__
 from gradcem_torchrl.envs.point_mass_config import LAYOUTS
 from gradcem_torchrl.experiments.plots import plot_sweep, plot_trajectories
 from gradcem_torchrl.experiments.toy import CellResult, ToyConfig, make_env, run_experiment
-from gradcem_torchrl.planners import PLANNER_NAMES, PlannerConfig
+from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
+from pipelines.cli_types import positive_int
 
+TOY_PLANNERS = ("cem", "grad", "gradcem")
 PAPER = ToyConfig()
 PRESETS: dict[str, ToyConfig] = {
     "paper": PAPER,
@@ -54,8 +56,14 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     parser.add_argument("--mode", choices=("open_loop", "mpc"), default="open_loop")
     parser.add_argument("--dims", type=int, nargs="+", help="D values (Fig. 3a)")
     parser.add_argument("--num-obstacles", type=int, nargs="+", help="grid sizes N (Fig. 3b)")
-    parser.add_argument("--seeds", type=int, help="runs per point")
-    parser.add_argument("--planners", nargs="+", choices=PLANNER_NAMES)
+    parser.add_argument("--seeds", type=positive_int, help="runs per point")
+    parser.add_argument(
+        "--planners",
+        nargs="+",
+        choices=TOY_PLANNERS,
+        help="our planners only: open-loop runs execute the planned sequence, which TorchRL's "
+        "planners do not expose",
+    )
     parser.add_argument("--layout", choices=LAYOUTS, help="obstacle-grid jitter (Fig. 3b)")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--out", type=Path, required=True, help="output folder")

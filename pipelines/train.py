@@ -66,7 +66,10 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    config, run_dir = build_config(PRESETS[args.preset], args), args.run_dir
+    try:
+        config, run_dir = build_config(PRESETS[args.preset], args), args.run_dir
+    except ValueError as error:  # a field the dataclasses refuse, e.g. --seed out of range
+        raise SystemExit(f"train: error: {error}") from None
     if args.offline is not None:
         trainer = train_offline(
             config,

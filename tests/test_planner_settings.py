@@ -275,7 +275,7 @@ def test_a_nan_action_gradient_with_finite_returns_is_reported():
         safe = torch.where(actions > 0, actions.sqrt(), torch.zeros_like(actions))
         return safe.sum((-2, -1))
 
-    with pytest.raises(FloatingPointError, match="action-gradient .* NaN or infinite"):
+    with pytest.raises(FloatingPointError, match=r"action-gradient .* NaN or infinite"):
         search_with(masked_sqrt, SearchConfig(10, 3, 2))
 
 

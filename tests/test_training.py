@@ -303,3 +303,9 @@ def test_the_shipped_checkpoint_loads_and_plans():
     env.close()
     assert rollouts[0].batch_size == (4,) and metrics["planning_ms"] > 0
     assert rollouts[0]["planner", "action_sequence"].shape == (4, 12, 1)
+
+
+@pytest.mark.parametrize("seed", [-1, 2**31, 2**70])
+def test_out_of_range_seeds_are_a_message_not_a_traceback(seed, capsys):
+    with pytest.raises(SystemExit, match="seed must be in"):
+        train_cli.main(["--preset", "debug", "--run-dir", "r", "--seed", str(seed)])

@@ -101,6 +101,10 @@ class LogConfig:
     """Show a progress bar over episodes."""
 
 
+MAX_SEED = 2**31
+"""Seeds are below this: env seeds add episode and evaluation offsets to them."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """A whole training run."""
@@ -140,6 +144,11 @@ class TrainConfig:
             raise ValueError("collect.total_episodes must include the seed episodes.")
         if self.replay.sequence_length < 2:
             raise ValueError("replay.sequence_length must be at least 2.")
+        if not 0 <= self.seed < MAX_SEED:
+            raise ValueError(
+                f"seed must be in [0, 2**31) (the environments' NumPy seeds are offset from "
+                f"it and must stay below 2**32), got {self.seed}."
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
