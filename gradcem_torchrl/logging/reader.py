@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from gradcem_torchrl.logging.config import RecorderConfig, from_json, to_json
 from gradcem_torchrl.logging.errors import (
+    CorruptLogError,
     EpisodeFormatError,
     TruncatedEpisodeWarning,
     TruncatedLogError,
@@ -215,6 +216,13 @@ def read_episode_log(
     if not scan.complete and strict:
         raise TruncatedLogError(path, "no footer: the writer crashed or is still writing")
     log, dropped = log_from_scan(scan)
+    expected = (log.end or {}).get("length")
+    if expected is not None and expected != log.steps:
+        raise CorruptLogError(
+            path,
+            f"its episode_end record says {expected} steps, but {log.steps} were decoded",
+            offset=0,
+        )
     _warn_partial(scan, log.steps, dropped)
     return log
 

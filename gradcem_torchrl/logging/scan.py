@@ -132,16 +132,47 @@ def _scan(data: bytes, result: ScanResult, *, validate_crcs: bool, footer: bool)
         body = view[pos + _RECORD.size : body_end]
         if opcode == Opcode.DATA_END:
             _check_data_crc(data, pos, body, result, validate_crcs)
+            _check_summary(data, body_end, result)
             result.complete = footer
             return
-        if opcode == Opcode.FOOTER:
-            result.complete = True
-            return
+        if opcode == Opcode.FOOTER or (opcode == Opcode.HEADER and pos != len(MAGIC)):
+            raise CorruptLogError(path, _misplaced(opcode, body_end, end), offset=pos)
         _record(opcode, body, pos, result, validate_crcs)
         pos = body_end
     if footer:
         raise CorruptLogError(path, "the data section has no DataEnd record", offset=pos)
     result.stopped_at, result.ignored_bytes = pos, end - pos
+
+
+def _misplaced(opcode: int, body_end: int, end: int) -> str:
+    name = Opcode(opcode).name.lower()
+    return (
+        f"a {name} record inside the data section ({end - body_end} bytes before the end of "
+        "the file): a damaged record opcode, or several files joined into one"
+    )
+
+
+def _check_summary(data: bytes, pos: int, result: ScanResult) -> None:
+    """The records after DataEnd must lead to the footer, and the footer end the file."""
+    end = len(data)
+    while pos + _RECORD.size <= end:
+        opcode, length = _RECORD.unpack_from(data, pos)
+        body_end = pos + _RECORD.size + length
+        if opcode == 0 or 0x10 <= opcode < 0x80 or opcode == Opcode.HEADER or body_end > end:
+            raise CorruptLogError(
+                result.path, f"unreadable summary record (opcode {opcode:#04x})", offset=pos
+            )
+        if opcode == Opcode.FOOTER:
+            if body_end + len(MAGIC) != end or data[body_end:] != MAGIC:
+                raise CorruptLogError(
+                    result.path,
+                    f"the footer is followed by {end - body_end - len(MAGIC)} more bytes than "
+                    "the closing magic: several files joined into one, or trailing garbage",
+                    offset=pos,
+                )
+            return
+        pos = body_end
+    raise CorruptLogError(result.path, "the summary section has no footer", offset=pos)
 
 
 def _check_data_crc(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,8 +44,8 @@ def _fast(path: Path) -> EpisodeSummary | None:
             reader = SeekingReader(stream)
             summary = reader.get_summary()
             metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-    except (McapError, OSError, ValueError):
-        return None
+    except (McapError, OSError, ValueError, struct.error, EOFError):
+        return None  # no readable summary section: the full, validating read decides
     if summary is None or summary.statistics is None or "episode_end" not in metadata:
         return None
     start = from_json(metadata.get("episode_start", {}))

@@ -1,0 +1,123 @@
+"""Damaged episode logs: never a wrong value, never a traceback, never a silent loss.
+
+A small fuzz test (random truncations and bit flips of a file whose content is known) and
+the regressions it found: a flipped chunk opcode that reads as a footer, and two files
+joined into one.
+"""
+
+from __future__ import annotations
+
+import random
+import struct
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from gradcem_torchrl.logging import (
+    CorruptLogError,
+    EpisodeLogError,
+    EpisodeWriter,
+    RecorderConfig,
+    RunInfo,
+    read_episode_log,
+    summarize,
+)
+
+STEPS = 20
+
+
+def known_episode() -> TensorDict:
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(STEPS + 1, 3, generator=gen)
+    return TensorDict(
+        {
+            "observation": obs[:-1],
+            "action": torch.randn(STEPS, 2, generator=gen),
+            "next": {
+                "observation": obs[1:],
+                "reward": torch.randn(STEPS, 1, generator=gen),
+                "done": torch.zeros(STEPS, 1, dtype=torch.bool),
+            },
+        },
+        batch_size=[STEPS],
+    )
+
+
+@pytest.fixture(scope="module")
+def episode_file(tmp_path_factory) -> tuple[Path, TensorDict]:
+    path = tmp_path_factory.mktemp("fuzz") / "episode_000000.mcap"
+    steps = known_episode()
+    config = RecorderConfig(flush_every=5, observation_keys=("observation",))
+    with EpisodeWriter(path, run=RunInfo("fuzz"), config=config) as writer:
+        writer.write(steps)
+    return path, steps
+
+
+def first_record(data: bytes, opcode: int) -> int:
+    """The offset of the first record with ``opcode``, walking the record framing."""
+    pos = 8  # after the magic
+    while data[pos] != opcode:
+        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
+    return pos
+
+
+def check_read(path: Path, expected: TensorDict) -> str:
+    """Reads a damaged copy: an error of ours, or a bit-exact prefix of the known steps."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            log = read_episode_log(path)
+        except EpisodeLogError:
+            return "error"
+    assert log.steps <= STEPS
+    for key in ("observation", "action", ("next", "reward")) if log.steps else ():
+        assert torch.equal(log.data[key], expected[key][: log.steps]), key
+    if log.complete:
+        assert log.steps == STEPS, "a complete file must hold every step"
+    return "complete" if log.complete else "partial"
+
+
+def test_truncations_and_bit_flips_never_decode_wrong_values(episode_file, tmp_path):
+    path, expected = episode_file
+    data = path.read_bytes()
+    rng = random.Random(0)
+    damaged = tmp_path / "episode_000001.mcap"
+    outcomes = []
+    for trial in range(150):
+        if trial % 2:
+            blob = data[: rng.randrange(len(data))]
+        else:
+            blob = bytearray(data)
+            offset = rng.randrange(len(blob))
+            blob[offset] ^= 1 << rng.randrange(8)
+        damaged.write_bytes(bytes(blob))
+        outcomes.append(check_read(damaged, expected))
+        # The summaries (fast and checked) never raise on it either.
+        for check in (False, True):
+            assert len(summarize(damaged, check=check)) == 1
+    assert {"error", "partial"} <= set(outcomes)
+
+
+def test_a_chunk_opcode_flipped_to_footer_is_damage_not_a_complete_empty_episode(
+    episode_file, tmp_path
+):
+    path, _ = episode_file
+    data = bytearray(path.read_bytes())
+    data[first_record(data, 0x06)] = 0x02  # the first chunk's opcode becomes the footer's
+    damaged = tmp_path / "episode_000002.mcap"
+    damaged.write_bytes(bytes(data))
+    with pytest.raises(CorruptLogError, match="footer record inside the data section"):
+        read_episode_log(damaged)
+    [summary] = summarize(damaged, check=True)
+    assert summary.status == "damaged"
+
+
+def test_two_joined_files_are_damage_not_the_first_one(episode_file, tmp_path):
+    path, _ = episode_file
+    joined = tmp_path / "episode_000003.mcap"
+    joined.write_bytes(path.read_bytes() * 2)
+    with pytest.raises(CorruptLogError, match="several files joined"):
+        read_episode_log(joined)
