@@ -22,7 +22,6 @@ from pathlib import Path
 from tqdm import tqdm
 
 from gradcem_torchrl.logging import (
-    CorruptLogError,
     EpisodeLogError,
     TruncatedEpisodeWarning,
     convert_to_buffer,
@@ -80,7 +79,7 @@ def _damaged(files: list[Path]) -> list[Path]:
         try:
             if not scan_file(file).complete:
                 out.append(file)
-        except CorruptLogError:
+        except EpisodeLogError:  # damaged, empty or not MCAP: recovery says which
             out.append(file)
     return out
 
@@ -92,17 +91,26 @@ def cmd_recover(args: argparse.Namespace) -> None:
         files = _damaged(list_episode_files(args.path, include_partial=True))
     else:
         files = [args.path]
+    failed = []
     for file in tqdm(files, desc="recover", unit="file", disable=len(files) < 2):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", TruncatedEpisodeWarning)
-            report = recover_episode(file, args.out, overwrite=args.overwrite)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", TruncatedEpisodeWarning)
+                report = recover_episode(file, args.out, overwrite=args.overwrite)
+        except (EpisodeLogError, FileExistsError) as err:  # the other files still get theirs
+            failed.append(file)
+            print(f"{file}: not recovered: {err}", file=sys.stderr)
+            continue
         damage = f"; damage: {report.damage}" if report.damage else ""
         print(
             f"{file} -> {report.path}: {report.steps} complete steps kept, "
-            f"{report.dropped_messages} messages of incomplete steps dropped{damage}"
+            f"{report.dropped_messages} messages of incomplete steps dropped{damage}; "
+            f"source kept as {report.retired.name}"
         )
     if not files:
         print(f"{args.path}: nothing to recover")
+    if failed:
+        raise ValueError(f"{len(failed)} of {len(files)} files could not be recovered")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

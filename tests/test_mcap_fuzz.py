@@ -121,3 +121,14 @@ def test_two_joined_files_are_damage_not_the_first_one(episode_file, tmp_path):
     joined.write_bytes(path.read_bytes() * 2)
     with pytest.raises(CorruptLogError, match="several files joined"):
         read_episode_log(joined)
+
+
+def test_converting_episodes_without_steps_is_a_clear_error(tmp_path):
+    from gradcem_torchrl.logging import EpisodeFormatError, convert_to_buffer
+
+    for index in range(2):
+        path = tmp_path / "logs" / f"episode_{index:06d}.mcap"
+        with EpisodeWriter(path, run=RunInfo("empty"), episode=index):
+            pass  # an episode closed before its first step
+    with pytest.raises(EpisodeFormatError, match="none of its 2 episode files holds a complete"):
+        convert_to_buffer(tmp_path / "logs", tmp_path / "buffer")

@@ -326,7 +326,8 @@ def test_killed_writer_keeps_every_flushed_step_and_recovers(tmp_path):
 
     source = part.read_bytes()
     report = recover_episode(part)
-    assert part.read_bytes() == source  # the damaged source is kept as it was
+    retired = part.with_name(part.name + ".orig")
+    assert not part.exists() and retired.read_bytes() == source  # kept as it was, renamed
     assert report.path == tmp_path / "episode_000000.mcap" and report.steps == 30
     assert not report.had_footer
     with no_warnings():
@@ -339,7 +340,9 @@ def test_killed_writer_keeps_every_flushed_step_and_recovers(tmp_path):
         summary = SeekingReader(stream).get_summary()
     assert summary.chunk_indexes and summary.statistics.message_count == 3 * 31 + 4 * 30
     assert len(generic_decode(report.path)["/observation/pixels"]) == 31
-    assert sorted(s.status for s in summarize(tmp_path)) == ["recovered", "truncated"]
+    # The source is kept as .orig, no longer listed: the episode is counted once.
+    assert sorted(s.status for s in summarize(tmp_path)) == ["recovered"]
+    assert report.retired == retired
 
 
 def test_flipped_byte_in_a_chunk_is_reported_not_decoded(episode_file, tmp_path):
@@ -465,6 +468,28 @@ def test_cli_subcommands(episode_file, tmp_path, capsys):
     assert_bit_equal(recovered, steps[: recovered.batch_size[0]])
     assert replay.main(["summary", str(tmp_path / "missing")]) == 1
     assert "no such file" in capsys.readouterr().err
+
+
+def test_recover_a_folder_twice_and_past_a_bad_file(episode_file, tmp_path, capsys):
+    from pipelines import replay
+
+    path, _ = episode_file
+    folder = tmp_path / "crashed"
+    folder.mkdir()
+    (folder / "episode_000000.mcap.part").write_bytes(b"")  # an empty file: not recoverable
+    cut = folder / "episode_000001.mcap.part"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
+    assert replay.main(["recover", str(folder)]) == 1  # one file failed ...
+    captured = capsys.readouterr()
+    assert "episode_000000.mcap.part: not recovered" in captured.err
+    assert "1 of 2 files could not be recovered" in captured.err
+    assert (folder / "episode_000001.mcap").exists()  # ... the other was recovered anyway
+    assert (folder / "episode_000001.mcap.part.orig").exists()
+    (folder / "episode_000000.mcap.part").unlink()
+    assert replay.main(["recover", str(folder)]) == 0  # a second run: nothing left to do
+    assert "nothing to recover" in capsys.readouterr().out
+    [summary] = summarize(folder)
+    assert summary.status == "recovered" and 0 < summary.steps < 23
 
 
 def test_bench_script_runs_in_a_tiny_configuration(tmp_path, capsys):

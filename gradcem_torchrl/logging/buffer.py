@@ -94,6 +94,10 @@ def convert_to_buffer(
         buffer.extend(data)
         episodes.append({"file": str(log.path), "row": row, "steps": log.steps, **_ids(log)})
         row += log.steps
+    if not row:
+        raise EpisodeFormatError(
+            Path(path), f"none of its {len(files)} episode files holds a complete step"
+        )
     storage.dumps(out / "storage")
     manifest = {
         "format": _FORMAT,

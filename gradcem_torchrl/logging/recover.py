@@ -15,7 +15,10 @@ from gradcem_torchrl.logging.reader import log_from_scan
 from gradcem_torchrl.logging.scan import ScanResult, scan_file
 from gradcem_torchrl.logging.writer import PART_SUFFIX
 
-__all__ = ["RecoveryReport", "default_recovery_path", "recover_episode"]
+__all__ = ["RETIRED_SUFFIX", "RecoveryReport", "default_recovery_path", "recover_episode"]
+
+RETIRED_SUFFIX = ".orig"
+"""Appended to a recovered source's name: kept on disk, no longer listed as an episode."""
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,8 @@ class RecoveryReport:
     """The source had its footer (so it was not a crashed file)."""
     damage: str
     """The first damaged record of the source ("" if none); everything after it is lost."""
+    retired: Path | None = None
+    """Where the source was moved (``<name>.orig``), or ``None`` if it was left in place."""
 
 
 def default_recovery_path(source: str | Path) -> Path:
@@ -52,19 +57,26 @@ def default_recovery_path(source: str | Path) -> Path:
 
 
 def recover_episode(
-    source: str | Path, out: str | Path | None = None, *, overwrite: bool = False
+    source: str | Path,
+    out: str | Path | None = None,
+    *,
+    overwrite: bool = False,
+    retire_source: bool = True,
 ) -> RecoveryReport:
     """Keeps every complete step up to the first damage and writes them as a valid file.
 
     The messages are copied byte for byte; start metadata and attachments are kept; the
     ``episode_end`` metadata is rewritten with the kept length and return, ``clean_close``
     false and ``recovered`` true. The output is written to a temporary file and renamed when
-    done; the source is left as it is.
+    done. The source is then renamed to ``<name>.orig`` (nothing is deleted), so that a
+    folder lists the episode once and a second recovery of the folder finds nothing to do.
 
     Args:
         source (str or Path): a crashed (no footer), aborted or corrupted episode file.
         out (str or Path, optional): the output; default :func:`default_recovery_path`.
         overwrite (bool): replace an existing output file.
+        retire_source (bool): rename the source to ``<name>.orig`` once the recovered file
+            is in place; ``False`` leaves it as it is.
 
     Examples:
         >>> import tempfile, torch
@@ -80,6 +92,8 @@ def recover_episode(
         ...     report = recover_episode(part)
         ...     report.path.name, report.steps, read_episode(report.path).batch_size
         ('e.mcap', 4, torch.Size([4]))
+        >>> report.retired.name
+        'e.mcap.part.orig'
     """
     source = Path(source)
     out = default_recovery_path(source) if out is None else Path(out)
@@ -111,7 +125,11 @@ def recover_episode(
         os.replace(temporary, out)
     finally:
         temporary.unlink(missing_ok=True)
-    return RecoveryReport(source, out, log.steps, dropped, scan.complete, end["damage"])
+    retired = None
+    if retire_source:
+        retired = source.with_name(source.name + RETIRED_SUFFIX)
+        os.replace(source, retired)
+    return RecoveryReport(source, out, log.steps, dropped, scan.complete, end["damage"], retired)
 
 
 def _rewrite(scan: ScanResult, stream, steps: int, end: dict) -> None:
