@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import pytest
 import torch
@@ -309,3 +310,22 @@ def test_the_shipped_checkpoint_loads_and_plans():
 def test_out_of_range_seeds_are_a_message_not_a_traceback(seed, capsys):
     with pytest.raises(SystemExit, match="seed must be in"):
         train_cli.main(["--preset", "debug", "--run-dir", "r", "--seed", str(seed)])
+
+
+def test_resume_refuses_a_damaged_checkpoint_and_an_unreadable_newer_one(tmp_path):
+    from gradcem_torchrl.training.checkpointing import CheckpointCorruptError
+
+    run = tmp_path / "run"
+    train(DEBUG, run)
+    more = dataclasses.replace(DEBUG, collect=dataclasses.replace(DEBUG.collect, total_episodes=6))
+    latest = RunCheckpointer(run / "checkpoints", more.to_dict()).latest()
+    tensor = sorted((latest / "components").glob("*model*/state/*.memmap"))[0]
+    tensor.write_bytes(tensor.read_bytes()[:-8])  # a truncated tensor file
+    with pytest.raises(CheckpointCorruptError, match=r"changed or truncated .*\.memmap"):
+        train(more, run, resume=True)
+    (latest / "manifest.json").unlink()  # now the newest folder is no checkpoint at all
+    with pytest.raises(CheckpointCorruptError, match="newer than the last readable checkpoint"):
+        train(more, run, resume=True)
+    shutil.rmtree(latest)  # the user's way out: the previous checkpoint resumes
+    resumed = train(more, run, resume=True)
+    assert resumed.state.episodes == 6

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -12,11 +14,86 @@ from torch import nn, optim
 from torchrl.checkpoint import Checkpoint, CheckpointRotation, GlobalRNGState
 from torchrl.data import ReplayBuffer
 
-__all__ = ["CheckpointMismatchError", "RunCheckpointer", "TrainState"]
+__all__ = [
+    "CHECKSUMS",
+    "CheckpointCorruptError",
+    "CheckpointMismatchError",
+    "RunCheckpointer",
+    "TrainState",
+    "verify_checksums",
+    "write_checksums",
+]
+
+CHECKSUMS = "checksums.json"
+"""The SHA-256 of every file of a checkpoint folder, written once the checkpoint is."""
 
 
 class CheckpointMismatchError(ValueError):
     """A checkpoint was written by a run with another configuration."""
+
+
+class CheckpointCorruptError(ValueError):
+    """A checkpoint's files are missing, truncated or changed since it was written."""
+
+
+def _digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.name != CHECKSUMS)
+
+
+def write_checksums(folder: Path) -> Path:
+    """Writes ``folder/checksums.json`` (atomically) for every other file of ``folder``."""
+    sums = {str(p.relative_to(folder)): _digest(p) for p in _files(folder)}
+    target = folder / CHECKSUMS
+    temporary = target.with_name(f".{CHECKSUMS}.{os.getpid()}.tmp")
+    temporary.write_text(json.dumps(sums, indent=1, sort_keys=True))
+    os.replace(temporary, target)
+    return target
+
+
+def verify_checksums(folder: Path, *, required: bool = True) -> None:
+    """Raises :class:`CheckpointCorruptError` naming every missing, changed or extra file.
+
+    Args:
+        folder (Path): a checkpoint folder.
+        required (bool): a folder without ``checksums.json`` is an error (``False``: it is
+            accepted unverified, for checkpoints written before checksums existed).
+    """
+    path = folder / CHECKSUMS
+    if not path.exists():
+        if required:
+            raise CheckpointCorruptError(
+                f"{folder} has no {CHECKSUMS}: it was interrupted while being written (or "
+                "predates checksums). Delete it to resume from the previous checkpoint."
+            )
+        return
+    try:
+        expected = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CheckpointCorruptError(f"{path} is unreadable: {err}") from err
+    actual = {str(p.relative_to(folder)) for p in _files(folder)}
+    missing = sorted(set(expected) - actual)
+    changed = sorted(n for n in set(expected) & actual if _digest(folder / n) != expected[n])
+    if missing or changed:
+        raise CheckpointCorruptError(
+            f"{folder} is damaged: "
+            + "; ".join(
+                part
+                for part in (
+                    f"missing {', '.join(missing)}" if missing else "",
+                    f"changed or truncated {', '.join(changed)}" if changed else "",
+                )
+                if part
+            )
+            + ". Delete it to resume from the previous checkpoint."
+        )
 
 
 @dataclass
@@ -92,19 +169,38 @@ class RunCheckpointer:
     ) -> Path:
         """Writes a checkpoint at ``state.frames`` and prunes old ones; returns its path."""
         checkpoint = self._checkpoint(model, optimizer, buffer, state.as_dict(), self.config)
-        return self.rotation.save(checkpoint, step=state.frames)
+        path = self.rotation.save(checkpoint, step=state.frames)
+        write_checksums(path)
+        return path
 
     def latest(self) -> Path | None:
         return self.rotation.latest()
 
     def _latest_checked(self) -> Path:
         path = self.latest()
+        self._refuse_unreadable_newer(path)
         if path is None:
             raise FileNotFoundError(f"No checkpoint to resume from in {self.rotation.directory}.")
+        verify_checksums(path)
         saved: dict[str, Any] = {}
         Checkpoint(config=saved).load(path, components=["config"])
         check_config(saved, self.config, path)
         return path
+
+    def _refuse_unreadable_newer(self, latest: Path | None) -> None:
+        """A newer checkpoint folder whose manifest is gone or damaged is not skipped silently."""
+        directory, prefix = self.rotation.directory, f"{self.rotation.prefix}-"
+        if not directory.is_dir():
+            return
+        newest = _step(latest, prefix) if latest is not None else -1
+        for folder in directory.iterdir():
+            step = _step(folder, prefix)
+            if step > newest and folder.is_dir():
+                raise CheckpointCorruptError(
+                    f"{folder} (step {step}) is newer than the last readable checkpoint "
+                    f"({latest}) but its manifest is missing or damaged. Delete it to resume "
+                    "from the older one."
+                )
 
     def read_state(self) -> TrainState:
         """The counters of the newest checkpoint (its configuration checked), nothing loaded."""
@@ -126,6 +222,13 @@ class RunCheckpointer:
         config: dict[str, Any] = {}
         self._checkpoint(model, optimizer, buffer, state, config).load(path)
         return TrainState(**state)
+
+
+def _step(path: Path, prefix: str) -> int:
+    """The step in a rotation entry's name, or -1 for other names."""
+    name = path.name.removesuffix(".torchrl")
+    text = name[len(prefix) :] if name.startswith(prefix) else ""
+    return int(text) if text.isdigit() else -1
 
 
 RESUME_SECTIONS = ("env", "model", "replay", "optim", "seed")

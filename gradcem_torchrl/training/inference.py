@@ -9,6 +9,7 @@ from typing import Any
 from torchrl.checkpoint import Checkpoint, CheckpointRotation
 
 from gradcem_torchrl.planners import PlannerConfig
+from gradcem_torchrl.training.checkpointing import verify_checksums, write_checksums
 from gradcem_torchrl.training.config import TrainConfig, config_from_dict
 from gradcem_torchrl.training.run import Agent, build_agent
 
@@ -48,6 +49,8 @@ def load_agent(
         device: where to load the model (default: the run's, else CUDA when available).
     """
     source = find_checkpoint(path)
+    if source.is_dir():
+        verify_checksums(source, required=False)  # exports from before checksums have none
     config = load_config(source)
     overrides: dict[str, Any] = {"device": device} if device is not None else {}
     if planner is not None:
@@ -69,4 +72,6 @@ def export_checkpoint(source: str | Path, out: str | Path) -> Path:
     config, agent = load_agent(source)
     state: dict[str, Any] = {}
     Checkpoint(state=state).load(source, components=["state"])
-    return Checkpoint(model=agent.model, config=config.to_dict(), state=state).save(out)
+    saved = Checkpoint(model=agent.model, config=config.to_dict(), state=state).save(out)
+    write_checksums(saved)
+    return saved
