@@ -49,7 +49,19 @@ def test_default_setting_is_the_config_defaults_and_the_documented_choice():
     # The tuned defaults (README, "Receding horizon on a learned model").
     assert (config.optimizer, config.lr, config.rank, config.warm_start) == (
         "adam",
-        0.03,
+        0.1,
+        "rescore",
+        True,
+    )
+    assert (config.act_on, config.grad_top, config.reset_redrawn) == ("best", None, True)
+    # The planners' own keyword defaults are the same setting.
+    from gradcem_torchrl import GradCEMPlanner, PointMassEnv
+
+    planner = GradCEMPlanner(PointMassEnv.single_obstacle(dims=2), 5, 2, 10, 2)
+    search = planner.search
+    assert (search.optimizer, search.lr, search.rank, planner.warm_start) == (
+        "adam",
+        0.1,
         "rescore",
         True,
     )
@@ -84,7 +96,14 @@ def test_final_gradcem_acts_on_the_first_ranked_slot_after_its_unevaluated_step(
     # Replays the authors' loop by hand: the acted sequence is the argmax of the last stale
     # returns, moved by one more RMSprop step that was never scored.
     config = SearchConfig(
-        10, 3, 1, rank="stale", act_on="final", reset_redrawn=False, max_grad_norm=None
+        10,
+        3,
+        1,
+        optimizer="rmsprop",
+        rank="stale",
+        act_on="final",
+        reset_redrawn=False,
+        max_grad_norm=None,
     )
     torch.manual_seed(0)
     start = torch.randn(10, 4, 3)  # what _sample draws from N(0, 1) with this seed
@@ -191,7 +210,9 @@ def redrawn_first_steps(reset_redrawn: bool) -> torch.Tensor:
         return objective(actions)
 
     torch.manual_seed(0)
-    config = SearchConfig(12, 3, 2, max_grad_norm=None, reset_redrawn=reset_redrawn)
+    config = SearchConfig(
+        12, 3, 2, optimizer="rmsprop", max_grad_norm=None, reset_redrawn=reset_redrawn
+    )
     optimize_sequences(spy, torch.zeros(4, 3), torch.ones(4, 3), config)
     # Calls: gradient pass, rescoring, per iteration.
     before, after, ranked = seen[2], seen[3], seen[1]

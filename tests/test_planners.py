@@ -114,7 +114,7 @@ def test_warm_start_restarts_where_an_episode_starts(direct_env):
 
 
 def test_without_warm_start_every_call_starts_afresh(direct_env):
-    planner = GradCEMPlanner(direct_env, 5, 3, 10, 2)
+    planner = GradCEMPlanner(direct_env, 5, 3, 10, 2, warm_start=False)
     planner(direct_env.reset())
     mean, _ = planner._initial_distribution(direct_env.reset())
     assert torch.equal(mean, torch.zeros(5, 3))

@@ -33,7 +33,7 @@ class SequencePlanner(MPCPlannerBase):
         search: SearchConfig,
         *,
         init_std: float = 1.0,
-        warm_start: bool = False,
+        warm_start: bool = True,
         bounds: Bounds = "clamp",
         reward_key: NestedKey = ("next", "reward"),
         action_key: NestedKey = "action",

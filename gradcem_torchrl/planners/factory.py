@@ -24,7 +24,9 @@ PLANNER_NAMES: tuple[str, ...] = ("gradcem", "cem", "grad", "torchrl_cem", "torc
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """A planner and its budget. Defaults are PlaNet's budget with the authors' gradient step."""
+    """A planner and its budget: PlaNet's budget, and the settings of ``SETTINGS["default"]``
+    (Adam, lr 0.1, warm start; chosen on the tuning data, see the README's receding-horizon
+    section). ``with_settings(config, "authors")`` / ``"paper"`` give the others."""
 
     name: PlannerName = "gradcem"
     """``gradcem`` (Grad+CEM), ``cem``, ``grad``, or TorchRL's own ``torchrl_cem`` /
@@ -39,8 +41,8 @@ class PlannerConfig:
     """K: elites (CEM and Grad+CEM)."""
     grad_steps: int = 1
     """J: gradient steps per iteration (Grad and Grad+CEM)."""
-    optimizer: GradientOptimizer = "rmsprop"
-    """Gradient rule: ``sgd``, ``rmsprop`` (the authors' code) or ``adam``."""
+    optimizer: GradientOptimizer = "adam"
+    """Gradient rule: ``sgd`` (the paper's text), ``rmsprop`` (the authors' code) or ``adam``."""
     lr: float = 0.1
     """Gradient learning rate."""
     max_grad_norm: float | None = 1.0
@@ -61,7 +63,7 @@ class PlannerConfig:
     reset_redrawn: bool = True
     """Grad+CEM: redrawn candidates start with fresh optimiser state (``False``: the
     authors' code, which keeps the replaced slot's state)."""
-    warm_start: bool = False
+    warm_start: bool = True
     """Start each call from the previous plan shifted by one step."""
     mppi_temperature: float = 1.0
     """``torchrl_mppi`` only: the temperature of the exponential weights."""

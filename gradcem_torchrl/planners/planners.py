@@ -49,8 +49,10 @@ class GradCEMPlanner(SequencePlanner):
     Keyword Args:
         grad_steps (int): J, gradient steps per iteration. Defaults to ``1``.
         optimizer (str): ``"sgd"`` (the paper's text), ``"rmsprop"`` (the authors' code) or
-            ``"adam"``. Defaults to ``"rmsprop"``.
-        lr (float): gradient learning rate. Defaults to ``0.1`` (the authors' code).
+            ``"adam"``. Defaults to ``"adam"`` (chosen on the tuning data: the toy task in
+            MPC mode and the shipped cartpole model; ``planner_settings("authors")`` gives
+            the authors' RMSprop).
+        lr (float): gradient learning rate. Defaults to ``0.1``.
         max_grad_norm (float or None): clips each time step's action-gradient to this
             norm, as the authors' code does; ``None`` disables it. Defaults to ``1.0``.
         rank (str): ``"rescore"`` evaluates after the gradient steps before ranking, as
@@ -71,7 +73,7 @@ class GradCEMPlanner(SequencePlanner):
             to ``True``.
         warm_start (bool): start each call from the previous call's final mean shifted by
             one step (reset with :meth:`reset`, or per batch entry where the input's
-            ``reset_key`` is ``True``). Defaults to ``False``.
+            ``reset_key`` is ``True``). Defaults to ``True``.
         bounds (str): ``"clamp"`` keeps every candidate inside a bounded action spec;
             ``"none"`` leaves bounds to the environment (the returned action is still
             projected onto the spec). Defaults to ``"clamp"``.
@@ -107,7 +109,7 @@ class GradCEMPlanner(SequencePlanner):
         action_key: NestedKey = "action",
         *,
         grad_steps: int = 1,
-        optimizer: GradientOptimizer = "rmsprop",
+        optimizer: GradientOptimizer = "adam",
         lr: float = 0.1,
         max_grad_norm: float | None = 1.0,
         rank: Rank = "rescore",
@@ -116,7 +118,7 @@ class GradCEMPlanner(SequencePlanner):
         act_on: ActOn = "best",
         grad_top: int | None = None,
         reset_redrawn: bool = True,
-        warm_start: bool = False,
+        warm_start: bool = True,
         bounds: Bounds = "clamp",
         reset_key: NestedKey = "is_init",
         compile: bool = False,
@@ -212,7 +214,7 @@ class CEMPlanner(SequencePlanner):
         init_std: float = 1.0,
         min_std: float = 0.0,
         act_on: ActOn = "best",
-        warm_start: bool = False,
+        warm_start: bool = True,
         bounds: Bounds = "clamp",
         reset_key: NestedKey = "is_init",
         compile: bool = False,
@@ -287,13 +289,13 @@ class GradPlanner(SequencePlanner):
         action_key: NestedKey = "action",
         *,
         grad_steps: int = 1,
-        optimizer: GradientOptimizer = "rmsprop",
+        optimizer: GradientOptimizer = "adam",
         lr: float = 0.1,
         max_grad_norm: float | None = 1.0,
         rank: Rank = "rescore",
         init_std: float = 1.0,
         act_on: ActOn = "best",
-        warm_start: bool = False,
+        warm_start: bool = True,
         bounds: Bounds = "clamp",
         reset_key: NestedKey = "is_init",
         compile: bool = False,

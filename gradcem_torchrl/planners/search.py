@@ -63,7 +63,7 @@ class SearchConfig:
     rank: Rank = "rescore"
     """``rescore`` evaluates after the gradient steps before ranking (Algorithm 1);
     ``stale`` ranks by the returns computed before the last step (the authors' code)."""
-    optimizer: GradientOptimizer = "rmsprop"
+    optimizer: GradientOptimizer = "adam"
     """Gradient-ascent rule."""
     lr: float = 0.1
     """Gradient-ascent learning rate."""

@@ -113,7 +113,7 @@ class TrainConfig:
     """The real environment."""
     model: WorldModelConfig = field(default_factory=WorldModelConfig)
     """World-model sizes; observation kind and sizes are filled in from the env."""
-    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(warm_start=False))
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
     """The planner and its budget (PlaNet: H=12, T=10, G=1000, K=100)."""
     collect: CollectConfig = field(default_factory=CollectConfig)
     """Collection."""
