@@ -190,7 +190,8 @@ PRESETS: dict[str, TrainConfig] = {
         _PLANET,
         env=EnvConfig(task="cartpole-swingup", from_pixels=False),
         model=WorldModelConfig(belief_size=64, state_size=16, hidden_size=64, embedding_size=64),
-        planner=PlannerConfig(horizon=12, iterations=8, candidates=200, top_k=20),
+        # T=2: Grad+CEM's call then costs no more than CEM's at T=8 (README, receding horizon).
+        planner=PlannerConfig(horizon=12, iterations=2, candidates=200, top_k=20),
         collect=CollectConfig(seed_episodes=5, total_episodes=60),
         replay=ReplayConfig(capacity=100_000, batch_sequences=32, sequence_length=32, memmap=False),
         optim=OptimConfig(updates_per_iteration=50),
