@@ -89,6 +89,17 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     return config, args.out
 
 
+def plot_title(config: ToyConfig) -> str:
+    """The figure's title: the experiment and the planners' settings."""
+    planner = config.planner
+    layout = f", {config.layout} layout" if config.experiment == "obstacles" else ""
+    return (
+        f"{config.experiment}, {config.variant} variant{layout}, {config.mode}, "
+        f"{config.runs} runs\n{planner.optimizer} lr {planner.lr}, rank {planner.rank}, "
+        f"act on {planner.act_on}, redrawn state {'fresh' if planner.reset_redrawn else 'kept'}"
+    )
+
+
 def report(config: ToyConfig, results: list[CellResult]) -> dict:
     """The JSON document of a finished experiment."""
     summaries: dict[str, list] = {name: [] for name in config.planners}
@@ -122,7 +133,7 @@ def main(argv: list[str] | None = None) -> dict:
         results = run_experiment(config, on_cell)
     document = report(config, results)
     (out / "results.json").write_text(json.dumps(document, indent=2))
-    title = f"{config.experiment}, {config.variant} variant, {config.mode}, {config.runs} runs"
+    title = plot_title(config)
     plot_sweep(document["results"], config.x_name, out / "reward.png", title=title)
     first = config.x_values[0]
     paths = {r.planner: r.positions for r in results if r.x == first}
