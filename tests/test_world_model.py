@@ -152,7 +152,8 @@ def test_policy_runs_inside_a_collector_and_carries_the_belief(planner_cls):
 
 def test_exploration_noise_only_under_random_exploration():
     model = vector_model()
-    planner = CEMPlanner(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,))), 4, 2, 8, 2)
+    env = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,)))
+    planner = CEMPlanner(env, 4, 2, 8, 2, warm_start=False)  # each call independent
     policy = PlaNetPolicy(model, planner, exploration_noise=0.3)
     td = TensorDict({"observation": torch.zeros(3), "belief": torch.zeros(16)}, [])
     actions = {}
