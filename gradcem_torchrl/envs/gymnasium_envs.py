@@ -176,7 +176,8 @@ def make_gymnasium_env(
     The Gymnasium ``TimeLimit`` is set to ``max_episode_steps * action_repeat`` sub-steps so
     that it agrees with the ``StepCounter`` of :func:`~gradcem_torchrl.envs.make_env`.
     Actions are rescaled to ``[-1, 1]`` (``RescaleAction``; Pendulum's torque is ±2). For
-    MuJoCo envs the shadow map is capped at :data:`MAX_SHADOW_SIZE` (2.4× faster frames).
+    MuJoCo envs the shadow map is capped at :data:`MAX_SHADOW_SIZE` (faster frames under
+    software rendering, no visible difference at 64×64).
 
     Args:
         env_id (str): Gymnasium id, e.g. ``"Pendulum-v1"`` or ``"HalfCheetah-v5"``.
@@ -203,8 +204,8 @@ def make_gymnasium_env(
             kwargs.update(width=image_size, height=image_size)
     env = gymnasium.make(env_id, **kwargs)
     if is_mujoco:
-        # HalfCheetah asks for a 4096² shadow map: 73 ms per 64×64 frame on Mesa, against
-        # 30 ms at dm_control's 2048 (no visible difference at 64×64).
+        # HalfCheetah asks for a 4096² shadow map, slow under Mesa's software rendering;
+        # dm_control's 2048 looks the same at 64×64.
         quality = env.unwrapped.model.vis.quality
         quality.shadowsize = min(int(quality.shadowsize), MAX_SHADOW_SIZE)
     box = env.action_space

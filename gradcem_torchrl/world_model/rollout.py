@@ -12,8 +12,8 @@ are all that is left once the population is large:
   (``addmm_``), and the new belief is one ``lerp``;
 - the prior's std, and ``W_h h`` after the last step, are never computed;
 - without a graph (every planner's scoring), ELU and tanh are computed from ``exp`` and
-  ``sigmoid`` (:func:`fast_elu`, :func:`fast_tanh`), faster than ATen's CPU kernels
-  (ELU 2.3×, tanh 1.7× on 1000×200 floats, one thread of the benchmarks' AMD EPYC);
+  ``sigmoid`` (:func:`fast_elu`, :func:`fast_tanh`), faster than ATen's CPU kernels on
+  the CPUs measured (the planner benchmarks print the figures for the machine they run on);
 - the reward head runs on many steps' latents at once.
 """
 
