@@ -23,10 +23,20 @@ def test_light_imports_load_nothing_heavy(module):
     assert [name for name in HEAVY if name in modules] == []
 
 
-def test_the_planners_load_no_environment_suite_or_matplotlib():
-    modules = loaded_after("import gradcem_torchrl.planners")
+@pytest.mark.parametrize(
+    "statement",
+    [
+        "import gradcem_torchrl.planners",
+        "from gradcem_torchrl import GradCEMPlanner, PointMassEnv, planner_settings",
+        "from gradcem_torchrl.world_model import PlaNetWorldModel, LatentImaginationEnv",
+    ],
+)
+def test_the_planners_need_no_optional_extra(statement):
+    # What `pip install gradcem-torchrl` (no extras) must be able to run.
+    modules = loaded_after(statement)
     assert "torchrl" in modules
-    assert [name for name in ("matplotlib", "dm_control", "gymnasium") if name in modules] == []
+    extras = ("matplotlib", "dm_control", "gymnasium", "mcap", "tensorboard", "pygame")
+    assert [name for name in extras if name in modules] == []
 
 
 def test_root_names_resolve_lazily_and_unknown_names_are_named():
