@@ -1,0 +1,81 @@
+"""The receding-horizon control benchmark: specs, cached episodes, one-process timing, table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from gradcem_torchrl.benchmarks.control import (
+    control_rows,
+    control_table,
+    parse_control_spec,
+    plot_control,
+    plot_prediction,
+    run_episodes,
+    time_specs,
+)
+from gradcem_torchrl.planners import PlannerConfig
+
+SHIPPED = Path(__file__).parents[1] / "checkpoints" / "cartpole-swingup"
+
+
+def test_specs_parse_to_the_planner_config_the_cli_builds():
+    spec = parse_control_spec("gradcem@authors:iterations=3,warm_start=true,max_grad_norm=none")
+    config = spec.planner_config(PlannerConfig(candidates=50))
+    assert (config.name, config.rank, config.act_on) == ("gradcem", "stale", "final")
+    assert (config.iterations, config.warm_start, config.max_grad_norm) == (3, True, None)
+    assert config.candidates == 50
+    assert spec.slug == "gradcem_authors_iterations=3_warm_start=true_max_grad_norm=none"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("mppi", "Unknown planner 'mppi'"),
+        ("cem@fast", "Unknown settings 'fast'"),
+        ("cem:iterations", "expected FIELD=VALUE"),
+        ("cem:name=grad", "'name' is not a planner field"),
+    ],
+)
+def test_bad_specs_are_named(text, message):
+    with pytest.raises(ValueError, match=message):
+        parse_control_spec(text)
+
+
+def test_a_bad_value_is_refused_before_any_episode_runs():
+    with pytest.raises(SystemExit):
+        parse_control_spec("cem:iterations=many")
+
+
+def test_episodes_are_cached_timed_tabled_and_plotted(tmp_path):
+    specs = [
+        parse_control_spec("cem:iterations=1,candidates=10,top_k=2"),
+        parse_control_spec("gradcem:iterations=1,candidates=10,top_k=2"),
+    ]
+    seen = []
+    results = run_episodes(
+        SHIPPED, specs, tmp_path, episodes=1, seed=3, on_result=lambda *a: seen.append(a)
+    )
+    assert [cached for _, _, cached in seen] == [False, False]
+    for spec in specs:
+        saved = json.loads((tmp_path / "runs" / f"{spec.slug}.json").read_text())
+        assert saved["spec"] == spec.text and saved["planner"]["iterations"] == 1
+        assert len(saved["returns"]) == 1 and saved["prediction"]["horizon"] == 12
+    seen.clear()
+    again = run_episodes(
+        SHIPPED, specs, tmp_path, episodes=1, seed=3, on_result=lambda *a: seen.append(a)
+    )
+    assert [cached for _, _, cached in seen] == [True, True] and again == results
+    timing = time_specs(SHIPPED, specs, starts=2, repeats=1)
+    rows = control_rows(specs, results, timing)
+    assert rows[0]["ms_ratio"] == 1.0
+    assert rows[1]["ms_ratio"] == pytest.approx(timing[specs[1].text] / timing[specs[0].text])
+    missing = parse_control_spec("grad:iterations=1")
+    table = control_table([*rows, *control_rows([missing], {})])
+    assert table.count("\n") == 2 + 3 - 1 and "not run" in table.splitlines()[-1]
+    plot_control(rows, tmp_path / "control.png")
+    plot_prediction(specs, results, tmp_path / "prediction.png")
+    assert (tmp_path / "control.png").stat().st_size > 0
+    assert (tmp_path / "prediction.png").stat().st_size > 0
