@@ -79,3 +79,19 @@ def test_episodes_are_cached_timed_tabled_and_plotted(tmp_path):
     plot_prediction(specs, results, tmp_path / "prediction.png")
     assert (tmp_path / "control.png").stat().st_size > 0
     assert (tmp_path / "prediction.png").stat().st_size > 0
+
+
+def test_rows_pair_episodes_with_the_baseline():
+    specs = [parse_control_spec("cem"), parse_control_spec("gradcem")]
+
+    def result(returns):
+        mean = sum(returns) / len(returns)
+        std = (sum((r - mean) ** 2 for r in returns) / len(returns)) ** 0.5
+        return {"returns": returns, "return_mean": mean, "return_std": std, "planning_ms": 1.0}
+
+    results = {"cem": result([10.0, 20.0, 30.0]), "gradcem": result([12.0, 21.0, 36.0])}
+    rows = control_rows(specs, results)
+    assert rows[1]["diff_mean"] == pytest.approx(3.0)  # differences 2, 1, 6
+    assert rows[1]["diff_sem"] == pytest.approx((7.0 / 3) ** 0.5)
+    assert rows[0]["diff_mean"] == 0.0 and "ms_ratio" not in rows[0]
+    assert "+3.0 ± 1.5" in control_table(rows)

@@ -205,8 +205,11 @@ def control_rows(
     results: dict[str, dict[str, Any]],
     timing: dict[str, float] | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per spec: return, its standard error, ms per action, and the ratios."""
+    """One row per spec: return, its standard error, the paired difference to the first
+    spec (episode ``i`` of every spec starts from the same environment seed), ms per action,
+    and the ratios."""
     baseline = specs[0].text
+    base_returns = (results.get(baseline) or {}).get("returns") or []
     rows = []
     for spec in specs:
         result = results.get(spec.text)
@@ -225,6 +228,7 @@ def control_rows(
             "predicted": prediction.get("predicted_mean", float("nan")),
             "realized": prediction.get("realized_mean", float("nan")),
             "gap": prediction.get("gap_mean", float("nan")),
+            **_paired(returns, base_returns),
         }
         if timing is not None:
             row["call_ms"] = timing[spec.text]
@@ -233,10 +237,21 @@ def control_rows(
     return rows
 
 
+def _paired(returns: Sequence[float], base: Sequence[float]) -> dict[str, float]:
+    """Mean and standard error of the per-episode difference to the baseline's returns."""
+    count = min(len(returns), len(base))
+    if count < 2:
+        return {"diff_mean": float("nan"), "diff_sem": float("nan")}
+    diffs = [a - b for a, b in zip(returns[:count], base[:count], strict=True)]
+    mean = sum(diffs) / count
+    variance = sum((d - mean) ** 2 for d in diffs) / (count - 1)
+    return {"diff_mean": mean, "diff_sem": math.sqrt(variance / count)}
+
+
 def control_table(rows: Sequence[dict[str, Any]]) -> str:
     """The rows as a markdown table (missing results are shown as not run)."""
     timed = any("ms_ratio" in row for row in rows)
-    head = "| spec | return (± s.e.) | ms/action in episodes |"
+    head = "| spec | return (± s.e.) | − baseline, paired (± s.e.) | ms/action in episodes |"
     head += " ms/call, one process | × baseline |" if timed else ""
     head += " predicted H-step | real H-step | gap |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -247,7 +262,7 @@ def control_table(rows: Sequence[dict[str, Any]]) -> str:
             continue
         line = (
             f"| `{row['spec']}` | {row['return_mean']:.1f} ± {row['return_sem']:.1f} "
-            f"| {row['episode_ms']:.1f} |"
+            f"| {row['diff_mean']:+.1f} ± {row['diff_sem']:.1f} | {row['episode_ms']:.1f} |"
         )
         if timed:
             line += f" {row['call_ms']:.1f} | {row['ms_ratio']:.2f} |"
