@@ -30,7 +30,15 @@ def test_debug_preset_end_to_end(tmp_path):
     run = tmp_path / "run"
     train_cli.main(["--preset", "debug", "--run-dir", str(run)])
     state = json.loads((run / "state.json").read_text())
-    assert state == {"episodes": 4, "frames": 80, "updates": 9, "pending_updates": 0}
+    assert state == {
+        "episodes": 4,
+        "frames": 80,
+        "updates": 9,
+        "pending_updates": 0,
+        "evaluations": 2,
+        "pending_eval": False,
+        "log_sizes": {},
+    }
     assert config_from_dict(json.loads((run / "config.json").read_text())) == DEBUG
     scalars = run / "logs" / "scalars"
     losses = (scalars / "train" / "loss.csv").read_text().splitlines()
@@ -329,3 +337,61 @@ def test_resume_refuses_a_damaged_checkpoint_and_an_unreadable_newer_one(tmp_pat
     shutil.rmtree(latest)  # the user's way out: the previous checkpoint resumes
     resumed = train(more, run, resume=True)
     assert resumed.state.episodes == 6
+
+
+def _csv_rows(run) -> dict[str, list[str]]:
+    """Each scalar file's steps (the first column), by file name."""
+    return {
+        str(path.relative_to(run)): [line.split(",")[0] for line in path.read_text().splitlines()]
+        for path in sorted((run / "logs").rglob("*.csv"))
+    }
+
+
+def test_a_kill_between_checkpoints_leaves_no_duplicate_and_no_skipped_work(tmp_path, monkeypatch):
+    reference = train(DEBUG, tmp_path / "uninterrupted")
+    save = RunCheckpointer.save
+
+    def die_before_the_third_checkpoint(self, state, *args):
+        if state.episodes == 3:
+            raise Killed  # after episode 3 was recorded and logged, before its checkpoint
+        return save(self, state, *args)
+
+    monkeypatch.setattr(RunCheckpointer, "save", die_before_the_third_checkpoint)
+    with pytest.raises(Killed):
+        train(DEBUG, tmp_path / "killed")
+    monkeypatch.setattr(RunCheckpointer, "save", save)
+    run = tmp_path / "killed"
+    # The last checkpoint is episode 2's: the evaluation due after it had run.
+    assert (run / "episodes" / "killed" / "episode_000002.mcap").exists()
+    resumed = train(DEBUG, run, resume=True)
+    assert resumed.state.episodes == 4 and resumed.state.evaluations == 2
+    assert resumed.state.updates == reference.state.updates
+    listed = sorted(p.name for p in (run / "episodes" / "killed").glob("*.mcap"))
+    assert listed == [f"episode_{i:06d}.mcap" for i in range(4)] + [
+        "eval_000000.mcap",
+        "eval_000001.mcap",
+    ]
+    aside = sorted(p.name for p in (run / "episodes" / "killed").glob("*.after-checkpoint"))
+    assert aside == ["episode_000002.mcap.after-checkpoint", "eval_000000.mcap.after-checkpoint"]
+    reference_rows = _csv_rows(tmp_path / "uninterrupted")
+    assert _csv_rows(run) == reference_rows  # the same rows at the same steps, none twice
+    assert list((run / "logs").rglob("*.csv.after-checkpoint"))  # the cut rows, kept
+
+
+def test_an_evaluation_due_after_a_checkpoint_runs_after_a_kill_there(tmp_path, monkeypatch):
+    save = RunCheckpointer.save
+
+    def save_then_die(self, state, *args):
+        path = save(self, state, *args)
+        if state.episodes == 2:  # an evaluation is due after episode 2's updates
+            raise Killed
+        return path
+
+    monkeypatch.setattr(RunCheckpointer, "save", save_then_die)
+    with pytest.raises(Killed):
+        train(DEBUG, tmp_path / "killed")
+    monkeypatch.setattr(RunCheckpointer, "save", save)
+    resumed = train(DEBUG, tmp_path / "killed", resume=True)
+    assert resumed.state.evaluations == 2  # after episodes 2 and 4
+    steps = _csv_rows(tmp_path / "killed")["logs/scalars/eval/return_mean.csv"]
+    assert steps == ["40", "80"]

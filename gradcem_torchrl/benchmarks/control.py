@@ -335,5 +335,5 @@ def plot_prediction(
     for ax in list(axes.flat)[len(shown) :]:
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=90)
     plt.close(fig)

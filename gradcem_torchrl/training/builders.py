@@ -123,9 +123,13 @@ def build_collector(
     )
 
 
+LOG_FOLDER = "logs"
+"""The run folder's CSV scalar logs (TorchRL's ``CSVLogger`` experiment name)."""
+
+
 def build_loggers(config: LogConfig, run_dir: Path) -> list[Logger]:
     """CSV always; TensorBoard when asked (with a clear error if it is not installed)."""
-    loggers: list[Logger] = [CSVLogger("logs", log_dir=str(run_dir))]
+    loggers: list[Logger] = [CSVLogger(LOG_FOLDER, log_dir=str(run_dir))]
     if config.tensorboard:
         try:
             loggers.append(TensorboardLogger("tensorboard", log_dir=str(run_dir)))
@@ -160,4 +164,5 @@ def build_checkpointer(
         config.to_dict(),
         keep_last=config.checkpoint.keep_last,
         include_buffer=keep,
+        logs=run_dir / LOG_FOLDER,
     )

@@ -108,8 +108,15 @@ class TrainState:
     """Gradient updates done."""
     pending_updates: int = 0
     """Updates owed for the last collected batch (a checkpoint sits between the two)."""
+    evaluations: int = 0
+    """Evaluations done."""
+    pending_eval: bool = False
+    """An evaluation is due after the owed updates (a checkpoint sits before it)."""
+    log_sizes: dict[str, int] = dataclasses.field(default_factory=dict)
+    """Bytes of each scalar log file (relative to the run's log folder) when the checkpoint
+    was written: a resume cuts what came after, which the resumed run writes again."""
 
-    def as_dict(self) -> dict[str, int]:
+    def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
@@ -127,6 +134,8 @@ class RunCheckpointer:
     Keyword Args:
         keep_last (int): checkpoints kept. Defaults to ``2``.
         include_buffer (bool): save the replay buffer. Defaults to ``True``.
+        logs (Path, optional): the run's scalar log folder; the size of every ``.csv`` in it
+            goes into the checkpoint's ``state.log_sizes``.
     """
 
     def __init__(
@@ -136,8 +145,10 @@ class RunCheckpointer:
         *,
         keep_last: int = 2,
         include_buffer: bool = True,
+        logs: Path | None = None,
     ) -> None:
         self.rotation = CheckpointRotation(directory, keep_last=keep_last)
+        self.logs = logs
         self.config = json.loads(json.dumps(config))  # as it reads back (tuples → lists)
         self.include_buffer = include_buffer
 
@@ -168,7 +179,8 @@ class RunCheckpointer:
         buffer: ReplayBuffer | None,
     ) -> Path:
         """Writes a checkpoint at ``state.frames`` and prunes old ones; returns its path."""
-        checkpoint = self._checkpoint(model, optimizer, buffer, state.as_dict(), self.config)
+        counters = {**state.as_dict(), "log_sizes": log_sizes(self.logs)}
+        checkpoint = self._checkpoint(model, optimizer, buffer, counters, self.config)
         path = self.rotation.save(checkpoint, step=state.frames)
         write_checksums(path)
         return path
@@ -222,6 +234,13 @@ class RunCheckpointer:
         config: dict[str, Any] = {}
         self._checkpoint(model, optimizer, buffer, state, config).load(path)
         return TrainState(**state)
+
+
+def log_sizes(folder: Path | None) -> dict[str, int]:
+    """Bytes of every ``.csv`` under ``folder`` (by relative path); empty without one."""
+    if folder is None or not folder.is_dir():
+        return {}
+    return {str(p.relative_to(folder)): p.stat().st_size for p in sorted(folder.rglob("*.csv"))}
 
 
 def _step(path: Path, prefix: str) -> int:

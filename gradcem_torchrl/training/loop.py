@@ -154,16 +154,21 @@ class Trainer:
         self.log({k: v for k, v in metrics.items() if v == v})  # NaN: nothing measured
 
     def run(self) -> TrainState:
-        """Finishes updates owed by a checkpoint, then collects and trains to the end."""
+        """Finishes the updates and evaluation owed by a checkpoint, then collects and trains
+        to the end."""
         self.update(self.state.pending_updates)
+        self._evaluate_if_pending()
         started = time.perf_counter()
         for batch in self.collector:
             self.store(batch, time.perf_counter() - started)
             if self.state.episodes >= self.settings.seed_episodes:
                 self.state.pending_updates = self.settings.updates_per_batch
+            self.state.pending_eval = self.evaluator is not None and self._due(
+                self.settings.eval_every_episodes
+            )
             self._maybe_checkpoint()
             self.update(self.state.pending_updates)
-            self._maybe_evaluate()
+            self._evaluate_if_pending()
             if self.on_batch is not None:
                 self.on_batch(batch, self.state)
             started = time.perf_counter()
@@ -181,9 +186,11 @@ class Trainer:
     def _save(self) -> None:
         self.checkpointer.save(self.state, self.model, self.optimizer, self.buffer)
 
-    def _maybe_evaluate(self) -> None:
-        if self.evaluator is None or not self._due(self.settings.eval_every_episodes):
+    def _evaluate_if_pending(self) -> None:
+        if self.evaluator is None or not self.state.pending_eval:
             return
         with torch.no_grad():
             metrics = self.evaluator()
         self.log({f"eval/{k}": v for k, v in metrics.items()})
+        self.state.evaluations += 1
+        self.state.pending_eval = False

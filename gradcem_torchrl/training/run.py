@@ -10,16 +10,18 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from uuid import uuid4
 
 import torch
 from tqdm import tqdm
 
-from gradcem_torchrl.logging import CollectorRecorder, RunInfo
+from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo, episode_path
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.loop import LoopSettings, Trainer
+from gradcem_torchrl.training.rewind import rewind_episode_files, rewind_logs
 from gradcem_torchrl.world_model import PlaNetLoss, PlaNetPolicy, PlaNetWorldModel
 
 __all__ = ["Agent", "build_agent", "loop_settings", "train"]
@@ -64,7 +66,8 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     torch.manual_seed(config.seed)
     agent = build_agent(config)
     buffers = run_dir / "buffer"
-    session = buffers / f"session-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    # Unique per process and call: a resume in the same second must not meet the old files.
+    session = buffers / f"session-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{uuid4().hex[:8]}"
     buffer = builders.build_replay_buffer(config.replay, session)
     optimizer = builders.build_optimizer(config.optim, agent.model)
     checkpointer = builders.build_checkpointer(config, run_dir)
@@ -85,14 +88,18 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         episodes=config.collect.total_episodes - state.episodes,
         random=max(config.collect.seed_episodes - state.episodes, 0),
     )
+    record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
     if resume:  # last: it restores the global RNG too
         state = checkpointer.load_latest(agent.model, optimizer, buffer)
         _remove_stale_buffers(buffers, keep=session)
-    record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
+        _rewind(run_dir, record, info, state, config)
+    starts = _recorder_starts(state, config) if resume else (None, None)
     with contextlib.ExitStack() as stack:
         stack.callback(collector.shutdown)
-        episodes = stack.enter_context(CollectorRecorder(record, info))
-        evaluations = stack.enter_context(CollectorRecorder(record, info, prefix="eval"))
+        episodes = stack.enter_context(CollectorRecorder(record, info, start_index=starts[0]))
+        evaluations = stack.enter_context(
+            CollectorRecorder(record, info, prefix="eval", start_index=starts[1])
+        )
         trainer = Trainer(
             collector=collector,
             buffer=buffer,
@@ -112,6 +119,22 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         trainer.run()
     (run_dir / "state.json").write_text(json.dumps(trainer.state.as_dict()))
     return trainer
+
+
+def _recorder_starts(state: TrainState, config: TrainConfig) -> tuple[int, int]:
+    """The first episode and evaluation file indices after the checkpoint ``state``."""
+    return state.episodes, state.evaluations * config.eval.episodes
+
+
+def _rewind(
+    run_dir: Path, record: RecorderConfig, info: RunInfo, state: TrainState, config: TrainConfig
+) -> None:
+    """Moves aside the files the killed run wrote after its checkpoint (see ``rewind``)."""
+    folder = episode_path(record.folder, info.run_id, 0).parent
+    first_episode, first_eval = _recorder_starts(state, config)
+    rewind_episode_files(folder, "episode", first_episode)
+    rewind_episode_files(folder, "eval", first_eval)
+    rewind_logs(run_dir / builders.LOG_FOLDER, state.log_sizes)
 
 
 def _run_info(config: TrainConfig, run_dir: Path) -> RunInfo:
