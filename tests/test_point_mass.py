@@ -325,3 +325,24 @@ def test_render_writes_png(tmp_path, dims: int) -> None:
     fig, ax = render_point_mass(env, groups)
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["cem", "grad"]
     assert save_figure(fig, tmp_path / "groups.png").stat().st_size > 5000
+
+
+def test_a_bad_state_is_an_error_naming_the_key():
+
+    env = PointMassEnv.single_obstacle(dims=3)
+    state = env.reset(TensorDict(batch_size=[2]))
+    actions = torch.zeros(2, 4, 5, 3)
+    with pytest.raises(KeyError, match="lacks 'velocity'"):
+        env.rollout_returns(state.exclude("velocity"), actions)
+    wrong = TensorDict(
+        {
+            "position": torch.zeros(2, 2),
+            "velocity": state["velocity"],
+            "step_count": state["step_count"],
+        },
+        [2],
+    )
+    with pytest.raises(ValueError, match=r"'position' must have shape \[2, 3\]"):
+        env.rollout_returns(wrong, actions)
+    with pytest.raises(ValueError, match=r"'position' must have shape \[2, 3\]"):
+        env.step(wrong.set("action", torch.zeros(2, 3)))

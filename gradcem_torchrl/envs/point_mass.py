@@ -234,11 +234,15 @@ class PointMassEnv(EnvBase):
         return position, velocity, step_count, reward
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        position, velocity, step_count = self._state(tensordict)
+        action = tensordict.get("action", None)
+        if action is None or action.shape[-1:] != (self.dims,):
+            raise ValueError(
+                f"PointMassEnv needs an 'action' of last dim {self.dims}, got "
+                f"{None if action is None else list(action.shape)}."
+            )
         position, velocity, step_count, reward = self.step_dynamics(
-            tensordict.get("position"),
-            tensordict.get("velocity"),
-            tensordict.get("step_count"),
-            tensordict.get("action"),
+            position, velocity, step_count, action
         )
         truncated = step_count >= self.horizon
         return TensorDict(
@@ -297,8 +301,27 @@ class PointMassEnv(EnvBase):
             )
         if actions.shape[-1] != self.dims:
             raise ValueError(f"actions' last dim must be dims={self.dims}, got {actions.shape[-1]}")
-        keys = ("position", "velocity", "step_count")
-        return tuple(tensordict.get(key).unsqueeze(-2) for key in keys)  # type: ignore[return-value]
+        return tuple(value.unsqueeze(-2) for value in self._state(tensordict))  # type: ignore[return-value]
+
+    def _state(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``position``, ``velocity``, ``step_count``, checked: a clear error, never a broadcast."""
+        batch = tuple(tensordict.batch_size)
+        expected = {"position": (self.dims,), "velocity": (self.dims,), "step_count": (1,)}
+        values = []
+        for key, tail in expected.items():
+            value = tensordict.get(key, None)
+            if value is None:
+                raise KeyError(
+                    f"PointMassEnv's state lacks {key!r}: a start state needs 'position', "
+                    "'velocity' and 'step_count' (env.reset() gives one)."
+                )
+            if tuple(value.shape) != (*batch, *tail):
+                raise ValueError(
+                    f"PointMassEnv's {key!r} must have shape {[*batch, *tail]} for batch "
+                    f"{list(batch)}, got {list(value.shape)}."
+                )
+            values.append(value)
+        return values[0], values[1], values[2]
 
     def rollout_returns(self, tensordict: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Total reward of ``G`` candidate action sequences from the state in ``tensordict``.
