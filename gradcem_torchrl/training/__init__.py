@@ -1,5 +1,6 @@
 """Training pipelines on top of TorchRL collectors, replay buffers and checkpoints."""
 
+from gradcem_torchrl.training.agent import Agent, build_agent
 from gradcem_torchrl.training.checkpointing import (
     CheckpointMismatchError,
     RunCheckpointer,
@@ -8,7 +9,7 @@ from gradcem_torchrl.training.checkpointing import (
 from gradcem_torchrl.training.config import PRESETS, TrainConfig, config_from_dict
 from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.loop import LoopSettings, Trainer
-from gradcem_torchrl.training.run import Agent, build_agent, train
+from gradcem_torchrl.training.run import train
 
 __all__ = [
     "PRESETS",

@@ -9,9 +9,9 @@ from typing import Any
 from torchrl.checkpoint import Checkpoint, CheckpointRotation
 
 from gradcem_torchrl.planners import PlannerConfig
+from gradcem_torchrl.training.agent import Agent, build_agent
 from gradcem_torchrl.training.checkpointing import verify_checksums, write_checksums
 from gradcem_torchrl.training.config import TrainConfig, config_from_dict
-from gradcem_torchrl.training.run import Agent, build_agent
 
 __all__ = ["export_checkpoint", "find_checkpoint", "load_agent", "load_config"]
 

@@ -9,10 +9,10 @@ from torchrl.data import SliceSampler
 
 from gradcem_torchrl.logging import episodes_to_replay_buffer
 from gradcem_torchrl.training import builders
+from gradcem_torchrl.training.agent import build_agent, loop_settings
 from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.loop import Trainer
-from gradcem_torchrl.training.run import build_agent, loop_settings
 from gradcem_torchrl.world_model import PlaNetLoss
 
 __all__ = ["train_offline"]
