@@ -154,13 +154,15 @@ def optimize_sequences(
 
     Returns:
         a TensorDict of batch ``[*batch]`` with ``action_sequence`` ``[*batch, H, A]`` (the best
-        evaluated sequence), ``return`` ``[*batch]`` (its return), ``mean`` and ``std``
+        evaluated sequence, or with ``act_on="final"`` the authors' choice), ``return``
+        ``[*batch]`` (its return under the objective), ``mean`` and ``std``
         ``[*batch, H, A]`` (the final distribution; for Grad, the mean is the acted sequence),
         and ``iteration_best_return`` / ``iteration_mean_return`` ``[*batch, T]``.
 
     Raises:
-        FloatingPointError: when the objective returned NaN; NaNs are counted on the device
-            and reported once the search is over, so that a GPU never waits for the host.
+        FloatingPointError: when the objective returned NaN, its action-gradient was NaN or
+            infinite, or every return was -inf; these are counted on the device and reported
+            once the search is over, so that a GPU never waits for the host.
         NonDifferentiableObjectiveError: when gradient steps are asked of an objective that
             does not depend differentiably on the actions.
 
