@@ -346,3 +346,19 @@ def test_a_bad_state_is_an_error_naming_the_key():
         env.rollout_returns(wrong, actions)
     with pytest.raises(ValueError, match=r"'position' must have shape \[2, 3\]"):
         env.step(wrong.set("action", torch.zeros(2, 3)))
+
+
+def test_semi_implicit_euler_in_closed_form():
+    # Dims >= 2 feel no obstacle: with a constant action the velocity after n steps is
+    # n·dt·tanh(a) and the position dt²·tanh(a)·n(n+1)/2 (explicit Euler: n(n-1)/2).
+    env = PointMassEnv.single_obstacle(dims=3, horizon=50)
+    state = env.reset(TensorDict(batch_size=[1]))
+    action = torch.tensor([[0.0, 0.0, 0.7]])
+    steps = 20
+    rollout = env.rollout(steps, actions=[action] * steps, auto_reset=False, tensordict=state)
+    dt, force = 2.5 / 50, torch.tanh(torch.tensor(0.7))
+    n = torch.arange(1, steps + 1, dtype=torch.float32)
+    torch.testing.assert_close(rollout["next", "velocity"][0, :, 2], n * dt * force)
+    torch.testing.assert_close(
+        rollout["next", "position"][0, :, 2], dt**2 * force * n * (n + 1) / 2
+    )
