@@ -395,3 +395,38 @@ def test_an_evaluation_due_after_a_checkpoint_runs_after_a_kill_there(tmp_path, 
     assert resumed.state.evaluations == 2  # after episodes 2 and 4
     steps = _csv_rows(tmp_path / "killed")["logs/scalars/eval/return_mean.csv"]
     assert steps == ["40", "80"]
+
+
+def test_a_crash_mid_episode_keeps_the_steps_made_so_far(tmp_path, monkeypatch):
+    import warnings
+
+    from gradcem_torchrl.logging import read_episode_log
+    from gradcem_torchrl.world_model import PlaNetPolicy
+
+    forward, calls = PlaNetPolicy.forward, {"n": 0}
+
+    def crash_in_the_first_planned_episode(self, tensordict):
+        calls["n"] += 1
+        # Call 1 is the collector's dry run, the seed episodes act at random, calls 2-21 are
+        # the evaluation after them (kept whole), so call 28 is step 7 of episode 2.
+        if calls["n"] == 28:
+            raise Killed
+        return forward(self, tensordict)
+
+    monkeypatch.setattr(PlaNetPolicy, "forward", crash_in_the_first_planned_episode)
+    config = dataclasses.replace(DEBUG, record=dataclasses.replace(DEBUG.record, flush_every=2))
+    with pytest.raises(Killed):
+        train(config, tmp_path / "run")
+    folder = tmp_path / "run" / "episodes" / "run"
+    names = sorted(p.name for p in folder.iterdir())
+    assert names == [
+        "episode_000000.mcap",
+        "episode_000001.mcap",
+        "episode_000002.mcap.part",
+        "eval_000000.mcap",
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        log = read_episode_log(folder / "episode_000002.mcap.part")
+    assert log.steps == 6  # every step the env made before the crash
+    assert log.data["planner", "action_sequence"].shape == (6, 4, 1)

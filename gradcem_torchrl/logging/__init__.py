@@ -40,6 +40,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "read_episode_log": "gradcem_torchrl.logging.reader",
         "read_episodes": "gradcem_torchrl.logging.reader",
         "CollectorRecorder": "gradcem_torchrl.logging.recorder",
+        "RecordSteps": "gradcem_torchrl.logging.transform",
         "RecoveryReport": "gradcem_torchrl.logging.recover",
         "recover_episode": "gradcem_torchrl.logging.recover",
         "EpisodeSummary": "gradcem_torchrl.logging.summary",

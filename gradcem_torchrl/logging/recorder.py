@@ -103,7 +103,10 @@ class CollectorRecorder(CloseOrAbort):
             return []
         if batch.batch_dims == 0:
             batch = batch.unsqueeze(0)
-        if self._layout is None:
+        if self._layout is None or not self._open:
+            # Between episodes the recorded entries may change (random seed episodes carry
+            # no planner diagnostics, planned ones do): each episode gets the layout of its
+            # first step.
             self._layout = StepLayout(self.config, batch, batch_dims=batch.batch_dims)
         steps = batch.batch_size[-1]
         rows = batch.numel() // steps

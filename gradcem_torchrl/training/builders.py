@@ -14,7 +14,8 @@ from torchrl.modules.planners import MPCPlannerBase
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 
 from gradcem_torchrl.envs import EnvConfig, make_env
-from gradcem_torchrl.logging import RecorderConfig
+from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig
+from gradcem_torchrl.logging.transform import RecordSteps
 from gradcem_torchrl.planners import PlannerConfig, make_planner
 from gradcem_torchrl.training.checkpointing import RunCheckpointer
 from gradcem_torchrl.training.config import LogConfig, OptimConfig, ReplayConfig, TrainConfig
@@ -52,12 +53,21 @@ def resolve_device(name: str | None) -> torch.device:
     return torch.device(name)
 
 
-def build_env(config: EnvConfig, policy: PlaNetPolicy, *, seed: int) -> TransformedEnv:
-    """The real environment, with the policy's belief carried from step to step."""
+def build_env(
+    config: EnvConfig,
+    policy: PlaNetPolicy,
+    *,
+    seed: int,
+    recorder: CollectorRecorder | None = None,
+) -> TransformedEnv:
+    """The real environment, with the policy's belief carried from step to step, and every
+    step written to ``recorder``'s episode files as it is made (when given)."""
     env = make_env(dataclasses.replace(config, seed=seed))
     if not isinstance(env, TransformedEnv):
         env = TransformedEnv(env)
     env.append_transform(policy.make_tensordict_primer())
+    if recorder is not None:
+        env.append_transform(RecordSteps(recorder))
     return env
 
 

@@ -57,27 +57,32 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             f"{config.collect.total_episodes})."
         )
     (run_dir / "config.json").write_text(config.to_json())
-    env = builders.build_env(config.env, agent.policy, seed=config.seed + state.episodes)
-    eval_env = builders.build_env(config.env, agent.policy, seed=config.seed + 10_000)
-    collector = builders.build_collector(
-        env,
-        agent.policy,
-        config,
-        episodes=config.collect.total_episodes - state.episodes,
-        random=max(config.collect.seed_episodes - state.episodes, 0),
-    )
     record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
-    if resume:  # last: it restores the global RNG too
-        state = checkpointer.load_latest(agent.model, optimizer, buffer)
-        _remove_stale_buffers(buffers, keep=session)
+    if resume:
         _rewind(run_dir, record, info, state, config)
     starts = _recorder_starts(state, config) if resume else (None, None)
     with contextlib.ExitStack() as stack:
-        stack.callback(collector.shutdown)
+        # Steps are recorded by the env as they are made (a crash keeps the flushed ones).
         episodes = stack.enter_context(CollectorRecorder(record, info, start_index=starts[0]))
         evaluations = stack.enter_context(
             CollectorRecorder(record, info, prefix="eval", start_index=starts[1])
         )
+        seed = config.seed + state.episodes
+        env = builders.build_env(config.env, agent.policy, seed=seed, recorder=episodes)
+        eval_env = builders.build_env(
+            config.env, agent.policy, seed=config.seed + 10_000, recorder=evaluations
+        )
+        collector = builders.build_collector(
+            env,
+            agent.policy,
+            config,
+            episodes=config.collect.total_episodes - state.episodes,
+            random=max(config.collect.seed_episodes - state.episodes, 0),
+        )
+        stack.callback(collector.shutdown)
+        if resume:  # last: it restores the global RNG too
+            state = checkpointer.load_latest(agent.model, optimizer, buffer)
+            _remove_stale_buffers(buffers, keep=session)
         trainer = Trainer(
             collector=collector,
             buffer=buffer,
@@ -89,10 +94,9 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             state=state,
             store_keys=builders.replay_keys(agent.model.config),
             checkpointer=checkpointer,
-            evaluator=lambda: _evaluate(agent, eval_env, config, evaluations),
+            evaluator=lambda: _evaluate(agent, eval_env, config),
             on_batch=_progress(config, state),
             collect_metrics=lambda: {"collect/planning_ms": agent.policy.pop_planning_ms()},
-            recorder=episodes,
         )
         trainer.run()
     (run_dir / "state.json").write_text(json.dumps(trainer.state.as_dict()))
@@ -134,14 +138,11 @@ def _remove_stale_buffers(folder: Path, keep: Path) -> None:
             shutil.rmtree(stale)
 
 
-def _evaluate(
-    agent: Agent, env, config: TrainConfig, recorder: CollectorRecorder
-) -> dict[str, float]:
+def _evaluate(agent: Agent, env, config: TrainConfig) -> dict[str, float]:
+    """Deterministic episodes in ``env`` (which records them, step by step)."""
     steps = builders.episode_steps(config.env)
-    metrics, rollouts = evaluate(agent.policy, env, episodes=config.eval.episodes, max_steps=steps)
+    metrics, _ = evaluate(agent.policy, env, episodes=config.eval.episodes, max_steps=steps)
     agent.policy.pop_planning_ms()  # evaluation's planning is reported as eval/planning_ms
-    for rollout in rollouts:
-        recorder.record(rollout)
     return metrics
 
 

@@ -1,0 +1,63 @@
+"""Recording where the steps are made: an environment transform that logs every step.
+
+Appended last to a real environment, :class:`RecordSteps` hands each step to a
+:class:`~gradcem_torchrl.logging.CollectorRecorder` as it happens, instead of each finished
+collector batch. A crash then loses at most the steps since the last flush of the episode
+in progress (``RecorderConfig.flush_every``), not the whole episode.
+"""
+
+from __future__ import annotations
+
+from tensordict import TensorDictBase
+from torchrl.envs.transforms import Transform
+
+from gradcem_torchrl.logging.recorder import CollectorRecorder
+
+__all__ = ["RecordSteps"]
+
+
+class RecordSteps(Transform):
+    """Writes every ``env.step`` to episode files through ``recorder``.
+
+    Each environment row (batch entry) is one trajectory: its episode file opens at its
+    first step and closes at its ``done`` step; the next episode of that row gets the next
+    file. The step's action and the policy's outputs (planner diagnostics) are taken from
+    the input tensordict, the observations from both sides of the step.
+
+    Args:
+        recorder (CollectorRecorder): where the steps go; its owner closes it (episodes
+            still open are then closed without ``done``, or aborted as ``.part``).
+
+    Examples:
+        >>> import tempfile
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs import TransformedEnv
+        >>> from gradcem_torchrl.envs import PointMassEnv
+        >>> from gradcem_torchrl.logging import RecorderConfig, RunInfo, read_episode
+        >>> env = PointMassEnv.single_obstacle(dims=2, horizon=5)
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     config = RecorderConfig(folder=tmp, observation_keys=("position",))
+        ...     with CollectorRecorder(config, RunInfo("run")) as recorder:
+        ...         recorded = TransformedEnv(env, RecordSteps(recorder))
+        ...         _ = recorded.rollout(5, break_when_any_done=False)
+        ...     [path.name for path in recorder.closed], read_episode(recorder.closed[0]).shape
+        (['episode_000000.mcap'], torch.Size([5]))
+    """
+
+    def __init__(self, recorder: CollectorRecorder) -> None:
+        super().__init__()
+        self.recorder = recorder
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        step = tensordict.exclude("next")
+        step.set("next", next_tensordict)
+        self.recorder.record(step.unsqueeze(-1))  # [*batch, 1]: one step per row
+        return next_tensordict
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return tensordict_reset
