@@ -15,6 +15,7 @@ from gradcem_torchrl.training import (
     PRESETS,
     CheckpointMismatchError,
     RunCheckpointer,
+    TrainState,
     build_agent,
     config_from_dict,
     train,
@@ -107,12 +108,7 @@ def test_checkpoint_round_trip_restores_parameters(tmp_path):
 def test_checkpoint_of_another_config_is_refused_and_changes_nothing(tmp_path):
     agent = build_agent(DEBUG)
     optimizer = torch.optim.Adam(agent.model.parameters())
-    RunCheckpointer(tmp_path, DEBUG.to_dict()).save(
-        __import__("gradcem_torchrl.training", fromlist=["TrainState"]).TrainState(),
-        agent.model,
-        optimizer,
-        None,
-    )
+    RunCheckpointer(tmp_path, DEBUG.to_dict()).save(TrainState(), agent.model, optimizer, None)
     bigger = dataclasses.replace(DEBUG, model=dataclasses.replace(DEBUG.model, belief_size=32))
     target = build_agent(bigger)
     before = [p.clone() for p in target.model.parameters()]
@@ -121,6 +117,40 @@ def test_checkpoint_of_another_config_is_refused_and_changes_nothing(tmp_path):
             target.model, torch.optim.Adam(target.model.parameters()), None
         )
     assert all(torch.equal(a, b) for a, b in zip(before, target.model.parameters(), strict=True))
+
+
+@pytest.mark.parametrize(
+    ("section", "change"),
+    [
+        ("env", lambda c: dataclasses.replace(c, env=dataclasses.replace(c.env, action_repeat=2))),
+        (
+            "model",
+            lambda c: dataclasses.replace(c, model=dataclasses.replace(c.model, state_size=5)),
+        ),
+        (
+            "replay",
+            lambda c: dataclasses.replace(
+                c, replay=dataclasses.replace(c.replay, sequence_length=6)
+            ),
+        ),
+        ("optim", lambda c: dataclasses.replace(c, optim=dataclasses.replace(c.optim, lr=5e-4))),
+        ("seed", lambda c: dataclasses.replace(c, seed=1)),
+    ],
+)
+def test_resume_refuses_a_checkpoint_that_differs_in_each_section(tmp_path, section, change):
+    agent = build_agent(DEBUG)
+    RunCheckpointer(tmp_path, DEBUG.to_dict()).save(
+        TrainState(), agent.model, torch.optim.Adam(agent.model.parameters()), None
+    )
+    with pytest.raises(CheckpointMismatchError, match=f"differs in: {section}\\)"):
+        RunCheckpointer(tmp_path, change(DEBUG).to_dict()).read_state()
+    # Sections a resumed run may change (planner, episode budget, logging) are accepted.
+    free = dataclasses.replace(
+        DEBUG,
+        planner=dataclasses.replace(DEBUG.planner, name="cem"),
+        collect=dataclasses.replace(DEBUG.collect, total_episodes=9),
+    )
+    assert RunCheckpointer(tmp_path, free.to_dict()).read_state() == TrainState()
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
@@ -285,6 +315,10 @@ def test_exported_checkpoint_is_small_and_evaluates(tmp_path):
     out = export.main([str(tmp_path / "run"), str(tmp_path / "shipped")])
     components = sorted(p.name.split("-", 1)[1] for p in (out / "components").iterdir())
     assert components == ["config", "model", "state"]
+    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    full = max(tmp_path.glob("run/checkpoints/checkpoint-*"))
+    assert size < sum(p.stat().st_size for p in full.rglob("*") if p.is_file()) / 2
+    assert size < 200_000  # the debug model, its config and counters: no optimiser, no buffer
     result = evaluate_cli.main([str(out), "--episodes", "1"])
     assert result["checkpoint"] == str(out)
     with pytest.raises(SystemExit, match="exists"):
