@@ -36,7 +36,6 @@ def test_contract(name, batch, env_cls):
     assert set(out.keys()) == {"position", "other", "action"}
     for key in ("position", "other"):
         assert torch.equal(out[key], before[key])
-    assert all(p.grad is None for p in planner.parameters())
 
 
 def test_planner_improves_over_its_first_iteration(direct_env):

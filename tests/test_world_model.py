@@ -175,6 +175,39 @@ def test_exploration_noise_only_under_random_exploration():
     assert not torch.equal(actions[ExplorationType.RANDOM], planned)
 
 
+def test_exploration_noise_has_the_configured_scale():
+    model = vector_model()
+    # Wide bounds: the policy's clamp never cuts the noise, so its whole distribution shows.
+    env = LatentImaginationEnv(model, Bounded(-10.0, 10.0, (3,)))
+    planner = CEMPlanner(env, 4, 2, 8, 2, warm_start=False)
+    policy = PlaNetPolicy(model, planner, exploration_noise=0.3)
+    td = TensorDict({"observation": torch.zeros(3), "belief": torch.zeros(16)}, [])
+    noise = []
+    for seed in range(150):
+        actions = {}
+        for kind in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
+            torch.manual_seed(seed)  # the same plan both times: the difference is the noise
+            with set_exploration_type(kind):
+                actions[kind] = policy(td.clone())["action"]
+        noise.append(actions[ExplorationType.RANDOM] - actions[ExplorationType.DETERMINISTIC])
+    noise = torch.cat(noise)  # 450 draws
+    assert abs(float(noise.std()) - 0.3) < 0.04 and abs(float(noise.mean())) < 0.04
+
+
+def test_gradient_planning_through_the_world_model_leaves_its_parameters_untouched():
+    from gradcem_torchrl import GradCEMPlanner
+
+    model = vector_model()
+    before = [p.detach().clone() for p in model.parameters()]
+    planner = GradCEMPlanner(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,))), 4, 3, 8, 2)
+    latent = TensorDict({"state": torch.zeros(2, 6), "belief": torch.zeros(2, 16)}, [2])
+    with torch.no_grad():  # as in a collector
+        planner(latent)
+    parameters = list(model.parameters())
+    assert parameters and all(p.grad is None for p in parameters)
+    assert all(torch.equal(a, b) for a, b in zip(before, parameters, strict=True))
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
