@@ -225,3 +225,35 @@ def test_bad_world_model_configs(kwargs, message):
 def test_vector_model_needs_its_observation_size():
     with pytest.raises(ValueError, match="observation_dim"):
         PlaNetWorldModel(WorldModelConfig("vector"))
+
+
+def test_planet_loss_against_a_hand_computed_value(monkeypatch):
+    from gradcem_torchrl.world_model import PlaNetLoss
+
+    model = vector_model(obs_dim=2, action_dim=1)
+    config = model.config
+    observed = TensorDict(
+        {
+            "next": {
+                # KL(N(0, 1) ‖ N(μ, 1)) = μ²/2 per state dim: 4.5 and 8 (above the free nats).
+                "posterior_mean": torch.zeros(1, 2, 1),
+                "posterior_std": torch.ones(1, 2, 1),
+                "prior_mean": torch.tensor([[[3.0], [4.0]]]),
+                "prior_std": torch.ones(1, 2, 1),
+                # Squared errors summed over the 2 observation dims: 1 + 4 = 5 and 0 + 9 = 9.
+                "observation": torch.zeros(1, 2, 2),
+                "reco_observation": torch.tensor([[[1.0, 2.0], [0.0, 3.0]]]),
+                "reward": torch.zeros(1, 2, 1),
+                "reward_prediction": torch.tensor([[[1.0], [-1.0]]]),
+            }
+        },
+        [1, 2],
+    )
+    monkeypatch.setattr(model, "observe", lambda batch: observed)
+    losses = PlaNetLoss(model)(TensorDict({}, [1, 2]))
+    assert config.free_nats < 4.5
+    assert float(losses["loss_kl"]) == pytest.approx((4.5 + 8.0) / 2)
+    assert float(losses["loss_reconstruction"]) == pytest.approx((5.0 + 9.0) / 2)
+    assert float(losses["loss_reward"]) == pytest.approx(1.0)
+    expected = config.kl_weight * 6.25 + 7.0 + config.reward_weight * 1.0
+    assert float(losses["loss"]) == pytest.approx(expected)
