@@ -61,20 +61,25 @@ class Killed(Exception):
     """Stands in for SIGKILL right after a checkpoint is written."""
 
 
-def test_resumed_run_makes_the_same_next_updates(tmp_path, monkeypatch):
-    reference = train(DEBUG, tmp_path / "uninterrupted")
+def kill_after_checkpoint(monkeypatch, run, *, episodes: int) -> None:
+    """Trains ``DEBUG`` in ``run`` and dies right after the checkpoint at ``episodes``."""
     save = RunCheckpointer.save
 
     def save_then_die(self, state, *args):
         path = save(self, state, *args)
-        if state.episodes == 3:
+        if state.episodes == episodes:
             raise Killed
         return path
 
     monkeypatch.setattr(RunCheckpointer, "save", save_then_die)
     with pytest.raises(Killed):
-        train(DEBUG, tmp_path / "killed")
+        train(DEBUG, run)
     monkeypatch.setattr(RunCheckpointer, "save", save)
+
+
+def test_resumed_run_makes_the_same_next_updates(tmp_path, monkeypatch):
+    reference = train(DEBUG, tmp_path / "uninterrupted")
+    kill_after_checkpoint(monkeypatch, tmp_path / "killed", episodes=3)
     resumed = train(DEBUG, tmp_path / "killed", resume=True)
     # Episode 3's checkpoint owed 3 updates: updates 4-6 of the uninterrupted run.
     assert resumed.history[:3] == reference.history[3:6]
@@ -413,18 +418,8 @@ def test_a_kill_between_checkpoints_leaves_no_duplicate_and_no_skipped_work(tmp_
 
 
 def test_an_evaluation_due_after_a_checkpoint_runs_after_a_kill_there(tmp_path, monkeypatch):
-    save = RunCheckpointer.save
-
-    def save_then_die(self, state, *args):
-        path = save(self, state, *args)
-        if state.episodes == 2:  # an evaluation is due after episode 2's updates
-            raise Killed
-        return path
-
-    monkeypatch.setattr(RunCheckpointer, "save", save_then_die)
-    with pytest.raises(Killed):
-        train(DEBUG, tmp_path / "killed")
-    monkeypatch.setattr(RunCheckpointer, "save", save)
+    # An evaluation is due after episode 2's updates, which the kill comes before.
+    kill_after_checkpoint(monkeypatch, tmp_path / "killed", episodes=2)
     resumed = train(DEBUG, tmp_path / "killed", resume=True)
     assert resumed.state.evaluations == 2  # after episodes 2 and 4
     steps = _csv_rows(tmp_path / "killed")["logs/scalars/eval/return_mean.csv"]
