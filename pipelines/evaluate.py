@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     source = find_checkpoint(args.checkpoint)
     config = load_config(source)
     planner = planner_from_args(config.planner, args)
-    config, agent = load_agent(source, planner=planner, device=args.device)
+    config, agent = load_agent(source, planner=planner, device=args.device, config=config)
     pixels = config.env.from_pixels or args.frames is not None  # frames need rendering
     env_config = dataclasses.replace(config.env, from_pixels=pixels)
     env = build_env(env_config, agent.policy, seed=args.seed)

@@ -19,6 +19,7 @@ from gradcem_torchrl.logging.transform import RecordSteps
 from gradcem_torchrl.planners import PlannerConfig, make_planner
 from gradcem_torchrl.training.checkpointing import RunCheckpointer
 from gradcem_torchrl.training.config import LogConfig, OptimConfig, ReplayConfig, TrainConfig
+from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.world_model import (
     LatentImaginationEnv,
     PlaNetPolicy,
@@ -133,13 +134,9 @@ def build_collector(
     )
 
 
-LOG_FOLDER = "logs"
-"""The run folder's CSV scalar logs (TorchRL's ``CSVLogger`` experiment name)."""
-
-
 def build_loggers(config: LogConfig, run_dir: Path) -> list[Logger]:
     """CSV always; TensorBoard when asked (with a clear error if it is not installed)."""
-    loggers: list[Logger] = [CSVLogger(LOG_FOLDER, log_dir=str(run_dir))]
+    loggers: list[Logger] = [CSVLogger(RunFolder.LOGS, log_dir=str(run_dir))]
     if config.tensorboard:
         try:
             loggers.append(TensorboardLogger("tensorboard", log_dir=str(run_dir)))
@@ -170,9 +167,9 @@ def build_checkpointer(
     """Rotated checkpoints under ``run_dir/checkpoints`` that carry the whole config."""
     keep = config.checkpoint.include_buffer if include_buffer is None else include_buffer
     return RunCheckpointer(
-        run_dir / "checkpoints",
+        RunFolder(run_dir).checkpoints,
         config.to_dict(),
         keep_last=config.checkpoint.keep_last,
         include_buffer=keep,
-        logs=run_dir / LOG_FOLDER,
+        logs=RunFolder(run_dir).logs,
     )

@@ -12,6 +12,7 @@ from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.training.agent import Agent, build_agent
 from gradcem_torchrl.training.checkpointing import verify_checksums, write_checksums
 from gradcem_torchrl.training.config import TrainConfig, config_from_dict
+from gradcem_torchrl.training.layout import RunFolder
 
 __all__ = ["export_checkpoint", "find_checkpoint", "load_agent", "load_config"]
 
@@ -23,7 +24,7 @@ def find_checkpoint(path: str | Path) -> Path:
         raise FileNotFoundError(f"No such checkpoint or run folder: {path}")
     if Checkpoint.is_checkpoint(path):
         return path
-    for folder in (path / "checkpoints", path):
+    for folder in (RunFolder(path).checkpoints, path):
         if folder.is_dir():
             latest = CheckpointRotation(folder, keep_last=1_000_000).latest()
             if latest is not None:
@@ -39,7 +40,11 @@ def load_config(path: str | Path) -> TrainConfig:
 
 
 def load_agent(
-    path: str | Path, *, planner: PlannerConfig | None = None, device: str | None = None
+    path: str | Path,
+    *,
+    planner: PlannerConfig | None = None,
+    device: str | None = None,
+    config: TrainConfig | None = None,
 ) -> tuple[TrainConfig, Agent]:
     """The configuration and trained world model of a checkpoint, with a planner.
 
@@ -47,11 +52,13 @@ def load_agent(
         path: a run folder, its ``checkpoints`` folder, or one checkpoint.
         planner: plan with this instead of the run's planner (e.g. another budget).
         device: where to load the model (default: the run's, else CUDA when available).
+        config: the checkpoint's configuration when the caller has read it already
+            (:func:`load_config`), so that it is not read twice.
     """
     source = find_checkpoint(path)
     if source.is_dir():
         verify_checksums(source, required=False)  # exports from before checksums have none
-    config = load_config(source)
+    config = load_config(source) if config is None else config
     overrides: dict[str, Any] = {"device": device} if device is not None else {}
     if planner is not None:
         overrides["planner"] = planner

@@ -12,6 +12,7 @@ from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import build_agent, loop_settings
 from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.config import TrainConfig
+from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
 from gradcem_torchrl.world_model import PlaNetLoss
 
@@ -51,7 +52,7 @@ def train_offline(
     )
     batch = config.replay.batch_sequences * config.replay.sequence_length
     buffer = episodes_to_replay_buffer(
-        episodes, run_dir / "buffer", sampler=sampler, batch_size=batch
+        episodes, RunFolder(run_dir).buffers, sampler=sampler, batch_size=batch
     )
     optimizer = builders.build_optimizer(config.optim, agent.model)
     # No buffer in the checkpoints: the buffer is the logs, converted again at will.

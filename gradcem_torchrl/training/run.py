@@ -20,6 +20,7 @@ from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
 from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.evaluation import evaluate
+from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
 from gradcem_torchrl.training.rewind import rewind_episode_files, rewind_logs
 from gradcem_torchrl.world_model import PlaNetLoss
@@ -35,7 +36,8 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             the two runs' checkpoints, logs and episodes would mix.
         ValueError: ``resume`` with a total of episodes the run has already collected.
     """
-    if not resume and (run_dir / "config.json").exists():
+    folder = RunFolder(run_dir)
+    if not resume and folder.holds_a_run():
         raise FileExistsError(
             f"{run_dir} already holds a training run: pass resume=True (--resume) to continue "
             "it, or choose another run folder."
@@ -43,7 +45,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     agent = build_agent(config)
-    buffers = run_dir / "buffer"
+    buffers = folder.buffers
     # Unique per process and call: a resume in the same second must not meet the old files.
     session = buffers / f"session-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{uuid4().hex[:8]}"
     buffer = builders.build_replay_buffer(config.replay, session)
@@ -56,7 +58,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             f"more than that in total (collect.total_episodes / --episodes, got "
             f"{config.collect.total_episodes})."
         )
-    (run_dir / "config.json").write_text(config.to_json())
+    folder.config_file.write_text(config.to_json())
     record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
     if resume:
         _rewind(run_dir, record, info, state, config)
@@ -99,7 +101,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             collect_metrics=lambda: {"collect/planning_ms": agent.policy.pop_planning_ms()},
         )
         trainer.run()
-    (run_dir / "state.json").write_text(json.dumps(trainer.state.as_dict()))
+    folder.state_file.write_text(json.dumps(trainer.state.as_dict()))
     return trainer
 
 
@@ -116,7 +118,7 @@ def _rewind(
     first_episode, first_eval = _recorder_starts(state, config)
     rewind_episode_files(folder, "episode", first_episode)
     rewind_episode_files(folder, "eval", first_eval)
-    rewind_logs(run_dir / builders.LOG_FOLDER, state.log_sizes)
+    rewind_logs(RunFolder(run_dir).logs, state.log_sizes)
 
 
 def _run_info(config: TrainConfig, run_dir: Path) -> RunInfo:

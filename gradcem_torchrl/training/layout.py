@@ -1,0 +1,52 @@
+"""The layout of a run folder, in one place: every path a run writes or reads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["RunFolder"]
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """Where a run keeps what it writes.
+
+    Examples:
+        >>> run = RunFolder(Path("runs/cpu"))
+        >>> run.checkpoints.as_posix(), run.logs.as_posix(), run.config_file.name
+        ('runs/cpu/checkpoints', 'runs/cpu/logs', 'config.json')
+    """
+
+    root: Path
+
+    LOGS = "logs"
+    """The CSV scalar logs' folder name (TorchRL's ``CSVLogger`` experiment name)."""
+
+    @property
+    def checkpoints(self) -> Path:
+        """The checkpoint rotation."""
+        return self.root / "checkpoints"
+
+    @property
+    def logs(self) -> Path:
+        """CSV scalars (``logs/scalars/...``)."""
+        return self.root / self.LOGS
+
+    @property
+    def buffers(self) -> Path:
+        """Replay-buffer storage, one folder per session."""
+        return self.root / "buffer"
+
+    @property
+    def config_file(self) -> Path:
+        """The run's configuration as JSON (its presence marks a run folder)."""
+        return self.root / "config.json"
+
+    @property
+    def state_file(self) -> Path:
+        """The counters at the end of the last session."""
+        return self.root / "state.json"
+
+    def holds_a_run(self) -> bool:
+        return self.config_file.exists()
