@@ -132,3 +132,26 @@ def test_converting_episodes_without_steps_is_a_clear_error(tmp_path):
             pass  # an episode closed before its first step
     with pytest.raises(EpisodeFormatError, match="none of its 2 episode files holds a complete"):
         convert_to_buffer(tmp_path / "logs", tmp_path / "buffer")
+
+
+def test_the_default_writer_flushes_a_chunk_every_50_steps(tmp_path):
+    from gradcem_torchrl.logging.scan import scan_file
+
+    assert RecorderConfig().flush_every == 50
+    steps = TensorDict(
+        {
+            "observation": torch.zeros(60, 3),
+            "action": torch.zeros(60, 2),
+            "next": {"observation": torch.zeros(60, 3), "reward": torch.zeros(60, 1)},
+        },
+        [60],
+    )
+    config = RecorderConfig(observation_keys=("observation",))
+    writer = EpisodeWriter(tmp_path / "episode_000000.mcap", run=RunInfo("flush"), config=config)
+    writer.write(steps[:49])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert scan_file(writer.part_path).chunks == 0  # nothing on disk to read yet
+        writer.write(steps[49:50])
+        assert scan_file(writer.part_path).chunks == 1  # the 50th step flushed a chunk
+    writer.close()

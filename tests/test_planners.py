@@ -180,3 +180,21 @@ def test_nan_from_the_model_is_reported(direct_env):
 
     with pytest.raises(FloatingPointError, match="NaN"):
         CEMPlanner(Diverging(), 5, 2, 8, 2)(direct_env.reset())
+
+
+def test_only_the_planning_envs_own_keys_are_expanded_over_candidates():
+    seen: list[set] = []
+
+    class Spy(DriftEnv):
+        def _step(self, tensordict):
+            seen.append(set(tensordict.keys(include_nested=True, leaves_only=True)))
+            return super()._step(tensordict)
+
+    env = Spy()
+    td = TensorDict(
+        {"position": torch.zeros(3), "pixels": torch.zeros(3, 64, 64, dtype=torch.uint8)}, []
+    )
+    objective = env_objective(env, td)
+    objective(torch.zeros(7, 4, 3))  # G=7 candidates, H=4
+    assert len(seen) == 4
+    assert all("pixels" not in keys and "position" in keys for keys in seen)
