@@ -95,3 +95,11 @@ def test_rows_pair_episodes_with_the_baseline():
     assert rows[1]["diff_sem"] == pytest.approx((7.0 / 3) ** 0.5)
     assert rows[0]["diff_mean"] == 0.0 and "ms_ratio" not in rows[0]
     assert "+3.0 ± 1.5" in control_table(rows)
+
+
+def test_an_unreadable_cached_result_is_an_error_naming_it(tmp_path):
+    spec = parse_control_spec("cem:iterations=1")
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / f"{spec.slug}.json").write_text('{"episodes": 1')
+    with pytest.raises(RuntimeError, match=r"cached result .*cem_iterations=1\.json"):
+        run_episodes(SHIPPED, [spec], tmp_path, episodes=1, seed=0)

@@ -117,7 +117,8 @@ def run_episodes(
     jobs: int = 2,
     on_result: Callable[[ControlSpec, dict[str, Any], bool], None] | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Evaluates every spec (``jobs`` one-thread processes at once); cached results are kept.
+    """Evaluates every spec (``jobs`` one-thread processes at once); cached results of the
+    same checkpoint, episodes and seed are kept.
 
     ``on_result(spec, result, cached)`` sees each result as it arrives. A failed evaluation
     raises :class:`RuntimeError` naming the spec and the tail of its output.
@@ -128,8 +129,15 @@ def run_episodes(
     def one(spec: ControlSpec) -> tuple[ControlSpec, dict[str, Any], bool]:
         path = runs / f"{spec.slug}.json"
         if path.exists():
-            cached = json.loads(path.read_text())
-            if cached.get("episodes") == episodes and cached.get("seed") == seed:
+            try:
+                cached = json.loads(path.read_text())
+            except json.JSONDecodeError as err:
+                raise RuntimeError(
+                    f"The cached result {path} of {spec.text!r} is unreadable ({err}); delete "
+                    "it to evaluate the spec again."
+                ) from err
+            key = (cached.get("episodes"), cached.get("seed"), cached.get("source"))
+            if key == (episodes, seed, str(checkpoint)):
                 return spec, cached, True
         command = [sys.executable, "-m", "pipelines.evaluate", str(checkpoint), *spec.cli()]
         command += ["--episodes", str(episodes), "--seed", str(seed), "--json", str(path)]
@@ -138,7 +146,7 @@ def run_episodes(
         if done.returncode != 0:
             raise RuntimeError(f"Evaluating {spec.text!r} failed:\n{done.stderr[-2000:]}")
         result = json.loads(path.read_text())
-        result.update(episodes=episodes, seed=seed, spec=spec.text)
+        result.update(episodes=episodes, seed=seed, spec=spec.text, source=str(checkpoint))
         path.write_text(json.dumps(result, indent=2))
         return spec, result, False
 
