@@ -24,6 +24,7 @@ from gradcem_torchrl.planners.ascent import (
     clip_per_step,
     scatter_candidates,
 )
+from gradcem_torchrl.planners.scoring import NonDifferentiableObjectiveError, Objective, Scorer
 
 __all__ = [
     "NonDifferentiableObjectiveError",
@@ -32,17 +33,11 @@ __all__ = [
     "optimize_sequences",
 ]
 
-Objective = Callable[[Tensor], Tensor]
-"""Maps action sequences ``[*batch, G, H, A]`` to returns ``[*batch, G]``."""
 
 Resample = Literal["bottom", "all", "none"]
 Rank = Literal["rescore", "stale"]
 ActOn = Literal["best", "final"]
 _Clamp = Callable[[Tensor], Tensor]
-
-
-class NonDifferentiableObjectiveError(RuntimeError):
-    """Raised when a gradient planner's objective does not depend differentiably on actions."""
 
 
 @dataclass(frozen=True)
@@ -180,12 +175,12 @@ def optimize_sequences(
         >>> plan["action_sequence"].shape, bool(plan["return"] > -0.01)
         (torch.Size([3, 2]), True)
     """
-    with torch.no_grad():  # only the gradient steps record a graph (see _Scorer)
-        return _search(_Scorer(objective), mean, std, config, _bounds(low, high))
+    with torch.no_grad():  # only the gradient steps record a graph (see Scorer)
+        return _search(Scorer(objective), mean, std, config, _bounds(low, high))
 
 
 def _search(
-    scorer: _Scorer, mean: Tensor, std: Tensor, config: SearchConfig, clamp: _Clamp
+    scorer: Scorer, mean: Tensor, std: Tensor, config: SearchConfig, clamp: _Clamp
 ) -> TensorDict:
     """The loop of :func:`optimize_sequences`; populations are updated in place."""
     num_candidates, horizon_dims = config.num_candidates, mean.shape[-2:]
@@ -247,7 +242,7 @@ def _search(
 
 
 def _ascend(
-    scorer: _Scorer,
+    scorer: Scorer,
     actions: Tensor,
     index: Tensor | None,
     config: SearchConfig,
@@ -268,7 +263,7 @@ def _ascend(
 
 
 def _ascend_top(
-    scorer: _Scorer,
+    scorer: Scorer,
     actions: Tensor,
     config: SearchConfig,
     clamp: _Clamp,
@@ -348,76 +343,6 @@ def _gather(actions: Tensor, index: Tensor) -> Tensor:
     """Candidates ``index`` (``[*batch, n]``) of ``actions`` ``[*batch, G, H, A]``."""
     expanded = index[..., None, None].expand(*index.shape, *actions.shape[-2:])
     return actions.gather(index.dim() - 1, expanded)
-
-
-class _Scorer:
-    """Calls the objective, checks its shape, and counts NaN returns and non-finite
-    action-gradients on the device.
-
-    They are reported once, at the end of the search, so that an accelerator is not made to
-    wait for the host after every evaluation.
-    """
-
-    def __init__(self, objective: Objective) -> None:
-        self._objective = objective
-        self._nan_count: Tensor | None = None
-        self._bad_grad_count: Tensor | None = None
-        self._scored = 0
-        self._graded = 0
-
-    def evaluate(self, actions: Tensor) -> Tensor:
-        return self._checked(self._objective(actions), actions)
-
-    def value_and_grad(self, actions: Tensor) -> tuple[Tensor, Tensor]:
-        """Returns and their gradient w.r.t. the actions only (parameters get no ``.grad``)."""
-        with torch.enable_grad():
-            leaf = actions.detach().requires_grad_(True)
-            returns = self._objective(leaf)
-            if not returns.requires_grad:
-                raise NonDifferentiableObjectiveError(
-                    "The planning objective's returns do not depend differentiably on the "
-                    "actions: a gradient planner (GradCEMPlanner, GradPlanner) needs an "
-                    "environment whose step is differentiable. Use CEMPlanner for "
-                    "non-differentiable environments."
-                )
-            (grad,) = torch.autograd.grad(returns.sum(), leaf, allow_unused=True)
-        if grad is None:  # the returns depend on parameters, not on the actions
-            raise NonDifferentiableObjectiveError(
-                "The planning objective's returns do not depend on the actions (their graph "
-                "reaches other tensors only): a gradient planner needs returns that are a "
-                "differentiable function of the actions."
-            )
-        bad = grad.isfinite().logical_not_().sum()
-        self._bad_grad_count = bad if self._bad_grad_count is None else self._bad_grad_count + bad
-        self._graded += grad.numel()
-        return self._checked(returns.detach(), actions), grad
-
-    def raise_on_nan(self) -> None:
-        """Raises :class:`FloatingPointError` for NaN returns or non-finite gradients seen."""
-        if self._nan_count is not None and bool(self._nan_count):
-            raise FloatingPointError(
-                f"The objective returned NaN for {int(self._nan_count)} of {self._scored} "
-                "evaluated action sequences; check the model (or the environment) for "
-                "diverging states."
-            )
-        if self._bad_grad_count is not None and bool(self._bad_grad_count):
-            raise FloatingPointError(
-                f"The action-gradient of the objective was NaN or infinite in "
-                f"{int(self._bad_grad_count)} of {self._graded} entries although the returns "
-                "were not NaN (e.g. sqrt or log in a masked torch.where branch); the gradient "
-                "steps would have moved the plans to NaN."
-            )
-
-    def _checked(self, returns: Tensor, actions: Tensor) -> Tensor:
-        if returns.shape != actions.shape[:-2]:
-            raise ValueError(
-                f"The objective returned shape {tuple(returns.shape)} for actions of shape "
-                f"{tuple(actions.shape)}; expected {tuple(actions.shape[:-2])} ([*batch, G])."
-            )
-        count = returns.isnan().sum()
-        self._nan_count = count if self._nan_count is None else self._nan_count + count
-        self._scored += returns.numel()
-        return returns
 
 
 def _bounds(low: Tensor | None, high: Tensor | None) -> _Clamp:
