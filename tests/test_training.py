@@ -459,3 +459,15 @@ def test_a_crash_mid_episode_keeps_the_steps_made_so_far(tmp_path, monkeypatch):
         log = read_episode_log(folder / "episode_000002.mcap.part")
     assert log.steps == 6  # every step the env made before the crash
     assert log.data["planner", "action_sequence"].shape == (6, 4, 1)
+
+
+def test_a_folder_whose_run_died_before_any_checkpoint_or_log_is_free(tmp_path):
+    from gradcem_torchrl.training.layout import RunFolder
+
+    run = RunFolder(tmp_path / "run")
+    run.root.mkdir()
+    run.config_file.write_text("{}")  # written before a crash at start-up
+    assert not run.holds_a_run()
+    (run.logs / "scalars").mkdir(parents=True)
+    (run.logs / "scalars" / "loss.csv").write_text("0,1.0\n")
+    assert run.holds_a_run()

@@ -40,7 +40,7 @@ class RunFolder:
 
     @property
     def config_file(self) -> Path:
-        """The run's configuration as JSON (its presence marks a run folder)."""
+        """The run's configuration as JSON."""
         return self.root / "config.json"
 
     @property
@@ -49,4 +49,7 @@ class RunFolder:
         return self.root / "state.json"
 
     def holds_a_run(self) -> bool:
-        return self.config_file.exists()
+        """Checkpoints or logs of a run are here (a fresh run would mix with them). A folder
+        whose run died before writing either does not count: training there is safe."""
+        checkpoints = self.checkpoints.is_dir() and any(self.checkpoints.iterdir())
+        return checkpoints or (self.logs.is_dir() and any(self.logs.rglob("*.csv")))

@@ -39,8 +39,8 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     folder = RunFolder(run_dir)
     if not resume and folder.holds_a_run():
         raise FileExistsError(
-            f"{run_dir} already holds a training run: pass resume=True (--resume) to continue "
-            "it, or choose another run folder."
+            f"{run_dir} already holds a training run (checkpoints or logs): pass resume=True "
+            "(--resume) to continue it, or choose another run folder (or delete this one)."
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
