@@ -12,7 +12,6 @@ from torch import nn, optim
 from torchrl.data import ReplayBuffer
 from torchrl.record.loggers import Logger
 
-from gradcem_torchrl.logging import CollectorRecorder
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
 
 __all__ = ["LoopSettings", "Trainer"]
@@ -64,8 +63,9 @@ class Trainer:
         on_batch (callable, optional): called with each batch and the state (progress bars).
         collect_metrics (callable, optional): extra metrics logged with each batch (e.g. the
             policy's planning latency).
-        recorder (CollectorRecorder, optional): writes every collected episode to MCAP
-            (it only reads the batches).
+
+    Episodes are recorded by the environment as its steps are made
+    (:class:`~gradcem_torchrl.logging.RecordSteps`), not by the loop.
     """
 
     def __init__(
@@ -84,7 +84,6 @@ class Trainer:
         evaluator: Evaluator | None = None,
         on_batch: Callable[[TensorDictBase, TrainState], None] | None = None,
         collect_metrics: Callable[[], dict[str, float]] | None = None,
-        recorder: CollectorRecorder | None = None,
     ) -> None:
         self.collector = collector
         self.buffer = buffer
@@ -99,7 +98,6 @@ class Trainer:
         self.evaluator = evaluator
         self.on_batch = on_batch
         self.collect_metrics = collect_metrics
-        self.recorder = recorder
         self.history: list[dict[str, float]] = []
         """Every update's losses, in order (what the resume test compares)."""
 
@@ -138,8 +136,6 @@ class Trainer:
                 f"The collected batch lacks {missing}: the environment does not give what "
                 "the world model trains on (pixels vs state observations?)."
             )
-        if self.recorder is not None:
-            self.recorder.record(batch)
         self.buffer.extend(flat.select(*self.store_keys))
         self.state.frames += flat.numel()
         self.state.episodes += self.settings.episodes_per_batch
