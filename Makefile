@@ -18,7 +18,7 @@ demo: setup
 	$(PY) -m pipelines.evaluate checkpoints/cartpole-swingup --planner gradcem --episodes 1 \
 		--frames runs/demo/gradcem-episode.png --json runs/demo/gradcem.json
 	$(PY) -m pipelines.evaluate checkpoints/cartpole-swingup --planner cem --episodes 1 \
-		--iterations 8 --no-warm-start --json runs/demo/cem.json
+		--optim-steps 8 --no-warm-start --json runs/demo/cem.json
 	$(PY) -m pipelines.toy --experiment dims --preset demo --out runs/demo/toy-dims
 	$(PY) -m pipelines.toy --experiment obstacles --preset demo --out runs/demo/toy-obstacles
 

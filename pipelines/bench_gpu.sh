@@ -36,7 +36,7 @@ run() {
         --planners gradcem gradcem+stale cem grad torchrl_cem torchrl_mppi \
         --out "$out/bench-gpu"
     python3 -m pipelines.bench_planners --preset planet --device cuda --what latency \
-        --out "$out/bench-gpu-compile" --candidates 1000 --horizons 12 --action-dims 1 \
+        --out "$out/bench-gpu-compile" --num-candidates 1000 --horizons 12 --action-dims 1 \
         --batches 1 --no-memory --planners cem gradcem torchrl_cem cem+compile \
         gradcem+compile cem+cudagraphs gradcem+cudagraphs
 }

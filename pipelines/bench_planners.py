@@ -108,7 +108,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--repeats", type=positive_int, help="timed rounds per latency case")
     parser.add_argument("--planners", nargs="+", help="latency: NAME, NAME+compile, ...")
-    parser.add_argument("--candidates", type=positive_int, nargs="+", help="latency grid: G values")
+    parser.add_argument(
+        "--num-candidates", type=positive_int, nargs="+", help="latency grid: G values"
+    )
     parser.add_argument("--horizons", type=positive_int, nargs="+", help="latency grid: H values")
     parser.add_argument(
         "--action-dims", type=positive_int, nargs="+", help="latency grid: A values"
@@ -126,7 +128,7 @@ def resolve(args: argparse.Namespace) -> BenchConfig:
     """The preset with the command line's overrides."""
     config = PRESETS[args.preset]
     changes: dict[str, Any] = {}
-    sizes = (args.candidates, args.horizons, args.action_dims, args.batches)
+    sizes = (args.num_candidates, args.horizons, args.action_dims, args.batches)
     if any(s is not None for s in sizes):
         base = config.cases[0] if config.cases else LatencyCase(1000)
         defaults = ([base.candidates], [base.horizon], [base.action_dim], [base.batch])
@@ -199,7 +201,7 @@ def _world_model(config: BenchConfig, device: torch.device, checkpoint: Path | N
     real_env.close()
     env = agent.policy.planner.env
     title = f"world model ({train_config.env.task})"
-    return title, env, starts, train_config.planner.horizon, str(source)
+    return title, env, starts, train_config.planner.planning_horizon, str(source)
 
 
 def _analysed(rows: list[dict[str, Any]], about: dict[str, Any]) -> dict[str, Any]:

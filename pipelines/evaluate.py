@@ -1,7 +1,7 @@
 """Evaluate a trained checkpoint: K deterministic episodes with a chosen planner and budget.
 
     python -m pipelines.evaluate checkpoints/cartpole-swingup --planner gradcem --episodes 5
-    python -m pipelines.evaluate runs/cpu --planner cem --candidates 1000 --frames strip.png
+    python -m pipelines.evaluate runs/cpu --planner cem --num-candidates 1000 --frames strip.png
 
 Prints the mean ± std return and the planning time per action; ``--frames`` saves a frame
 strip (``.png``) or an animation (``.gif``) of the first episode.
@@ -53,7 +53,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         agent.policy, env, episodes=args.episodes, max_steps=episode_steps(config.env)
     )
     print(
-        f"{planner.name} (H={planner.horizon}, T={planner.iterations}, G={planner.candidates}, "
+        f"{planner.name} (H={planner.planning_horizon}, T={planner.optim_steps}, "
+        f"G={planner.num_candidates}, "
         f"K={planner.top_k}) on {config.env.task}, {args.episodes} episodes: "
         f"return {metrics['return_mean']:.1f} ± {metrics['return_std']:.1f}, "
         f"planning {metrics['planning_ms']:.1f} ms per action"
@@ -65,10 +66,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "checkpoint": str(source),
     }
     if ("planner", "return") in rollouts[0].keys(True):
-        reports = [prediction_report(rollout, planner.horizon) for rollout in rollouts]
+        reports = [prediction_report(rollout, planner.planning_horizon) for rollout in rollouts]
         prediction = PredictionReport.merge(reports).summary()
         print(
-            f"predicted {planner.horizon}-step return {prediction['predicted_mean']:.1f}, "
+            f"predicted {planner.planning_horizon}-step return {prediction['predicted_mean']:.1f}, "
             f"real {prediction['realized_mean']:.1f} (gap {prediction['gap_mean']:+.1f}) "
             f"over {prediction['steps']} steps"
         )

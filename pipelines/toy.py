@@ -43,7 +43,7 @@ PRESETS: dict[str, ToyConfig] = {
         dims=(2, 3),
         grid_sizes=(2, 3),
         runs=3,
-        planner=PlannerConfig(horizon=10, candidates=6, top_k=2, iterations=2),
+        planner=PlannerConfig(planning_horizon=10, num_candidates=6, top_k=2, optim_steps=2),
     ),
 }
 

@@ -22,12 +22,12 @@ SHIPPED = Path(__file__).parents[1] / "checkpoints" / "cartpole-swingup"
 
 
 def test_specs_parse_to_the_planner_config_the_cli_builds():
-    spec = parse_control_spec("gradcem@authors:iterations=3,warm_start=true,max_grad_norm=none")
-    config = spec.planner_config(PlannerConfig(candidates=50))
+    spec = parse_control_spec("gradcem@authors:optim_steps=3,warm_start=true,max_grad_norm=none")
+    config = spec.planner_config(PlannerConfig(num_candidates=50, top_k=5))
     assert (config.name, config.rank, config.act_on) == ("gradcem", "stale", "final")
-    assert (config.iterations, config.warm_start, config.max_grad_norm) == (3, True, None)
-    assert config.candidates == 50
-    assert spec.slug == "gradcem_authors_iterations=3_warm_start=true_max_grad_norm=none"
+    assert (config.optim_steps, config.warm_start, config.max_grad_norm) == (3, True, None)
+    assert config.num_candidates == 50
+    assert spec.slug == "gradcem_authors_optim_steps=3_warm_start=true_max_grad_norm=none"
 
 
 @pytest.mark.parametrize(
@@ -35,7 +35,7 @@ def test_specs_parse_to_the_planner_config_the_cli_builds():
     [
         ("mppi", "Unknown planner 'mppi'"),
         ("cem@fast", "Unknown settings 'fast'"),
-        ("cem:iterations", "expected FIELD=VALUE"),
+        ("cem:optim_steps", "expected FIELD=VALUE"),
         ("cem:name=grad", "'name' is not a planner field"),
     ],
 )
@@ -46,13 +46,13 @@ def test_bad_specs_are_named(text, message):
 
 def test_a_bad_value_is_refused_before_any_episode_runs():
     with pytest.raises(SystemExit):
-        parse_control_spec("cem:iterations=many")
+        parse_control_spec("cem:optim_steps=many")
 
 
 def test_episodes_are_cached_timed_tabled_and_plotted(tmp_path):
     specs = [
-        parse_control_spec("cem:iterations=1,candidates=10,top_k=2"),
-        parse_control_spec("gradcem:iterations=1,candidates=10,top_k=2"),
+        parse_control_spec("cem:optim_steps=1,num_candidates=10,top_k=2"),
+        parse_control_spec("gradcem:optim_steps=1,num_candidates=10,top_k=2"),
     ]
     seen = []
     results = run_episodes(
@@ -61,7 +61,7 @@ def test_episodes_are_cached_timed_tabled_and_plotted(tmp_path):
     assert [cached for _, _, cached in seen] == [False, False]
     for spec in specs:
         saved = json.loads((tmp_path / "runs" / f"{spec.slug}.json").read_text())
-        assert saved["spec"] == spec.text and saved["planner"]["iterations"] == 1
+        assert saved["spec"] == spec.text and saved["planner"]["optim_steps"] == 1
         assert len(saved["returns"]) == 1 and saved["prediction"]["horizon"] == 12
     seen.clear()
     again = run_episodes(
@@ -72,7 +72,7 @@ def test_episodes_are_cached_timed_tabled_and_plotted(tmp_path):
     rows = control_rows(specs, results, timing)
     assert rows[0]["ms_ratio"] == 1.0
     assert rows[1]["ms_ratio"] == pytest.approx(timing[specs[1].text] / timing[specs[0].text])
-    missing = parse_control_spec("grad:iterations=1")
+    missing = parse_control_spec("grad:optim_steps=1")
     table = control_table([*rows, *control_rows([missing], {})])
     assert table.count("\n") == 2 + 3 - 1 and "not run" in table.splitlines()[-1]
     plot_control(rows, tmp_path / "control.png")
@@ -98,8 +98,8 @@ def test_rows_pair_episodes_with_the_baseline():
 
 
 def test_an_unreadable_cached_result_is_an_error_naming_it(tmp_path):
-    spec = parse_control_spec("cem:iterations=1")
+    spec = parse_control_spec("cem:optim_steps=1")
     (tmp_path / "runs").mkdir()
     (tmp_path / "runs" / f"{spec.slug}.json").write_text('{"episodes": 1')
-    with pytest.raises(RuntimeError, match=r"cached result .*cem_iterations=1\.json"):
+    with pytest.raises(RuntimeError, match=r"cached result .*cem_optim_steps=1\.json"):
         run_episodes(SHIPPED, [spec], tmp_path, episodes=1, seed=0)

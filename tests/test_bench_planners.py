@@ -148,7 +148,7 @@ def test_nan_returns_are_counted_over_the_whole_search():
 
     with pytest.raises(FloatingPointError, match=r"NaN for \d+ of 60 evaluated"):
         optimize_sequences(
-            objective, torch.zeros(4, 2), torch.ones(4, 2), SearchConfig(20, 4, 3, 0)
+            objective, torch.zeros(4, 2), torch.ones(4, 2), SearchConfig(20, 4, 3), method="cem"
         )
 
 
@@ -258,7 +258,7 @@ def test_benchmark_script_runs_in_a_tiny_configuration(tmp_path):
 
 def test_benchmark_presets_and_overrides():
     args = bench_planners.parse_args(
-        ["--out", "x", "--candidates", "10", "100", "--horizons", "30", "--planners", "cem"]
+        ["--out", "x", "--num-candidates", "10", "100", "--horizons", "30", "--planners", "cem"]
     )
     config = bench_planners.resolve(args)
     assert [c.label for c in config.cases] == ["G=10 H=30 A=6 B=1", "G=100 H=30 A=6 B=1"]
@@ -270,8 +270,8 @@ def test_benchmark_presets_and_overrides():
 
 
 def test_planner_specs_name_variants_and_refuse_bad_ones():
-    config = planner_spec("gradcem+stale+compile", candidates=100, top_k=10, iterations=3)
-    assert (config.name, config.rank, config.compile, config.iterations) == (
+    config = planner_spec("gradcem+stale+compile", num_candidates=100, top_k=10, optim_steps=3)
+    assert (config.name, config.rank, config.compile, config.optim_steps) == (
         "gradcem",
         "stale",
         True,

@@ -27,20 +27,20 @@ def objective(actions: torch.Tensor) -> torch.Tensor:
     return -((actions - TARGET) ** 2).sum((-2, -1))
 
 
-def search(config: SearchConfig, seed: int = 0, shape=(4, 3)):
+def search(config: SearchConfig, seed: int = 0, shape=(4, 3), method: str = "gradcem"):
     torch.manual_seed(seed)
-    return optimize_sequences(objective, torch.zeros(shape), torch.ones(shape), config)
+    mean, std = torch.zeros(shape), torch.ones(shape)
+    return optimize_sequences(objective, mean, std, config, method=method)
 
 
 def test_every_setting_names_every_field_with_a_valid_value():
     assert set(SETTINGS) == {"default", "authors", "paper"}
     for name, values in SETTINGS.items():
         assert set(values) == set(SETTING_FIELDS), name
-        config = with_settings(PlannerConfig(name="gradcem", candidates=20, top_k=4), name)
-        SearchConfig(20, 4, 3, **{k: getattr(config, k) for k in _SEARCH_FIELDS})
-
-
-_SEARCH_FIELDS = ("optimizer", "lr", "max_grad_norm", "rank", "act_on", "grad_top", "min_std")
+        config = with_settings(PlannerConfig(name="gradcem", num_candidates=20, top_k=4), name)
+        assert {k: getattr(config, k) for k in SETTING_FIELDS} == values
+        for method in ("gradcem", "cem", "grad"):
+            config.search.check(method)
 
 
 def test_default_setting_is_the_config_defaults_and_the_documented_choice():
@@ -81,13 +81,30 @@ def test_authors_and_paper_settings_are_what_their_sources_say():
 
 
 def test_settings_keep_the_budget():
-    config = with_settings(PlannerConfig(horizon=7, iterations=3, candidates=30, top_k=5), "paper")
-    assert (config.horizon, config.iterations, config.candidates, config.top_k) == (7, 3, 30, 5)
+    base = PlannerConfig(planning_horizon=7, optim_steps=3, num_candidates=30, top_k=5)
+    config = with_settings(base, "paper")
+    assert (config.planning_horizon, config.optim_steps, config.num_candidates, config.top_k) == (
+        7,
+        3,
+        30,
+        5,
+    )
+
+
+def test_a_setting_given_to_cem_keeps_only_the_fields_cem_reads():
+    from gradcem_torchrl import CEMPlanner, PointMassEnv
+
+    env = PointMassEnv.single_obstacle(dims=2)
+    with pytest.raises(TypeError, match=r"CEMPlanner has no option .*'optimizer'"):
+        CEMPlanner(env, 5, 2, 10, 2, **planner_settings("authors"))
+    cem = planner_settings("authors", "cem")
+    assert set(cem) == {"init_std", "min_std", "act_on", "warm_start"}
+    assert CEMPlanner(env, 5, 2, 10, 2, **cem).search.act_on == "final"
 
 
 def test_final_cem_acts_on_the_last_mean_and_reports_its_return():
-    config = SearchConfig(20, 4, 5, grad_steps=0, resample="all", act_on="final")
-    plan = search(config)
+    config = SearchConfig(20, 4, 5, act_on="final")
+    plan = search(config, method="cem")
     torch.testing.assert_close(plan["action_sequence"], plan["mean"])
     torch.testing.assert_close(plan["return"], objective(plan["mean"].unsqueeze(-3)).squeeze(-1))
 
@@ -192,7 +209,6 @@ def test_grad_top_keeps_per_candidate_optimiser_state():
     [
         (dict(grad_top=0), "grad_top must be between 1"),
         (dict(grad_top=21), "grad_top must be between 1"),
-        (dict(grad_top=3, grad_steps=0, resample="all"), "grad_top needs gradient steps"),
         (dict(act_on="mean"), "Unknown act_on 'mean'"),
     ],
 )
@@ -240,7 +256,9 @@ def test_cli_flags_are_the_field_names_and_apply_after_settings():
     assert parse(["--max-grad-norm", "none"]).max_grad_norm is None
     assert parse(["--grad-top", "none"], PlannerConfig(grad_top=3)).grad_top is None
     assert parse(["--planner", "cem"]).name == "cem"
-    base = PlannerConfig(candidates=33)
+    base = PlannerConfig(num_candidates=33, top_k=3)
+    assert parse(["--num-candidates", "50", "--top-k", "5"]).num_candidates == 50
+    assert parse(["--planning-horizon", "3", "--optim-steps", "2"]).planning_horizon == 3
     assert parse([], base) == base
 
 
@@ -300,19 +318,18 @@ def test_a_nan_action_gradient_with_finite_returns_is_reported():
         search_with(masked_sqrt, SearchConfig(10, 3, 2))
 
 
-def search_with(fn, config: SearchConfig):
+def search_with(fn, config: SearchConfig, method: str = "gradcem"):
     torch.manual_seed(0)
-    return optimize_sequences(fn, torch.zeros(4, 3), torch.ones(4, 3), config)
+    return optimize_sequences(fn, torch.zeros(4, 3), torch.ones(4, 3), config, method=method)
 
 
-@pytest.mark.parametrize("grad_steps", [0, 1])
-def test_all_minus_inf_returns_are_reported_not_a_zero_plan(grad_steps):
+@pytest.mark.parametrize("method", ["cem", "gradcem", "grad"])
+def test_all_minus_inf_returns_are_reported_not_a_zero_plan(method):
     def hopeless(actions: torch.Tensor) -> torch.Tensor:
         return actions.sum((-2, -1)) * 0 - torch.inf
 
-    resample = "all" if grad_steps == 0 else "bottom"
     with pytest.raises(FloatingPointError, match="return of -inf"):
-        search_with(hopeless, SearchConfig(10, 3, 2, grad_steps=grad_steps, resample=resample))
+        search_with(hopeless, SearchConfig(10, 3, 2), method)
 
 
 def test_an_objective_of_parameters_only_is_not_differentiable_in_the_actions():

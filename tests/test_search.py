@@ -31,7 +31,7 @@ def run(config: SearchConfig, objective, shape=(5, 4), seed: int = 0, **kwargs):
 def test_lr_zero_grad_cem_is_cem_with_elites_kept():
     objective = quadratic(torch.tensor([0.3, -0.2, 0.5, 0.1]))
     grad_cem = run(SearchConfig(20, 4, 8, grad_steps=1, lr=0.0, optimizer="sgd"), objective)
-    cem = run(SearchConfig(20, 4, 8, grad_steps=0, resample="bottom"), objective)
+    cem = run(SearchConfig(20, 4, 8, keep_elites=True), objective, method="cem")
     for key in ("action_sequence", "return", "mean", "std", "iteration_best_return"):
         torch.testing.assert_close(grad_cem[key], cem[key], rtol=0, atol=0)
 
@@ -40,11 +40,11 @@ def test_grad_cem_beats_cem_in_high_dimension_at_equal_budget():
     # A smooth 20-D objective: CEM's population of 20 cannot resolve it in 10 iterations.
     target = torch.linspace(-0.8, 0.8, 20)
     objective = quadratic(target)
-    budget = dict(num_candidates=20, top_k=4, iterations=10)
+    budget = dict(num_candidates=20, top_k=4, optim_steps=10)
     gaps = []
     for seed in range(5):
         grad_cem = run(SearchConfig(**budget, grad_steps=1), objective, shape=(10, 20), seed=seed)
-        cem = run(SearchConfig(**budget, grad_steps=0, resample="all"), objective, (10, 20), seed)
+        cem = run(SearchConfig(**budget), objective, (10, 20), seed, method="cem")
         gaps.append(float(grad_cem["return"] - cem["return"]))
     assert min(gaps) > 0
     assert sum(gaps) / len(gaps) > 10.0
@@ -71,15 +71,15 @@ def test_rank_modes_cost_and_batching():
 
 def test_grad_without_resampling_evaluates_once_more_at_the_end_only():
     objective = Counting(quadratic(torch.zeros(4)))
-    run(SearchConfig(10, 1, 6, resample="none"), objective)
+    run(SearchConfig(10, None, 6), objective, method="grad")
     assert objective.calls == 7
 
 
 def test_top_k_one_gives_no_nan():
-    plan = run(SearchConfig(10, 1, 5, grad_steps=0, resample="all"), quadratic(torch.ones(4)))
+    plan = run(SearchConfig(10, 1, 5), quadratic(torch.ones(4)), method="cem")
     assert torch.isfinite(plan["mean"]).all() and torch.isfinite(plan["std"]).all()
     assert (plan["std"] == 0).all()
-    floored = run(SearchConfig(10, 1, 5, grad_steps=0, min_std=0.05), quadratic(torch.ones(4)))
+    floored = run(SearchConfig(10, 1, 5, min_std=0.05), quadratic(torch.ones(4)), method="cem")
     assert (floored["std"] == 0.05).all()
 
 
@@ -103,31 +103,61 @@ def test_nan_returns_are_reported():
         return torch.where(actions[..., 0, 0] > 0, torch.nan, returns)
 
     with pytest.raises(FloatingPointError, match="NaN for"):
-        run(SearchConfig(10, 2, 3, grad_steps=0), objective)
+        run(SearchConfig(10, 2, 3), objective, method="cem")
 
 
 def test_objective_with_wrong_shape_is_reported():
     with pytest.raises(ValueError, match=r"\[\*batch, G\]"):
-        run(SearchConfig(10, 2, 3, grad_steps=0), lambda actions: actions.sum(-1))
+        run(SearchConfig(10, 2, 3), lambda actions: actions.sum(-1), method="cem")
 
 
 @pytest.mark.parametrize(
     "kwargs, message",
     [
         (dict(top_k=0), "top_k must be at least 1"),
-        (dict(top_k=10), "must be smaller than num_candidates"),
-        (dict(top_k=12), "must be smaller than num_candidates"),
-        (dict(iterations=0), "must be positive"),
+        (dict(optim_steps=0), "optim_steps must be a positive integer"),
+        (dict(num_candidates=0), "num_candidates must be a positive integer"),
         (dict(grad_steps=-1), "grad_steps"),
         (dict(rank="best"), "Unknown rank mode"),
+        (dict(optimizer="lbfgs"), "Unknown gradient optimiser"),
+        (dict(act_on="mean"), "Unknown act_on"),
+        (dict(lr=-0.1), "learning rate"),
         (dict(max_grad_norm=0.0), "max_grad_norm"),
-        (dict(resample="none", grad_steps=0), "does nothing"),
+        (dict(init_std=0.0), "init_std"),
+        (dict(min_std=-1.0), "min_std"),
+        (dict(grad_top=11), "grad_top"),
+        (dict(grad_top=0), "grad_top"),
     ],
 )
 def test_bad_search_configs(kwargs, message):
-    base = dict(num_candidates=10, top_k=2, iterations=3)
+    base = dict(num_candidates=10, top_k=2, optim_steps=3)
     with pytest.raises(ValueError, match=message):
         SearchConfig(**{**base, **kwargs})
+
+
+@pytest.mark.parametrize(
+    "method, kwargs, message",
+    [
+        ("gradcem", dict(top_k=10), "must be smaller than num_candidates"),
+        ("cem", dict(top_k=12), "must be smaller than num_candidates"),
+        ("cem", dict(top_k=None), "cem needs top_k"),
+        ("gradcem", dict(grad_steps=0), "needs grad_steps >= 1"),
+        ("grad", dict(grad_steps=0), "needs grad_steps >= 1"),
+        ("newton", dict(), "Unknown search method"),
+    ],
+)
+def test_a_method_refuses_a_search_it_cannot_run(method, kwargs, message):
+    config = SearchConfig(**{**dict(num_candidates=10, top_k=2, optim_steps=3), **kwargs})
+    with pytest.raises(ValueError, match=message):
+        config.check(method)
+    with pytest.raises(ValueError, match=message):
+        run(config, quadratic(torch.zeros(4)), method=method)
+
+
+def test_each_method_ignores_the_fields_it_does_not_read():
+    # Grad has no elites (K may be anything), CEM takes no gradient steps.
+    SearchConfig(10, 50, 3).check("grad")
+    SearchConfig(10, 2, 3, grad_steps=0).check("cem")
 
 
 @pytest.mark.parametrize("kind", ["sgd", "rmsprop", "adam"])

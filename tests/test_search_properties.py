@@ -21,7 +21,7 @@ def problems(draw):
     base = dict(
         num_candidates=candidates,
         top_k=draw(st.integers(1, candidates - 1)),
-        iterations=draw(st.integers(1, 4)),
+        optim_steps=draw(st.integers(1, 4)),
     )
     if kind == "gradcem":
         base |= dict(
@@ -30,13 +30,14 @@ def problems(draw):
             lr=draw(st.sampled_from([0.0, 0.01, 0.3])),
         )
     elif kind == "grad":
-        base |= dict(resample="none", top_k=1, optimizer=draw(st.sampled_from(["sgd", "adam"])))
+        base |= dict(top_k=None, optimizer=draw(st.sampled_from(["sgd", "adam"])))
     else:
-        base |= dict(grad_steps=0, resample="bottom" if kind == "cem_elites" else "all")
+        base |= dict(keep_elites=kind == "cem_elites")
     config = SearchConfig(**base)
+    method = "cem" if kind.startswith("cem") else kind
     seed = draw(st.integers(0, 2**16))
     bounded = draw(st.booleans())
-    return batch, horizon, dims, config, seed, bounded
+    return batch, horizon, dims, config, method, seed, bounded
 
 
 def objective_for(seed: int, dims: int):
@@ -53,17 +54,18 @@ def objective_for(seed: int, dims: int):
 
 
 def run(problem, objective):
-    batch, horizon, dims, config, seed, bounded = problem
+    batch, horizon, dims, config, method, seed, bounded = problem
     torch.manual_seed(seed)
     shape = (*batch, horizon, dims)
     bounds = dict(low=-torch.ones(dims) * 0.8, high=torch.ones(dims) * 0.8) if bounded else {}
-    return optimize_sequences(objective, torch.zeros(shape), torch.ones(shape), config, **bounds)
+    mean, std = torch.zeros(shape), torch.ones(shape)
+    return optimize_sequences(objective, mean, std, config, method=method, **bounds)
 
 
 @settings(max_examples=40, deadline=None)
 @given(problems())
 def test_the_returned_plan_is_the_best_evaluated_and_in_bounds(problem):
-    batch, horizon, dims, _, seed, bounded = problem
+    batch, horizon, dims, _, _, seed, bounded = problem
     objective = objective_for(seed, dims)
     plan = run(problem, objective)
     sequence = plan["action_sequence"]
@@ -79,9 +81,10 @@ def test_the_returned_plan_is_the_best_evaluated_and_in_bounds(problem):
 @settings(max_examples=30, deadline=None)
 @given(problems())
 def test_the_k_elites_of_one_iteration_are_in_the_next(problem):
-    _, horizon, dims, config, seed, _ = problem
-    stale = config.grad_steps > 0 and config.rank == "stale"  # ranks a population never scored
-    if config.resample != "bottom" or config.iterations < 2 or stale:
+    _, horizon, dims, config, method, seed, _ = problem
+    stale = method == "gradcem" and config.rank == "stale"  # ranks a population never scored
+    keeps_elites = method == "gradcem" or (method == "cem" and config.keep_elites)
+    if not keeps_elites or config.optim_steps < 2 or stale:
         return
     objective = objective_for(seed, dims)
     seen: list[torch.Tensor] = []
@@ -91,8 +94,8 @@ def test_the_k_elites_of_one_iteration_are_in_the_next(problem):
         return objective(actions)
 
     run(problem, recording)
-    per_iteration = len(seen) // config.iterations  # 2 (gradient + rescore) or 1 calls
-    for t in range(config.iterations - 1):
+    per_iteration = len(seen) // config.optim_steps  # 2 (gradient + rescore) or 1 calls
+    for t in range(config.optim_steps - 1):
         ranked = seen[per_iteration * (t + 1) - 1]  # the population ranked at iteration t
         top = objective(ranked).argsort(-1, descending=True)[..., : config.top_k]
         entering = seen[per_iteration * (t + 1)]  # the population of iteration t + 1
@@ -111,12 +114,6 @@ def test_nan_returns_are_reported_never_returned(kind, fraction, seed):
         mask.view(-1)[0] = True
         return torch.where(mask, torch.nan, values)
 
-    config = SearchConfig(
-        10,
-        3,
-        2,
-        grad_steps=1 if kind == "gradcem" else 0,
-        resample="bottom" if kind == "gradcem" else "all",
-    )
+    config = SearchConfig(10, 3, 2)
     with pytest.raises(FloatingPointError, match="NaN"):
-        optimize_sequences(poisoned, torch.zeros(3, 2), torch.ones(3, 2), config)
+        optimize_sequences(poisoned, torch.zeros(3, 2), torch.ones(3, 2), config, method=kind)

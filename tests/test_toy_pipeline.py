@@ -47,7 +47,9 @@ def test_cli_overrides_the_preset_without_touching_it():
 
 def test_reported_return_is_the_return_executed_in_the_environment():
     config = ToyConfig(
-        dims=(3,), runs=4, planner=PlannerConfig(horizon=50, candidates=10, top_k=2, iterations=3)
+        dims=(3,),
+        runs=4,
+        planner=PlannerConfig(planning_horizon=50, num_candidates=10, top_k=2, optim_steps=3),
     )
     result = run_cell(config, "gradcem", 3)
     assert result.positions.shape == (4, 51, 3)

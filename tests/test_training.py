@@ -226,7 +226,10 @@ def test_cli_env_overrides_keep_the_presets_other_env_fields():
     config = train_cli.build_config(preset, args)
     assert config.env == dataclasses.replace(preset.env, task="reacher-easy", from_pixels=True)
     assert config.env.action_repeat == 4
-    assert config.planner.rank == "stale" and config.planner.candidates == preset.planner.candidates
+    assert (
+        config.planner.rank == "stale"
+        and config.planner.num_candidates == preset.planner.num_candidates
+    )
 
 
 def test_bad_training_inputs():
@@ -245,10 +248,20 @@ def test_evaluate_a_trained_run_with_another_planner(tmp_path):
     train(DEBUG, run)
     out = tmp_path / "eval.json"
     result = evaluate_cli.main(
-        [str(run), "--planner", "cem", "--candidates", "20", "--episodes", "2", "--json", str(out)]
+        [
+            str(run),
+            "--planner",
+            "cem",
+            "--num-candidates",
+            "20",
+            "--episodes",
+            "2",
+            "--json",
+            str(out),
+        ]
     )
     saved = json.loads(out.read_text())
-    assert saved["planner"]["name"] == "cem" and saved["planner"]["candidates"] == 20
+    assert saved["planner"]["name"] == "cem" and saved["planner"]["num_candidates"] == 20
     assert saved["return_mean"] == pytest.approx(result["return_mean"])
     assert saved["planning_ms"] > 0 and saved["return_std"] >= 0
 
@@ -319,7 +332,7 @@ def test_exported_checkpoint_is_small_and_evaluates(tmp_path):
     train(DEBUG, tmp_path / "run")
     out = export.main([str(tmp_path / "run"), str(tmp_path / "shipped")])
     components = sorted(p.name.split("-", 1)[1] for p in (out / "components").iterdir())
-    assert components == ["config", "model", "state"]
+    assert components == ["agent", "config", "model", "state"]
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     full = max(tmp_path.glob("run/checkpoints/checkpoint-*"))
     assert size < sum(p.stat().st_size for p in full.rglob("*") if p.is_file()) / 2
@@ -471,3 +484,47 @@ def test_a_folder_whose_run_died_before_any_checkpoint_or_log_is_free(tmp_path):
     (run.logs / "scalars").mkdir(parents=True)
     (run.logs / "scalars" / "loss.csv").write_text("0,1.0\n")
     assert run.holds_a_run()
+
+
+def test_a_checkpoint_config_with_the_old_planner_names_loads_under_the_new_ones():
+    from gradcem_torchrl.training.config import config_from_dict
+
+    old = {"planner": {"name": "cem", "horizon": 7, "iterations": 3, "candidates": 30, "top_k": 5}}
+    planner = config_from_dict(old).planner
+    assert (planner.planning_horizon, planner.optim_steps, planner.num_candidates) == (7, 3, 30)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'horizons'"):
+        config_from_dict({"planner": {"horizons": 7}})
+
+
+def test_a_checkpoint_loads_without_building_an_env_and_an_older_one_probes(tmp_path, monkeypatch):
+    from gradcem_torchrl.training import builders
+    from gradcem_torchrl.training.agent import AgentSpec
+    from gradcem_torchrl.training.inference import load_agent, read_agent_spec
+
+    agent = build_agent(DEBUG)
+    # cartpole-swingup's state: 5 numbers; one action in [-1, 1].
+    assert agent.spec == AgentSpec(agent.model.config, (-1.0,), (1.0,))
+    assert (agent.model.config.observation, agent.model.config.observation_dim) == ("vector", 5)
+    optimizer = torch.optim.Adam(agent.model.parameters())
+    with_spec = RunCheckpointer(tmp_path / "new", DEBUG.to_dict(), agent=agent.spec.to_dict())
+    with_spec.save(TrainState(), agent.model, optimizer, None)
+    RunCheckpointer(tmp_path / "old", DEBUG.to_dict()).save(
+        TrainState(), agent.model, optimizer, None
+    )
+    assert read_agent_spec(with_spec.latest()) == agent.spec
+    assert read_agent_spec(RunCheckpointer(tmp_path / "old", {}).latest()) is None
+    built = []
+    real_make_env = builders.make_env
+    monkeypatch.setattr(
+        builders, "make_env", lambda *a, **k: built.append(1) or real_make_env(*a, **k)
+    )
+    for folder, probes in (("new", 0), ("old", 1)):
+        built.clear()
+        _, loaded = load_agent(tmp_path / folder)
+        assert len(built) == probes, folder
+        assert loaded.spec == agent.spec
+        saved, restored = agent.model.state_dict(), loaded.model.state_dict()
+        assert (
+            all(torch.equal(saved[k], restored[k]) for k in saved)
+            and saved.keys() == restored.keys()
+        )

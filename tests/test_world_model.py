@@ -227,33 +227,56 @@ def test_vector_model_needs_its_observation_size():
         PlaNetWorldModel(WorldModelConfig("vector"))
 
 
-def test_planet_loss_against_a_hand_computed_value(monkeypatch):
-    from gradcem_torchrl.world_model import PlaNetLoss
-
-    model = vector_model(obs_dim=2, action_dim=1)
-    config = model.config
-    observed = TensorDict(
+def _observed(obs_key: str, observation, reconstruction) -> TensorDict:
+    """What ``observe`` returns, with a KL of μ²/2 per step (μ = 3, 4) and reward errors ±1."""
+    batch = observation.shape[:2]
+    return TensorDict(
         {
             "next": {
-                # KL(N(0, 1) ‖ N(μ, 1)) = μ²/2 per state dim: 4.5 and 8 (above the free nats).
-                "posterior_mean": torch.zeros(1, 2, 1),
-                "posterior_std": torch.ones(1, 2, 1),
+                "posterior_mean": torch.zeros(*batch, 1),
+                "posterior_std": torch.ones(*batch, 1),
                 "prior_mean": torch.tensor([[[3.0], [4.0]]]),
-                "prior_std": torch.ones(1, 2, 1),
-                # Squared errors summed over the 2 observation dims: 1 + 4 = 5 and 0 + 9 = 9.
-                "observation": torch.zeros(1, 2, 2),
-                "reco_observation": torch.tensor([[[1.0, 2.0], [0.0, 3.0]]]),
-                "reward": torch.zeros(1, 2, 1),
-                "reward_prediction": torch.tensor([[[1.0], [-1.0]]]),
+                "prior_std": torch.ones(*batch, 1),
+                obs_key: observation,
+                f"reco_{obs_key}": reconstruction,
+                "reward": torch.tensor([[[2.0], [1.0]]]),
+                "reward_prediction": torch.tensor([[[3.0], [0.0]]]),
             }
         },
-        [1, 2],
+        batch,
     )
-    monkeypatch.setattr(model, "observe", lambda batch: observed)
+
+
+def test_planet_loss_against_a_hand_computed_value(monkeypatch):
+    model = vector_model(obs_dim=3, action_dim=1)
+    config = model.config
+    # Batch 1, time 2, 3 observation dims; errors summed over the 3 dims: 1 + 4 + 0 = 5 and
+    # 0 + 9 + 1 = 10, then averaged over batch and time: 7.5. Targets are not zero, so a
+    # sum in place of the difference, or a sum over time, gives another value.
+    target = torch.tensor([[[1.0, -2.0, 0.5], [3.0, 1.0, -1.0]]])
+    delta = torch.tensor([[[1.0, 2.0, 0.0], [0.0, -3.0, 1.0]]])
+    monkeypatch.setattr(
+        model, "observe", lambda batch: _observed("observation", target, target + delta)
+    )
     losses = PlaNetLoss(model)(TensorDict({}, [1, 2]))
     assert config.free_nats < 4.5
+    # KL(N(0, 1) ‖ N(μ, 1)) = μ²/2: 4.5 and 8 (above the free nats), averaged: 6.25.
     assert float(losses["loss_kl"]) == pytest.approx((4.5 + 8.0) / 2)
-    assert float(losses["loss_reconstruction"]) == pytest.approx((5.0 + 9.0) / 2)
+    assert float(losses["loss_reconstruction"]) == pytest.approx((5.0 + 10.0) / 2)
     assert float(losses["loss_reward"]) == pytest.approx(1.0)
-    expected = config.kl_weight * 6.25 + 7.0 + config.reward_weight * 1.0
+    expected = config.kl_weight * 6.25 + 7.5 + config.reward_weight * 1.0
     assert float(losses["loss"]) == pytest.approx(expected)
+    assert losses.batch_size == torch.Size([])
+
+
+def test_planet_loss_sums_a_pixel_error_over_channels_height_and_width(monkeypatch):
+    model = PlaNetWorldModel(WorldModelConfig(action_dim=1, **SMALL))
+    target = torch.rand(1, 2, 3, 2, 2)
+    delta = torch.zeros(1, 2, 3, 2, 2)
+    delta[0, 0, 2, 1, 0] = 2.0  # 4 at step 0, in the last channel
+    delta[0, 1, 0, 0, 1] = -1.0  # 1 at step 1
+    delta[0, 1, 1, 1, 1] = 1.0  # and 1 more
+    observed = _observed("pixels", target, target + delta)
+    monkeypatch.setattr(model, "observe", lambda batch: observed)
+    losses = PlaNetLoss(model)(TensorDict({}, [1, 2]))
+    assert float(losses["loss_reconstruction"]) == pytest.approx((4.0 + 2.0) / 2)

@@ -81,9 +81,10 @@ def parse_control_spec(text: str) -> ControlSpec:
     """Parses ``NAME[@SETTINGS][:FIELD=VALUE,...]``; checks names against the planners' own.
 
     Examples:
-        >>> spec = parse_control_spec("gradcem@authors:candidates=60,warm_start=true")
-        >>> spec.cli()
-        ['--planner', 'gradcem', '--settings', 'authors', '--candidates', '60', '--warm-start']
+        >>> spec = parse_control_spec("gradcem@authors:num_candidates=60,top_k=6,warm_start=true")
+        >>> spec.cli()  # doctest: +NORMALIZE_WHITESPACE
+        ['--planner', 'gradcem', '--settings', 'authors', '--num-candidates', '60', '--top-k', '6',
+         '--warm-start']
     """
     from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig
     from gradcem_torchrl.planners.settings import SETTINGS
@@ -184,7 +185,9 @@ def time_specs(
     real = make_env(config.env)
     latents = observed_latents(agent.model, real, starts, seed=seed)
     planners = {
-        spec.text: build_planner(spec.planner_config(config.planner), agent.model, real)
+        spec.text: build_planner(
+            spec.planner_config(config.planner), agent.model, agent.spec.action_spec()
+        )
         for spec in specs
     }
     real.close()

@@ -138,9 +138,9 @@ def planner_config(spec: str, case: LatencyCase) -> PlannerConfig:
     """
     return planner_spec(
         spec,
-        horizon=case.horizon,
-        iterations=case.iterations,
-        candidates=case.candidates,
+        planning_horizon=case.horizon,
+        optim_steps=case.iterations,
+        num_candidates=case.candidates,
         top_k=case.top_k,
     )
 

@@ -217,9 +217,7 @@ class SimulatedPlanner(nn.Module):
     def __init__(self) -> None:
         super().__init__()
         self.model = nn.Sequential(nn.Linear(OBS + ACT, 64), nn.Tanh(), nn.Linear(64, OBS + 1))
-        self.search = SearchConfig(
-            num_candidates=100, top_k=10, iterations=ITERATIONS, grad_steps=0, resample="all"
-        )
+        self.search = SearchConfig(num_candidates=100, top_k=10, optim_steps=ITERATIONS)
 
     def objective(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         state = obs.expand(*actions.shape[:-2], OBS)  # [G, OBS]
@@ -234,7 +232,13 @@ class SimulatedPlanner(nn.Module):
         low, high = -torch.ones(ACT), torch.ones(ACT)
         with torch.no_grad():
             plan = optimize_sequences(
-                lambda a: self.objective(obs, a), mean, std, self.search, low=low, high=high
+                lambda a: self.objective(obs, a),
+                mean,
+                std,
+                self.search,
+                method="cem",
+                low=low,
+                high=high,
             )
         sequence = plan["action_sequence"]
         return (

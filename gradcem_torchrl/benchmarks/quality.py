@@ -91,9 +91,9 @@ def sweep_quality(
             for iterations in sweep.iterations:
                 config = planner_spec(
                     name,
-                    horizon=horizon,
-                    iterations=iterations,
-                    candidates=candidates,
+                    planning_horizon=horizon,
+                    optim_steps=iterations,
+                    num_candidates=candidates,
                     top_k=sweep.top_k(candidates),
                 )
                 planner = make_planner(config, env)

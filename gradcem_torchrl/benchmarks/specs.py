@@ -21,11 +21,11 @@ authors' code) instead of rescoring them."""
 
 
 def planner_spec(spec: str, **budget: Any) -> PlannerConfig:
-    """The :class:`PlannerConfig` of a spec, with the budget's fields (``horizon``, ...).
+    """The :class:`PlannerConfig` of a spec, with the budget's fields (``planning_horizon``, ...).
 
     Examples:
-        >>> config = planner_spec("gradcem+stale+compile", candidates=100, top_k=10)
-        >>> config.name, config.rank, config.compile, config.candidates
+        >>> config = planner_spec("gradcem+stale+compile", num_candidates=100, top_k=10)
+        >>> config.name, config.rank, config.compile, config.num_candidates
         ('gradcem', 'stale', True, 100)
     """
     name, *variants = spec.split("+")

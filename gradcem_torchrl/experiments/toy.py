@@ -57,7 +57,9 @@ class ToyConfig:
     planners: tuple[str, ...] = ("cem", "grad", "gradcem")
     """Planners compared, each with the budget ``planner``."""
     planner: PlannerConfig = field(
-        default_factory=lambda: PlannerConfig(horizon=50, candidates=20, top_k=4, iterations=10)
+        default_factory=lambda: PlannerConfig(
+            planning_horizon=50, num_candidates=20, top_k=4, optim_steps=10
+        )
     )
     """Shared budget and gradient settings; its ``name`` is replaced per planner."""
     obstacle_seed: int = 0
@@ -115,7 +117,7 @@ class CellResult:
 
 def make_env(config: ToyConfig, x: int) -> PointMassEnv:
     """The environment at point ``x`` of the sweep (D, or the grid size N)."""
-    horizon = config.planner.horizon
+    horizon = config.planner.planning_horizon
     if config.experiment == "dims":
         return PointMassEnv.single_obstacle(dims=x, variant=config.variant, horizon=horizon)
     return PointMassEnv.obstacle_grid(

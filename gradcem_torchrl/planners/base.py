@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -12,7 +12,12 @@ from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
 from gradcem_torchrl.planners.objective import RolloutReturns, compiled_rollout, env_objective
-from gradcem_torchrl.planners.search import SearchConfig, optimize_sequences
+from gradcem_torchrl.planners.search import (
+    METHOD_FIELDS,
+    Method,
+    SearchConfig,
+    optimize_sequences,
+)
 
 __all__ = ["SequencePlanner"]
 
@@ -22,31 +27,51 @@ Bounds = Literal["clamp", "none"]
 class SequencePlanner(MPCPlannerBase):
     """An MPC planner that optimises open-loop action sequences with :func:`optimize_sequences`.
 
-    Subclasses only choose the :class:`SearchConfig`. See :class:`GradCEMPlanner` for the
-    arguments.
+    Subclasses name their :attr:`search_method` (``"gradcem"``, ``"cem"`` or ``"grad"``); the
+    constructor is TorchRL's (``env, planning_horizon, optim_steps, num_candidates, top_k,
+    reward_key, action_key``) plus the method's :class:`SearchConfig` fields as keywords
+    (:data:`~gradcem_torchrl.planners.search.METHOD_FIELDS`). :meth:`from_config` builds one
+    from a :class:`SearchConfig`. See :class:`GradCEMPlanner` for the arguments.
     """
+
+    search_method: ClassVar[Method]
+    """The search :func:`optimize_sequences` runs."""
 
     def __init__(
         self,
         env: EnvBase,
         planning_horizon: int,
-        search: SearchConfig,
-        *,
-        init_std: float = 1.0,
-        warm_start: bool = True,
-        bounds: Bounds = "clamp",
+        optim_steps: int,
+        num_candidates: int,
+        top_k: int | None = None,
         reward_key: NestedKey = ("next", "reward"),
         action_key: NestedKey = "action",
+        *,
+        bounds: Bounds = "clamp",
         reset_key: NestedKey = "is_init",
         compile: bool = False,
         compile_mode: str | None = None,
+        **options: Any,
     ) -> None:
+        unknown = sorted(set(options) - set(METHOD_FIELDS[self.search_method]))
+        if unknown:
+            raise TypeError(
+                f"{type(self).__name__} has no option {', '.join(map(repr, unknown))}; "
+                f"its options are {', '.join(METHOD_FIELDS[self.search_method])}."
+            )
+        if self.search_method == "grad" and top_k is not None and not 1 <= top_k < num_candidates:
+            raise ValueError(
+                f"top_k ({top_k}) must be None or between 1 and num_candidates - 1 "
+                f"({num_candidates - 1}); {type(self).__name__} does not use it."
+            )
+        search = SearchConfig(
+            num_candidates=num_candidates, top_k=top_k, optim_steps=optim_steps, **options
+        )
+        search.check(self.search_method)
         if planning_horizon < 1:
             raise ValueError(
                 f"planning_horizon must be a positive integer, got {planning_horizon}."
             )
-        if init_std <= 0:
-            raise ValueError(f"init_std must be positive, got {init_std}.")
         if bounds not in ("clamp", "none"):
             raise ValueError(f"Unknown bounds mode {bounds!r}: use 'clamp' or 'none'.")
         super().__init__(env=env, action_key=action_key)
@@ -58,8 +83,6 @@ class SequencePlanner(MPCPlannerBase):
             )
         self.planning_horizon = planning_horizon
         self.search = search
-        self.init_std = init_std
-        self.warm_start = warm_start
         self.reward_key = reward_key
         self.reset_key = reset_key
         self._action_dim = action_shape[0]
@@ -76,6 +99,32 @@ class SequencePlanner(MPCPlannerBase):
         """The last call's plan: ``action_sequence``, ``return``, ``mean``, ``std``, and the
         per-iteration ``iteration_best_return`` / ``iteration_mean_return``."""
 
+    @classmethod
+    def from_config(
+        cls, env: EnvBase, planning_horizon: int, search: SearchConfig, **kwargs: Any
+    ) -> SequencePlanner:
+        """The planner of ``search``'s budget and of the fields its method reads; ``kwargs``
+        are the constructor's other keywords (``bounds``, ``compile``, ...)."""
+        options = {name: getattr(search, name) for name in METHOD_FIELDS[cls.search_method]}
+        top_k = None if cls.search_method == "grad" else search.top_k
+        return cls(
+            env,
+            planning_horizon,
+            search.optim_steps,
+            search.num_candidates,
+            top_k,
+            **options,
+            **kwargs,
+        )
+
+    @property
+    def init_std(self) -> float:
+        return self.search.init_std
+
+    @property
+    def warm_start(self) -> bool:
+        return self.search.warm_start
+
     @property
     def num_candidates(self) -> int:
         return self.search.num_candidates
@@ -86,7 +135,7 @@ class SequencePlanner(MPCPlannerBase):
 
     @property
     def optim_steps(self) -> int:
-        return self.search.iterations
+        return self.search.optim_steps
 
     def reset(self) -> None:
         """Forgets the previous plan: call at episode start when warm starting."""
@@ -102,7 +151,15 @@ class SequencePlanner(MPCPlannerBase):
             action_key=self.action_key,
             rollout=self._rollout,
         )
-        plan = optimize_sequences(objective, mean, std, self.search, low=self._low, high=self._high)
+        plan = optimize_sequences(
+            objective,
+            mean,
+            std,
+            self.search,
+            method=self.search_method,
+            low=self._low,
+            high=self._high,
+        )
         self.last_plan = plan
         if self.warm_start:
             self._previous_mean = plan["mean"]

@@ -6,12 +6,7 @@ and Gradient-Based Optimization", L4DC 2020.
 
 from __future__ import annotations
 
-from tensordict import NestedKey
-from torchrl.envs import EnvBase
-
-from gradcem_torchrl.planners.ascent import GradientOptimizer
-from gradcem_torchrl.planners.base import Bounds, SequencePlanner
-from gradcem_torchrl.planners.search import ActOn, Rank, SearchConfig
+from gradcem_torchrl.planners.base import SequencePlanner
 
 __all__ = ["CEMPlanner", "GradCEMPlanner", "GradPlanner"]
 
@@ -47,33 +42,12 @@ class GradCEMPlanner(SequencePlanner):
         action_key (NestedKey): where the action is written. Defaults to ``"action"``.
 
     Keyword Args:
-        grad_steps (int): J, gradient steps per iteration. Defaults to ``1``.
-        optimizer (str): ``"sgd"`` (the paper's text), ``"rmsprop"`` (the authors' code) or
-            ``"adam"``. Defaults to ``"adam"`` (chosen on the tuning data: the toy task in
-            MPC mode and the shipped cartpole model; ``planner_settings("authors")`` gives
-            the authors' RMSprop).
-        lr (float): gradient learning rate. Defaults to ``0.1``.
-        max_grad_norm (float or None): clips each time step's action-gradient to this
-            norm, as the authors' code does; ``None`` disables it. Defaults to ``1.0``.
-        rank (str): ``"rescore"`` evaluates after the gradient steps before ranking, as
-            Algorithm 1 does; ``"stale"`` ranks by the returns computed before the step,
-            as the authors' code does (one rollout fewer per iteration). Defaults to
-            ``"rescore"``.
-        init_std (float): the initial standard deviation. Defaults to ``1.0``.
-        min_std (float): lower bound of the refitted standard deviation. Defaults to ``0``.
-        act_on (str): ``"best"`` acts on the best sequence whose return was evaluated;
-            ``"final"`` on what the authors' code acts on (the slot ranked first last, after
-            its last gradient step). Defaults to ``"best"``.
-        grad_top (int, optional): ``None`` takes the gradient steps on all G candidates, as
-            Algorithm 1 does; ``M`` scores the population first and steps only its best M
-            (one forward pass over G and J gradient passes over M per iteration). Defaults
-            to ``None``.
-        reset_redrawn (bool): redrawn candidates start with fresh optimiser state;
-            ``False`` keeps the replaced slot's state, as the authors' code does. Defaults
-            to ``True``.
-        warm_start (bool): start each call from the previous call's final mean shifted by
-            one step (reset with :meth:`reset`, or per batch entry where the input's
-            ``reset_key`` is ``True``). Defaults to ``True``.
+        grad_steps, optimizer, lr, max_grad_norm, rank, init_std, min_std, act_on, grad_top,
+            reset_redrawn, warm_start: the search options, fields of ``SearchConfig``
+            (each documented and defaulted there, once). ``planner_settings("authors")``
+            gives the authors' code, ``"paper"`` the paper's text. Warm starts are reset
+            with :meth:`reset`, or per batch entry where the input's ``reset_key`` is
+            ``True``.
         bounds (str): ``"clamp"`` keeps every candidate inside a bounded action spec;
             ``"none"`` leaves bounds to the environment (the returned action is still
             projected onto the spec). Defaults to ``"clamp"``.
@@ -98,64 +72,7 @@ class GradCEMPlanner(SequencePlanner):
         (torch.Size([2]), torch.Size([50, 2]))
     """
 
-    def __init__(
-        self,
-        env: EnvBase,
-        planning_horizon: int,
-        optim_steps: int,
-        num_candidates: int,
-        top_k: int,
-        reward_key: NestedKey = ("next", "reward"),
-        action_key: NestedKey = "action",
-        *,
-        grad_steps: int = 1,
-        optimizer: GradientOptimizer = "adam",
-        lr: float = 0.1,
-        max_grad_norm: float | None = 1.0,
-        rank: Rank = "rescore",
-        init_std: float = 1.0,
-        min_std: float = 0.0,
-        act_on: ActOn = "best",
-        grad_top: int | None = None,
-        reset_redrawn: bool = True,
-        warm_start: bool = True,
-        bounds: Bounds = "clamp",
-        reset_key: NestedKey = "is_init",
-        compile: bool = False,
-        compile_mode: str | None = None,
-    ) -> None:
-        if grad_steps < 1:
-            raise ValueError(
-                f"GradCEMPlanner needs grad_steps >= 1 (use CEMPlanner for 0), got {grad_steps}."
-            )
-        search = SearchConfig(
-            num_candidates=num_candidates,
-            top_k=top_k,
-            iterations=optim_steps,
-            grad_steps=grad_steps,
-            resample="bottom",
-            rank=rank,
-            optimizer=optimizer,
-            lr=lr,
-            max_grad_norm=max_grad_norm,
-            min_std=min_std,
-            act_on=act_on,
-            grad_top=grad_top,
-            reset_redrawn=reset_redrawn,
-        )
-        super().__init__(
-            env,
-            planning_horizon,
-            search,
-            init_std=init_std,
-            warm_start=warm_start,
-            bounds=bounds,
-            reward_key=reward_key,
-            action_key=action_key,
-            reset_key=reset_key,
-            compile=compile,
-            compile_mode=compile_mode,
-        )
+    search_method = "gradcem"
 
 
 class CEMPlanner(SequencePlanner):
@@ -182,14 +99,12 @@ class CEMPlanner(SequencePlanner):
         reward_key, action_key (NestedKey): as in :class:`GradCEMPlanner`.
 
     Keyword Args:
-        keep_elites (bool): keep the top K in the population and redraw only the bottom
-            ``G - K`` (Grad+CEM with ``lr=0`` is exactly this). Defaults to ``False``: all
-            G are redrawn, as in classic CEM.
-        act_on (str): ``"best"`` acts on the best evaluated sequence; ``"final"`` on the
-            final refitted mean, never evaluated, as TorchRL's ``CEMPlanner``, PlaNet and
-            the authors' code do. Defaults to ``"best"``.
-        init_std, min_std, warm_start, bounds, reset_key, compile, compile_mode: as in
-            :class:`GradCEMPlanner`.
+        init_std, min_std, keep_elites, act_on, warm_start: the search options, fields of
+            ``SearchConfig``. ``keep_elites=True`` redraws only the bottom ``G - K``
+            (Grad+CEM with ``lr=0`` is exactly this); ``act_on="final"`` acts on the final
+            refitted mean, never evaluated, as TorchRL's ``CEMPlanner``, PlaNet and the
+            authors' code do. The gradient options are not CEM's: passing one is an error.
+        bounds, reset_key, compile, compile_mode: as in :class:`GradCEMPlanner`.
 
     Examples:
         >>> import torch
@@ -200,48 +115,7 @@ class CEMPlanner(SequencePlanner):
         torch.Size([3])
     """
 
-    def __init__(
-        self,
-        env: EnvBase,
-        planning_horizon: int,
-        optim_steps: int,
-        num_candidates: int,
-        top_k: int,
-        reward_key: NestedKey = ("next", "reward"),
-        action_key: NestedKey = "action",
-        *,
-        keep_elites: bool = False,
-        init_std: float = 1.0,
-        min_std: float = 0.0,
-        act_on: ActOn = "best",
-        warm_start: bool = True,
-        bounds: Bounds = "clamp",
-        reset_key: NestedKey = "is_init",
-        compile: bool = False,
-        compile_mode: str | None = None,
-    ) -> None:
-        search = SearchConfig(
-            num_candidates=num_candidates,
-            top_k=top_k,
-            iterations=optim_steps,
-            grad_steps=0,
-            resample="bottom" if keep_elites else "all",
-            min_std=min_std,
-            act_on=act_on,
-        )
-        super().__init__(
-            env,
-            planning_horizon,
-            search,
-            init_std=init_std,
-            warm_start=warm_start,
-            bounds=bounds,
-            reward_key=reward_key,
-            action_key=action_key,
-            reset_key=reset_key,
-            compile=compile,
-            compile_mode=compile_mode,
-        )
+    search_method = "cem"
 
 
 class GradPlanner(SequencePlanner):
@@ -264,10 +138,11 @@ class GradPlanner(SequencePlanner):
         reward_key, action_key (NestedKey): as in :class:`GradCEMPlanner`.
 
     Keyword Args:
-        grad_steps, optimizer, lr, max_grad_norm, rank, init_std, act_on, warm_start, bounds,
-            reset_key, compile, compile_mode: as in
-            :class:`GradCEMPlanner`. With ``rank="rescore"`` the final sequences are
-            evaluated once more after the last step; with ``"stale"`` they are not.
+        grad_steps, optimizer, lr, max_grad_norm, rank, init_std, act_on, warm_start: the
+            search options, fields of ``SearchConfig``. With ``rank="rescore"`` the
+            final sequences are evaluated once more after the last step; with ``"stale"``
+            they are not.
+        bounds, reset_key, compile, compile_mode: as in :class:`GradCEMPlanner`.
 
     Examples:
         >>> import torch
@@ -278,58 +153,4 @@ class GradPlanner(SequencePlanner):
         torch.Size([4, 2])
     """
 
-    def __init__(
-        self,
-        env: EnvBase,
-        planning_horizon: int,
-        optim_steps: int,
-        num_candidates: int,
-        top_k: int | None = None,
-        reward_key: NestedKey = ("next", "reward"),
-        action_key: NestedKey = "action",
-        *,
-        grad_steps: int = 1,
-        optimizer: GradientOptimizer = "adam",
-        lr: float = 0.1,
-        max_grad_norm: float | None = 1.0,
-        rank: Rank = "rescore",
-        init_std: float = 1.0,
-        act_on: ActOn = "best",
-        warm_start: bool = True,
-        bounds: Bounds = "clamp",
-        reset_key: NestedKey = "is_init",
-        compile: bool = False,
-        compile_mode: str | None = None,
-    ) -> None:
-        if grad_steps < 1:
-            raise ValueError(f"GradPlanner needs grad_steps >= 1, got {grad_steps}.")
-        if top_k is not None and not 1 <= top_k < num_candidates:
-            raise ValueError(
-                f"top_k ({top_k}) must be None or between 1 and num_candidates - 1 "
-                f"({num_candidates - 1}); GradPlanner does not use it."
-            )
-        search = SearchConfig(
-            num_candidates=num_candidates,
-            top_k=1,
-            iterations=optim_steps,
-            grad_steps=grad_steps,
-            resample="none",
-            rank=rank,
-            optimizer=optimizer,
-            lr=lr,
-            max_grad_norm=max_grad_norm,
-            act_on=act_on,
-        )
-        super().__init__(
-            env,
-            planning_horizon,
-            search,
-            init_std=init_std,
-            warm_start=warm_start,
-            bounds=bounds,
-            reward_key=reward_key,
-            action_key=action_key,
-            reset_key=reset_key,
-            compile=compile,
-            compile_mode=compile_mode,
-        )
+    search_method = "grad"

@@ -1,9 +1,10 @@
 """Named planner settings (``default``, ``authors``, ``paper``) and their command-line flags.
 
 A setting fixes *how* a planner searches (gradient rule, ranking, what it acts on, warm
-start); the budget (H, T, G, K) stays the caller's. The same names work in the planners'
-Python API (:func:`planner_settings`), in :class:`PlannerConfig` (:func:`with_settings`)
-and on every pipeline's command line (``--settings NAME``, see
+start); the budget (H, T, G, K) stays the caller's. Settings name :class:`SearchConfig`
+fields, so each planner takes those its method reads. The same names work in the
+planners' Python API (:func:`planner_settings`), in :class:`PlannerConfig`
+(:func:`with_settings`) and on every pipeline's command line (``--settings NAME``, see
 :func:`add_planner_arguments`).
 """
 
@@ -15,6 +16,7 @@ import typing
 from typing import Any
 
 from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig
+from gradcem_torchrl.planners.search import METHOD_FIELDS, Method, SearchConfig
 
 __all__ = [
     "SETTINGS",
@@ -37,9 +39,9 @@ SETTING_FIELDS: tuple[str, ...] = (
     "init_std",
     "min_std",
 )
-"""The :class:`PlannerConfig` fields a setting fixes; every setting names all of them."""
+"""The :class:`SearchConfig` fields a setting fixes; every setting names all of them."""
 
-_DEFAULTS = {name: PlannerConfig.__dataclass_fields__[name].default for name in SETTING_FIELDS}
+_DEFAULTS = {name: SearchConfig.__dataclass_fields__[name].default for name in SETTING_FIELDS}
 
 SETTINGS: dict[str, dict[str, Any]] = {
     # The library's defaults, chosen on the tuning data only (README, "Receding horizon").
@@ -80,26 +82,33 @@ SETTINGS: dict[str, dict[str, Any]] = {
 """Each named setting: a value for every field of :data:`SETTING_FIELDS`."""
 
 
-def planner_settings(name: str) -> dict[str, Any]:
+def planner_settings(name: str, method: Method | None = None) -> dict[str, Any]:
     """The fields of the setting ``name``, as keyword arguments of the planners.
 
+    With ``method`` (``"gradcem"``, ``"cem"``, ``"grad"``), only the fields that method
+    reads: CEM has no gradient options.
+
     Examples:
-        >>> from gradcem_torchrl import GradCEMPlanner, PointMassEnv
+        >>> from gradcem_torchrl import CEMPlanner, GradCEMPlanner, PointMassEnv
         >>> env = PointMassEnv.single_obstacle(dims=2)
         >>> planner = GradCEMPlanner(env, 50, 10, 20, 4, **planner_settings("authors"))
         >>> planner.search.rank, planner.search.act_on, planner.search.reset_redrawn
         ('stale', 'final', False)
+        >>> CEMPlanner(env, 50, 10, 20, 4, **planner_settings("authors", "cem")).search.act_on
+        'final'
     """
     if name not in SETTINGS:
         raise ValueError(f"Unknown planner settings {name!r}: choose one of {sorted(SETTINGS)}.")
-    return dict(SETTINGS[name])
+    if method is None:
+        return dict(SETTINGS[name])
+    return {k: v for k, v in SETTINGS[name].items() if k in METHOD_FIELDS[method]}
 
 
 def with_settings(config: PlannerConfig, name: str) -> PlannerConfig:
     """``config`` with the setting ``name`` (its budget and planner name unchanged).
 
     Examples:
-        >>> with_settings(PlannerConfig(candidates=50), "paper").optimizer
+        >>> with_settings(PlannerConfig(num_candidates=50, top_k=5), "paper").optimizer
         'sgd'
     """
     return dataclasses.replace(config, **planner_settings(name))

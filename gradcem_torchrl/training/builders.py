@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import NestedKey
 from torchrl.collectors import Collector
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.data import (
+    LazyMemmapStorage,
+    LazyTensorStorage,
+    SliceSampler,
+    TensorDictReplayBuffer,
+    TensorSpec,
+)
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.modules.planners import MPCPlannerBase
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
@@ -94,9 +101,11 @@ def build_world_model(config: WorldModelConfig, device: torch.device) -> PlaNetW
     return PlaNetWorldModel(config).to(device)
 
 
-def build_planner(config: PlannerConfig, model: PlaNetWorldModel, env: EnvBase) -> MPCPlannerBase:
-    """A planner over the latent imagination env of ``model`` with ``env``'s action spec."""
-    return make_planner(config, LatentImaginationEnv(model, env.action_spec))
+def build_planner(
+    config: PlannerConfig, model: PlaNetWorldModel, action_spec: TensorSpec
+) -> MPCPlannerBase:
+    """A planner over the latent imagination env of ``model`` with the real ``action_spec``."""
+    return make_planner(config, LatentImaginationEnv(model, action_spec))
 
 
 def replay_keys(model_config: WorldModelConfig) -> list[NestedKey]:
@@ -162,9 +171,14 @@ def build_optimizer(config: OptimConfig, model: torch.nn.Module) -> torch.optim.
 
 
 def build_checkpointer(
-    config: TrainConfig, run_dir: Path, *, include_buffer: bool | None = None
+    config: TrainConfig,
+    run_dir: Path,
+    *,
+    agent: dict[str, Any] | None = None,
+    include_buffer: bool | None = None,
 ) -> RunCheckpointer:
-    """Rotated checkpoints under ``run_dir/checkpoints`` that carry the whole config."""
+    """Rotated checkpoints under ``run_dir/checkpoints`` that carry the whole config, and
+    ``agent`` (:meth:`AgentSpec.to_dict <gradcem_torchrl.training.agent.AgentSpec.to_dict>`)."""
     keep = config.checkpoint.include_buffer if include_buffer is None else include_buffer
     return RunCheckpointer(
         RunFolder(run_dir).checkpoints,
@@ -172,4 +186,5 @@ def build_checkpointer(
         keep_last=config.checkpoint.keep_last,
         include_buffer=keep,
         logs=RunFolder(run_dir).logs,
+        agent=agent,
     )

@@ -28,6 +28,10 @@ CHECKSUMS = "checksums.json"
 """The SHA-256 of every file of a checkpoint folder, written once the checkpoint is."""
 
 
+AGENT_COMPONENT = "agent"
+"""The checkpoint component holding the agent's environment facts (``AgentSpec``)."""
+
+
 class CheckpointMismatchError(ValueError):
     """A checkpoint was written by a run with another configuration."""
 
@@ -136,6 +140,9 @@ class RunCheckpointer:
         include_buffer (bool): save the replay buffer. Defaults to ``True``.
         logs (Path, optional): the run's scalar log folder; the size of every ``.csv`` in it
             goes into the checkpoint's ``state.log_sizes``.
+        agent (dict, optional): what the agent knows of its environment
+            (:meth:`~gradcem_torchrl.training.agent.AgentSpec.to_dict`), written with every
+            checkpoint as the component ``agent`` so that loading one builds no environment.
     """
 
     def __init__(
@@ -146,8 +153,10 @@ class RunCheckpointer:
         keep_last: int = 2,
         include_buffer: bool = True,
         logs: Path | None = None,
+        agent: dict[str, Any] | None = None,
     ) -> None:
         self.rotation = CheckpointRotation(directory, keep_last=keep_last)
+        self.agent = agent
         self.logs = logs
         self.config = json.loads(json.dumps(config))  # as it reads back (tuples → lists)
         self.include_buffer = include_buffer
@@ -181,6 +190,8 @@ class RunCheckpointer:
         """Writes a checkpoint at ``state.frames`` and prunes old ones; returns its path."""
         counters = {**state.as_dict(), "log_sizes": log_sizes(self.logs)}
         checkpoint = self._checkpoint(model, optimizer, buffer, counters, self.config)
+        if self.agent is not None:
+            checkpoint.register(AGENT_COMPONENT, self.agent)
         path = self.rotation.save(checkpoint, step=state.frames)
         write_checksums(path)
         return path

@@ -157,8 +157,21 @@ class TrainConfig:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
 
+_RENAMED: dict[str, dict[str, str]] = {
+    "planner": {
+        "horizon": "planning_horizon",
+        "iterations": "optim_steps",
+        "candidates": "num_candidates",
+    },
+}
+"""Fields renamed since checkpoints were first written (old name → new), per section."""
+
+
 def config_from_dict(data: dict[str, Any]) -> TrainConfig:
-    """Rebuilds a :class:`TrainConfig` from :meth:`TrainConfig.to_dict` (e.g. a checkpoint's)."""
+    """Rebuilds a :class:`TrainConfig` from :meth:`TrainConfig.to_dict` (e.g. a checkpoint's).
+
+    Checkpoints written before a field was renamed (:data:`_RENAMED`) load under the new name.
+    """
     parts = {f.name: f for f in dataclasses.fields(TrainConfig)}
     kwargs = {}
     for name, value in data.items():
@@ -166,7 +179,9 @@ def config_from_dict(data: dict[str, Any]) -> TrainConfig:
             raise ValueError(f"Unknown configuration section {name!r}.")
         default = getattr(TrainConfig(), name)
         if dataclasses.is_dataclass(default):
-            kwargs[name] = type(default)(**{k: _tuples(v) for k, v in value.items()})
+            renamed = _RENAMED.get(name, {})
+            fields = {renamed.get(k, k): _tuples(v) for k, v in value.items()}
+            kwargs[name] = type(default)(**fields)
         else:
             kwargs[name] = value
     return TrainConfig(**kwargs)
@@ -179,7 +194,7 @@ def _tuples(value: Any) -> Any:
 
 _PLANET = TrainConfig(
     env=EnvConfig(task="cartpole-swingup", from_pixels=True),
-    planner=PlannerConfig(horizon=12, iterations=10, candidates=1000, top_k=100),
+    planner=PlannerConfig(planning_horizon=12, optim_steps=10, num_candidates=1000, top_k=100),
 )
 
 PRESETS: dict[str, TrainConfig] = {
@@ -191,7 +206,7 @@ PRESETS: dict[str, TrainConfig] = {
         env=EnvConfig(task="cartpole-swingup", from_pixels=False),
         model=WorldModelConfig(belief_size=64, state_size=16, hidden_size=64, embedding_size=64),
         # T=2: Grad+CEM's call then costs no more than CEM's at T=8 (README, receding horizon).
-        planner=PlannerConfig(horizon=12, iterations=2, candidates=200, top_k=20),
+        planner=PlannerConfig(planning_horizon=12, optim_steps=2, num_candidates=200, top_k=20),
         collect=CollectConfig(seed_episodes=5, total_episodes=60),
         replay=ReplayConfig(capacity=100_000, batch_sequences=32, sequence_length=32, memmap=False),
         optim=OptimConfig(updates_per_iteration=50),
@@ -203,7 +218,7 @@ PRESETS: dict[str, TrainConfig] = {
         _PLANET,
         env=EnvConfig(task="cartpole-swingup", from_pixels=False, max_episode_steps=20),
         model=WorldModelConfig(belief_size=16, state_size=4, hidden_size=16, embedding_size=16),
-        planner=PlannerConfig(horizon=4, iterations=2, candidates=12, top_k=3),
+        planner=PlannerConfig(planning_horizon=4, optim_steps=2, num_candidates=12, top_k=3),
         collect=CollectConfig(seed_episodes=2, total_episodes=4),
         replay=ReplayConfig(capacity=1000, batch_sequences=4, sequence_length=8, memmap=True),
         optim=OptimConfig(updates_per_iteration=3),

@@ -9,8 +9,12 @@ from typing import Any
 from torchrl.checkpoint import Checkpoint, CheckpointRotation
 
 from gradcem_torchrl.planners import PlannerConfig
-from gradcem_torchrl.training.agent import Agent, build_agent
-from gradcem_torchrl.training.checkpointing import verify_checksums, write_checksums
+from gradcem_torchrl.training.agent import Agent, AgentSpec, build_agent
+from gradcem_torchrl.training.checkpointing import (
+    AGENT_COMPONENT,
+    verify_checksums,
+    write_checksums,
+)
 from gradcem_torchrl.training.config import TrainConfig, config_from_dict
 from gradcem_torchrl.training.layout import RunFolder
 
@@ -63,10 +67,20 @@ def load_agent(
     if planner is not None:
         overrides["planner"] = planner
     config = dataclasses.replace(config, **overrides)
-    agent = build_agent(config, exploration_noise=0.0)
+    agent = build_agent(config, spec=read_agent_spec(source), exploration_noise=0.0)
     Checkpoint(model=agent.model).load(source, components=["model"], map_location=device)
     agent.model.eval()
     return config, agent
+
+
+def read_agent_spec(checkpoint: Path) -> AgentSpec | None:
+    """The :class:`AgentSpec` a checkpoint stored, or ``None`` for one written before they
+    were (then :func:`build_agent` reads it off a probe environment)."""
+    if AGENT_COMPONENT not in Checkpoint.manifest(checkpoint)["components"]:
+        return None
+    saved: dict[str, Any] = {}
+    Checkpoint(**{AGENT_COMPONENT: saved}).load(checkpoint, components=[AGENT_COMPONENT])
+    return AgentSpec.from_dict(saved)
 
 
 def export_checkpoint(source: str | Path, out: str | Path) -> Path:
@@ -79,6 +93,7 @@ def export_checkpoint(source: str | Path, out: str | Path) -> Path:
     config, agent = load_agent(source)
     state: dict[str, Any] = {}
     Checkpoint(state=state).load(source, components=["state"])
-    saved = Checkpoint(model=agent.model, config=config.to_dict(), state=state).save(out)
+    components = dict(model=agent.model, config=config.to_dict(), state=state)
+    saved = Checkpoint(**components, **{AGENT_COMPONENT: agent.spec.to_dict()}).save(out)
     write_checksums(saved)
     return saved

@@ -50,7 +50,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     session = buffers / f"session-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{uuid4().hex[:8]}"
     buffer = builders.build_replay_buffer(config.replay, session)
     optimizer = builders.build_optimizer(config.optim, agent.model)
-    checkpointer = builders.build_checkpointer(config, run_dir)
+    checkpointer = builders.build_checkpointer(config, run_dir, agent=agent.spec.to_dict())
     state = checkpointer.read_state() if resume else TrainState()
     if state.episodes >= config.collect.total_episodes:
         raise ValueError(
