@@ -144,9 +144,11 @@ def test_search_leaves_its_inputs_alone_and_in_place_ascent_is_the_same_step():
 
 def test_nan_returns_are_counted_over_the_whole_search():
     def objective(actions):
-        return torch.where(actions[..., 0, 0] > 0, torch.nan, -(actions**2).sum((-2, -1)))
+        # The first 5 of the 20 candidates of every call are NaN: 15 of the 60 CEM scores.
+        returns = -(actions**2).sum((-2, -1))
+        return torch.where(torch.arange(returns.shape[-1]) < 5, torch.nan, returns)
 
-    with pytest.raises(FloatingPointError, match=r"NaN for \d+ of 60 evaluated"):
+    with pytest.raises(FloatingPointError, match=r"NaN for 15 of 60 evaluated"):
         optimize_sequences(
             objective, torch.zeros(4, 2), torch.ones(4, 2), SearchConfig(20, 4, 3), method="cem"
         )
@@ -193,9 +195,28 @@ def test_timing_and_memory_helpers():
     assert matmuls["matmul_ms"] > 0
 
 
-def test_latency_case_measures_every_planner_against_torchrl_cem(one_thread):
+def test_latency_case_measures_every_planner_against_torchrl_cem(one_thread, monkeypatch):
+    import time
+
+    from gradcem_torchrl import CEMPlanner
+    from gradcem_torchrl.benchmarks import latency
+
+    # Our CEM's calls take 40 ms more than they would: the timing must see exactly that.
+    planning_call = latency._planning_call
+
+    def slowed(planner, start):
+        call = planning_call(planner, start)
+        if not isinstance(planner, CEMPlanner):
+            return call
+        return lambda: (time.sleep(0.04), call())[1]
+
+    monkeypatch.setattr(latency, "_planning_call", slowed)
     case = LatencyCase(8, horizon=3, action_dim=2, batch=2, iterations=2)
-    rows = measure_case(case, size=TINY, repeats=2, memory=True)
+    rows = measure_case(case, size=TINY, repeats=3, memory=True)
+    by_name = {row["planner"]: row for row in rows}
+    assert min(by_name["cem"]["ms_all"]) >= 40.0
+    assert by_name["cem"]["ms"] == sorted(by_name["cem"]["ms_all"])[1]  # the median of 3
+    assert by_name["cem"]["ratio"] > 1.0
     assert [row["planner"] for row in rows] == [
         "gradcem",
         "cem",
@@ -205,7 +226,7 @@ def test_latency_case_measures_every_planner_against_torchrl_cem(one_thread):
     ]
     baseline = next(row for row in rows if row["planner"] == "torchrl_cem")
     assert baseline["ratio"] == pytest.approx(1.0)
-    assert all(row["ms"] > 0 and row["peak_mb"] >= 0 and len(row["ms_all"]) == 2 for row in rows)
+    assert all(row["ms"] > 0 and row["peak_mb"] >= 0 and len(row["ms_all"]) == 3 for row in rows)
     assert baseline["matmul_ratio"] == pytest.approx(baseline["matmul_ms"] / baseline["ms"])
     assert all(row["matmul_ms"] > 0 for row in rows)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from tensordict import TensorDict
 
 from gradcem_torchrl import PlannerConfig, PointMassEnv, make_planner
 from gradcem_torchrl.experiments.toy import ToyConfig, run_cell
@@ -52,12 +53,19 @@ def test_reported_return_is_the_return_executed_in_the_environment():
         planner=PlannerConfig(planning_horizon=50, num_candidates=10, top_k=2, optim_steps=3),
     )
     result = run_cell(config, "gradcem", 3)
-    assert result.positions.shape == (4, 51, 3)
+    assert result.positions.shape == (4, 51, 3) and result.actions.shape == (4, 50, 3)
+    # Replayed from the origin in a fresh env through its pure direct rollout (not the step
+    # loop the cell ran), the executed actions earn the reported returns.
     env = PointMassEnv.single_obstacle(dims=3)
-    final = result.positions[:, -2]  # the position the sparse reward is paid on (step H − 1)
-    expected = -((final - 1) ** 2).sum(-1)
-    assert result.returns == pytest.approx(expected.tolist(), abs=1e-5)
     assert env.horizon == 50
+    start = env.reset(TensorDict(batch_size=[4]))
+    assert bool((start["position"] == 0).all())
+    replayed = env.rollout_returns(start, result.actions.unsqueeze(1)).squeeze(1)  # [runs]
+    assert result.returns == pytest.approx(replayed.tolist(), abs=1e-5)
+    # And the sparse reward is paid on the position after step H − 1.
+    final = result.positions[:, -2]
+    assert result.returns == pytest.approx((-((final - 1) ** 2).sum(-1)).tolist(), abs=1e-5)
+    assert len(set(result.returns)) == 4  # four different runs, not one repeated
 
 
 def test_bad_experiment_configs():

@@ -55,6 +55,49 @@ def test_debug_preset_end_to_end(tmp_path):
         "eval_000001.mcap",
     ]
     assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    _check_debug_run_contents(run)
+
+
+def _values(path) -> list[float]:
+    return [float(line.split(",")[1]) for line in path.read_text().splitlines()]
+
+
+def _check_debug_run_contents(run) -> None:
+    """What the debug run's files say agrees with itself: returns, losses, plans, actions."""
+    from gradcem_torchrl.logging import read_episode
+
+    scalars, logged = run / "logs" / "scalars", run / "episodes" / "run"
+    episodes = [read_episode(logged / f"episode_{i:06d}.mcap") for i in range(4)]
+    evals = [read_episode(logged / f"eval_{i:06d}.mcap") for i in range(2)]
+    # Each logged return is the sum of the rewards of the episode logged for it.
+    sums = [float(e["next", "reward"].sum()) for e in episodes]
+    assert _values(scalars / "collect" / "episode_return.csv") == pytest.approx(sums, rel=1e-6)
+    eval_sums = [float(e["next", "reward"].sum()) for e in evals]
+    assert _values(scalars / "eval" / "return_mean.csv") == pytest.approx(eval_sums, rel=1e-6)
+    # The logged loss is PlaNet's: weighted KL (at least the free nats) + reconstruction + reward.
+    model = DEBUG.model
+    kl, reco, reward, total = (
+        _values(scalars / "train" / f"{name}.csv")
+        for name in ("loss_kl", "loss_reconstruction", "loss_reward", "loss")
+    )
+    assert min(kl) >= model.free_nats
+    expected = [
+        model.kl_weight * k + r + model.reward_weight * w
+        for k, r, w in zip(kl, reco, reward, strict=True)
+    ]
+    assert total == pytest.approx(expected, rel=1e-5)
+    # Seed episodes act at random, the others plan; evaluation acts on the plan's first
+    # action, collection adds exploration noise to it; every action stays in [-1, 1].
+    seed = DEBUG.collect.seed_episodes
+    assert all(("planner", "action_sequence") not in e.keys(True) for e in episodes[:seed])
+    horizon = DEBUG.planner.planning_horizon
+    for episode in episodes[seed:] + evals:
+        assert episode["planner", "action_sequence"].shape == (20, horizon, 1)
+    for episode in evals:
+        torch.testing.assert_close(episode["action"], episode["planner", "action_sequence"][:, 0])
+    for episode in episodes[seed:]:
+        assert not torch.allclose(episode["action"], episode["planner", "action_sequence"][:, 0])
+    assert all(bool((e["action"].abs() <= 1).all()) for e in episodes + evals)
 
 
 class Killed(Exception):
@@ -320,9 +363,32 @@ def test_offline_training_from_logged_episodes(tmp_path):
     trainer = train_offline(DEBUG, logs, tmp_path / "offline", updates=6, checkpoint_every=3)
     assert trainer.state.updates == 6 and len(trainer.history) == 6
     assert len(trainer.buffer) == 6 * 20  # four collected and two evaluation episodes
-    assert all(torch.isfinite(torch.tensor(h["loss"])) for h in trainer.history)
+    # The buffer holds exactly the logged steps.
+    from gradcem_torchrl.logging import read_episode
+    from gradcem_torchrl.world_model import PlaNetLoss
+
+    logged = [read_episode(path) for path in sorted(logs.rglob("*.mcap"))]
+    stored = trainer.buffer[:]
+    for key in (("next", "observation"), "action", ("next", "reward")):
+        expected = torch.cat([episode[key] for episode in logged])
+        assert torch.equal(torch.unique(stored[key], dim=0), torch.unique(expected, dim=0)), key
+    # The updates fit the model to them: the loss of one fixed episode went down.
+    torch.manual_seed(DEBUG.seed)
+    untrained = build_agent(DEBUG).model  # what train_offline started from
+    batch = logged[2][:8].unsqueeze(0)  # [1, 8]
+    with torch.no_grad():
+        before = float(PlaNetLoss(untrained)(batch)["loss_reconstruction"])
+        after = float(PlaNetLoss(trainer.model)(batch)["loss_reconstruction"])
+    assert after < before
     more = train_offline(DEBUG, logs, tmp_path / "offline", updates=8, resume=True)
     assert more.state.updates == 8 and len(more.history) == 2
+    # The command line of the README: --offline LOGS --updates N.
+    cli = tmp_path / "offline-cli"
+    train_cli.main(
+        ["--preset", "debug", "--run-dir", str(cli), "--offline", str(logs), "--updates", "4"]
+    )
+    latest = RunCheckpointer(cli / "checkpoints", DEBUG.to_dict()).read_state()
+    assert latest.updates == 4 and latest.episodes == 0
 
 
 def test_exported_checkpoint_is_small_and_evaluates(tmp_path):
@@ -360,10 +426,21 @@ def test_the_shipped_checkpoint_loads_and_plans():
     Checkpoint(state=state).load(shipped, components=["state"])
     assert state["episodes"] == 60 and state["updates"] == 2800
     env = build_env(config.env, agent.policy, seed=0)
-    metrics, rollouts = evaluate(agent.policy, env, episodes=1, max_steps=4)
+    metrics, rollouts = evaluate(agent.policy, env, episodes=1, max_steps=16)
     env.close()
-    assert rollouts[0].batch_size == (4,) and metrics["planning_ms"] > 0
-    assert rollouts[0]["planner", "action_sequence"].shape == (4, 12, 1)
+    assert rollouts[0].batch_size == (16,) and metrics["planning_ms"] > 0
+    assert rollouts[0]["planner", "action_sequence"].shape == (16, 12, 1)
+    # The weights are the trained ones: the real steps are predicted far better than by the
+    # same network untrained.
+    from gradcem_torchrl.world_model import PlaNetLoss, PlaNetWorldModel
+
+    torch.manual_seed(0)
+    untrained = PlaNetWorldModel(agent.model.config)
+    batch = rollouts[0].unsqueeze(0)
+    with torch.no_grad():
+        trained_error = float(PlaNetLoss(agent.model)(batch)["loss_reconstruction"])
+        untrained_error = float(PlaNetLoss(untrained)(batch)["loss_reconstruction"])
+    assert trained_error < 0.2 * untrained_error
 
 
 @pytest.mark.parametrize("seed", [-1, 2**31, 2**70])
@@ -528,3 +605,23 @@ def test_a_checkpoint_loads_without_building_an_env_and_an_older_one_probes(tmp_
             all(torch.equal(saved[k], restored[k]) for k in saved)
             and saved.keys() == restored.keys()
         )
+
+
+def test_a_checkpoint_write_that_dies_midway_leaves_the_previous_one_latest(tmp_path, monkeypatch):
+    agent = build_agent(DEBUG)
+    optimizer = torch.optim.Adam(agent.model.parameters())
+    checkpointer = RunCheckpointer(tmp_path, DEBUG.to_dict())
+    first = checkpointer.save(TrainState(episodes=1, frames=20), agent.model, optimizer, None)
+
+    def dies(*args, **kwargs):
+        raise OSError("disk full")
+
+    # Components are written in name order into a staging folder: config and model are on
+    # disk when the optimiser's write fails.
+    monkeypatch.setattr(torch.optim.Adam, "state_dict", dies)
+    with pytest.raises(OSError, match="disk full"):
+        checkpointer.save(TrainState(episodes=2, frames=40), agent.model, optimizer, None)
+    monkeypatch.undo()
+    assert checkpointer.latest() == first
+    assert [p.name for p in tmp_path.iterdir()] == [first.name]  # no staging folder left
+    assert checkpointer.read_state().frames == 20

@@ -101,6 +101,8 @@ class CellResult:
     wall_time_s: float
     positions: torch.Tensor = field(repr=False)
     """Executed trajectories ``[runs, H + 1, D]``."""
+    actions: torch.Tensor = field(repr=False)
+    """Executed actions ``[runs, H, D]``."""
 
     def summary(self) -> dict[str, float | int | list[float]]:
         returns = torch.tensor(self.returns, dtype=torch.float64)
@@ -152,7 +154,7 @@ def run_cell(config: ToyConfig, name: str, x: int) -> CellResult:
     wall = time.perf_counter() - begin
     returns = rollout["next", "reward"].sum((-2, -1))  # [runs]
     positions = torch.cat([rollout["position"][:, :1], rollout["next", "position"]], dim=1)
-    return CellResult(name, x, returns.tolist(), wall, positions)
+    return CellResult(name, x, returns.tolist(), wall, positions, rollout["action"])
 
 
 def sweep(config: ToyConfig) -> Iterator[tuple[str, int]]:
