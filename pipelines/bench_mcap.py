@@ -8,9 +8,10 @@ Episodes hold 64×64 RGB frames of a synthetic rendered scene (:class:`SceneRend
 panning ``tracking`` camera and a fixed ``static`` one, see
 :mod:`gradcem_torchrl.benchmarks.mcap`), a 5-D observation, a 1-D action,
 reward, done flags and the planner's diagnostics (12-step plan, return, 5 iterations).
-Writing goes through :class:`CollectorRecorder` in collector batches (the pipelines' path);
-the overhead run is a TorchRL ``Collector`` with a stand-in CEM planning load over a small
-MLP model on a rendering environment, with and without recording. Speeds are given in wall
+Writing goes through :class:`CollectorRecorder` in collector batches; the overhead run is a
+TorchRL ``Collector`` with a stand-in CEM planning load over a small MLP model on a
+rendering environment, without recording, recording each returned batch, and recording
+every step inside the env (:class:`RecordSteps`, the pipelines' path). Speeds are given in wall
 time and per CPU second (the latter is robust to other processes on a shared machine).
 Targets on a 2-core machine: write ≥ 3000 steps/s, read ≥ 2500 steps/s, ≤ 2.5 MB per 1000
 steps, recording overhead ≤ 5 %. Prints the figures; asserts nothing.
@@ -87,8 +88,11 @@ def main(argv: list[str] | None = None) -> dict:
                 f"[overhead, {scene}] collection of {o['steps']} steps (CEM planner + rendering, "
                 f"{1e3 * o['cpu_off'] / o['steps']:.2f} CPU ms/step): {o['cpu_off']:.2f} CPU s "
                 f"without recording, {o['cpu_on']:.2f} with: {100 * o['overhead_cpu']:+.1f} % "
-                f"({100 * o['overhead_wall']:+.1f} % in wall time); CPU time inside "
-                f"CollectorRecorder.record: {100 * o['recording_share']:.1f} % of the rest"
+                f"({100 * o['overhead_wall']:+.1f} % in wall time) recording each returned "
+                f"batch, {o['step_cpu_on']:.2f} / {100 * o['step_overhead_cpu']:+.1f} % "
+                f"({100 * o['step_overhead_wall']:+.1f} % wall) recording every step in the env "
+                f"(RecordSteps, the pipelines' path); CPU time inside the batch recorder: "
+                f"{100 * o['recording_share']:.1f} % of the rest"
             )
     return results
 

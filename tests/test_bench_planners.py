@@ -74,11 +74,16 @@ def stepwise_returns(model: PlaNetWorldModel, td: TensorDict, actions: torch.Ten
     return total
 
 
-@pytest.mark.parametrize("batch", [(), (2,), (2, 3)])
-def test_fast_path_matches_env_rollout_and_stepwise_in_returns_and_gradients(batch):
-    env = tiny_env()
+@pytest.mark.parametrize(
+    "batch, horizon, action_dim",
+    [((), 7, 3), ((2,), 7, 3), ((2, 3), 7, 3), ((), 1, 1), ((2,), 1, 2)],
+)
+def test_fast_path_matches_env_rollout_and_stepwise_in_returns_and_gradients(
+    batch, horizon, action_dim
+):
+    env = tiny_env(action_dim)
     td = start(batch)
-    actions = (torch.rand(*batch, 5, 7, 3) * 2 - 1).requires_grad_(True)
+    actions = (torch.rand(*batch, 5, horizon, action_dim) * 2 - 1).requires_grad_(True)
     direct = env.rollout_returns(td, actions)
     generic = _RolloutObjective(env, td, ("next", "reward"), "action")(actions)
     reference = stepwise_returns(env.model, td, actions)
@@ -96,10 +101,21 @@ def test_fast_path_bounds_memory_by_scoring_rewards_in_chunks(monkeypatch):
     env = tiny_env()
     td = start((2,))
     actions = torch.rand(2, 6, 9, 3) * 2 - 1
+    flushed: list[int] = []  # steps scored per call of the reward head's rest
+    flush = rollout_module._RewardSum._flush
+
+    def counting(self):
+        flushed.append(len(self._waiting))
+        flush(self)
+
+    monkeypatch.setattr(rollout_module._RewardSum, "_flush", counting)
     with torch.no_grad():
         whole = env.rollout_returns(td, actions)
-        monkeypatch.setattr(rollout_module._RewardSum, "max_rows", 12)  # every step: 2 × 6 rows
+        assert [n for n in flushed if n] == [9]  # 9 steps × 12 rows fit in 4096: one call
+        flushed.clear()
+        monkeypatch.setattr(rollout_module._RewardSum, "max_rows", 24)  # 2 steps of 2 × 6 rows
         chunked = env.rollout_returns(td, actions)
+    assert [n for n in flushed if n] == [2, 2, 2, 2, 1]
     torch.testing.assert_close(whole, chunked, rtol=1e-6, atol=1e-7)
 
 

@@ -501,6 +501,17 @@ def test_bench_script_runs_in_a_tiny_configuration(tmp_path, capsys):
     assert "write" in out and "read" in out and "MB/1000 steps" in out and "overhead" in out
     assert results["static"]["bytes_per_step"] > 0 and results["static"]["read_steps_per_s"] > 0
     assert results["overhead"]["steps"] == 6
+    assert "RecordSteps" in out and results["overhead"]["step_cpu_on"] > 0
+    # Both recording paths wrote the same collected steps (two episodes of 3, each run).
+    from gradcem_torchrl.logging import read_episode
+
+    for path in ("batch", "step"):
+        files = sorted((tmp_path / "overhead" / path).rglob("*.mcap"))
+        assert [read_episode(f).shape[0] for f in files] == [3, 3], path
+    step_files = sorted((tmp_path / "overhead" / "step").rglob("*.mcap"))
+    batch_files = sorted((tmp_path / "overhead" / "batch").rglob("*.mcap"))
+    for a, b in zip(step_files, batch_files, strict=True):
+        assert torch.equal(read_episode(a)["action"], read_episode(b)["action"])
 
 
 def test_channels_first_pixels_round_trip_and_show_as_images(tmp_path):

@@ -20,7 +20,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, TransformedEnv
 
 from gradcem_torchrl.logging import (
     CollectorRecorder,
@@ -29,6 +29,7 @@ from gradcem_torchrl.logging import (
     RunInfo,
     read_episode,
 )
+from gradcem_torchrl.logging.transform import RecordSteps
 from gradcem_torchrl.planners import SearchConfig, optimize_sequences
 
 SCENES = ("tracking", "static")
@@ -260,11 +261,26 @@ def _policy() -> TensorDictModule:
 
 
 def _collect(
-    steps: int, scene: str, recorder: CollectorRecorder | None, batch: int
+    steps: int,
+    scene: str,
+    recorder: CollectorRecorder | None,
+    batch: int,
+    *,
+    per_step: bool = False,
 ) -> tuple[Timer, float]:
-    """Times a collection run; returns it and the CPU seconds spent in the recorder."""
+    """Times a collection run; returns it and the CPU seconds spent in the recorder.
+
+    ``per_step``: the env records every step as it is made (:class:`RecordSteps`, the
+    pipelines' path); otherwise each collector batch is recorded when it comes back. The
+    recorder's own CPU time is only counted for batches: reading the CPU clock around every
+    step costs more than recording it on some machines (0.8 ms a call measured here).
+    """
     torch.manual_seed(0)
     env = SceneEnv(scene, max_steps=max(steps // 2, 1))  # two episodes per run
+    owned = None  # a per-step recorder, closed here at the end
+    if per_step and recorder is not None:
+        env = TransformedEnv(env, RecordSteps(recorder))
+        recorder, owned = None, recorder
     batch = min(batch, steps)
     collector = Collector(
         env,
@@ -284,37 +300,43 @@ def _collect(
             tick = time.process_time()
             recorder.close()
             recording += time.process_time() - tick
+        if owned is not None:
+            owned.close()
     collector.shutdown()
     return timer, recording
 
 
 def bench_overhead(steps: int, folder: Path, scene: str, repeats: int, batch: int) -> dict:
-    """Alternates collection runs without and with recording, ``repeats`` each (one torch
-    thread, as a single-environment collector runs). The overhead is the ratio of the
-    medians, in CPU time (robust to other processes on the machine) and in wall time."""
-    off, on, inside = [], [], []
+    """Alternates collection runs without recording, recording each returned batch, and
+    recording every step in the env (:class:`RecordSteps`, the pipelines' path), ``repeats``
+    each, one torch thread (as a single-environment collector runs). Each overhead is the
+    ratio of the medians against the run without recording, in CPU time (robust to other
+    processes on the machine) and in wall time; ``recording_share`` is the CPU time inside
+    the batch recorder over the rest."""
+    runs: dict[str, list[Timer]] = {"off": [], "batch": [], "step": []}
+    shares: list[float] = []
     run = RunInfo("overhead", env="synthetic", planner="cem")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         for _ in range(repeats):
-            off.append(_collect(steps, scene, None, batch)[0])
-            timer, recording = _collect(
-                steps, scene, CollectorRecorder(_config(folder), run), batch
-            )
-            on.append(timer)
-            inside.append(recording / (timer.cpu - recording))
+            runs["off"].append(_collect(steps, scene, None, batch)[0])
+            for path in ("batch", "step"):
+                recorder = CollectorRecorder(_config(folder / path), run)
+                timer, recording = _collect(steps, scene, recorder, batch, per_step=path == "step")
+                runs[path].append(timer)
+                if path == "batch":
+                    shares.append(recording / (timer.cpu - recording))
     finally:
         torch.set_num_threads(threads)
 
-    def median(timers: list[Timer], kind: str) -> float:
-        return statistics.median(getattr(t, kind) for t in timers)
+    def median(path: str, kind: str) -> float:
+        return statistics.median(getattr(t, kind) for t in runs[path])
 
-    return {
-        "cpu_off": median(off, "cpu"),
-        "cpu_on": median(on, "cpu"),
-        "overhead_cpu": median(on, "cpu") / median(off, "cpu") - 1,
-        "overhead_wall": median(on, "wall") / median(off, "wall") - 1,
-        "recording_share": statistics.median(inside),
-        "steps": steps,
-    }
+    result: dict[str, float | int] = {"cpu_off": median("off", "cpu"), "steps": steps}
+    for path, prefix in (("batch", ""), ("step", "step_")):
+        result[f"{prefix}cpu_on"] = median(path, "cpu")
+        result[f"{prefix}overhead_cpu"] = median(path, "cpu") / median("off", "cpu") - 1
+        result[f"{prefix}overhead_wall"] = median(path, "wall") / median("off", "wall") - 1
+    result["recording_share"] = statistics.median(shares)
+    return result

@@ -124,6 +124,34 @@ class CollectorRecorder(CloseOrAbort):
                     finished.append(self._close(int(traj[row, start])))
         return finished
 
+    def record_step(self, step: TensorDictBase) -> list[Path]:
+        """Writes one step of one environment (batch ``[]``): what :class:`RecordSteps`
+        hands over at every ``env.step``. Same files as :meth:`record` of those steps, for
+        a fraction of its per-call cost (no batch splitting, no reshaping).
+
+        Returns:
+            the file of the episode this step completed (``done``), or nothing.
+        """
+        if not self.config.enabled:
+            return []
+        if step.batch_dims != 0:
+            raise ValueError(
+                f"record_step takes one step of one environment (batch []), got batch "
+                f"{tuple(step.batch_size)}: use record for batches"
+            )
+        if self._layout is None or not self._open:
+            self._layout = StepLayout(self.config, step, batch_dims=0)
+        traj = step.get(self.config.traj_key, None)
+        traj_id = 0 if traj is None else int(traj.reshape(-1)[0])
+        arrays = {k: v[None] for k, v in self._layout.arrays(step).items()}  # [1, ...]
+        self._writer(traj_id).write_arrays(arrays, 1)
+        done = arrays.get(as_tuple(self.config.done_key))  # logged, so already in numpy
+        if done is None:
+            done = step.get(self.config.done_key, None)
+        if done is not None and bool(done.any()):
+            return [self._close(traj_id)]
+        return []
+
     def _flags(
         self, batch: TensorDictBase, rows: int, steps: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -51,7 +51,10 @@ class RecordSteps(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         step = tensordict.exclude("next")
         step.set("next", next_tensordict)
-        self.recorder.record(step.unsqueeze(-1))  # [*batch, 1]: one step per row
+        if step.batch_dims == 0:
+            self.recorder.record_step(step)  # one environment: the fast path
+        else:
+            self.recorder.record(step.unsqueeze(-1))  # [*batch, 1]: one step per row
         return next_tensordict
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
