@@ -1,0 +1,378 @@
+"""The MCAP reader against files built to hit each of its branches.
+
+Each test writes a valid episode with :class:`EpisodeWriter`, then rewrites it with the
+official ``mcap`` writer changing one thing (a schema, a channel's metadata, one message,
+the end record, the compression), and checks what the reader makes of it: the data, or an
+error that names the file and the problem. Written for the survivors of
+``tools/mutation.py run mcap`` (see ``docs/results/mutation.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import torch
+from mcap.reader import SeekingReader
+from mcap.writer import Writer
+from tensordict import TensorDict
+
+from gradcem_torchrl.logging import (
+    CorruptLogError,
+    EpisodeFormatError,
+    EpisodeWriter,
+    RecorderConfig,
+    RunInfo,
+    TruncatedEpisodeWarning,
+    TruncatedLogError,
+    read_episode,
+    read_episode_log,
+    read_episodes,
+)
+from gradcem_torchrl.logging.reader import TopicInfo, iter_episode_logs, list_episode_files
+from gradcem_torchrl.logging.schemas import TENSOR, RawImage, Tensor
+
+RUN = RunInfo("run-r", env="drift", planner="cem")
+
+
+def steps(n: int, *, seed: int = 0, planner: bool = True, pixels: bool = False) -> TensorDict:
+    """``n`` steps in TorchRL layout: a 2-D observation, 1-D float64 action, reward, flags."""
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n + 1, 2, generator=gen)
+    terminated = torch.zeros(n, 1, dtype=torch.bool)
+    data = {
+        "observation": obs[:-1],
+        "action": torch.rand(n, 1, generator=gen, dtype=torch.float64),
+        "next": {
+            "observation": obs[1:],
+            "reward": torch.randn(n, 1, generator=gen),
+            "terminated": terminated,
+            "truncated": terminated.clone(),
+            "done": terminated.clone(),
+        },
+    }
+    if planner:
+        data["planner"] = {"return": torch.randn(n, generator=gen)}
+    if pixels:
+        frames = torch.randint(0, 256, (n + 1, 4, 4, 3), generator=gen, dtype=torch.uint8)
+        data["pixels"], data["next"]["pixels"] = frames[:-1], frames[1:]
+    return TensorDict(data, [n])
+
+
+def write(path: Path, data: TensorDict, **config) -> Path:
+    keys = {"observation_keys": ("observation",)}
+    if "pixels" in data:
+        keys["pixels_key"] = "pixels"
+    with EpisodeWriter(path, run=RUN, config=RecorderConfig(**{**keys, **config})) as writer:
+        writer.write(data)
+    return writer.path
+
+
+def rewrite(
+    source: Path,
+    target: Path,
+    *,
+    schema: Callable[[str, str], tuple[str, str]] = lambda name, encoding: (name, encoding),
+    channel: Callable[[str, dict], dict] = lambda topic, meta: meta,
+    message: Callable[[str, int, bytes], bytes | None] = lambda topic, seq, data: data,
+    metadata: Callable[[str, dict], dict] = lambda name, meta: meta,
+    foreign_first: bool = False,
+) -> Path:
+    """``source`` written again by the official writer, each part passed through a function
+    (``message`` returning ``None`` drops the message); ``foreign_first`` adds a channel of
+    another program before the episode's own."""
+    with open(source, "rb") as stream:
+        reader = SeekingReader(stream)
+        summary = reader.get_summary()
+        records = list(reader.iter_messages(log_time_order=False))
+        metadata_records = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+        attachments = list(reader.iter_attachments())
+        profile = reader.get_header().profile
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with open(target, "wb") as stream:
+        out = Writer(stream)
+        out.start(profile=profile)
+        if foreign_first:
+            other = out.register_schema("other.Thing", "jsonschema", b"{}")
+            out.register_channel("/their/topic", "json", other, {"note": "not ours"})
+        schemas = {}
+        for sid, s in sorted(summary.schemas.items()):
+            name, encoding = schema(s.name, s.encoding)
+            schemas[sid] = out.register_schema(name, encoding, s.data)
+        channels = {}
+        for cid, c in sorted(summary.channels.items()):
+            meta = channel(c.topic, dict(c.metadata))
+            channels[cid] = out.register_channel(
+                c.topic, c.message_encoding, schemas[c.schema_id], meta
+            )
+        for _, c, m in records:
+            data = message(c.topic, m.sequence, m.data)
+            if data is not None:
+                out.add_message(channels[c.id], m.log_time, data, m.publish_time, m.sequence)
+        for name, meta in metadata_records:
+            out.add_metadata(name, metadata(name, meta))
+        for a in attachments:
+            out.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        out.finish()
+    return target
+
+
+@pytest.fixture
+def episode(tmp_path) -> tuple[Path, TensorDict]:
+    data = steps(6)
+    return write(tmp_path / "src" / "episode_000000.mcap", data), data
+
+
+def test_a_faithful_rewrite_reads_back_unchanged(episode, tmp_path):
+    path, data = episode
+    copy = rewrite(path, tmp_path / "copy.mcap")
+    for key in data.keys(True, True):
+        assert torch.equal(read_episode(copy)[key], data[key]), key
+
+
+def test_topics_report_schema_message_count_role_and_keys(episode):
+    path, _ = episode
+    topics = read_episode_log(path).topics
+    assert topics["/action"] == TopicInfo(TENSOR, 6, "step", [("action",)])
+    observation = topics["/observation/observation"]
+    assert (observation.messages, observation.role) == (7, "observation")  # steps + 1
+    assert observation.keys == [("observation",)]
+
+
+def test_a_channel_of_another_program_is_ignored(episode, tmp_path):
+    path, data = episode
+    mixed = rewrite(path, tmp_path / "mixed.mcap", foreign_first=True)
+    assert torch.equal(read_episode(mixed)["action"], data["action"])
+    # Ours without "keys", or "keys" without our role: another program's, ignored too.
+    for drop in ("keys", "role"):
+        stripped = rewrite(
+            path,
+            tmp_path / f"no-{drop}.mcap",
+            channel=lambda topic, meta, drop=drop: (
+                {k: v for k, v in meta.items() if k != drop} if topic == "/reward" else meta
+            ),
+        )
+        log = read_episode_log(stripped)
+        assert "/reward" not in log.topics and torch.equal(log.data["action"], data["action"])
+
+
+@pytest.mark.parametrize(
+    "change",
+    [lambda n, e: ("other.Name", e), lambda n, e: (n, "flatbuffer")],
+    ids=["unknown name", "not protobuf"],
+)
+def test_a_channel_with_an_unknown_schema_is_named(episode, tmp_path, change):
+    path, _ = episode
+    bad = rewrite(path, tmp_path / "bad.mcap", schema=change)
+    with pytest.raises(EpisodeFormatError, match="has no known schema") as error:
+        read_episode_log(bad)
+    assert error.value.path == bad and "topic /" in str(error.value)
+
+
+def test_bad_channel_metadata_is_named(episode, tmp_path):
+    path, _ = episode
+    bad = rewrite(
+        path,
+        tmp_path / "bad.mcap",
+        channel=lambda topic, meta: {**meta, "shapes": "[["} if topic == "/action" else meta,
+    )
+    with pytest.raises(EpisodeFormatError, match="bad metadata of /action") as error:
+        read_episode_log(bad)
+    assert error.value.path == bad
+
+
+def test_a_message_that_does_not_match_its_channel_is_named(episode, tmp_path):
+    path, _ = episode
+
+    def wider(topic, sequence, data):
+        if topic != "/action" or sequence != 3:
+            return data
+        tensor = Tensor.FromString(data)
+        tensor.shape[:] = [2]
+        tensor.data = tensor.data * 2
+        return tensor.SerializeToString()
+
+    bad = rewrite(path, tmp_path / "bad.mcap", message=wider)
+    with pytest.raises(EpisodeFormatError, match=r"message 3 of \[\('action',\)\]") as error:
+        read_episode_log(bad)
+    assert error.value.path == bad and "does not match its channel" in str(error.value)
+
+
+def test_an_image_of_an_unknown_encoding_does_not_match_its_channel(tmp_path):
+    path = write(tmp_path / "pixels.mcap", steps(3, pixels=True))
+    assert read_episode(path)["pixels"].shape == (3, 4, 4, 3)
+
+    def recoded(topic, sequence, data):
+        if topic != "/observation/pixels":
+            return data
+        image = RawImage.FromString(data)
+        image.encoding = "yuv422"
+        image.step = image.width  # what a 1-channel guess would accept
+        image.data = image.data[: image.height * image.width]
+        return image.SerializeToString()
+
+    bad = rewrite(path, tmp_path / "bad.mcap", message=recoded)
+    with pytest.raises(EpisodeFormatError, match="does not match its channel"):
+        read_episode_log(bad)
+
+
+def test_an_end_record_that_disagrees_with_the_steps_is_damage(episode, tmp_path):
+    path, _ = episode
+
+    def longer(name, meta):
+        if name != "episode_end":
+            return meta
+        return {**meta, "length": json.dumps(json.loads(meta["length"]) + 1)}
+
+    bad = rewrite(path, tmp_path / "bad.mcap", metadata=longer)
+    with pytest.raises(CorruptLogError, match="says 7 steps, but 6 were decoded") as error:
+        read_episode_log(bad)
+    assert error.value.path == bad
+
+
+def test_a_step_without_its_next_observation_is_left_out_with_a_warning(episode, tmp_path):
+    path, data = episode
+    last = rewrite(
+        path,
+        tmp_path / "cut.mcap",
+        message=lambda topic, seq, d: None if topic.startswith("/observation") and seq == 6 else d,
+        metadata=lambda name, meta: {k: v for k, v in meta.items() if k != "length"},
+    )
+    with pytest.warns(TruncatedEpisodeWarning) as caught:
+        log = read_episode_log(last)
+    assert log.steps == 5 and torch.equal(log.data["action"], data["action"][:5])
+    message = str(caught[0].message)
+    assert "5 complete steps" in message and "incomplete last step" in message
+    assert "aborted mid-step" in message and caught[0].filename == __file__
+
+
+def test_a_crashed_file_warns_where_the_caller_is_and_how_to_recover(tmp_path):
+    path = write(tmp_path / "e.mcap", steps(12), flush_every=2)  # a chunk every 2 steps
+    crashed = tmp_path / "crashed.mcap.part"
+    crashed.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # no footer
+    with pytest.raises(TruncatedLogError, match="no footer: the writer crashed"):
+        read_episode_log(crashed, strict=True)
+    with pytest.warns(TruncatedEpisodeWarning) as caught:
+        read_episode_log(crashed)
+    message = str(caught[0].message)
+    assert "recovered" in message and "python -m pipelines.replay recover" in message
+    assert caught[0].filename == __file__
+
+
+@pytest.mark.parametrize("compression", ["lz4", "none"])
+def test_lz4_and_uncompressed_chunks_read_back(tmp_path, compression):
+    data = steps(5)
+    path = write(tmp_path / f"{compression}.mcap", data, compression=compression)
+    for key in data.keys(True, True):
+        assert torch.equal(read_episode(path)[key], data[key]), key
+
+
+def test_an_unknown_chunk_compression_is_named_with_its_offset(tmp_path):
+    path = write(tmp_path / "lz4.mcap", steps(5), compression="lz4")
+    raw = path.read_bytes()
+    at = raw.index(b"\x03\x00\x00\x00lz4")  # the first chunk's compression string
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(raw[:at] + b"\x03\x00\x00\x00lz5" + raw[at + 7 :])
+    with pytest.raises(CorruptLogError, match="unknown compression 'lz5'") as error:
+        read_episode_log(bad)
+    assert error.value.path == bad and error.value.chunk == 0 and error.value.offset < at
+
+
+def test_a_chunk_that_does_not_decompress_is_named_with_its_index(tmp_path):
+    path = write(tmp_path / "e.mcap", steps(5))
+    raw = bytearray(path.read_bytes())
+    at = raw.index(b"\x04\x00\x00\x00zstd") + 8 + 8 + 4  # into the compressed records
+    raw[at : at + 4] = b"\xff\xff\xff\xff"
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(CorruptLogError, match="chunk does not decompress") as error:
+        read_episode_log(bad, validate_crcs=False)
+    assert error.value.path == bad and error.value.chunk == 0
+
+
+def test_an_unparsable_record_inside_a_chunk_is_named_with_the_chunk(tmp_path):
+    path = write(tmp_path / "e.mcap", steps(5), compression="none")
+    raw = path.read_bytes()
+    name = TENSOR.encode()
+    at = raw.index(len(name).to_bytes(4, "little") + name)  # a schema's name, in chunk 0
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(raw[:at] + (2**31).to_bytes(4, "little") + raw[at + 4 :])
+    with pytest.raises(CorruptLogError, match="unreadable chunk") as error:
+        read_episode_log(bad, validate_crcs=False)
+    assert error.value.path == bad and error.value.chunk == 0 and error.value.offset < at
+
+
+def test_joined_files_are_named_as_such(episode, tmp_path):
+    path, _ = episode
+    joined = tmp_path / "joined.mcap"
+    joined.write_bytes(path.read_bytes() * 2)
+    with pytest.raises(CorruptLogError, match="several files joined into one"):
+        read_episode_log(joined)
+
+
+def test_done_is_made_from_terminated_or_truncated_when_not_logged(tmp_path):
+    data = steps(4)
+    data["next", "truncated"][2] = True  # truncated only: terminated stays False
+    data["next", "terminated"][3] = True
+    del data["next", "done"]
+    path = write(tmp_path / "e.mcap", data, done_key=("next", "not_logged"))
+    read = read_episode(path)
+    assert read["next", "done"].squeeze(-1).tolist() == [False, False, True, True]
+
+
+def test_an_entry_with_no_elements_keeps_its_shape_and_dtype(tmp_path):
+    data = steps(3)
+    data["planner", "empty"] = torch.zeros(3, 0, dtype=torch.int64)
+    read = read_episode(write(tmp_path / "e.mcap", data))
+    assert read["planner", "empty"].shape == (3, 0)
+    assert read["planner", "empty"].dtype == torch.int64
+
+
+def test_folders_leave_part_files_out_by_default_and_show_progress_when_asked(tmp_path, capsys):
+    folder = tmp_path / "run"
+    write(folder / "episode_000000.mcap", steps(3, seed=0))
+    write(folder / "episode_000001.mcap", steps(2, seed=1))
+    part = folder / "episode_000002.mcap.part"
+    part.write_bytes((folder / "episode_000001.mcap").read_bytes())
+    assert [p.name for p in list_episode_files(folder)] == [
+        "episode_000000.mcap",
+        "episode_000001.mcap",
+    ]
+    assert len(list_episode_files(folder, include_partial=True)) == 3
+    data = read_episodes(folder)
+    traj = data["collector", "traj_ids"]
+    assert traj.dtype == torch.int64 and traj.tolist() == [0, 0, 0, 1, 1]
+    assert len(read_episodes(folder, include_partial=True)) == 7
+    capsys.readouterr()
+    list(iter_episode_logs(folder))
+    assert capsys.readouterr().err == ""  # no progress bar unless asked
+    list(iter_episode_logs(folder, progress=True))
+    err = capsys.readouterr().err
+    assert "episodes" in err and "2/2" in err and "file" in err
+
+
+def test_episodes_with_other_entries_and_empty_folders_are_named(tmp_path):
+    folder = tmp_path / "run"
+    write(folder / "episode_000000.mcap", steps(3))
+    odd = write(folder / "episode_000001.mcap", steps(3, planner=False))
+    with pytest.raises(EpisodeFormatError, match="differ from the first episode's") as error:
+        read_episodes(folder)
+    assert error.value.path == odd
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="empty: no episode files"):
+        read_episodes(tmp_path / "empty")
+
+
+def test_episodes_are_read_past_one_without_steps(tmp_path):
+    folder = tmp_path / "run"
+    write(folder / "episode_000000.mcap", steps(3, seed=0))
+    with EpisodeWriter(folder / "episode_000001.mcap", run=RUN):
+        pass  # started, no step
+    write(folder / "episode_000002.mcap", steps(2, seed=2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        data = read_episodes(folder)
+    assert data["collector", "traj_ids"].tolist() == [0, 0, 0, 2, 2]
