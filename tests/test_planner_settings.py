@@ -187,6 +187,22 @@ def test_grad_top_moves_exactly_the_best_m_candidates():
     torch.testing.assert_close(seen[2], population[top] + 0.1 * grad)
 
 
+def test_grad_top_writes_the_stepped_candidates_back_into_the_population():
+    torch.manual_seed(0)
+    population = torch.randn(12, 4, 3)  # what the search samples first with this seed
+    returns = objective(population)
+    top = returns.topk(4).indices
+    stepped = population.clone()
+    stepped[top] = population[top] + 0.1 * (-2 * (population[top] - TARGET))  # one SGD step
+    rescored = objective(stepped)  # the 8 others keep their returns, the 4 are rescored
+    elites = stepped[rescored.topk(3).indices]
+    torch.manual_seed(0)
+    config = SearchConfig(12, 3, 1, grad_top=4, optimizer="sgd", lr=0.1, max_grad_norm=None)
+    plan = optimize_sequences(objective, torch.zeros(4, 3), torch.ones(4, 3), config)
+    torch.testing.assert_close(plan["mean"], elites.mean(0))
+    torch.testing.assert_close(plan["std"], elites.std(0, correction=0))
+
+
 def test_grad_top_keeps_per_candidate_optimiser_state():
     # Adam state of candidate i follows candidate i: stepping a subset twice equals two
     # steps of a one-candidate optimiser.
@@ -265,7 +281,18 @@ def test_cli_flags_are_the_field_names_and_apply_after_settings():
 def test_cli_rejects_bad_values_with_the_flag_name(capsys):
     with pytest.raises(SystemExit):
         parse(["--grad-top", "many"])
-    assert "--grad-top" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--grad-top" in err and "expected int or 'none', got 'many'" in err
+    for flag, value in (("--rank", "best"), ("--optimizer", "lbfgs"), ("--planner", "mppi")):
+        with pytest.raises(SystemExit):
+            parse([flag, value])
+        assert f"{flag}: invalid choice: '{value}'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse(["--lr", "fast"])
+    assert "--lr: invalid float value: 'fast'" in capsys.readouterr().err
+    # Without --planner (pipelines that compare planners), the base's name is kept.
+    assert parse([], PlannerConfig(name="cem"), name=False).name == "cem"
+    assert parse(["--no-warm-start", "--keep-elites"]).warm_start is False
     with pytest.raises(SystemExit):
         parse(["--planner", "cem"], name=False)
 

@@ -38,6 +38,15 @@ def test_contract(name, batch, env_cls):
         assert torch.equal(out[key], before[key])
 
 
+def test_reset_forgets_the_last_plan_and_the_warm_start(direct_env):
+    planner = GradCEMPlanner(direct_env, 5, 2, 10, 2)
+    td = direct_env.reset()
+    planner(td.clone())
+    assert planner.last_plan is not None and planner._previous_mean is not None
+    planner.reset()
+    assert planner.last_plan is None and planner._previous_mean is None
+
+
 def test_planner_improves_over_its_first_iteration(direct_env):
     torch.manual_seed(0)
     planner = GradCEMPlanner(direct_env, 5, 6, 20, 4)
