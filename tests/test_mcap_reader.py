@@ -172,12 +172,17 @@ def test_a_channel_with_an_unknown_schema_is_named(episode, tmp_path, change):
     assert error.value.path == bad and "topic /" in str(error.value)
 
 
-def test_bad_channel_metadata_is_named(episode, tmp_path):
+@pytest.mark.parametrize(
+    "field, value",
+    [("shapes", "[["), ("names", '["a", "b"]'), ("dtypes", "[]")],
+    ids=["not JSON", "two names for one key", "no dtypes"],
+)
+def test_bad_channel_metadata_is_named(episode, tmp_path, field, value):
     path, _ = episode
     bad = rewrite(
         path,
         tmp_path / "bad.mcap",
-        channel=lambda topic, meta: {**meta, "shapes": "[["} if topic == "/action" else meta,
+        channel=lambda topic, meta: {**meta, field: value} if topic == "/action" else meta,
     )
     with pytest.raises(EpisodeFormatError, match="bad metadata of /action") as error:
         read_episode_log(bad)

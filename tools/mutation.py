@@ -165,7 +165,8 @@ def diff(name: str, mutant: str) -> tuple[str, str]:
 
 
 def equivalent_reasons() -> list[dict[str, str]]:
-    """The survivors judged equivalent: ``{function, mutated, reason}`` entries."""
+    """The survivors judged equivalent: ``{function, mutated or pattern, reason}`` entries
+    (``function`` is a regular expression over ``module.function`` names)."""
     return tomllib.loads(EQUIVALENT.read_text())["equivalent"]
 
 
@@ -217,8 +218,14 @@ def report() -> str:
 
 
 def _reason(reasons: list[dict[str, str]], function: str, mutated: str) -> str | None:
+    """The reason of the first entry for ``function`` whose ``mutated`` line is this one, or
+    whose ``pattern`` (a regular expression) matches it."""
     for entry in reasons:
-        if entry["function"] == function and entry["mutated"] == mutated:
+        if not re.fullmatch(entry["function"], function):
+            continue
+        if entry.get("mutated") == mutated or (
+            "pattern" in entry and re.search(entry["pattern"], mutated)
+        ):
             return entry["reason"]
     return None
 

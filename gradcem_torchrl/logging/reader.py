@@ -115,6 +115,12 @@ def _stream_info(scan: ScanResult) -> list[tuple[int, _Entries]]:
             raise EpisodeFormatError(scan.path, f"bad metadata of {channel.topic}: {err}") from err
         if any(d not in DTYPES for d in entries.dtypes):
             raise EpisodeFormatError(scan.path, f"unknown dtype in {entries.dtypes}")
+        sizes = {len(entries.keys), len(entries.names), len(entries.shapes), len(entries.dtypes)}
+        if len(sizes) != 1:
+            raise EpisodeFormatError(
+                scan.path,
+                f"bad metadata of {channel.topic}: keys, names, shapes, dtypes differ in length",
+            )
         streams.append((channel_id, entries))
     start = scan.metadata_record("episode_start") or {}
     if not streams and start.get("format") != to_json(FORMAT):
