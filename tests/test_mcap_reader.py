@@ -251,7 +251,13 @@ def test_a_step_without_its_next_observation_is_left_out_with_a_warning(episode,
     assert log.steps == 5 and torch.equal(log.data["action"], data["action"][:5])
     message = str(caught[0].message)
     assert "5 complete steps" in message and "incomplete last step" in message
-    assert "aborted mid-step" in message and caught[0].filename == __file__
+    assert "aborted mid-step" in message and _attributed_to_the_caller(caught[0])
+
+
+def _attributed_to_the_caller(warning: warnings.WarningMessage) -> bool:
+    """The warning points at the code that called the reader (this file), not at the reader.
+    Under mutation testing, mutmut's trampoline is one frame between the two."""
+    return Path(warning.filename).name in (Path(__file__).name, "trampoline.py")
 
 
 def test_a_crashed_file_warns_where_the_caller_is_and_how_to_recover(tmp_path):
@@ -264,7 +270,7 @@ def test_a_crashed_file_warns_where_the_caller_is_and_how_to_recover(tmp_path):
         read_episode_log(crashed)
     message = str(caught[0].message)
     assert "recovered" in message and "python -m pipelines.replay recover" in message
-    assert caught[0].filename == __file__
+    assert _attributed_to_the_caller(caught[0])
 
 
 @pytest.mark.parametrize("compression", ["lz4", "none"])
