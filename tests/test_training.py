@@ -625,3 +625,64 @@ def test_a_checkpoint_write_that_dies_midway_leaves_the_previous_one_latest(tmp_
     assert checkpointer.latest() == first
     assert [p.name for p in tmp_path.iterdir()] == [first.name]  # no staging folder left
     assert checkpointer.read_state().frames == 20
+
+
+def test_checksums_name_every_missing_and_changed_file(tmp_path):
+    import hashlib
+
+    from gradcem_torchrl.training.checkpointing import (
+        CheckpointCorruptError,
+        verify_checksums,
+        write_checksums,
+    )
+
+    folder = tmp_path / "checkpoint"
+    (folder / "components").mkdir(parents=True)
+    files = {"manifest.json": b"{}", "components/a.bin": b"\x00" * 3, "components/b.bin": b"b"}
+    for name, data in files.items():
+        (folder / name).write_bytes(data)
+    written = write_checksums(folder)
+    assert written == folder / "checksums.json"
+    assert json.loads(written.read_text()) == {
+        name: hashlib.sha256(data).hexdigest() for name, data in files.items()
+    }
+    assert [p.name for p in folder.iterdir() if p.name.startswith(".")] == []  # no temp file
+    verify_checksums(folder)
+    (folder / "extra.txt").write_text("added later")
+    verify_checksums(folder)  # an added file is not read by anything
+    (folder / "components" / "a.bin").write_bytes(b"\x00" * 2)  # truncated
+    (folder / "components" / "b.bin").unlink()
+    with pytest.raises(CheckpointCorruptError) as error:
+        verify_checksums(folder)
+    message = str(error.value)
+    assert "missing components/b.bin" in message
+    assert "changed or truncated components/a.bin" in message and "manifest" not in message
+    (folder / "checksums.json").write_text("{not json")
+    with pytest.raises(CheckpointCorruptError, match=r"checksums\.json is unreadable"):
+        verify_checksums(folder)
+    (folder / "checksums.json").unlink()
+    with pytest.raises(CheckpointCorruptError, match=r"has no checksums\.json"):
+        verify_checksums(folder)
+    verify_checksums(folder, required=False)  # checkpoints from before checksums
+
+
+def test_log_sizes_and_rotation_steps():
+    from pathlib import Path
+
+    from gradcem_torchrl.training.checkpointing import _step, log_sizes
+
+    assert log_sizes(None) == {} and log_sizes(Path("/nonexistent")) == {}
+    assert _step(Path("checkpoint-000000000080"), "checkpoint-") == 80
+    assert _step(Path("checkpoint-000000000080.torchrl"), "checkpoint-") == 80
+    assert _step(Path(".checkpoint-000000000080.stage-ab12"), "checkpoint-") == -1
+    assert _step(Path("checkpoint-latest"), "checkpoint-") == -1
+
+
+def test_log_sizes_are_the_bytes_of_every_csv(tmp_path):
+    from gradcem_torchrl.training.checkpointing import log_sizes
+
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "loss.csv").write_text("1,2\n")
+    (tmp_path / "eval.csv").write_text("1,2\n3,4\n")
+    (tmp_path / "notes.txt").write_text("not a log")
+    assert log_sizes(tmp_path) == {"eval.csv": 8, "train/loss.csv": 4}

@@ -85,6 +85,9 @@ GROUPS: dict[str, Group] = {
                 "test_a_checkpoint_loads_without_building_an_env_and_an_older_one_probes",
                 "test_a_kill_between_checkpoints_leaves_no_duplicate_and_no_skipped_work",
                 "test_resumed_run_makes_the_same_next_updates",
+                "test_checksums_name_every_missing_and_changed_file",
+                "test_log_sizes_and_rotation_steps",
+                "test_log_sizes_are_the_bytes_of_every_csv",
             )
         ),
     ),

@@ -63,7 +63,8 @@ def write_checksums(folder: Path) -> Path:
 
 
 def verify_checksums(folder: Path, *, required: bool = True) -> None:
-    """Raises :class:`CheckpointCorruptError` naming every missing, changed or extra file.
+    """Raises :class:`CheckpointCorruptError` naming every missing or changed file (files
+    added since are not checked: nothing reads them).
 
     Args:
         folder (Path): a checkpoint folder.
