@@ -80,10 +80,13 @@ def rewrite(
     message: Callable[[str, int, bytes], bytes | None] = lambda topic, seq, data: data,
     metadata: Callable[[str, dict], dict] = lambda name, meta: meta,
     foreign_first: bool = False,
+    attach: bytes | None = None,
+    **writer_options,
 ) -> Path:
     """``source`` written again by the official writer, each part passed through a function
     (``message`` returning ``None`` drops the message); ``foreign_first`` adds a channel of
-    another program before the episode's own."""
+    another program before the episode's own, ``attach`` an attachment; the other keywords
+    go to the writer."""
     with open(source, "rb") as stream:
         reader = SeekingReader(stream)
         summary = reader.get_summary()
@@ -93,7 +96,7 @@ def rewrite(
         profile = reader.get_header().profile
     target.parent.mkdir(parents=True, exist_ok=True)
     with open(target, "wb") as stream:
-        out = Writer(stream)
+        out = Writer(stream, **writer_options)
         out.start(profile=profile)
         if foreign_first:
             other = out.register_schema("other.Thing", "jsonschema", b"{}")
@@ -116,6 +119,8 @@ def rewrite(
             out.add_metadata(name, metadata(name, meta))
         for a in attachments:
             out.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        if attach is not None:
+            out.add_attachment(0, 0, "notes.txt", "text/plain", attach)
         out.finish()
     return target
 
@@ -387,3 +392,72 @@ def test_episodes_are_read_past_one_without_steps(tmp_path):
         warnings.simplefilter("error")
         data = read_episodes(folder)
     assert data["collector", "traj_ids"].tolist() == [0, 0, 0, 2, 2]
+
+
+def _after_header(raw: bytes) -> int:
+    """The offset of the first record after the header (magic, then the header record)."""
+    assert raw[8] == 0x01
+    return 8 + 1 + 8 + int.from_bytes(raw[9:17], "little")
+
+
+def _record(opcode: int, body: bytes) -> bytes:
+    return bytes([opcode]) + len(body).to_bytes(8, "little") + body
+
+
+def test_records_outside_chunks_read_back(episode, tmp_path):
+    path, data = episode
+    flat = rewrite(path, tmp_path / "flat.mcap", use_chunking=False)
+    raw = flat.read_bytes()
+    assert raw[_after_header(raw)] != 0x06 and b"zstd" not in raw  # no chunk at all
+    for key in data.keys(True, True):
+        assert torch.equal(read_episode(flat)[key], data[key]), key
+
+
+def test_a_private_record_is_skipped_and_a_reserved_opcode_is_damage(episode, tmp_path):
+    path, data = episode
+    raw = path.read_bytes()
+    at = _after_header(raw)
+    private = tmp_path / "private.mcap"
+    private.write_bytes(raw[:at] + _record(0x80, b"ours") + raw[at:])
+    # (The data-section CRC no longer matches the inserted bytes: not checked here.)
+    assert torch.equal(read_episode(private, validate_crcs=False)["action"], data["action"])
+    for opcode in (0x00, 0x10, 0x7F):
+        reserved = tmp_path / f"reserved-{opcode}.mcap"
+        reserved.write_bytes(raw[:at] + _record(opcode, b"ours") + raw[at:])
+        with pytest.raises(CorruptLogError, match=f"invalid record opcode {opcode:#04x}") as error:
+            read_episode_log(reserved)
+        assert error.value.offset == at
+
+
+def test_a_record_longer_than_the_file_is_damage_when_the_footer_is_there(episode, tmp_path):
+    path, _ = episode
+    raw = path.read_bytes()
+    at = _after_header(raw)
+    long = tmp_path / "long.mcap"
+    long.write_bytes(raw[: at + 1] + (2**40).to_bytes(8, "little") + raw[at + 9 :])
+    with pytest.raises(CorruptLogError, match=f"record length {2**40} runs past the end") as error:
+        read_episode_log(long)
+    assert error.value.offset == at
+
+
+def test_data_section_and_attachment_crcs_are_checked(episode, tmp_path):
+    path, data = episode
+    checked = rewrite(path, tmp_path / "crc.mcap", enable_data_crcs=True, use_chunking=False)
+    assert torch.equal(read_episode(checked)["action"], data["action"])
+    raw = checked.read_bytes()
+    name = b"episode_start"
+    at = raw.index(name) + len(name) + 8  # inside the start record's first value
+    flipped = tmp_path / "flipped.mcap"
+    flipped.write_bytes(raw[:at] + bytes([raw[at] ^ 0x01]) + raw[at + 1 :])
+    with pytest.raises(CorruptLogError, match="data section CRC mismatch"):
+        read_episode_log(flipped)
+    read_episode_log(flipped, validate_crcs=False)  # the CRC is the only thing wrong
+    payload = b"the run's notes, attached"
+    attached = rewrite(path, tmp_path / "attached.mcap", attach=payload)
+    assert read_episode_log(attached).attachments == {"notes.txt": payload}
+    raw = attached.read_bytes()
+    attachment = raw.index(payload)
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(raw[:attachment] + bytes([raw[attachment] ^ 0x01]) + raw[attachment + 1 :])
+    with pytest.raises(CorruptLogError, match="attachment CRC mismatch"):
+        read_episode_log(damaged)
