@@ -20,6 +20,7 @@ Mutation runs take minutes to hours; they are not part of CI (the tests they led
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import re
@@ -122,9 +123,26 @@ def prepare(name: str) -> Path:
     return folder
 
 
-def run(name: str) -> int:
+def retest_survivors(folder: Path) -> int:
+    """Forgets the survivors' verdicts so that the next run tests them again (after tests
+    were added); killed mutants stay killed. Returns how many were reset."""
+    count = 0
+    for meta in (folder / "mutants").rglob("*.meta"):
+        data = json.loads(meta.read_text())
+        codes = data["exit_code_by_key"]
+        survivors = [key for key, code in codes.items() if code == 0]
+        for key in survivors:
+            codes[key] = None
+        count += len(survivors)
+        meta.write_text(json.dumps(data, indent=4))
+    return count
+
+
+def run(name: str, *, retest: bool = False) -> int:
     """Runs (or resumes) mutmut on one group with one thread; returns its exit status."""
     folder = prepare(name)
+    if retest:
+        print(f"[{name}] testing {retest_survivors(folder)} survivors again", flush=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     print(f"[{name}] mutating {', '.join(GROUPS[name].modules)} in {folder}", flush=True)
     with open(folder / "mutmut.log", "w") as log:
@@ -248,10 +266,15 @@ def main(argv: list[str] | None = None) -> int:
     commands = parser.add_subparsers(dest="command", required=True)
     runner = commands.add_parser("run", help="run or resume groups, one after another")
     runner.add_argument("groups", nargs="+", choices=sorted(GROUPS))
+    runner.add_argument(
+        "--retest-survivors",
+        action="store_true",
+        help="test the survivors of the last run again (after adding tests)",
+    )
     commands.add_parser("report", help=f"write {REPORT.relative_to(ROOT)}")
     args = parser.parse_args(argv)
     if args.command == "run":
-        return max(run(name) for name in args.groups)
+        return max(run(name, retest=args.retest_survivors) for name in args.groups)
     REPORT.write_text(report())
     print(f"wrote {REPORT.relative_to(ROOT)}")
     return 0
