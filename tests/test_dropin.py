@@ -83,3 +83,84 @@ def test_nested_done_masks_the_rewards_after_it():
 def test_grad_planner_rejects_nonsense_top_k(top_k):
     with pytest.raises(ValueError, match=r"top_k \(\d+\) must be None or between 1"):
         GradPlanner(NestedDoneEnv(), 5, 2, 10, top_k)
+
+
+class TwoDoneEnv(EnvBase):
+    """``p' = p + a`` on one number; the reward is ``[p', 2p']``. The flat ``done`` goes up
+    past ``p' > 1``, the nested ``("agent", "done")`` below ``p' < -1``; ``terminated``
+    never does. Each step reads the nested observation ``("agent", "offset")``."""
+
+    batch_locked = False
+
+    def __init__(self) -> None:
+        super().__init__(batch_size=())
+        self.observation_spec = Composite(
+            position=Unbounded((1,)), agent=Composite(offset=Unbounded((1,)))
+        )
+        self.action_spec = Bounded(-2.0, 2.0, (1,))
+        self.reward_spec = Unbounded((2,))
+        flag = Categorical(2, shape=(1,), dtype=torch.bool)
+        self.done_spec = Composite(
+            done=flag,
+            terminated=flag.clone(),
+            agent=Composite(done=flag.clone(), terminated=flag.clone()),
+        )
+
+    def _flags(self, up: torch.Tensor, down: torch.Tensor) -> dict:
+        never = torch.zeros_like(up)
+        return {"done": up, "terminated": never, "agent": {"done": down, "terminated": never}}
+
+    def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        batch = tensordict.batch_size if tensordict is not None else self.batch_size
+        zero = torch.zeros(*batch, 1)
+        flags = self._flags(zero.bool(), zero.bool())
+        return TensorDict(
+            {"position": zero, "agent": {"offset": zero.clone(), **flags.pop("agent")}, **flags},
+            batch_size=batch,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        offset = tensordict["agent", "offset"]
+        position = tensordict["position"] + tensordict["action"] + offset
+        flags = self._flags(position > 1.0, position < -1.0)
+        return TensorDict(
+            {
+                "position": position,
+                "agent": {"offset": offset, **flags.pop("agent")},
+                "reward": torch.cat([position, 2 * position], -1),
+                **flags,
+            },
+            batch_size=tensordict.batch_size,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        torch.manual_seed(seed)
+
+
+def test_the_generic_objective_masks_the_rewards_after_any_done_flag():
+    from gradcem_torchrl.planners import env_objective
+
+    env = TwoDoneEnv()
+    start = env.reset(TensorDict(batch_size=[2]))  # a batch of two starts
+    start["position"] = torch.tensor([[0.0], [0.5]])
+    objective = env_objective(env, start, reward_key=("next", "reward"), action_key="action")
+    # Per start, 3 candidates of 3 steps: stays in (-1, 1); crosses 1 (flat done) at step
+    # 2; crosses -1 (nested done) at step 1. Rewards of later steps are dropped.
+    steps = torch.tensor([[0.1, 0.1, 0.1], [0.6, 0.6, 0.6], [-1.6, 0.0, 0.0]])
+    actions = steps.expand(2, 3, 3).unsqueeze(-1)  # [batch, G, H, A]
+    returns = objective(actions)
+    expected = []
+    for p0 in (0.0, 0.5):
+        row = []
+        for candidate in steps.tolist():
+            position, total = p0, 0.0
+            for action in candidate:
+                position += action
+                total += 3 * position  # the reward's two entries: p' + 2p'
+                if position > 1.0 or position < -1.0:
+                    break
+            row.append(total)
+        expected.append(row)
+    torch.testing.assert_close(returns, torch.tensor(expected))
+    # The flat done comes at step 2 from 0.0 (0.6, 1.2) and at step 1 from 0.5 (1.1).
+    assert returns[0, 1] != returns[1, 1]

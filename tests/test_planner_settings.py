@@ -134,6 +134,31 @@ def test_final_gradcem_acts_on_the_first_ranked_slot_after_its_unevaluated_step(
     assert not torch.allclose(plan["action_sequence"], start[returns.argmax()])
 
 
+def test_final_acts_on_each_batch_entrys_own_first_ranked_slot():
+    # Three problems at once, each with its own target: the acted sequence of entry b is
+    # entry b's first-ranked slot (by its last, stale, returns) after one more SGD step.
+    targets = torch.tensor([[0.5], [-0.5], [0.0]]).expand(3, 3).unsqueeze(-2)  # [3, 1, 3]
+
+    def batched(actions: torch.Tensor) -> torch.Tensor:  # [3, G, 4, 3] -> [3, G]
+        return -((actions - targets.unsqueeze(-3)) ** 2).sum((-2, -1))
+
+    seen: list[torch.Tensor] = []
+
+    def spy(actions: torch.Tensor) -> torch.Tensor:
+        seen.append(actions.detach().clone())
+        return batched(actions)
+
+    config = SearchConfig(
+        10, 3, 2, optimizer="sgd", lr=0.1, rank="stale", act_on="final", max_grad_norm=None
+    )
+    torch.manual_seed(0)
+    plan = optimize_sequences(spy, torch.zeros(3, 4, 3), torch.ones(3, 4, 3), config)
+    last = seen[-2]  # the last gradient pass (the final call scores the acted sequences)
+    first = batched(last).argmax(-1)  # [3]
+    stepped = last + 0.1 * (-2 * (last - targets.unsqueeze(-3)))
+    torch.testing.assert_close(plan["action_sequence"], stepped[torch.arange(3), first])
+
+
 def test_best_acts_on_an_evaluated_sequence_final_may_not():
     for act_on in ("best", "final"):
         plan = search(SearchConfig(16, 3, 4, rank="stale", act_on=act_on))
