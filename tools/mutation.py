@@ -210,19 +210,21 @@ def report() -> str:
         "marked *equivalent* cannot change behaviour (reason given); any other survivor is "
         "a gap in the tests.",
         "",
-        "| group | modules | mutants | killed | survived (equivalent) | other |",
-        "|---|---|---|---|---|---|",
+        "| group | modules | mutants | killed | survived (equivalent) | no tests | not checked "
+        "| other |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     details: list[str] = []
     for name, group in GROUPS.items():
         results = verdicts(name)
         modules = ", ".join(f"`{m.removeprefix('gradcem_torchrl/')}`" for m in group.modules)
         if not results:
-            lines.append(f"| {name} | {modules} | not run | | | |")
+            lines.append(f"| {name} | {modules} | not run | | | | | |")
             continue
         survived = [m for m, s in results.items() if s == "survived"]
-        killed = sum(s == "killed" for s in results.values())
-        other = len(results) - killed - len(survived)
+        counts = {k: sum(s == k for s in results.values()) for k in ("killed", "no tests")}
+        pending = sum(s == "not checked" for s in results.values())
+        other = len(results) - sum(counts.values()) - len(survived) - pending
         explained = 0
         for mutant in survived:
             original, mutated = diff(name, mutant)
@@ -231,10 +233,18 @@ def report() -> str:
             verdict = f"equivalent: {reason}" if reason else "**not killed**"
             details.append(f"- `{mutant}`: `{original}` → `{mutated}`; {verdict}")
         lines.append(
-            f"| {name} | {modules} | {len(results)} | {killed} | "
-            f"{len(survived)} ({explained}) | {other} |"
+            f"| {name} | {modules} | {len(results)} | {counts['killed']} | "
+            f"{len(survived)} ({explained}) | {counts['no tests']} | {pending} | {other} |"
         )
-    lines += ["", "## Survivors", ""] + (details or ["None."])
+    lines += [
+        "",
+        "*No tests*: no test of the group's selection runs the mutated function (see the "
+        "group's selection in `tools/mutation.py`); *not checked*: the run was stopped before "
+        "reaching it (`tools/mutation.py run GROUP` resumes); *other*: timeouts and crashes.",
+        "",
+        "## Survivors",
+        "",
+    ] + (details or ["None."])
     return "\n".join(lines) + "\n"
 
 
