@@ -138,8 +138,9 @@ def retest_survivors(folder: Path) -> int:
     return count
 
 
-def run(name: str, *, retest: bool = False) -> int:
-    """Runs (or resumes) mutmut on one group with one thread; returns its exit status."""
+def run(name: str, *, retest: bool = False, children: int = 1) -> int:
+    """Runs (or resumes) mutmut on one group, ``children`` one-thread test processes at
+    once; returns its exit status."""
     folder = prepare(name)
     if retest:
         print(f"[{name}] testing {retest_survivors(folder)} survivors again", flush=True)
@@ -147,7 +148,7 @@ def run(name: str, *, retest: bool = False) -> int:
     print(f"[{name}] mutating {', '.join(GROUPS[name].modules)} in {folder}", flush=True)
     with open(folder / "mutmut.log", "w") as log:
         status = subprocess.run(
-            [str(MUTMUT), "run", "--max-children", "1"], cwd=folder, env=env, stdout=log
+            [str(MUTMUT), "run", "--max-children", str(children)], cwd=folder, env=env, stdout=log
         ).returncode
     print(f"[{name}] mutmut exited {status}; log: {folder / 'mutmut.log'}", flush=True)
     return status
@@ -281,10 +282,15 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="test the survivors of the last run again (after adding tests)",
     )
+    runner.add_argument(
+        "--children", type=int, default=1, help="test processes at once (one thread each)"
+    )
     commands.add_parser("report", help=f"write {REPORT.relative_to(ROOT)}")
     args = parser.parse_args(argv)
     if args.command == "run":
-        return max(run(name, retest=args.retest_survivors) for name in args.groups)
+        return max(
+            run(name, retest=args.retest_survivors, children=args.children) for name in args.groups
+        )
     REPORT.write_text(report())
     print(f"wrote {REPORT.relative_to(ROOT)}")
     return 0
