@@ -207,3 +207,125 @@ def test_only_the_planning_envs_own_keys_are_expanded_over_candidates():
     objective(torch.zeros(7, 4, 3))  # G=7 candidates, H=4
     assert len(seen) == 4
     assert all("pixels" not in keys and "position" in keys for keys in seen)
+
+
+class BoxEnv(DirectDriftEnv):
+    """:class:`DirectDriftEnv` in 2-D with per-dimension bounds ``[-1, 1] × [0, 2]`` and a
+    goal outside them, so the best plan presses on the bounds; it records every population
+    the planner scores."""
+
+    def __init__(self, dtype: torch.dtype = torch.float32) -> None:
+        super().__init__(dims=2)
+        from torchrl.data import Bounded, Composite, Unbounded
+
+        low, high = torch.tensor([-1.0, 0.0], dtype=dtype), torch.tensor([1.0, 2.0], dtype=dtype)
+        self.action_spec = Bounded(low, high, (2,), dtype=dtype)
+        self.observation_spec = Composite(position=Unbounded((2,), dtype=dtype))
+        self.state_spec = Composite(position=Unbounded((2,), dtype=dtype))
+        self.scored: list[torch.Tensor] = []
+
+    def rollout_returns(self, tensordict, actions):
+        self.scored.append(actions.detach().clone())
+        position = tensordict["position"].unsqueeze(-2)
+        total = 0.0
+        for action in actions.unbind(-2):
+            position = position + 0.2 * action
+            total = total - ((position - torch.tensor([5.0, -5.0])) ** 2).sum(-1)
+        return total
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_every_candidate_stays_in_per_dimension_bounds_and_the_action_is_the_plans_first(name):
+    env = BoxEnv()
+    planner = PLANNERS[name](env, init_std=3.0)
+    torch.testing.assert_close(planner._centre, torch.tensor([0.0, 1.0]))  # mid-box
+    td = env.reset()
+    td["position"] = torch.zeros(2)
+    out = planner(td)
+    population = torch.cat(env.scored)
+    low, high = torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 2.0])
+    assert bool((population >= low).all() and (population <= high).all())
+    assert (population[..., 0] == 1.0).any() and (population[..., 1] == 0.0).any()  # pressed
+    torch.testing.assert_close(out["action"], planner.last_plan["action_sequence"][0])
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_a_float64_action_spec_gives_float64_plans(name):
+    env = BoxEnv(torch.float64)
+    planner = PLANNERS[name](env)
+    td = env.reset()
+    td["position"] = torch.zeros(2, dtype=torch.float64)
+    out = planner(td)
+    assert out["action"].dtype == torch.float64
+    for key in ("action_sequence", "mean", "std"):
+        assert planner.last_plan[key].dtype == torch.float64, key
+
+
+def test_a_warm_started_planner_plans_again_without_an_is_init_key(direct_env):
+    planner = GradCEMPlanner(direct_env, 5, 2, 10, 2)
+    td = direct_env.reset()
+    assert "is_init" not in td
+    first = planner(td.clone())["action"]
+    second = planner(td.clone())["action"]  # shifted previous plan as the start
+    assert first.shape == second.shape == (3,)
+
+
+def test_from_config_reads_its_methods_fields_and_passes_the_planner_keywords(direct_env):
+    from gradcem_torchrl.planners import SearchConfig
+
+    search = SearchConfig(num_candidates=20)  # top_k 100 is Grad's business: it has none
+    grad = GradPlanner.from_config(direct_env, 5, search, bounds="none")
+    assert grad.top_k is None and grad._low is None and grad.num_candidates == 20
+    cem = CEMPlanner.from_config(direct_env, 5, SearchConfig(20, 4, 3, keep_elites=True))
+    assert (cem.top_k, cem.optim_steps, cem.search.keep_elites) == (4, 3, True)
+
+
+def test_make_planner_passes_the_torch_scoring_options(direct_env, monkeypatch):
+    from gradcem_torchrl.planners import PlannerConfig, base, make_planner
+
+    seen = []
+    monkeypatch.setattr(base, "compiled_rollout", lambda env, mode: seen.append(mode) or None)
+    config = PlannerConfig(
+        planning_horizon=5, num_candidates=10, top_k=2, compile=True, compile_mode="max-autotune"
+    )
+    make_planner(config, direct_env)
+    assert seen == ["max-autotune"]
+    make_planner(PlannerConfig(planning_horizon=5, num_candidates=10, top_k=2), direct_env)
+    assert seen == ["max-autotune"]  # not compiled unless asked
+
+
+def test_planner_config_checks_its_own_fields():
+    from gradcem_torchrl.planners import PlannerConfig
+
+    assert PlannerConfig(planning_horizon=1).planning_horizon == 1
+    with pytest.raises(ValueError, match="planning_horizon must be a positive integer, got 0"):
+        PlannerConfig(planning_horizon=0)
+    with pytest.raises(ValueError, match="Unknown planner 'mppi'"):
+        PlannerConfig(name="mppi")
+    # K is checked against G for the planners that have elites, not for Grad.
+    assert PlannerConfig(name="grad", num_candidates=20).top_k == 100
+    for name in ("gradcem", "cem", "torchrl_cem"):
+        with pytest.raises(ValueError, match="smaller than num_candidates"):
+            PlannerConfig(name=name, num_candidates=20)
+
+
+def test_torchrl_mppi_through_the_factory_is_torchrls_with_the_plain_return(direct_env):
+    from torchrl.modules.planners import MPPIPlanner
+    from torchrl.objectives.value import TDLambdaEstimator
+
+    from gradcem_torchrl.planners import PlannerConfig, make_planner
+    from gradcem_torchrl.planners.factory import _zero_advantage
+
+    config = PlannerConfig(
+        name="torchrl_mppi", planning_horizon=4, optim_steps=2, num_candidates=16, top_k=4
+    )
+    td = direct_env.reset()
+    td["position"] = torch.tensor([0.3, -0.2, 0.1])
+    torch.manual_seed(0)
+    ours = make_planner(config, direct_env)(td.clone())["action"]
+    advantage = _zero_advantage(direct_env)
+    assert isinstance(advantage, TDLambdaEstimator)
+    reference = TDLambdaEstimator(gamma=1.0, lmbda=1.0, value_network=advantage.value_network)
+    torch.manual_seed(0)
+    theirs = MPPIPlanner(direct_env, reference, 1.0, 4, 2, 16, 4)(td.clone())["action"]
+    torch.testing.assert_close(ours, theirs)
