@@ -329,3 +329,79 @@ def test_torchrl_mppi_through_the_factory_is_torchrls_with_the_plain_return(dire
     torch.manual_seed(0)
     theirs = MPPIPlanner(direct_env, reference, 1.0, 4, 2, 16, 4)(td.clone())["action"]
     torch.testing.assert_close(ours, theirs)
+
+
+def test_the_planners_hold_no_state_dict_and_no_plan_before_the_first_call(direct_env):
+    for build in PLANNERS.values():
+        planner = build(direct_env)
+        assert planner.state_dict() == {}  # nothing to save with a policy's checkpoint
+        assert planner.last_plan is None
+
+
+def test_constructor_arguments_reach_the_planner(direct_env):
+    planner = GradCEMPlanner(direct_env, 1, 7, 10, 3, action_key=("agent", "action"))
+    assert (planner.planning_horizon, planner.optim_steps, planner.num_candidates) == (1, 7, 10)
+    out = planner(direct_env.reset())
+    assert out["agent", "action"].shape == (3,) and "action" not in out
+    assert GradPlanner(direct_env, 5, 2, 10, 1).top_k == 1  # the smallest valid K
+
+
+def test_constructor_errors_say_exactly_what_is_wrong(direct_env):
+    with pytest.raises(TypeError) as error:
+        CEMPlanner(direct_env, 5, 2, 10, 2, lr=0.1, optimizer="adam")
+    assert str(error.value) == (
+        "CEMPlanner has no option 'lr', 'optimizer'; its options are init_std, min_std, "
+        "keep_elites, act_on, warm_start."
+    )
+    with pytest.raises(ValueError) as error:
+        GradPlanner(direct_env, 5, 2, 10, 10)
+    assert str(error.value) == (
+        "top_k (10) must be None or between 1 and num_candidates - 1 (9); GradPlanner does "
+        "not use it."
+    )
+
+    class MatrixActions(DirectDriftEnv):
+        def __init__(self):
+            super().__init__()
+            from torchrl.data import Bounded
+
+            self.action_spec = Bounded(-1.0, 1.0, (2, 3))
+
+    with pytest.raises(ValueError) as error:
+        CEMPlanner(MatrixActions(), 5, 2, 10, 2)
+    assert str(error.value) == (
+        "Planners expect a flat action vector, got an action spec of shape (2, 3) for env "
+        "batch size ()."
+    )
+    env = DirectDriftEnv(differentiable=False)
+    with pytest.raises(NonDifferentiableObjectiveError) as error:
+        GradCEMPlanner(env, 5, 2, 8, 2)(env.reset())
+    assert str(error.value).startswith(
+        "The planning objective's returns do not depend differentiably on the actions: "
+    )
+
+
+def test_a_tiny_action_gradient_is_left_alone_by_the_clip():
+    from gradcem_torchrl.planners.ascent import clip_per_step
+
+    grad = torch.tensor([[[5e-7, 0.0], [3.0, 4.0]]])  # [G=1, H=2, A=2]: norms 5e-7 and 5
+    clipped = clip_per_step(grad, 1.0)
+    torch.testing.assert_close(clipped[0, 0], grad[0, 0])
+    torch.testing.assert_close(clipped[0, 1], torch.tensor([0.6, 0.8]), rtol=1e-5, atol=1e-6)
+
+
+def test_scatter_candidates_in_place_or_not_with_tensors_or_scalars():
+    from gradcem_torchrl.planners.ascent import scatter_candidates
+
+    population = torch.zeros(2, 4, 3, dtype=torch.float64)  # [batch, G, H]
+    index = torch.tensor([[1, 3], [0, 2]])
+    values = torch.arange(12, dtype=torch.float64).reshape(2, 2, 3)
+    out = scatter_candidates(population, index, values)
+    assert out is not population and bool((population == 0).all())  # a copy by default
+    torch.testing.assert_close(out[0, [1, 3]], values[0])
+    torch.testing.assert_close(out[1, [0, 2]], values[1])
+    assert bool((out[0, [0, 2]] == 0).all()) and bool((out[1, [1, 3]] == 0).all())
+    filled = scatter_candidates(population, index, 7.0, inplace=True)
+    assert filled is population and filled.dtype == torch.float64
+    assert population[0, :, 0].tolist() == [0.0, 7.0, 0.0, 7.0]
+    assert population[1, :, 2].tolist() == [7.0, 0.0, 7.0, 0.0]
