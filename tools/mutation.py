@@ -123,32 +123,39 @@ def prepare(name: str) -> Path:
     return folder
 
 
-def retest_survivors(folder: Path) -> int:
-    """Forgets the survivors' verdicts so that the next run tests them again (after tests
-    were added); killed mutants stay killed. Returns how many were reset."""
-    count = 0
+def retest_survivors(folder: Path) -> list[str]:
+    """Forgets the survivors' verdicts so that they are tested again (after tests were
+    added); killed mutants stay killed. Returns the survivors' names."""
+    names = []
     for meta in (folder / "mutants").rglob("*.meta"):
         data = json.loads(meta.read_text())
         codes = data["exit_code_by_key"]
         survivors = [key for key, code in codes.items() if code == 0]
         for key in survivors:
             codes[key] = None
-        count += len(survivors)
+        names += survivors
         meta.write_text(json.dumps(data, indent=4))
-    return count
+    return names
 
 
 def run(name: str, *, retest: bool = False, children: int = 1) -> int:
     """Runs (or resumes) mutmut on one group, ``children`` one-thread test processes at
     once; returns its exit status."""
     folder = prepare(name)
+    only: list[str] = []  # mutmut tests these alone (every unchecked mutant when empty)
     if retest:
-        print(f"[{name}] testing {retest_survivors(folder)} survivors again", flush=True)
+        only = retest_survivors(folder)
+        print(f"[{name}] testing the {len(only)} survivors again, and only them", flush=True)
+        if not only:
+            return 0
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     print(f"[{name}] mutating {', '.join(GROUPS[name].modules)} in {folder}", flush=True)
     with open(folder / "mutmut.log", "w") as log:
         status = subprocess.run(
-            [str(MUTMUT), "run", "--max-children", str(children)], cwd=folder, env=env, stdout=log
+            [str(MUTMUT), "run", "--max-children", str(children), *only],
+            cwd=folder,
+            env=env,
+            stdout=log,
         ).returncode
     print(f"[{name}] mutmut exited {status}; log: {folder / 'mutmut.log'}", flush=True)
     return status
@@ -280,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     runner.add_argument(
         "--retest-survivors",
         action="store_true",
-        help="test the survivors of the last run again (after adding tests)",
+        help="test only the survivors of the last run again (after adding tests)",
     )
     runner.add_argument(
         "--children", type=int, default=1, help="test processes at once (one thread each)"
