@@ -123,17 +123,19 @@ def prepare(name: str) -> Path:
     return folder
 
 
-def retest_survivors(folder: Path) -> list[str]:
-    """Forgets the survivors' verdicts so that they are tested again (after tests were
-    added); killed mutants stay killed. Returns the survivors' names."""
+def retest_survivors(name: str) -> list[str]:
+    """Forgets the verdicts of the survivors that are not listed as equivalent, so that they
+    are tested again (after tests were added); killed mutants stay killed. Returns their
+    names."""
+    folder, reasons = WORK / name, equivalent_reasons()
     names = []
     for meta in (folder / "mutants").rglob("*.meta"):
         data = json.loads(meta.read_text())
         codes = data["exit_code_by_key"]
-        survivors = [key for key, code in codes.items() if code == 0]
-        for key in survivors:
-            codes[key] = None
-        names += survivors
+        for key in [key for key, code in codes.items() if code == 0]:
+            if _reason(reasons, _function(key), diff(name, key)[1]) is None:
+                codes[key] = None
+                names.append(key)
         meta.write_text(json.dumps(data, indent=4))
     return names
 
@@ -144,7 +146,7 @@ def run(name: str, *, retest: bool = False, children: int = 1) -> int:
     folder = prepare(name)
     only: list[str] = []  # mutmut tests these alone (every unchecked mutant when empty)
     if retest:
-        only = retest_survivors(folder)
+        only = retest_survivors(name)
         print(f"[{name}] testing the {len(only)} survivors again, and only them", flush=True)
         if not only:
             return 0
