@@ -308,7 +308,13 @@ def test_cli_rejects_bad_values_with_the_flag_name(capsys):
         parse(["--grad-top", "many"])
     err = capsys.readouterr().err
     assert "--grad-top" in err and "expected int or 'none', got 'many'" in err
-    for flag, value in (("--rank", "best"), ("--optimizer", "lbfgs"), ("--planner", "mppi")):
+    flags = (
+        ("--rank", "best"),
+        ("--optimizer", "lbfgs"),
+        ("--planner", "mppi"),
+        ("--settings", "nope"),
+    )
+    for flag, value in flags:
         with pytest.raises(SystemExit):
             parse([flag, value])
         assert f"{flag}: invalid choice: '{value}'" in capsys.readouterr().err

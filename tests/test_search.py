@@ -193,3 +193,65 @@ def test_gradient_clipping_bounds_each_time_step():
     grad = torch.tensor([[3.0, 4.0], [0.3, 0.4]])
     clipped = clip_per_step(grad, 1.0)
     torch.testing.assert_close(clipped.norm(dim=-1), torch.tensor([1.0, 0.5]), atol=1e-5, rtol=0)
+
+
+def test_the_search_errors_say_exactly_what_went_wrong():
+    from gradcem_torchrl.planners import NonDifferentiableObjectiveError
+
+    config = SearchConfig(10, 2, 3)
+
+    def raised(objective, method="gradcem") -> str:
+        with pytest.raises((FloatingPointError, NonDifferentiableObjectiveError)) as error:
+            run(config, objective, method=method)
+        return str(error.value)
+
+    assert raised(lambda a: a.detach().sum((-2, -1))) == (
+        "The planning objective's returns do not depend differentiably on the actions: a "
+        "gradient planner (GradCEMPlanner, GradPlanner) needs an environment whose step is "
+        "differentiable. Use CEMPlanner for non-differentiable environments."
+    )
+    weight = torch.nn.Parameter(torch.ones(()))
+    assert raised(lambda a: weight * torch.ones(a.shape[:-2])) == (
+        "The planning objective's returns do not depend on the actions (their graph reaches "
+        "other tensors only): a gradient planner needs returns that are a differentiable "
+        "function of the actions."
+    )
+    # CEM, 3 iterations of 10: the first 2 of every call are NaN.
+    nan_first_two = lambda a: torch.where(  # noqa: E731
+        torch.arange(10) < 2, torch.nan, -(a**2).sum((-2, -1))
+    )
+    assert raised(nan_first_two, "cem") == (
+        "The objective returned NaN for 6 of 30 evaluated action sequences; check the model "
+        "(or the environment) for diverging states."
+    )
+
+    def masked_sqrt(actions):  # finite returns, NaN gradients where an action is negative
+        return torch.where(actions > 0, actions.sqrt(), torch.zeros_like(actions)).sum((-2, -1))
+
+    message = raised(masked_sqrt)
+    assert message.startswith("The action-gradient of the objective was NaN or infinite in ")
+    # Grad+CEM, 3 iterations x 1 step, over 10 candidates x 5 steps x 4 dims: 600 entries.
+    assert message.endswith(
+        " of 600 entries although the returns were not NaN (e.g. sqrt or log in a masked "
+        "torch.where branch); the gradient steps would have moved the plans to NaN."
+    )
+
+
+def test_the_ascent_errors_say_exactly_what_is_wrong():
+    with pytest.raises(ValueError) as error:
+        ActionAscent("lbfgs", 0.1, torch.zeros(2, 3, 1))
+    assert str(error.value) == "Unknown gradient optimiser 'lbfgs': use 'sgd', 'rmsprop' or 'adam'."
+    with pytest.raises(ValueError) as error:
+        ActionAscent("sgd", -0.5, torch.zeros(2, 3, 1))
+    assert str(error.value) == "The learning rate must be non-negative, got -0.5."
+
+
+def test_a_tie_keeps_the_first_sequence_that_reached_the_best_return():
+    seen = []
+
+    def flat(actions):  # every sequence scores 0
+        seen.append(actions.detach().clone())
+        return (actions * 0).sum((-2, -1))
+
+    plan = run(SearchConfig(8, 2, 3), flat, method="cem")
+    torch.testing.assert_close(plan["action_sequence"], seen[0][0])

@@ -133,7 +133,8 @@ def retest_survivors(name: str) -> list[str]:
         data = json.loads(meta.read_text())
         codes = data["exit_code_by_key"]
         for key in [key for key, code in codes.items() if code == 0]:
-            if _reason(reasons, _function(key), diff(name, key)[1]) is None:
+            original, mutated = diff(name, key)
+            if _reason(reasons, _function(key), mutated, original) is None:
                 codes[key] = None
                 names.append(key)
         meta.write_text(json.dumps(data, indent=4))
@@ -238,7 +239,7 @@ def report() -> str:
         explained = 0
         for mutant in survived:
             original, mutated = diff(name, mutant)
-            reason = _reason(reasons, _function(mutant), mutated)
+            reason = _reason(reasons, _function(mutant), mutated, original)
             explained += reason is not None
             verdict = f"equivalent: {reason}" if reason else "**not killed**"
             details.append(f"- `{mutant}`: `{original}` → `{mutated}`; {verdict}")
@@ -258,11 +259,16 @@ def report() -> str:
     return "\n".join(lines) + "\n"
 
 
-def _reason(reasons: list[dict[str, str]], function: str, mutated: str) -> str | None:
+def _reason(
+    reasons: list[dict[str, str]], function: str, mutated: str, original: str | None = None
+) -> str | None:
     """The reason of the first entry for ``function`` whose ``mutated`` line is this one, or
-    whose ``pattern`` (a regular expression) matches it."""
+    whose ``pattern`` (a regular expression) matches it; an entry that also names the
+    ``original`` line matches only that line's mutant."""
     for entry in reasons:
         if not re.fullmatch(entry["function"], function):
+            continue
+        if "original" in entry and entry["original"] != original:
             continue
         if entry.get("mutated") == mutated or (
             "pattern" in entry and re.search(entry["pattern"], mutated)
