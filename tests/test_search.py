@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 import torch
 
@@ -255,3 +257,72 @@ def test_a_tie_keeps_the_first_sequence_that_reached_the_best_return():
 
     plan = run(SearchConfig(8, 2, 3), flat, method="cem")
     torch.testing.assert_close(plan["action_sequence"], seen[0][0])
+
+
+class Recorder:
+    """An objective that keeps every population it scores."""
+
+    def __init__(self, objective) -> None:
+        self.objective, self.seen = objective, []
+
+    def __call__(self, actions):
+        self.seen.append(actions.detach().clone())
+        return self.objective(actions)
+
+
+def _rows(population):  # [G, H, A] -> a set of candidate rows
+    return {tuple(row.flatten().tolist()) for row in population}
+
+
+def test_classic_cem_redraws_the_whole_population_and_keeping_elites_keeps_them():
+    objective = quadratic(torch.tensor([0.3, -0.2, 0.5, 0.1]))
+    for keep in (False, True):
+        recorder = Recorder(objective)
+        run(SearchConfig(12, 3, 2, keep_elites=keep), recorder, method="cem")
+        first, second = recorder.seen
+        elites = first[objective(first).argsort(descending=True)[:3]]
+        kept = _rows(elites) & _rows(second)
+        assert len(kept) == (3 if keep else 0), keep
+
+
+def test_grad_steps_the_same_sequences_on_and_evaluates_the_last_ones():
+    target = torch.tensor([0.3, -0.2, 0.5, 0.1])
+    recorder = Recorder(quadratic(target))
+    config = SearchConfig(6, None, 3, optimizer="sgd", lr=0.1, max_grad_norm=None)
+    plan = run(config, recorder, method="grad")
+    seen = recorder.seen  # 3 gradient passes, then the rescoring of the last step
+    assert len(seen) == 4
+    for before, after in itertools.pairwise(seen):
+        torch.testing.assert_close(after, before + 0.1 * (-2 * (before - target)))
+    last = seen[-1]
+    best = quadratic(target)(last).argmax()
+    torch.testing.assert_close(plan["action_sequence"], last[best])
+    # No distribution update: the mean is the acted sequence, the std the initial one.
+    torch.testing.assert_close(plan["mean"], plan["action_sequence"])
+    torch.testing.assert_close(plan["std"], torch.ones(5, 4))
+
+
+def test_cem_ignores_the_gradient_fields_of_its_config():
+    objective = quadratic(torch.zeros(4))
+    reference = run(SearchConfig(10, 2, 3), objective, method="cem")
+    for fields in (dict(rank="stale"), dict(grad_top=3), dict(grad_steps=0, lr=5.0)):
+        plan = run(SearchConfig(10, 2, 3, **fields), objective, method="cem")
+        torch.testing.assert_close(plan["action_sequence"], reference["action_sequence"])
+
+
+def test_the_plan_of_a_batched_search_is_batched_and_reports_each_iteration():
+    recorder = Recorder(quadratic(torch.zeros(4)))
+    plan = run(SearchConfig(10, 2, 3), recorder, shape=(3, 5, 4), method="cem")
+    assert plan.batch_size == (3,)
+    means = torch.stack([quadratic(torch.zeros(4))(p).mean(-1) for p in recorder.seen], -1)
+    torch.testing.assert_close(plan["iteration_mean_return"], means)  # [3, T]
+    assert plan["iteration_best_return"].shape == (3, 3)
+
+
+def test_all_minus_inf_is_an_exact_message():
+    with pytest.raises(FloatingPointError) as error:
+        run(SearchConfig(10, 2, 3), lambda a: a.sum((-2, -1)) * 0 - torch.inf, method="cem")
+    assert str(error.value) == (
+        "Every evaluated action sequence had a return of -inf (or the objective's states "
+        "diverged): there is no plan to act on."
+    )
