@@ -326,3 +326,25 @@ def test_all_minus_inf_is_an_exact_message():
         "Every evaluated action sequence had a return of -inf (or the objective's states "
         "diverged): there is no plan to act on."
     )
+
+
+def test_grad_top_may_be_one_or_the_whole_population():
+    for grad_top in (1, 10):
+        plan = run(SearchConfig(10, 2, 2, grad_top=grad_top), quadratic(torch.zeros(4)))
+        assert plan["action_sequence"].shape == (5, 4)
+
+
+def test_one_bound_alone_is_enforced():
+    recorder = Recorder(quadratic(torch.full((4,), -3.0)))
+    low = torch.full((4,), -0.5)
+    run(SearchConfig(10, 2, 3, optimizer="sgd", lr=1.0), recorder, low=low)
+    assert bool((torch.cat(recorder.seen) >= low).all())
+
+
+def test_an_objective_of_the_wrong_shape_is_an_exact_message():
+    with pytest.raises(ValueError) as error:
+        run(SearchConfig(10, 2, 3), lambda actions: actions.sum(-1), shape=(2, 5, 4), method="cem")
+    assert str(error.value) == (
+        "The objective returned shape (2, 10, 5) for actions of shape (2, 10, 5, 4); expected "
+        "(2, 10) ([*batch, G])."
+    )

@@ -134,7 +134,7 @@ def retest_survivors(name: str) -> list[str]:
         codes = data["exit_code_by_key"]
         for key in [key for key, code in codes.items() if code == 0]:
             original, mutated = diff(name, key)
-            if _reason(reasons, _function(key), mutated, original) is None:
+            if _entry(reasons, _function(key), mutated, original) is None:
                 codes[key] = None
                 names.append(key)
         meta.write_text(json.dumps(data, indent=4))
@@ -221,7 +221,8 @@ def report() -> str:
         "marked *equivalent* cannot change behaviour (reason given); any other survivor is "
         "a gap in the tests.",
         "",
-        "| group | modules | mutants | killed | survived (equivalent) | no tests | not checked "
+        "| group | modules | mutants | killed | survived (equivalent, left out) | no tests "
+        "| not checked "
         "| other |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -236,19 +237,24 @@ def report() -> str:
         counts = {k: sum(s == k for s in results.values()) for k in ("killed", "no tests")}
         pending = sum(s == "not checked" for s in results.values())
         other = len(results) - sum(counts.values()) - len(survived) - pending
-        explained = 0
+        explained = left_out = 0
         for mutant in survived:
             original, mutated = diff(name, mutant)
-            reason = _reason(reasons, _function(mutant), mutated, original)
-            explained += reason is not None
-            verdict = f"equivalent: {reason}" if reason else "**not killed**"
+            entry = _entry(reasons, _function(mutant), mutated, original)
+            kind = entry.get("kind", "equivalent") if entry else None
+            explained += kind == "equivalent"
+            left_out += kind == "left out"
+            verdict = f"{kind}: {entry['reason']}" if entry else "**not killed**"
             details.append(f"- `{mutant}`: `{original}` → `{mutated}`; {verdict}")
         lines.append(
             f"| {name} | {modules} | {len(results)} | {counts['killed']} | "
-            f"{len(survived)} ({explained}) | {counts['no tests']} | {pending} | {other} |"
+            f"{len(survived)} ({explained}, {left_out}) | {counts['no tests']} | {pending} | "
+            f"{other} |"
         )
     lines += [
         "",
+        "*Left out*: a survivor of code the group's tests deliberately do not run (the "
+        "reason says which test covers it in the suite). "
         "*No tests*: no test of the group's selection runs the mutated function (see the "
         "group's selection in `tools/mutation.py`); *not checked*: the run was stopped before "
         "reaching it (`tools/mutation.py run GROUP` resumes); *other*: timeouts and crashes.",
@@ -259,12 +265,12 @@ def report() -> str:
     return "\n".join(lines) + "\n"
 
 
-def _reason(
+def _entry(
     reasons: list[dict[str, str]], function: str, mutated: str, original: str | None = None
-) -> str | None:
-    """The reason of the first entry for ``function`` whose ``mutated`` line is this one, or
-    whose ``pattern`` (a regular expression) matches it; an entry that also names the
-    ``original`` line matches only that line's mutant."""
+) -> dict[str, str] | None:
+    """The first entry for ``function`` whose ``mutated`` line is this one, or whose
+    ``pattern`` (a regular expression) matches it; an entry that also names the ``original``
+    line matches only that line's mutant."""
     for entry in reasons:
         if not re.fullmatch(entry["function"], function):
             continue
@@ -273,7 +279,7 @@ def _reason(
         if entry.get("mutated") == mutated or (
             "pattern" in entry and re.search(entry["pattern"], mutated)
         ):
-            return entry["reason"]
+            return entry
     return None
 
 
