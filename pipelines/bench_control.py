@@ -1,7 +1,7 @@
 """Receding-horizon control on a trained model: real return against planning time per action.
 
     python -m pipelines.bench_control checkpoints/cartpole-swingup --out runs/control \\
-        --specs cem gradcem gradcem@authors "gradcem:candidates=60" --episodes 10
+        --specs cem gradcem gradcem@authors "gradcem:num_candidates=60,top_k=6" --episodes 10
 
 Evaluates each planner spec (``NAME[@SETTINGS][:FIELD=VALUE,...]``, see
 :mod:`gradcem_torchrl.benchmarks.control`) for ``--episodes`` deterministic episodes, two

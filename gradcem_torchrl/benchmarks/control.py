@@ -9,7 +9,7 @@ against the first spec (the baseline), so that the ratios do not depend on machi
 
 A spec is ``NAME[@SETTINGS][:FIELD=VALUE,...]``: a planner name, an optional named setting
 (:data:`~gradcem_torchrl.planners.settings.SETTINGS`), and :class:`PlannerConfig` fields,
-e.g. ``cem``, ``gradcem@authors``, ``gradcem:candidates=60,optimizer=adam,lr=0.03``.
+e.g. ``cem``, ``gradcem@authors``, ``gradcem:num_candidates=60,top_k=6,optimizer=adam,lr=0.03``.
 """
 
 from __future__ import annotations
