@@ -119,7 +119,7 @@ def test_two_joined_files_are_damage_not_the_first_one(episode_file, tmp_path):
     path, _ = episode_file
     joined = tmp_path / "episode_000003.mcap"
     joined.write_bytes(path.read_bytes() * 2)
-    with pytest.raises(CorruptLogError, match="several files joined"):
+    with pytest.raises(CorruptLogError, match="several files joined into one"):
         read_episode_log(joined)
 
 

@@ -321,14 +321,6 @@ def test_an_unparsable_record_inside_a_chunk_is_named_with_the_chunk(tmp_path):
     assert error.value.path == bad and error.value.chunk == 0 and error.value.offset < at
 
 
-def test_joined_files_are_named_as_such(episode, tmp_path):
-    path, _ = episode
-    joined = tmp_path / "joined.mcap"
-    joined.write_bytes(path.read_bytes() * 2)
-    with pytest.raises(CorruptLogError, match="several files joined into one"):
-        read_episode_log(joined)
-
-
 def test_done_is_made_from_terminated_or_truncated_when_not_logged(tmp_path):
     data = steps(4)
     data["next", "truncated"][2] = True  # truncated only: terminated stays False

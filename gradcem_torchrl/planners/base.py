@@ -53,21 +53,7 @@ class SequencePlanner(MPCPlannerBase):
         compile_mode: str | None = None,
         **options: Any,
     ) -> None:
-        unknown = sorted(set(options) - set(METHOD_FIELDS[self.search_method]))
-        if unknown:
-            raise TypeError(
-                f"{type(self).__name__} has no option {', '.join(map(repr, unknown))}; "
-                f"its options are {', '.join(METHOD_FIELDS[self.search_method])}."
-            )
-        if self.search_method == "grad" and top_k is not None and not 1 <= top_k < num_candidates:
-            raise ValueError(
-                f"top_k ({top_k}) must be None or between 1 and num_candidates - 1 "
-                f"({num_candidates - 1}); {type(self).__name__} does not use it."
-            )
-        search = SearchConfig(
-            num_candidates=num_candidates, top_k=top_k, optim_steps=optim_steps, **options
-        )
-        search.check(self.search_method)
+        search = self._search_config(optim_steps, num_candidates, top_k, options)
         if planning_horizon < 1:
             raise ValueError(
                 f"planning_horizon must be a positive integer, got {planning_horizon}."
@@ -98,6 +84,28 @@ class SequencePlanner(MPCPlannerBase):
         self.last_plan: TensorDict | None = None
         """The last call's plan: ``action_sequence``, ``return``, ``mean``, ``std``, and the
         per-iteration ``iteration_best_return`` / ``iteration_mean_return``."""
+
+    @classmethod
+    def _search_config(
+        cls, optim_steps: int, num_candidates: int, top_k: int | None, options: dict[str, Any]
+    ) -> SearchConfig:
+        """The :class:`SearchConfig` of the constructor's arguments, checked for the method."""
+        unknown = sorted(set(options) - set(METHOD_FIELDS[cls.search_method]))
+        if unknown:
+            raise TypeError(
+                f"{cls.__name__} has no option {', '.join(map(repr, unknown))}; "
+                f"its options are {', '.join(METHOD_FIELDS[cls.search_method])}."
+            )
+        if cls.search_method == "grad" and top_k is not None and not 1 <= top_k < num_candidates:
+            raise ValueError(
+                f"top_k ({top_k}) must be None or between 1 and num_candidates - 1 "
+                f"({num_candidates - 1}); {cls.__name__} does not use it."
+            )
+        search = SearchConfig(
+            num_candidates=num_candidates, top_k=top_k, optim_steps=optim_steps, **options
+        )
+        search.check(cls.search_method)
+        return search
 
     @classmethod
     def from_config(
