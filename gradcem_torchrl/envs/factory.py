@@ -149,7 +149,7 @@ class EnvConfig:
         return dataclasses.replace(self, action_repeat=repeat, max_episode_steps=steps)
 
 
-def make_env(config: EnvConfig, device: torch.device | str | None = None) -> EnvBase:
+def make_env(config: EnvConfig, device: torch.device | str = "cpu") -> EnvBase:
     """Builds the TorchRL env (batch size ``[]``) described by ``config``.
 
     Keys: ``"observation"`` float32 ``[n]`` (the concatenated state vector, always present:

@@ -7,7 +7,7 @@ from typing import Any, ClassVar, Literal
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import Tensor
-from torchrl.data import Bounded
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
@@ -144,6 +144,26 @@ class SequencePlanner(MPCPlannerBase):
     @property
     def optim_steps(self) -> int:
         return self.search.optim_steps
+
+    def plan_spec(self) -> Composite:
+        """The spec of the diagnostics in :attr:`last_plan` that a policy passes on, per
+        batch entry: ``action_sequence`` ``[H, A]``, ``return`` ``[]`` and the per-iteration
+        ``iteration_best_return`` / ``iteration_mean_return`` ``[T]``."""
+        device, dtype = self._centre.device, self.action_spec.dtype
+        steps = (self.search.optim_steps,)
+
+        def values(shape: tuple[int, ...]) -> Unbounded:
+            return Unbounded(shape, device=device, dtype=dtype)
+
+        return Composite(
+            {
+                "action_sequence": values((self.planning_horizon, self._action_dim)),
+                "return": values(()),
+                "iteration_best_return": values(steps),
+                "iteration_mean_return": values(steps),
+            },
+            device=device,
+        )
 
     def reset(self) -> None:
         """Forgets the previous plan: call at episode start when warm starting."""

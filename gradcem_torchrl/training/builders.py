@@ -55,10 +55,20 @@ TRAJ_KEY: NestedKey = ("collector", "traj_ids")
 
 
 def resolve_device(name: str | None) -> torch.device:
-    """``name``, or CUDA when available and ``name`` is ``None``."""
+    """``name``, or CUDA when available and ``name`` is ``None``.
+
+    Raises:
+        ValueError: CUDA asked for (e.g. by a checkpoint trained on a GPU) where there is none.
+    """
     if name is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            f"device {name!r} was asked for, but this machine has no CUDA device: pass "
+            "--device cpu (or device='cpu')."
+        )
+    return device
 
 
 def build_env(
@@ -115,12 +125,18 @@ def replay_keys(model_config: WorldModelConfig) -> list[NestedKey]:
     return ["action", ("next", obs), ("next", "reward"), ("next", "done"), TRAJ_KEY]
 
 
-def build_replay_buffer(config: ReplayConfig, scratch_dir: Path | None) -> TensorDictReplayBuffer:
-    """Trajectory slices of ``sequence_length`` that never cross episodes."""
+def build_replay_buffer(
+    config: ReplayConfig, scratch_dir: Path | None, device: torch.device | str = "cpu"
+) -> TensorDictReplayBuffer:
+    """Trajectory slices of ``sequence_length`` that never cross episodes.
+
+    A RAM storage lives on ``device`` (the model's), so samples need no copy; a memory-mapped
+    one is on the CPU's disk, and the training loop moves its samples to the model.
+    """
     if config.memmap:
-        storage = LazyMemmapStorage(config.capacity, scratch_dir=scratch_dir)
+        storage = LazyMemmapStorage(config.capacity, scratch_dir=scratch_dir, device="cpu")
     else:
-        storage = LazyTensorStorage(config.capacity)
+        storage = LazyTensorStorage(config.capacity, device=device)
     sampler = SliceSampler(slice_len=config.sequence_length, traj_key=TRAJ_KEY, strict_length=True)
     return TensorDictReplayBuffer(
         storage=storage,
@@ -130,16 +146,31 @@ def build_replay_buffer(config: ReplayConfig, scratch_dir: Path | None) -> Tenso
 
 
 def build_collector(
-    env: EnvBase, policy: PlaNetPolicy, config: TrainConfig, *, episodes: int, random: int
+    env: EnvBase,
+    policy: PlaNetPolicy,
+    config: TrainConfig,
+    *,
+    episodes: int,
+    random: int,
+    device: torch.device | str,
 ) -> Collector:
-    """Collects ``episodes`` whole episodes per batch; the first ``random`` are random."""
+    """Collects ``episodes`` whole episodes per batch; the first ``random`` are random.
+
+    The policy runs on ``device`` (the model's) and the env on its own (the CPU for the
+    simulators): the collector moves each step's data between the two, and stores the
+    batches on the env's device (what the replay buffer and episode logs read).
+    """
     steps = episode_steps(config.env)
+    env_device = env.device if env.device is not None else torch.device("cpu")
     return Collector(
         env,
         policy,
         frames_per_batch=steps * config.collect.episodes_per_iteration,
         total_frames=steps * episodes,
         init_random_frames=steps * random,
+        env_device=env_device,
+        policy_device=device,
+        storing_device=env_device,
     )
 
 

@@ -244,7 +244,14 @@ class RunCheckpointer:
         path = self._latest_checked()
         state: dict[str, Any] = {}
         config: dict[str, Any] = {}
-        self._checkpoint(model, optimizer, buffer, state, config).load(path)
+        checkpoint = self._checkpoint(model, optimizer, buffer, state, config)
+        # Parameters and moments go to the model's device, wherever they were saved from (a
+        # run may resume on another machine); the RNG states stay on the CPU, where torch
+        # keeps them, and the buffer in its own storage.
+        on_model = ["model", "optimizer"]
+        device = next(model.parameters()).device
+        checkpoint.load(path, components=on_model, map_location=device)
+        checkpoint.load(path, components=[c for c in checkpoint.components if c not in on_model])
         return TrainState(**state)
 
 

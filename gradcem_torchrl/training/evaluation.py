@@ -13,14 +13,20 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 __all__ = ["TimedPolicy", "evaluate"]
 
 
-class TimedPolicy:
-    """Wraps a policy and records the wall time of each call (one call = one action)."""
+class TimedPolicy(TensorDictModuleBase):
+    """Wraps a policy and records the wall time of each call (one call = one action).
+
+    A module with the policy's parameters and keys, so that a rollout reads the policy's
+    device off it (``auto_cast_to_device``) as it would off the policy.
+    """
 
     def __init__(self, policy: TensorDictModuleBase) -> None:
+        super().__init__()
         self.policy = policy
+        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
         self.seconds: list[float] = []
 
-    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         begin = time.perf_counter()
         out = self.policy(tensordict)
         self.seconds.append(time.perf_counter() - begin)
@@ -40,7 +46,10 @@ def evaluate(
     returns, rollouts = [], []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
-            rollout = env.rollout(max_steps, timed, break_when_any_done=True)
+            # The policy's device may not be the env's: each step's data is moved both ways.
+            rollout = env.rollout(
+                max_steps, timed, break_when_any_done=True, auto_cast_to_device=True
+            )
             rollouts.append(rollout)
             returns.append(float(rollout["next", "reward"].sum()))
     values = torch.tensor(returns, dtype=torch.float64)

@@ -68,7 +68,9 @@ def load_agent(
         overrides["planner"] = planner
     config = dataclasses.replace(config, **overrides)
     agent = build_agent(config, spec=read_agent_spec(source), exploration_noise=0.0)
-    Checkpoint(model=agent.model).load(source, components=["model"], map_location=device)
+    Checkpoint(model=agent.model).load(
+        source, components=["model"], map_location=agent.model.device
+    )
     agent.model.eval()
     return config, agent
 

@@ -50,8 +50,10 @@ class Trainer:
 
     Args:
         collector (Iterable[TensorDictBase]): yields batches of whole episodes.
-        buffer (ReplayBuffer): the trajectory buffer; ``sample()`` gives flat slices.
-        model (nn.Module): what the checkpoints save (the world model).
+        buffer (ReplayBuffer): the trajectory buffer; ``sample()`` gives flat slices, on any
+            device (they are moved to the model's).
+        model (nn.Module): what the checkpoints save (the world model); its parameters'
+            device is where the updates run.
         loss (nn.Module): TensorDict in, TensorDict of losses (with ``"loss"``) out.
         optimizer (optim.Optimizer): over the loss's parameters.
         loggers (list[Logger]): scalar sinks.
@@ -98,6 +100,8 @@ class Trainer:
         self.evaluator = evaluator
         self.on_batch = on_batch
         self.collect_metrics = collect_metrics
+        self.device = next(model.parameters()).device
+        """Where samples go before the loss (a memory-mapped buffer's are on the CPU)."""
         self.history: list[dict[str, float]] = []
         """Every update's losses, in order (what the resume test compares)."""
 
@@ -112,14 +116,16 @@ class Trainer:
         self.loss.train()
         for _ in range(count):
             batch = self.buffer.sample().reshape(self.settings.sequences, -1)  # [B, T]
+            batch = batch.to(self.device)
             losses = self.loss(batch)
             self.optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             params = [p for group in self.optimizer.param_groups for p in group["params"]]
             grad_norm = nn.utils.clip_grad_norm_(params, self.settings.grad_clip)
             self.optimizer.step()
-            values = {k: float(v.detach()) for k, v in losses.items()}
-            values["grad_norm"] = float(grad_norm)
+            names = [*losses.keys(), "grad_norm"]
+            read = torch.stack([*losses.values(), grad_norm]).detach().tolist()  # one sync
+            values = dict(zip(names, read, strict=True))
             self.history.append(values)
             self.state.updates += 1
             self.state.pending_updates = max(self.state.pending_updates - 1, 0)

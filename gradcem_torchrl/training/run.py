@@ -48,7 +48,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     buffers = folder.buffers
     # Unique per process and call: a resume in the same second must not meet the old files.
     session = buffers / f"session-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{uuid4().hex[:8]}"
-    buffer = builders.build_replay_buffer(config.replay, session)
+    buffer = builders.build_replay_buffer(config.replay, session, agent.model.device)
     optimizer = builders.build_optimizer(config.optim, agent.model)
     checkpointer = builders.build_checkpointer(config, run_dir, agent=agent.spec.to_dict())
     state = checkpointer.read_state() if resume else TrainState()
@@ -80,6 +80,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             config,
             episodes=config.collect.total_episodes - state.episodes,
             random=max(config.collect.seed_episodes - state.episodes, 0),
+            device=agent.model.device,
         )
         stack.callback(collector.shutdown)
         if resume:  # last: it restores the global RNG too

@@ -114,6 +114,11 @@ class PlaNetWorldModel(nn.Module):
         )
         return WorldModelWrapper(TensorDictSequential(encode, rollout, decode), reward)
 
+    @property
+    def device(self) -> torch.device:
+        """Where the parameters are (and where every input must be)."""
+        return next(self.parameters()).device
+
     def encode(self, observation: Tensor) -> Tensor:
         """Embeds a (preprocessed) observation: ``[*, 3, 64, 64]`` or ``[*, n]`` → ``[*, E]``."""
         return self.encoder(observation)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 
 import torch
-from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
@@ -39,8 +39,8 @@ class PlaNetPolicy(TensorDictModuleBase):
         action_key (NestedKey): where the action goes. Defaults to ``"action"``.
         diagnostics_key (NestedKey or None): where the planner's last plan goes (planned
             ``action_sequence``, predicted ``return``, per-iteration best and mean returns),
-            for the episode logs; ``None`` or a planner without ``last_plan``: nothing.
-            Defaults to ``"planner"``.
+            for the episode logs; ``None`` or a planner without a ``plan_spec`` (TorchRL's
+            own): nothing. Defaults to ``"planner"``.
 
     Examples:
         >>> from gradcem_torchrl import CEMPlanner
@@ -78,9 +78,14 @@ class PlaNetPolicy(TensorDictModuleBase):
         self.register_buffer("_high", spec.space.high.clone(), persistent=False)
         self.planning_seconds: list[float] = []
         """Wall time of each planner call since the last :meth:`pop_planning_ms`."""
+        plan_spec = getattr(planner, "plan_spec", None)
+        self._plan_keys: list[str] = (
+            list(plan_spec().keys()) if diagnostics_key is not None and plan_spec else []
+        )
         obs = model.config.observation_key
         self.in_keys = [obs, "belief", "is_init"]
-        self.out_keys = ["state", action_key, ("next", "belief")]
+        diagnostics = [unravel_key((diagnostics_key, key)) for key in self._plan_keys]
+        self.out_keys = ["state", action_key, ("next", "belief"), *diagnostics]
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The transform that gives the real env a zero ``belief`` at reset and carries it."""
@@ -116,8 +121,6 @@ class PlaNetPolicy(TensorDictModuleBase):
         tensordict.set("state", state)
         tensordict.set(self.action_key, action)
         tensordict.set(("next", "belief"), next_belief)
-        plan = getattr(self.planner, "last_plan", None)
-        if self.diagnostics_key is not None and plan is not None:
-            keys = ("action_sequence", "return", "iteration_best_return", "iteration_mean_return")
-            tensordict.set(self.diagnostics_key, plan.select(*keys))
+        if self._plan_keys:
+            tensordict.set(self.diagnostics_key, self.planner.last_plan.select(*self._plan_keys))
         return tensordict

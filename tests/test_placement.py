@@ -1,0 +1,145 @@
+"""Device placement without a GPU: every pipeline runs with the model on a stand-in device.
+
+The model goes on ``meta`` (:mod:`stand_in_device`), the environments stay on the CPU, as
+with CUDA: any op that mixes the two fails as it would on a GPU machine, so a missing move
+is caught here. The values computed on the stand-in mean nothing; these tests check where
+things are and that the runs' files and counters come out whole.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+from stand_in_device import MetaAccelerator
+from torchrl.data import Bounded
+
+from gradcem_torchrl import CEMPlanner, GradCEMPlanner, GradPlanner
+from gradcem_torchrl.logging import read_episode
+from gradcem_torchrl.training import PRESETS, RunCheckpointer, evaluate, train
+from gradcem_torchrl.training.builders import build_env, build_replay_buffer, resolve_device
+from gradcem_torchrl.training.inference import load_agent
+from gradcem_torchrl.world_model import (
+    LatentImaginationEnv,
+    PlaNetPolicy,
+    PlaNetWorldModel,
+    WorldModelConfig,
+)
+
+DEBUG = PRESETS["debug"]
+SHIPPED = Path(__file__).parents[1] / "checkpoints" / "cartpole-swingup"
+
+
+def _debug_on(device: str, *, memmap: bool, episodes: int = 4):
+    replay = dataclasses.replace(DEBUG.replay, memmap=memmap)
+    collect = dataclasses.replace(DEBUG.collect, total_episodes=episodes)
+    return dataclasses.replace(DEBUG, device=device, replay=replay, collect=collect)
+
+
+@pytest.mark.parametrize("memmap", [True, False], ids=["memmap-storage", "ram-storage"])
+def test_the_debug_preset_trains_and_resumes_with_the_model_on_an_accelerator(tmp_path, memmap):
+    run = tmp_path / "run"
+    with MetaAccelerator() as device:
+        first = train(_debug_on(device.type, memmap=memmap), run)
+        assert first.model.device == device and first.state.updates == 9
+        assert first.state.evaluations == 2
+        # The buffer lives on the model's device unless it is memory-mapped (on disk).
+        storage = first.buffer.storage
+        assert storage.device == (torch.device("cpu") if memmap else device)
+        resumed = train(_debug_on(device.type, memmap=memmap, episodes=6), run, resume=True)
+    assert resumed.state.episodes == 6 and resumed.state.updates == 15
+    config = _debug_on("meta", memmap=memmap, episodes=6).to_dict()
+    assert RunCheckpointer(run / "checkpoints", config).read_state().episodes == 6
+    # The policy's outputs crossed back to the env: the planned episodes carry the plans.
+    logged = sorted((run / "episodes").rglob("episode_*.mcap"))
+    assert len(logged) == 6
+    planned = read_episode(logged[-1])
+    assert planned["planner", "action_sequence"].shape == (20, DEBUG.planner.planning_horizon, 1)
+    assert planned["action"].device == torch.device("cpu")
+
+
+def test_a_checkpoint_loads_and_evaluates_with_the_model_on_an_accelerator():
+    with MetaAccelerator() as device:
+        config, agent = load_agent(SHIPPED, device=device.type)
+        assert agent.model.device == device
+        assert {p.device for p in agent.policy.planner.parameters()} <= {device}
+        env = build_env(config.env, agent.policy, seed=0)
+        try:
+            metrics, rollouts = evaluate(agent.policy, env, episodes=1, max_steps=3)
+        finally:
+            env.close()
+    rollout = rollouts[0]
+    assert rollout.batch_size == (3,) and rollout.device == torch.device("cpu")
+    assert rollout["planner", "action_sequence"].shape == (3, config.planner.planning_horizon, 1)
+    assert metrics["planning_ms"] > 0
+
+
+def test_offline_training_moves_the_logged_steps_to_the_model(tmp_path):
+    from gradcem_torchrl.training.offline import train_offline
+
+    train(DEBUG, tmp_path / "online")  # on the CPU: the logs to learn from
+    with MetaAccelerator() as device:
+        config = dataclasses.replace(DEBUG, device=device.type)
+        logs = tmp_path / "online" / "episodes"
+        trainer = train_offline(config, logs, tmp_path / "offline", updates=3)
+    assert trainer.model.device == device and trainer.state.updates == 3
+    assert trainer.buffer.storage.device == torch.device("cpu")
+
+
+@pytest.mark.parametrize("planner", [CEMPlanner, GradCEMPlanner, GradPlanner])
+def test_a_policy_on_an_accelerator_plans_from_its_inputs_on_it(planner):
+    with MetaAccelerator() as device:
+        model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=3, action_dim=2))
+        model.to(device)
+        env = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (2,)))
+        policy = PlaNetPolicy(model, planner(env, 4, 2, 8, 2))
+        td = _policy_input(model).to(device)
+        out = policy(td)
+        assert out["action"].device == device and out["action"].shape == (5, 2)
+        assert out["planner", "action_sequence"].shape == (5, 4, 2)
+        # Inputs left on the CPU are a clear device error, as on a GPU.
+        with pytest.raises(RuntimeError, match="device"):
+            policy(_policy_input(model))
+
+
+def _policy_input(model: PlaNetWorldModel):
+    from tensordict import TensorDict
+
+    config = model.config
+    return TensorDict(
+        {
+            "observation": torch.zeros(5, config.observation_dim),
+            "belief": torch.zeros(5, config.belief_size),
+            "is_init": torch.ones(5, 1, dtype=torch.bool),
+        },
+        batch_size=[5],
+    )
+
+
+def test_planner_diagnostics_match_their_spec():
+    model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=3, action_dim=2))
+    env = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (2,)))
+    for planner in (CEMPlanner(env, 4, 3, 8, 2), GradCEMPlanner(env, 4, 3, 8, 2)):
+        policy = PlaNetPolicy(model, planner)
+        out = policy(_policy_input(model))
+        spec = planner.plan_spec().expand(5)
+        assert spec.is_in(out["planner"]), type(planner).__name__
+        assert set(out["planner"].keys()) == set(spec.keys())
+        assert ("planner", "return") in policy.out_keys
+
+
+def test_a_cuda_device_on_a_machine_without_one_is_a_clear_error(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match=r"no CUDA device.*--device cpu"):
+        resolve_device("cuda")
+    assert resolve_device(None) == torch.device("cpu")
+    assert resolve_device("cpu") == torch.device("cpu")
+
+
+def test_a_ram_buffer_is_on_the_given_device_and_a_memmap_one_on_disk(tmp_path):
+    ram = dataclasses.replace(DEBUG.replay, memmap=False)
+    assert build_replay_buffer(ram, None, "meta").storage.device == torch.device("meta")
+    disk = build_replay_buffer(DEBUG.replay, tmp_path, "meta").storage.device
+    assert disk == torch.device("cpu")
