@@ -405,3 +405,47 @@ def test_scatter_candidates_in_place_or_not_with_tensors_or_scalars():
     assert filled is population and filled.dtype == torch.float64
     assert population[0, :, 0].tolist() == [0.0, 7.0, 0.0, 7.0]
     assert population[1, :, 2].tolist() == [7.0, 0.0, 7.0, 0.0]
+
+
+@pytest.mark.parametrize("bounded", [True, False], ids=["bounded", "unbounded"])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda env: CEMPlanner(env, 4, 2, 8, 2),
+        lambda env: GradCEMPlanner(env, 4, 2, 8, 2),
+        lambda env: GradCEMPlanner(env, 4, 3, 8, 2, optimizer="adam", reset_redrawn=True),
+        lambda env: GradPlanner(env, 4, 2, 8, optimizer="rmsprop"),
+    ],
+    ids=["cem", "gradcem", "gradcem-adam-reset", "grad-rmsprop"],
+)
+def test_planners_plan_on_the_device_of_their_env(make, bounded):
+    """Every tensor a planner makes is on its env's device (a stand-in accelerator here: an
+    op mixing it with a CPU tensor fails as on CUDA)."""
+    from stand_in_device import MetaAccelerator
+    from torchrl.data import Bounded, Unbounded
+
+    from gradcem_torchrl.world_model import (
+        LatentImaginationEnv,
+        PlaNetWorldModel,
+        WorldModelConfig,
+    )
+
+    with MetaAccelerator() as device:
+        model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=3, action_dim=2))
+        model.to(device)
+        spec = (
+            Bounded(-1.0, 1.0, (2,), device=device) if bounded else Unbounded((2,), device=device)
+        )
+        planner = make(LatentImaginationEnv(model, spec))
+        latent = TensorDict(
+            {
+                "state": torch.zeros(5, model.config.state_size),
+                "belief": torch.zeros(5, model.config.belief_size),
+            },
+            batch_size=[5],
+        ).to(device)
+        action = planner(latent)["action"]
+        assert action.device == device and action.shape == (5, 2)
+        plan = planner.last_plan
+        assert {value.device for value in plan.values()} == {device}
+        assert planner(latent)["action"].device == device  # the warm start too
