@@ -1,0 +1,102 @@
+"""Training benchmark: where the time of an episode goes, per preset, measured on real runs.
+
+    python -m pipelines.bench_training --presets debug cpu --episodes 4 --out runs/bench-train
+    python -m pipelines.bench_training --presets pixels-cpu --episodes 3 --updates 10
+
+Each preset is trained from scratch for ``--episodes`` episodes (``--seed-episodes`` of them
+random, the others planned), evaluated once at the end and checkpointed on its own schedule,
+with ``--updates`` updates per episode (default: the preset's). The table gives, per
+episode, the seconds spent in the environment (stepping, rendering, and the collector,
+buffer and logging around it), planning (the policy's call), world-model updates, MCAP
+recording, checkpointing and evaluation, and the cost of one call of each. Names the CPU
+and thread count; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from gradcem_torchrl.benchmarks.timing import machine_info
+from gradcem_torchrl.benchmarks.training import PHASES, bench_config, measure_training
+from gradcem_torchrl.training import PRESETS
+
+_UNIT = {"env": "step", "plan": "call", "update": "update", "record": "step"}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--presets", nargs="+", choices=sorted(PRESETS), default=["debug"])
+    parser.add_argument("--episodes", type=int, default=4, help="episodes per preset")
+    parser.add_argument("--seed-episodes", type=int, default=1, help="random episodes first")
+    parser.add_argument("--updates", type=int, help="updates per episode (default: preset's)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--device", help="cpu, cuda, ... (default: the preset's)")
+    parser.add_argument("--out", type=Path, help="write results.json and table.md here")
+    args = parser.parse_args(argv)
+    if not 1 <= args.seed_episodes < args.episodes:
+        parser.error("need 1 <= --seed-episodes < --episodes (some episodes must plan)")
+    return args
+
+
+def run_preset(name: str, args: argparse.Namespace, root: Path) -> dict[str, Any]:
+    config = bench_config(PRESETS[name], episodes=args.episodes, seed_episodes=args.seed_episodes)
+    if args.updates is not None:
+        optim = dataclasses.replace(config.optim, updates_per_iteration=args.updates)
+        config = dataclasses.replace(config, optim=optim)
+    if args.device is not None:
+        config = dataclasses.replace(config, device=args.device)
+    print(f"[{name}] {args.episodes} episodes ...", flush=True)
+    result = measure_training(config, root / name)
+    return {"preset": name, "updates_per_episode": config.optim.updates_per_iteration, **result}
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    """Seconds per episode by phase, and ms per call (per step for env and recording)."""
+    head = "| preset | episodes | updates/ep | " + " | ".join(PHASES) + " | total |"
+    lines = [head, "|" + "---|" * (len(PHASES) + 4)]
+    for row in rows:
+        per_episode = [row["seconds"][p] / row["episodes"] for p in PHASES]
+        cells = [
+            f"{s:.2f} s ({_per_call(row, p)})" for s, p in zip(per_episode, PHASES, strict=True)
+        ]
+        lines.append(
+            f"| {row['preset']} | {row['episodes']} | {row['updates_per_episode']} | "
+            + " | ".join(cells)
+            + f" | {row['wall_s'] / row['episodes']:.2f} s |"
+        )
+    return "\n".join(lines)
+
+
+def _per_call(row: dict[str, Any], phase: str) -> str:
+    counts = {"env": row["frames"], "record": row["frames"], "update": row["updates"]}
+    calls = counts.get(phase, row["calls"].get(phase, 0))
+    if not calls:
+        return "none"
+    return f"{1000 * row['seconds'][phase] / calls:.1f} ms/{_UNIT.get(phase, 'call')}"
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    info = machine_info(torch.device(args.device or "cpu"))
+    with tempfile.TemporaryDirectory() as scratch:
+        rows = [run_preset(name, args, Path(scratch)) for name in args.presets]
+    text = table(rows)
+    print(f"\n{info['device_name']}, torch {torch.__version__}, {args.threads} thread(s)\n")
+    print(text)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "results.json").write_text(json.dumps({"machine": info, "rows": rows}))
+        (args.out / "table.md").write_text(text + "\n")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

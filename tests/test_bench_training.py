@@ -1,0 +1,63 @@
+"""The training benchmark: its clock charges time to the right phase, and a real debug run's
+phases add up to its wall time with one call counted per checkpoint and evaluation."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from gradcem_torchrl.benchmarks.training import PHASES, PhaseClock, bench_config
+from gradcem_torchrl.training import PRESETS
+from pipelines import bench_training
+
+
+def test_the_innermost_phase_is_charged_except_inside_an_absorbing_one():
+    clock = PhaseClock()
+    with clock.phase("update"):
+        time.sleep(0.02)
+        with clock.phase("plan"):
+            time.sleep(0.03)
+    with clock.phase("evaluate"):
+        time.sleep(0.01)
+        with clock.phase("plan"):  # evaluation's planning is evaluation's
+            time.sleep(0.02)
+    assert clock.calls == {"plan": 1, "update": 1, "record": 0, "checkpoint": 0, "evaluate": 1}
+    assert 0.02 <= clock.seconds["update"] < 0.03 + 0.02  # its own time, not plan's
+    assert clock.seconds["plan"] >= 0.03
+    assert clock.seconds["evaluate"] >= 0.03
+    assert clock.seconds["record"] == clock.seconds["checkpoint"] == 0.0
+
+
+def test_timing_wraps_and_restores_the_methods():
+    class Owner:
+        def work(self, value):
+            return 2 * value
+
+    original = Owner.work
+    clock = PhaseClock()
+    with clock.timing([("plan", Owner, "work")]):
+        assert Owner().work(3) == 6
+    assert Owner.work is original and clock.calls["plan"] == 1
+
+
+def test_a_debug_run_splits_its_wall_time_into_the_phases(tmp_path):
+    rows = bench_training.main(["--presets", "debug", "--episodes", "3", "--out", str(tmp_path)])
+    (row,) = rows
+    assert row["episodes"] == 3 and row["evaluations"] == 1  # evaluated once, at the end
+    assert sum(row["seconds"].values()) == pytest.approx(row["wall_s"])
+    assert all(row["seconds"][phase] > 0 for phase in PHASES)
+    debug = PRESETS["debug"]
+    assert row["calls"]["checkpoint"] == 3 // debug.checkpoint.every_episodes + 1  # + final
+    assert row["calls"]["evaluate"] == 1
+    assert row["updates"] == 3 * debug.optim.updates_per_iteration  # from the seed episode on
+    table = (tmp_path / "table.md").read_text()
+    assert table.splitlines()[2].startswith("| debug | 3 | 3 |")
+
+
+def test_bad_benchmark_inputs_are_refused():
+    with pytest.raises(SystemExit):
+        bench_training.parse_args(["--episodes", "2", "--seed-episodes", "2"])
+    config = bench_config(PRESETS["cpu"], episodes=4, seed_episodes=1)
+    assert config.collect.total_episodes == 4 and config.eval.every_episodes == 4
+    assert not config.log.tensorboard
