@@ -174,7 +174,7 @@ def measure_case(
     """
     env = latent_planning_env(case.action_dim, size, device=device, seed=seed)
     start = random_start(env, case.batch, seed=seed)
-    built = {spec: make_planner(planner_config(spec, case), env) for spec in planners}
+    built = {spec: _planner(planner_config(spec, case), env) for spec in planners}
     calls = {spec: _planning_call(planner, start) for spec, planner in built.items()}
     seconds = time_interleaved(calls, repeats=repeats, warmup=warmup, device=device)
     profiles = {spec: profile_call(call, device) for spec, call in calls.items()} if memory else {}
@@ -205,6 +205,13 @@ def _profiled(found: dict[str, Any] | None, base: float | None) -> dict[str, Any
         "matmul_ms": matmul,
         "matmul_ratio": matmul / base if matmul is not None and base else None,
     }
+
+
+def _planner(config: PlannerConfig, env: LatentImaginationEnv) -> MPCPlannerBase:
+    """The planner of ``config`` over ``env``'s model, in ``config.precision``."""
+    if config.precision != env.precision:
+        env = LatentImaginationEnv(env.model, env.action_spec, precision=config.precision)
+    return make_planner(config, env)
 
 
 def _planning_call(planner: MPCPlannerBase, start: TensorDictBase) -> Callable[[], Any]:

@@ -10,12 +10,14 @@ from gradcem_torchrl.planners import PLANNER_NAMES, PlannerConfig
 __all__ = ["VARIANTS", "planner_spec"]
 
 VARIANTS: dict[str, dict[str, Any]] = {
+    "bf16": {"precision": "bfloat16"},
     "compile": {"compile": True},
     "cudagraphs": {"compile": True, "compile_mode": "reduce-overhead"},
     "stale": {"rank": "stale"},
 }
 """What each variant changes in the :class:`~gradcem_torchrl.planners.PlannerConfig`:
-``compile`` scores through :func:`torch.compile`, ``cudagraphs`` adds CUDA graphs, and
+``bf16`` imagines in bfloat16 (a learned model only), ``compile`` scores through
+:func:`torch.compile`, ``cudagraphs`` adds CUDA graphs, and
 ``stale`` ranks Grad+CEM's candidates by their returns before the gradient step (the
 authors' code) instead of rescoring them."""
 

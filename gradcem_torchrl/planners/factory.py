@@ -15,6 +15,7 @@ from torchrl.objectives.value import TDLambdaEstimator
 from gradcem_torchrl.planners.base import SequencePlanner
 from gradcem_torchrl.planners.planners import CEMPlanner, GradCEMPlanner, GradPlanner
 from gradcem_torchrl.planners.search import SearchConfig
+from gradcem_torchrl.precision import Precision
 
 __all__ = ["PLANNERS", "PLANNER_NAMES", "PlannerConfig", "make_planner"]
 
@@ -55,6 +56,9 @@ class PlannerConfig(SearchConfig):
     """Our planners only: score through ``torch.compile`` of the env's direct rollout."""
     compile_mode: str | None = None
     """The ``torch.compile`` mode (``"reduce-overhead"``: CUDA graphs on a GPU)."""
+    precision: Precision = "float32"
+    """What a learned model's imagined rollouts compute in: ``float32``, ``bfloat16``, or
+    ``auto`` (bf16 where the device has bf16 matrix units: Intel AMX, CUDA compute 8.0+)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -114,8 +114,10 @@ def build_world_model(config: WorldModelConfig, device: torch.device) -> PlaNetW
 def build_planner(
     config: PlannerConfig, model: PlaNetWorldModel, action_spec: TensorSpec
 ) -> MPCPlannerBase:
-    """A planner over the latent imagination env of ``model`` with the real ``action_spec``."""
-    return make_planner(config, LatentImaginationEnv(model, action_spec))
+    """A planner over the latent imagination env of ``model`` with the real ``action_spec``,
+    imagining in ``config.precision``."""
+    env = LatentImaginationEnv(model, action_spec, precision=config.precision)
+    return make_planner(config, env)
 
 
 def replay_keys(model_config: WorldModelConfig) -> list[NestedKey]:

@@ -9,6 +9,7 @@ from torch import Tensor, nn
 from torchrl.data import Composite, TensorSpec, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from gradcem_torchrl.precision import Precision, planning_dtype
 from gradcem_torchrl.world_model.model import PlaNetWorldModel
 
 __all__ = ["LatentImaginationEnv"]
@@ -43,6 +44,12 @@ class LatentImaginationEnv(ModelBasedEnvBase):
 
     Keyword Args:
         sample (bool): follow samples of the prior instead of its means. Defaults to ``False``.
+        precision (str): what :meth:`rollout_returns` computes in: ``"float32"``,
+            ``"bfloat16"`` (a bf16 copy of the model, refreshed from its weights at every
+            call; the returns and action-gradients come back in float32), or ``"auto"``
+            (bf16 where the device has bf16 matrix units, see
+            :func:`~gradcem_torchrl.precision.has_fast_bfloat16`). The step-by-step
+            ``env.step`` path is always float32. Defaults to ``"float32"``.
 
     Examples:
         >>> from torchrl.data import Bounded
@@ -54,10 +61,18 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         torch.Size([5, 4, 1])
         >>> env.rollout_returns(start, torch.zeros(5, 7, 12, 2)).shape
         torch.Size([5, 7])
+        >>> fast = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (2,)), precision="bfloat16")
+        >>> fast.rollout_returns(start, torch.zeros(5, 7, 12, 2)).dtype
+        torch.float32
     """
 
     def __init__(
-        self, model: PlaNetWorldModel, action_spec: TensorSpec, *, sample: bool = False
+        self,
+        model: PlaNetWorldModel,
+        action_spec: TensorSpec,
+        *,
+        sample: bool = False,
+        precision: Precision = "float32",
     ) -> None:
         step = TensorDictModule(
             _ImaginedStep(model, sample),
@@ -68,6 +83,10 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         super().__init__(step, device=device, batch_size=torch.Size([]))
         self.model = model
         self.sample = sample
+        self.precision = precision
+        self.planning_dtype = planning_dtype(precision, device)
+        """The dtype :meth:`rollout_returns` computes in (``precision`` on this device)."""
+        self._copies: list[PlaNetWorldModel] = []  # the low-precision copy (not a submodule)
         config = model.config
         latent = Composite(
             state=Unbounded((config.state_size,), device=device),
@@ -88,6 +107,28 @@ class LatentImaginationEnv(ModelBasedEnvBase):
 
     def rollout_returns(self, tensordict: TensorDictBase, actions: Tensor) -> Tensor:
         """Returns ``[*batch, G]`` of ``actions [*batch, G, H, A]`` from ``tensordict``'s latent."""
-        return self.model.imagine_returns(
-            tensordict.get("state"), tensordict.get("belief"), actions, sample=self.sample
+        state, belief = tensordict.get("state"), tensordict.get("belief")
+        dtype = self.planning_dtype
+        if dtype == actions.dtype:
+            return self.model.imagine_returns(state, belief, actions, sample=self.sample)
+        model = self._model_in(dtype)
+        returns = model.imagine_returns(
+            state.to(dtype), belief.to(dtype), actions.to(dtype), sample=self.sample
         )
+        return returns.to(actions.dtype)
+
+    def _model_in(self, dtype: torch.dtype) -> PlaNetWorldModel:
+        """The copy of the model in ``dtype``, with the model's current weights."""
+        device = self.model.device
+        if not self._copies or self._copies[0].device != device:
+            copy = PlaNetWorldModel(self.model.config).to(device, dtype)
+            self._copies[:] = [copy.requires_grad_(False).eval()]
+        copy = self._copies[0]
+        with torch.no_grad():
+            for target, source in zip(_tensors(copy), _tensors(self.model), strict=True):
+                target.copy_(source)
+        return copy
+
+
+def _tensors(model: nn.Module) -> list[Tensor]:
+    return [*model.parameters(), *model.buffers()]

@@ -1,0 +1,58 @@
+"""Planning precision: float32, or bfloat16 where the hardware multiplies it fast.
+
+Imports torch only, so that the planners' configuration and the world model can both use it.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Literal
+
+import torch
+
+__all__ = ["PRECISIONS", "Precision", "has_fast_bfloat16", "planning_dtype"]
+
+Precision = Literal["float32", "bfloat16", "auto"]
+"""``auto``: bfloat16 where the device has bf16 matrix units, float32 elsewhere."""
+
+PRECISIONS: tuple[str, ...] = ("float32", "bfloat16", "auto")
+
+
+def planning_dtype(precision: Precision, device: torch.device | str) -> torch.dtype:
+    """The dtype that ``precision`` plans in on ``device``.
+
+    Examples:
+        >>> planning_dtype("float32", "cpu"), planning_dtype("bfloat16", "cpu")
+        (torch.float32, torch.bfloat16)
+    """
+    if precision == "float32":
+        return torch.float32
+    if precision == "bfloat16":
+        return torch.bfloat16
+    if precision == "auto":
+        return torch.bfloat16 if has_fast_bfloat16(torch.device(device)) else torch.float32
+    raise ValueError(f"Unknown precision {precision!r}: choose one of {PRECISIONS}.")
+
+
+def has_fast_bfloat16(device: torch.device) -> bool:
+    """Whether ``device`` multiplies bf16 matrices in hardware: a CUDA GPU of compute
+    capability 8.0 or more (Ampere and later), or a CPU with Intel AMX tiles."""
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.get_device_capability(device)[0] >= 8
+    if device.type == "cpu":
+        return "amx_bf16" in _cpu_flags()
+    return False
+
+
+@functools.cache
+def _cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (Linux's ``/proc/cpuinfo``; empty where there is none)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
