@@ -14,24 +14,39 @@ import torch
 __all__ = ["PRECISIONS", "Precision", "has_fast_bfloat16", "planning_dtype"]
 
 Precision = Literal["float32", "bfloat16", "auto"]
-"""``auto``: bfloat16 where the device has bf16 matrix units, float32 elsewhere."""
+"""``auto``: bfloat16 where the device has bf16 matrix units and the model is wide enough
+to gain from them, float32 elsewhere."""
 
 PRECISIONS: tuple[str, ...] = ("float32", "bfloat16", "auto")
 
+AUTO_MIN_WIDTH = 128
+"""``auto`` picks bf16 only for models whose belief and hidden layers have this many units
+or more. Measured on an Intel Xeon with AMX, one thread, our CEM at H=12, T=8: at 64 units
+bf16 was slower (1.55x the float32 time at G=200, 1.11x at G=1000: casts and small
+products), at 128 units about twice as fast (0.49x, 0.54x), at PlaNet's 200 0.74x and 0.60x
+(``docs/results/precision.md``)."""
 
-def planning_dtype(precision: Precision, device: torch.device | str) -> torch.dtype:
-    """The dtype that ``precision`` plans in on ``device``.
+
+def planning_dtype(
+    precision: Precision, device: torch.device | str, *, width: int | None = None
+) -> torch.dtype:
+    """The dtype that ``precision`` plans in on ``device``, for a model ``width`` units wide
+    (``None``: wide enough).
 
     Examples:
         >>> planning_dtype("float32", "cpu"), planning_dtype("bfloat16", "cpu")
         (torch.float32, torch.bfloat16)
+        >>> planning_dtype("auto", "cpu", width=64)  # too narrow to gain, on any CPU
+        torch.float32
     """
     if precision == "float32":
         return torch.float32
     if precision == "bfloat16":
         return torch.bfloat16
     if precision == "auto":
-        return torch.bfloat16 if has_fast_bfloat16(torch.device(device)) else torch.float32
+        wide = width is None or width >= AUTO_MIN_WIDTH
+        fast = wide and has_fast_bfloat16(torch.device(device))
+        return torch.bfloat16 if fast else torch.float32
     raise ValueError(f"Unknown precision {precision!r}: choose one of {PRECISIONS}.")
 
 

@@ -86,6 +86,14 @@ def test_auto_is_bf16_only_where_the_hardware_multiplies_it(monkeypatch):
     monkeypatch.setattr(precision_module, "_cpu_flags", lambda: frozenset({"avx2", "avx512f"}))
     assert planning_dtype("auto", "cpu") == torch.float32
     assert planning_dtype("bfloat16", "cpu") == torch.bfloat16  # asked for: always
+    monkeypatch.setattr(precision_module, "_cpu_flags", lambda: frozenset({"amx_bf16"}))
+    assert planning_dtype("auto", "cpu", width=128) == torch.bfloat16
+    assert planning_dtype("auto", "cpu", width=64) == torch.float32  # AMX, but too narrow
+    model = _model()  # 32 units wide: auto stays in float32 even with AMX
+    assert (
+        LatentImaginationEnv(model, Bounded(-1.0, 1.0, (2,)), precision="auto").planning_dtype
+        == torch.float32
+    )
     assert not has_fast_bfloat16(torch.device("meta"))
     with pytest.raises(ValueError, match="Unknown precision 'half'"):
         planning_dtype("half", "cpu")

@@ -47,8 +47,8 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         precision (str): what :meth:`rollout_returns` computes in: ``"float32"``,
             ``"bfloat16"`` (a bf16 copy of the model, refreshed from its weights at every
             call; the returns and action-gradients come back in float32), or ``"auto"``
-            (bf16 where the device has bf16 matrix units, see
-            :func:`~gradcem_torchrl.precision.has_fast_bfloat16`). The step-by-step
+            (bf16 where the device has bf16 matrix units and the model is at least
+            :data:`~gradcem_torchrl.precision.AUTO_MIN_WIDTH` wide). The step-by-step
             ``env.step`` path is always float32. Defaults to ``"float32"``.
 
     Examples:
@@ -84,7 +84,8 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         self.model = model
         self.sample = sample
         self.precision = precision
-        self.planning_dtype = planning_dtype(precision, device)
+        width = min(model.config.belief_size, model.config.hidden_size)
+        self.planning_dtype = planning_dtype(precision, device, width=width)
         """The dtype :meth:`rollout_returns` computes in (``precision`` on this device)."""
         self._copies: list[PlaNetWorldModel] = []  # the low-precision copy (not a submodule)
         config = model.config
