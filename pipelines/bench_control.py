@@ -49,6 +49,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=positive_int, default=10)
     parser.add_argument("--seed", type=int, default=12345, help="seed of the evaluation env")
     parser.add_argument("--jobs", type=positive_int, default=2, help="evaluations at once")
+    parser.add_argument("--device", default="cpu", help="where the model plans (default: cpu)")
     parser.add_argument(
         "--timing-repeats",
         type=non_negative_int,
@@ -78,15 +79,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
             episodes=args.episodes,
             seed=args.seed,
             jobs=args.jobs,
+            device=args.device,
             on_result=on_result,
         )
     timing = None
     if args.timing_repeats:
-        timing = time_specs(args.checkpoint, args.specs, repeats=args.timing_repeats)
+        timing = time_specs(
+            args.checkpoint, args.specs, repeats=args.timing_repeats, device=args.device
+        )
     rows = control_rows(args.specs, results, timing)
     table = control_table(rows)
     document = {
-        "machine": machine_info(),
+        "machine": machine_info(args.device),
         "checkpoint": str(args.checkpoint),
         "episodes": args.episodes,
         "seed": args.seed,

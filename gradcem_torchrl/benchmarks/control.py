@@ -116,10 +116,11 @@ def run_episodes(
     episodes: int,
     seed: int,
     jobs: int = 2,
+    device: str = "cpu",
     on_result: Callable[[ControlSpec, dict[str, Any], bool], None] | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Evaluates every spec (``jobs`` one-thread processes at once); cached results of the
-    same checkpoint, episodes and seed are kept.
+    """Evaluates every spec (``jobs`` one-thread processes at once, the model on
+    ``device``); cached results of the same checkpoint, episodes and seed are kept.
 
     ``on_result(spec, result, cached)`` sees each result as it arrives. A failed evaluation
     raises :class:`RuntimeError` naming the spec and the tail of its output.
@@ -142,6 +143,7 @@ def run_episodes(
                 return spec, cached, True
         command = [sys.executable, "-m", "pipelines.evaluate", str(checkpoint), *spec.cli()]
         command += ["--episodes", str(episodes), "--seed", str(seed), "--json", str(path)]
+        command += ["--device", device]
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         done = subprocess.run(command, capture_output=True, text=True, env=env, check=False)
         if done.returncode != 0:
@@ -167,6 +169,7 @@ def time_specs(
     starts: int = 16,
     repeats: int = 5,
     seed: int = 0,
+    device: str = "cpu",
 ) -> dict[str, float]:
     """Median ms per planning call of each spec in this process, round-robin, same latents.
 
@@ -181,7 +184,7 @@ def time_specs(
     from gradcem_torchrl.training.builders import build_planner
     from gradcem_torchrl.training.inference import load_agent
 
-    config, agent = load_agent(checkpoint, device="cpu")
+    config, agent = load_agent(checkpoint, device=device)
     real = make_env(config.env)
     latents = observed_latents(agent.model, real, starts, seed=seed)
     planners = {
@@ -206,7 +209,9 @@ def time_specs(
     torch.manual_seed(seed)
     with torch.no_grad():
         seconds = time_interleaved(
-            {name: call(planner) for name, planner in planners.items()}, repeats=repeats
+            {name: call(planner) for name, planner in planners.items()},
+            repeats=repeats,
+            device=device,
         )
     return {name: median_ms(values) for name, values in seconds.items()}
 
