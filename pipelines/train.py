@@ -38,6 +38,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--record", action=argparse.BooleanOptionalAction, help="MCAP episode logs (default on)"
     )
+    parser.add_argument(
+        "--record-frames",
+        action=argparse.BooleanOptionalAction,
+        help="state-based runs: also render and log camera frames (to watch the episodes)",
+    )
     parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
     parser.add_argument("--updates", type=int, default=1000, help="offline: total updates")
     parser.add_argument("--checkpoint-every", type=int, default=250, help="offline: updates")
@@ -57,8 +62,10 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     if args.tensorboard is not None:
         log = dataclasses.replace(log, tensorboard=args.tensorboard)
     overrides = {k: getattr(args, k) for k in ("seed", "device") if getattr(args, k) is not None}
-    if args.record is not None:
-        overrides["record"] = dataclasses.replace(preset.record, enabled=args.record)
+    record = {"enabled": args.record, "render_frames": args.record_frames}
+    if any(value is not None for value in record.values()):
+        changes = {k: v for k, v in record.items() if v is not None}
+        overrides["record"] = dataclasses.replace(preset.record, **changes)
     return dataclasses.replace(
         preset, env=env, planner=planner, collect=collect, log=log, **overrides
     )

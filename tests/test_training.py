@@ -686,3 +686,22 @@ def test_log_sizes_are_the_bytes_of_every_csv(tmp_path):
     (tmp_path / "eval.csv").write_text("1,2\n3,4\n")
     (tmp_path / "notes.txt").write_text("not a log")
     assert log_sizes(tmp_path) == {"eval.csv": 8, "train/loss.csv": 4}
+
+
+def test_a_state_based_run_can_log_rendered_frames(tmp_path):
+    from gradcem_torchrl.logging import read_episode
+
+    run = tmp_path / "run"
+    train_cli.main(
+        ["--preset", "debug", "--run-dir", str(run), "--record-frames", "--episodes", "3"]
+    )
+    config = config_from_dict(json.loads((run / "config.json").read_text()))
+    assert config.record.render_frames and not config.env.from_pixels
+    for path in sorted((run / "episodes" / "run").glob("*.mcap")):
+        episode = read_episode(path)
+        assert episode["pixels"].shape == (20, 3, 64, 64), path.name
+        assert episode["pixels"].dtype == torch.uint8 and int(episode["pixels"].max()) > 0
+    # The model still reads the state vector, and the buffer holds no frames.
+    assert build_agent(config).model.config.observation == "vector"
+    checkpoint = max((run / "checkpoints").iterdir())
+    assert "pixels" not in str(sorted(p.name for p in checkpoint.rglob("*")))

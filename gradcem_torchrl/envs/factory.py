@@ -149,7 +149,9 @@ class EnvConfig:
         return dataclasses.replace(self, action_repeat=repeat, max_episode_steps=steps)
 
 
-def make_env(config: EnvConfig, device: torch.device | str = "cpu") -> EnvBase:
+def make_env(
+    config: EnvConfig, device: torch.device | str = "cpu", *, render: bool = False
+) -> EnvBase:
     """Builds the TorchRL env (batch size ``[]``) described by ``config``.
 
     Keys: ``"observation"`` float32 ``[n]`` (the concatenated state vector, always present:
@@ -168,6 +170,8 @@ def make_env(config: EnvConfig, device: torch.device | str = "cpu") -> EnvBase:
     Args:
         config (EnvConfig): the task and its settings.
         device (torch.device, optional): device of the output tensors. Defaults to CPU.
+        render (bool): add ``"pixels"`` even when ``config`` observes states (to watch the
+            episodes); the observation the agent reads is unchanged. Defaults to ``False``.
 
     Examples:
         >>> env = make_env(EnvConfig("cartpole-swingup", from_pixels=False, max_episode_steps=3))
@@ -184,7 +188,7 @@ def make_env(config: EnvConfig, device: torch.device | str = "cpu") -> EnvBase:
             domain,
             task,
             action_repeat=cfg.action_repeat,
-            from_pixels=cfg.from_pixels,
+            from_pixels=cfg.from_pixels or render,
             image_size=cfg.image_size,
             seed=cfg.seed,
             device=device,
@@ -196,7 +200,7 @@ def make_env(config: EnvConfig, device: torch.device | str = "cpu") -> EnvBase:
             GYMNASIUM_TASKS[cfg.task][0],
             action_repeat=cfg.action_repeat,
             max_episode_steps=cfg.max_episode_steps,
-            from_pixels=cfg.from_pixels,
+            from_pixels=cfg.from_pixels or render,
             image_size=cfg.image_size,
             seed=cfg.seed,
             device=device,

@@ -37,6 +37,10 @@ class RecorderConfig:
     """Seconds between steps: message ``log_time`` = episode start + step × period."""
     pixels_key: NestedKey | None = "pixels"
     """Camera frames (``uint8 [H, W, C]``), logged as ``foxglove.RawImage``; ``None``: none."""
+    render_frames: bool = False
+    """Training pipelines, state-based runs: render the camera at every step anyway and log
+    the frames, so the episodes can be watched (the model still reads the state vector;
+    collection is slower by the render time). Pixel runs always log their frames."""
     observation_keys: tuple[NestedKey, ...] | None = None
     """Observation entries logged as tensors; ``None``: every root entry that is also under
     ``"next"`` (except the pixels, done flags and reward)."""

@@ -77,10 +77,12 @@ def build_env(
     *,
     seed: int,
     recorder: CollectorRecorder | None = None,
+    render: bool = False,
 ) -> TransformedEnv:
     """The real environment, with the policy's belief carried from step to step, and every
-    step written to ``recorder``'s episode files as it is made (when given)."""
-    env = make_env(dataclasses.replace(config, seed=seed))
+    step written to ``recorder``'s episode files as it is made (when given). ``render``
+    adds camera frames to a state-based env (for the episode logs)."""
+    env = make_env(dataclasses.replace(config, seed=seed), render=render)
     if not isinstance(env, TransformedEnv):
         env = TransformedEnv(env)
     env.append_transform(policy.make_tensordict_primer())
@@ -194,7 +196,7 @@ def recorder_config(config: TrainConfig, run_dir: Path) -> RecorderConfig:
     return dataclasses.replace(
         config.record,
         folder=str(run_dir / config.record.folder),
-        pixels_key="pixels" if config.env.from_pixels else None,
+        pixels_key="pixels" if config.env.from_pixels or config.record.render_frames else None,
     )
 
 

@@ -70,9 +70,12 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             CollectorRecorder(record, info, prefix="eval", start_index=starts[1])
         )
         seed = config.seed + state.episodes
-        env = builders.build_env(config.env, agent.policy, seed=seed, recorder=episodes)
+        render = config.record.enabled and config.record.render_frames
+        env = builders.build_env(
+            config.env, agent.policy, seed=seed, recorder=episodes, render=render
+        )
         eval_env = builders.build_env(
-            config.env, agent.policy, seed=config.seed + 10_000, recorder=evaluations
+            config.env, agent.policy, seed=config.seed + 10_000, recorder=evaluations, render=render
         )
         collector = builders.build_collector(
             env,
