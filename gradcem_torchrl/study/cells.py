@@ -1,0 +1,246 @@
+"""A cell's bookkeeping: skip it when finished, resume it when interrupted, else train it.
+
+A cell is finished when its curve file exists (it is written last, atomically, with a
+completion marker). Its run folder (checkpoints, buffers, logs) lives under a separate,
+git-ignored runs folder; an interrupted cell resumes from its checkpoints. A curve file
+that cannot be read, or that records another configuration, is a
+:class:`~gradcem_torchrl.study.curves.ResultFileError`: never recomputed or overwritten.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gradcem_torchrl.study.clock import EvalClock, read_clock
+from gradcem_torchrl.study.curves import (
+    Curve,
+    CurvePoint,
+    ResultFileError,
+    read_cross,
+    read_curve,
+    write_cross,
+    write_curve,
+)
+from gradcem_torchrl.study.grid import Cell
+from gradcem_torchrl.training import builders
+from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
+from gradcem_torchrl.training.config import TrainConfig
+from gradcem_torchrl.training.evaluation import evaluate
+from gradcem_torchrl.training.inference import load_agent
+from gradcem_torchrl.training.layout import RunFolder
+from gradcem_torchrl.training.run import train
+
+__all__ = ["CROSS_EVAL_SEED", "CellError", "CellPaths", "cell_status", "run_cell"]
+
+CROSS_EVAL_SEED = 12345
+"""Seed of the cross-evaluation env: every model of a task meets the same start states."""
+
+
+class CellError(RuntimeError):
+    """A cell that cannot be finished from what its run folder holds (the message says why)."""
+
+
+@dataclass(frozen=True)
+class CellPaths:
+    """Where a cell's files go.
+
+    Args:
+        cell: the cell.
+        results: the grid's results folder (small files, for git).
+        runs: the grid's runs folder (run folders: checkpoints, buffers, logs).
+
+    Examples:
+        >>> from gradcem_torchrl.study.grid import GRIDS
+        >>> paths = CellPaths(GRIDS["debug"].cells()[0], Path("out"), Path("runs"))
+        >>> paths.curve.as_posix(), paths.run_dir.as_posix()
+        ('out/cartpole-swingup/cem/seed-0.csv', 'runs/cartpole-swingup/cem/seed-0')
+    """
+
+    cell: Cell
+    """The cell."""
+    results: Path
+    """The grid's results folder."""
+    runs: Path
+    """The grid's runs folder."""
+
+    @property
+    def curve(self) -> Path:
+        """The learning-curve file (its existence marks the cell finished)."""
+        return self.results / f"{self.cell.name}.csv"
+
+    @property
+    def cross(self) -> Path:
+        """The cross-evaluation file, next to the curve."""
+        return self.results / f"{self.cell.name}.cross.json"
+
+    @property
+    def run_dir(self) -> Path:
+        """The training run's folder."""
+        return self.runs / self.cell.name
+
+
+def cell_header(cell: Cell) -> dict[str, Any]:
+    """What a result file records of its cell."""
+    return {"grid": cell.grid.name, "task": cell.task, "planner": cell.planner, "seed": cell.seed}
+
+
+def cell_status(paths: CellPaths) -> str:
+    """``finished``, ``interrupted`` (its run folder holds a run) or ``new``.
+
+    Raises:
+        ResultFileError: the curve file is corrupt, or of another cell or configuration.
+    """
+    if paths.curve.exists():
+        finished_curve(paths)
+        return "finished"
+    return "interrupted" if RunFolder(paths.run_dir).holds_a_run() else "new"
+
+
+def finished_curve(paths: CellPaths) -> Curve:
+    """The curve file of a finished cell, checked against the cell and its configuration."""
+    curve = read_curve(paths.curve)
+    if curve.cell != cell_header(paths.cell):
+        raise ResultFileError(paths.curve, f"it is the curve of another cell ({curve.cell})")
+    expected = json.loads(json.dumps(paths.cell.summary()))
+    if curve.config != expected:
+        keys = expected.keys() | curve.config.keys()
+        differ = sorted(k for k in keys if curve.config.get(k) != expected.get(k))
+        raise ResultFileError(
+            paths.curve, f"it was computed with another configuration ({', '.join(differ)} differ)"
+        )
+    evaluations = paths.cell.grid.budget(paths.cell.task).evaluations
+    if len(curve.points) != evaluations:
+        raise ResultFileError(
+            paths.curve, f"{len(curve.points)} evaluations, the budget makes {evaluations}"
+        )
+    return curve
+
+
+def run_cell(paths: CellPaths) -> tuple[Curve, bool]:
+    """Finishes the cell: trains (or resumes) it, cross-evaluates it, writes its curve.
+
+    Returns:
+        the curve and whether it was finished already (then nothing ran).
+    """
+    if cell_status(paths) == "finished":
+        return finished_curve(paths), True
+    config, run_dir = paths.cell.config(), paths.run_dir
+    state = _checkpoint_state(config, run_dir)
+    if state is None or state.episodes < config.collect.total_episodes:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with EvalClock(run_dir, kept_below=0 if state is None else state.frames):
+            train(config, run_dir, resume=state is not None)
+    elif state.pending_updates or state.pending_eval:
+        raise CellError(
+            f"{run_dir}: the run was killed between its last checkpoint and its last "
+            "updates or evaluation, which train() cannot resume (it refuses a total reached): "
+            "delete the run folder to train the cell again."
+        )
+    episodes = paths.cell.grid.cross_episodes
+    if episodes and not paths.cross.exists():
+        write_cross(paths.cross, cell_header(paths.cell), cross_evaluate(paths, episodes))
+    elif episodes:
+        read_cross(paths.cross)  # a corrupt one is an error here, not in the table
+    write_curve(build_curve(paths.cell, config, run_dir), paths.curve)
+    return read_curve(paths.curve), False
+
+
+def _checkpoint_state(config: TrainConfig, run_dir: Path) -> TrainState | None:
+    """The counters of the run's newest checkpoint (``None``: nothing to resume)."""
+    folder = RunFolder(run_dir)
+    if not folder.holds_a_run():
+        return None
+    checkpointer = RunCheckpointer(folder.checkpoints, config.to_dict())
+    if checkpointer.latest() is None:
+        # Logs of a run killed before its first checkpoint: neither a fresh run (the folder
+        # holds one) nor a resume (no checkpoint) can go on there. Moved aside, not deleted.
+        aside = _free_name(run_dir, ".no-checkpoint")
+        run_dir.rename(aside)
+        return None
+    return checkpointer.read_state()
+
+
+def _free_name(path: Path, suffix: str) -> Path:
+    """``path`` with ``suffix`` (and a number, when taken) appended."""
+    candidate, number = path.with_name(path.name + suffix), 1
+    while candidate.exists():
+        number += 1
+        candidate = path.with_name(f"{path.name}{suffix}-{number}")
+    return candidate
+
+
+def read_log(run_dir: Path, name: str) -> list[tuple[int, float]]:
+    """``(env step, value)`` rows of the run's CSV log ``name`` (e.g. ``eval/return_mean``)."""
+    path = RunFolder(run_dir).logs / "scalars" / f"{name}.csv"
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            step, value = line.split(",")
+            rows.append((int(float(step)), float(value)))
+    return rows
+
+
+def _at(rows: list[tuple[int, float]], step: int) -> float:
+    """The value of the last row at or before ``step`` (``nan``: none)."""
+    values = [value for at, value in rows if at <= step]
+    return values[-1] if values else math.nan
+
+
+def build_curve(cell: Cell, config: TrainConfig, run_dir: Path) -> Curve:
+    """The cell's curve from its run's CSV logs and evaluation clock.
+
+    Raises:
+        CellError: the logs hold fewer evaluations than the budget makes.
+    """
+    returns = read_log(run_dir, "eval/return_mean")
+    expected = cell.grid.budget(cell.task).evaluations
+    if len(returns) != expected:
+        raise CellError(f"{run_dir}: {len(returns)} evaluations logged, expected {expected}.")
+    planning = dict(read_log(run_dir, "eval/planning_ms"))
+    episodes = read_log(run_dir, "collect/episodes")
+    collected = read_log(run_dir, "collect/episode_return")
+    clock = read_clock(run_dir)
+    points = tuple(
+        CurvePoint(
+            env_steps=step,
+            episodes=int(_at(episodes, step)),
+            eval_return=value,
+            train_return=_at(collected, step),
+            wall_s=clock.get(step, math.nan),
+            planning_ms=planning.get(step, math.nan),
+        )
+        for step, value in returns
+    )
+    seeds = [value for _, value in collected[: config.collect.seed_episodes]]
+    random_return = sum(seeds) / len(seeds) if seeds else math.nan
+    return Curve(cell_header(cell), json.loads(json.dumps(cell.summary())), random_return, points)
+
+
+def cross_evaluate(paths: CellPaths, episodes: int) -> dict[str, dict[str, Any]]:
+    """The final model of the cell planned by every planner of its grid, ``episodes``
+    deterministic episodes each, from the same start states (:data:`CROSS_EVAL_SEED`)."""
+    base = paths.cell.config().planner
+    results: dict[str, dict[str, Any]] = {}
+    for name in paths.cell.grid.planners:
+        config, agent = load_agent(paths.run_dir, planner=dataclasses.replace(base, name=name))
+        env = builders.build_env(config.env, agent.policy, seed=CROSS_EVAL_SEED)
+        steps = builders.episode_steps(config.env)
+        metrics, rollouts = evaluate(agent.policy, env, episodes=episodes, max_steps=steps)
+        env.close()
+        returns = [float(rollout["next", "reward"].sum()) for rollout in rollouts]
+        results[name] = {
+            "returns": returns,
+            "return_mean": metrics["return_mean"],
+            "return_std": metrics["return_std"],
+            "planning_ms": metrics["planning_ms"],
+            "episodes": episodes,
+            "env_seed": CROSS_EVAL_SEED,
+        }
+    return results

@@ -1,0 +1,128 @@
+"""Runs a grid's cells: finished ones skipped, the others in one-thread processes.
+
+The child processes are this module run as a script (``python -m
+gradcem_torchrl.study.runner GRID CELL RESULTS RUNS``), with ``OMP_NUM_THREADS=1``; each
+writes its output to ``RUN_DIR.log`` beside its run folder.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+from gradcem_torchrl.study.cells import CellPaths, cell_status, finished_curve, run_cell
+from gradcem_torchrl.study.curves import Curve
+from gradcem_torchrl.study.grid import GRIDS, Cell
+
+__all__ = ["CellFailed", "result_line", "run_cells"]
+
+OnResult = Callable[[Cell, Curve | None, str], None]
+"""``on_result(cell, curve, how)``: ``how`` is ``done before``, ``done`` or ``failed: ...``
+(then ``curve`` is ``None``)."""
+
+
+class CellFailed(RuntimeError):
+    """Cells that failed (the others finished): names each, with the tail of its output."""
+
+
+def result_line(cell: Cell, curve: Curve, how: str) -> str:
+    """One line on a finished cell: final eval return, env steps, wall time, cross-evaluation.
+
+    Examples:
+        >>> from gradcem_torchrl.study.curves import CurvePoint
+        >>> point = CurvePoint(80, 4, 11.54, 12.6, 5.02, 10.5)
+        >>> cell = GRIDS["debug"].cells()[0]
+        >>> result_line(cell, Curve({}, {}, 4.0, (point,)), "done")
+        'cartpole-swingup/cem/seed-0: eval return 11.5 at 80 env steps (4 episodes), 5.0 s (done)'
+    """
+    last = curve.points[-1]
+    return (
+        f"{cell.name}: eval return {last.eval_return:.1f} at {last.env_steps} env steps "
+        f"({last.episodes} episodes), {last.wall_s:.1f} s ({how})"
+    )
+
+
+def run_cells(
+    cells: Sequence[Cell],
+    results: Path,
+    runs: Path,
+    *,
+    jobs: int = 2,
+    on_result: OnResult | None = None,
+) -> dict[str, Curve]:
+    """Finishes every cell: ``jobs`` child processes at once (1: in this process).
+
+    Every cell's status is read first, so a corrupt result file stops the study before
+    anything trains (:class:`~gradcem_torchrl.study.curves.ResultFileError`).
+
+    Returns:
+        ``cell name -> curve`` of the finished cells.
+
+    Raises:
+        CellFailed: some cells failed; the others ran to the end.
+    """
+    paths = [CellPaths(cell, results, runs) for cell in cells]
+    statuses = [cell_status(path) for path in paths]
+    curves: dict[str, Curve] = {}
+    failures: list[str] = []
+
+    def report(path: CellPaths, curve: Curve | None, how: str) -> None:
+        if curve is not None:
+            curves[path.cell.name] = curve
+        else:
+            failures.append(f"{path.cell.name}: {how}")
+        if on_result is not None:
+            on_result(path.cell, curve, how)
+
+    pending = []
+    for path, status in zip(paths, statuses, strict=True):
+        if status == "finished":
+            report(path, finished_curve(path), "done before")
+        else:
+            pending.append(path)
+    if jobs == 1:
+        for path in pending:
+            report(path, run_cell(path)[0], "done")
+    else:
+        with ThreadPoolExecutor(max_workers=jobs) as pool:
+            futures = {pool.submit(_run_child, path): path for path in pending}
+            for future in as_completed(futures):
+                error = future.result()
+                path = futures[future]
+                if error is None:
+                    report(path, finished_curve(path), "done")
+                else:
+                    report(path, None, f"failed: {error}")
+    if failures:
+        raise CellFailed("Cells failed:\n" + "\n".join(failures))
+    return curves
+
+
+def _run_child(paths: CellPaths) -> str | None:
+    """Runs one cell in a one-thread child process; ``None`` or the tail of its output."""
+    log = paths.run_dir.with_name(paths.run_dir.name + ".log")
+    log.parent.mkdir(parents=True, exist_ok=True)
+    command = [sys.executable, "-m", "gradcem_torchrl.study.runner", paths.cell.grid.name]
+    command += [paths.cell.name, str(paths.results), str(paths.runs)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with open(log, "w") as out:
+        done = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, env=env, check=False)
+    if done.returncode == 0:
+        return None
+    return f"exit status {done.returncode}, {log}:\n{log.read_text()[-2000:]}"
+
+
+def _child(argv: Sequence[str]) -> None:
+    grid, name, results, runs = argv
+    import torch
+
+    torch.set_num_threads(1)
+    run_cell(CellPaths(GRIDS[grid].cell(name), Path(results), Path(runs)))
+
+
+if __name__ == "__main__":
+    _child(sys.argv[1:])

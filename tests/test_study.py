@@ -1,0 +1,268 @@
+"""The study pipeline: cell bookkeeping, aggregation and t-tests, the table, the debug grid."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+
+import pytest
+
+from gradcem_torchrl.study import cells as cells_module
+from gradcem_torchrl.study.aggregate import (
+    PlannerSummary,
+    StudyResults,
+    compare,
+    load_results,
+    marks_of,
+    study_table,
+    summarize,
+)
+from gradcem_torchrl.study.cells import CellError, CellPaths, cell_status, read_log, run_cell
+from gradcem_torchrl.study.curves import (
+    Curve,
+    CurvePoint,
+    ResultFileError,
+    read_curve,
+    write_curve,
+)
+from gradcem_torchrl.study.grid import GRIDS
+from gradcem_torchrl.training.checkpointing import RunCheckpointer
+from pipelines import study as study_cli
+
+DEBUG = GRIDS["debug"]
+CELL = DEBUG.cell("cartpole-swingup/cem/seed-0")
+
+
+class Killed(Exception):
+    """Stands in for a kill."""
+
+
+@pytest.fixture(scope="module")
+def debug_study(tmp_path_factory):
+    """The debug grid run once end to end through the command line, one process."""
+    root = tmp_path_factory.mktemp("study")
+    out, runs = root / "out", root / "runs"
+    table = study_cli.main(
+        ["--grid", "debug", "--jobs", "1", "--out", str(out), "--runs", str(runs)]
+    )
+    return out, runs, table
+
+
+def count_trainings(monkeypatch) -> list[dict]:
+    """Counts the calls of ``train`` made by the cells (still training)."""
+    calls: list[dict] = []
+    real = cells_module.train
+
+    def counting(config, run_dir, **kwargs):
+        calls.append({"run_dir": run_dir, **kwargs})
+        return real(config, run_dir, **kwargs)
+
+    monkeypatch.setattr(cells_module, "train", counting)
+    return calls
+
+
+def test_debug_grid_end_to_end(debug_study):
+    out, runs, table = debug_study
+    budget = DEBUG.budget("cartpole-swingup")
+    for cell in DEBUG.cells():
+        paths = CellPaths(cell, out, runs)
+        curve = read_curve(paths.curve)
+        assert [p.env_steps for p in curve.points] == [40, 80]  # 20-step episodes
+        assert [p.episodes for p in curve.points] == [2, 4]
+        assert len(curve.points) == budget.evaluations
+        assert all(p.planning_ms > 0 for p in curve.points)
+        walls = curve.column("wall_s")
+        assert 0 < walls[0] <= walls[1]
+        returns = [value for _, value in read_log(paths.run_dir, "collect/episode_return")]
+        assert curve.random_return == pytest.approx(sum(returns[:2]) / 2, rel=1e-5)
+        assert curve.points[-1].train_return == pytest.approx(returns[-1], rel=1e-5)
+        evals = [value for _, value in read_log(paths.run_dir, "eval/return_mean")]
+        assert curve.column("eval_return") == pytest.approx(evals, rel=1e-5)
+        assert paths.cross.exists() and curve.cell["planner"] == cell.planner
+    assert (out / "table.md").read_text() == table
+    row = next(line for line in table.splitlines() if line.startswith("| cartpole-swingup | 80"))
+    assert row.count("(n=2)") == 4 and "not run" not in table
+    for figure in ("summary.png", "cartpole-swingup.png"):
+        assert (out / figure).stat().st_size > 1000
+
+
+def test_a_finished_cell_is_skipped(debug_study, monkeypatch):
+    out, runs, table = debug_study
+    calls = count_trainings(monkeypatch)
+    before = {p: p.read_bytes() for p in out.rglob("*.csv")}
+    again = study_cli.main(
+        ["--grid", "debug", "--jobs", "1", "--out", str(out), "--runs", str(runs)]
+    )
+    assert calls == [] and again == table
+    assert {p: p.read_bytes() for p in out.rglob("*.csv")} == before
+    curve, finished = run_cell(CellPaths(CELL, out, runs))
+    assert finished and calls == [] and curve == read_curve(CellPaths(CELL, out, runs).curve)
+
+
+def kill_after_checkpoint(monkeypatch, paths: CellPaths, episodes: int) -> None:
+    """Runs the cell and dies right after its checkpoint at ``episodes``."""
+    save = RunCheckpointer.save
+
+    def save_then_die(self, state, *args):
+        path = save(self, state, *args)
+        if state.episodes == episodes:
+            raise Killed
+        return path
+
+    monkeypatch.setattr(RunCheckpointer, "save", save_then_die)
+    with pytest.raises(Killed):
+        run_cell(paths)
+    monkeypatch.setattr(RunCheckpointer, "save", save)
+
+
+def test_an_interrupted_cell_resumes_from_its_checkpoint(debug_study, tmp_path, monkeypatch):
+    out, runs, _ = debug_study
+    paths = CellPaths(CELL, tmp_path / "out", tmp_path / "runs")
+    kill_after_checkpoint(monkeypatch, paths, episodes=2)
+    assert not paths.curve.exists() and cell_status(paths) == "interrupted"
+    calls = count_trainings(monkeypatch)
+    curve, finished = run_cell(paths)
+    assert not finished and [call["resume"] for call in calls] == [True]
+    uninterrupted = read_curve(CellPaths(CELL, out, runs).curve)
+    assert len(curve.points) == len(uninterrupted.points)
+    assert curve.column("env_steps") == uninterrupted.column("env_steps")
+    assert curve.column("episodes") == uninterrupted.column("episodes")
+    # The resume is exact, and the wall clock counts the killed session too.
+    assert curve.column("eval_return") == pytest.approx(uninterrupted.column("eval_return"))
+    killed = json.loads((paths.run_dir / "study-clock.json").read_text())["sessions"][0]
+    assert curve.points[0].wall_s > killed > 0
+    assert cell_status(paths) == "finished" and paths.cross.exists()
+
+
+def test_a_cell_killed_before_its_last_updates_is_an_error(tmp_path, monkeypatch):
+    paths = CellPaths(CELL, tmp_path / "out", tmp_path / "runs")
+    kill_after_checkpoint(monkeypatch, paths, episodes=4)  # the last episode's checkpoint
+    with pytest.raises(CellError, match=re.escape(str(paths.run_dir))):
+        run_cell(paths)
+    assert not paths.curve.exists()
+
+
+CORRUPTIONS = {
+    "garbage": (lambda text: "not a curve\n", r"not a curve file"),
+    "header": (lambda text: text.replace("wall_s", "wall"), r"wrong column line"),
+    "field": (lambda text: text.replace("\n40,2,", "\n40,"), r"has 5 fields, expected 6"),
+    "number": (lambda text: re.sub(r"\n40,2,[^,]+", "\n40,2,abc", text), r"not a number"),
+    "marker": (lambda text: text.rsplit("# complete", 1)[0], r"no completion marker"),
+    "config": (lambda text: text.replace('"episodes": 4', '"episodes": 6'), r"episodes differ"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(CORRUPTIONS))
+def test_a_corrupt_curve_file_is_an_error_naming_it(debug_study, tmp_path, monkeypatch, kind):
+    out, runs, _ = debug_study
+    shutil.copytree(out, tmp_path / "out")
+    paths = CellPaths(CELL, tmp_path / "out", runs)
+    corrupt, problem = CORRUPTIONS[kind]
+    paths.curve.write_text(corrupt(paths.curve.read_text()))
+    text = paths.curve.read_text()
+    calls = count_trainings(monkeypatch)
+    for attempt in (lambda: cell_status(paths), lambda: run_cell(paths)):
+        with pytest.raises(ResultFileError, match=re.escape(str(paths.curve))) as error:
+            attempt()
+        assert re.search(problem, error.value.problem)
+    argv = ["--grid", "debug", "--jobs", "1", "--out", str(paths.results), "--runs", str(runs)]
+    with pytest.raises(SystemExit, match=re.escape(str(paths.curve))):
+        study_cli.main(argv)
+    assert calls == [] and paths.curve.read_text() == text  # neither recomputed nor rewritten
+
+
+# Synthetic curves at env steps 100, 200, 300 (known answers below).
+CEM_ROWS = {0: [0.0, 0.0, 0.0], 1: [2.0, 4.0, 4.0], 2: [0.0, 2.0, 2.0]}
+GRADCEM_ROWS = {0: [1.0, 3.0, 3.0], 1: [1.0, 5.0, 5.0], 2: [3.0, 7.0, 7.0]}
+
+
+def synthetic(rows: list[float], steps=(100, 200, 300), random_return=-1.0) -> Curve:
+    points = tuple(
+        CurvePoint(step, i + 1, value, 0.0, 1.0, 1.0)
+        for i, (step, value) in enumerate(zip(steps, rows, strict=True))
+    )
+    return Curve({}, {}, random_return, points)
+
+
+def summaries() -> tuple[PlannerSummary, PlannerSummary]:
+    marks = (100.0, 200.0, 300.0)
+    cem = summarize({s: synthetic(r) for s, r in CEM_ROWS.items()}, marks)
+    gradcem = summarize({s: synthetic(r) for s, r in GRADCEM_ROWS.items()}, marks)
+    return cem, gradcem
+
+
+def test_mean_std_final_and_area_under_the_curve():
+    cem, gradcem = summaries()
+    assert cem.mean == pytest.approx([2 / 3, 2.0, 2.0])
+    # finals 0, 4, 2: sample variance ((0-2)^2 + (4-2)^2 + 0) / 2 = 4
+    assert cem.std[-1] == pytest.approx(2.0) and cem.finals == {0: 0.0, 1: 4.0, 2: 2.0}
+    # trapezoid over steps 100..300, divided by 200: (a + 2b + c) / 4
+    assert cem.aucs == pytest.approx({0: 0.0, 1: 3.5, 2: 1.5})
+    assert gradcem.aucs == pytest.approx({0: 2.5, 1: 4.0, 2: 6.0})
+    assert cem.random_return == -1.0 and cem.n == 3
+
+
+def test_curves_are_interpolated_onto_common_marks():
+    sparse = synthetic([0.0, 4.0], steps=(100, 300))
+    dense = synthetic([1.0, 1.0, 1.0, 1.0], steps=(0, 100, 200, 300))
+    marks = marks_of([sparse, dense])
+    assert marks == (100.0, 200.0, 300.0)  # the range both cover
+    summary = summarize({0: sparse, 1: dense}, marks)
+    assert summary.returns == ((0.0, 2.0, 4.0), (1.0, 1.0, 1.0))
+
+
+def test_welch_and_paired_t_tests_match_the_textbook_formulas():
+    cem, gradcem = summaries()
+    comparison = compare(cem, gradcem, "cartpole-swingup")
+    # Welch: means 5 and 2, variances 4 and 4, n = 3: t = 3 / sqrt(4/3 + 4/3); df = 4
+    # (Welch–Satterthwaite); Student's t CDF for 4 dof, x = t / sqrt(1 + t^2/4):
+    # 1/2 + 3/8 x (1 - t^2 / (12 (1 + t^2/4))).
+    t = 3 / math.sqrt(8 / 3)
+    x = t / math.sqrt(1 + t * t / 4)
+    cdf4 = 0.5 + 3 / 8 * x * (1 - t * t / (12 * (1 + t * t / 4)))
+    assert comparison.welch == pytest.approx((t, 2 * (1 - cdf4)))
+    # Paired by seed: differences 3, 1, 5: mean 3, sd 2, t = 3 / (2 / sqrt 3), df = 2,
+    # whose CDF is 1/2 + t / (2 sqrt(2 + t^2)): two-sided p = 1 - t / sqrt(2 + t^2).
+    t = 3 / (2 / math.sqrt(3))
+    assert comparison.paired == pytest.approx((t, 1 - t / math.sqrt(2 + t * t), 3))
+    assert comparison.verdict == "agree"  # equal or better, not significant: p = 0.12
+    assert compare(cem, gradcem, "pendulum").verdict == "disagree"  # needs p < 0.05
+
+
+def test_verdicts_follow_the_sign_and_the_paired_p_value():
+    marks = (100.0,)
+    base = {0: 0.0, 1: 4.0, 2: 2.0}
+    cem = summarize({s: synthetic([v], steps=(100,)) for s, v in base.items()}, marks)
+    ahead = {s: synthetic([v + 10 + s], steps=(100,)) for s, v in base.items()}
+    better = summarize(ahead, marks)  # differences 10, 11, 12: p ≈ 0.003
+    assert compare(cem, better, "pendulum").verdict == "agree"
+    assert compare(better, cem, "cartpole-balance").verdict == "disagree"  # CEM better
+    assert compare(cem, None, "pendulum").verdict == "not run"
+    one = summarize({0: synthetic([1.0], steps=(100,))}, marks)
+    assert compare(one, one, "pendulum").verdict == "too few seeds"
+
+
+def test_the_table_reports_cells_not_run_as_not_run(tmp_path):
+    grid = GRIDS["paper-state"]
+    for seed, rows in CEM_ROWS.items():
+        cell = grid.cell(f"pendulum/cem/seed-{seed}")
+        write_curve(synthetic(rows), CellPaths(cell, tmp_path, tmp_path).curve)
+    results = load_results(grid, tmp_path)
+    assert isinstance(results, StudyResults) and set(results.curves) == {("pendulum", "cem")}
+    table = study_table(results)
+    rows = {line.split(" | ")[0][2:]: line for line in table.splitlines()[2:8]}
+    assert list(rows) == list(grid.tasks)
+    assert "2.0 ± 2.0 (n=3)" in rows["pendulum"] and rows["pendulum"].endswith("| not run |")
+    for task in (task for task in grid.tasks if task != "pendulum"):
+        assert rows[task].count("not run") == 5  # 2 finals, 2 AUCs, the verdict
+    assert rows["pendulum"].count("not run") == 3  # Grad+CEM's final and AUC, the verdict
+    cross = table.split("\n\n")[1]
+    assert all("not run" in line for line in cross.splitlines()[2:])
+
+
+def test_unknown_tasks_are_refused_by_the_command_line(capsys):
+    with pytest.raises(SystemExit):
+        study_cli.parse_args(["--grid", "debug", "--only-tasks", "pendulum"])
+    assert "has no tasks ['pendulum']" in capsys.readouterr().err
