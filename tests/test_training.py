@@ -705,3 +705,21 @@ def test_a_state_based_run_can_log_rendered_frames(tmp_path):
     assert build_agent(config).model.config.observation == "vector"
     checkpoint = max((run / "checkpoints").iterdir())
     assert "pixels" not in str(sorted(p.name for p in checkpoint.rglob("*")))
+
+
+def test_a_run_killed_after_its_final_checkpoint_finishes_what_it_owed(tmp_path, monkeypatch):
+    whole = train(DEBUG, tmp_path / "whole")
+    run = tmp_path / "run"
+    kill_after_checkpoint(monkeypatch, run, episodes=DEBUG.collect.total_episodes)
+    killed = RunCheckpointer(run / "checkpoints", DEBUG.to_dict()).read_state()
+    assert killed.episodes == 4 and killed.pending_updates == 3 and killed.pending_eval
+    resumed = train(DEBUG, run, resume=True)  # collects nothing, makes the owed updates
+    counters = ("episodes", "frames", "updates", "pending_updates", "evaluations", "pending_eval")
+    assert [getattr(resumed.state, c) for c in counters] == [
+        getattr(whole.state, c) for c in counters
+    ]
+    assert [h["loss"] for h in resumed.history] == pytest.approx(
+        [h["loss"] for h in whole.history[-3:]], rel=1e-6
+    )
+    with pytest.raises(ValueError, match="collected 4 episodes already"):
+        train(DEBUG, run, resume=True)  # now nothing is owed

@@ -12,6 +12,7 @@ from pathlib import Path
 from uuid import uuid4
 
 import torch
+from torchrl.collectors import Collector
 from tqdm import tqdm
 
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo, episode_path
@@ -34,7 +35,8 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     Raises:
         FileExistsError: a fresh run (no ``resume``) in a folder that holds a run already:
             the two runs' checkpoints, logs and episodes would mix.
-        ValueError: ``resume`` with a total of episodes the run has already collected.
+        ValueError: ``resume`` with a total of episodes the run has already collected (and
+            no updates or evaluation owed by its last checkpoint).
     """
     folder = RunFolder(run_dir)
     if not resume and folder.holds_a_run():
@@ -52,12 +54,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     optimizer = builders.build_optimizer(config.optim, agent.model)
     checkpointer = builders.build_checkpointer(config, run_dir, agent=agent.spec.to_dict())
     state = checkpointer.read_state() if resume else TrainState()
-    if state.episodes >= config.collect.total_episodes:
-        raise ValueError(
-            f"The run in {run_dir} has collected {state.episodes} episodes already; ask for "
-            f"more than that in total (collect.total_episodes / --episodes, got "
-            f"{config.collect.total_episodes})."
-        )
+    _check_budget(state, config, run_dir)
     folder.config_file.write_text(config.to_json())
     record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
     if resume:
@@ -77,15 +74,9 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         eval_env = builders.build_env(
             config.env, agent.policy, seed=config.seed + 10_000, recorder=evaluations, render=render
         )
-        collector = builders.build_collector(
-            env,
-            agent.policy,
-            config,
-            episodes=config.collect.total_episodes - state.episodes,
-            random=max(config.collect.seed_episodes - state.episodes, 0),
-            device=agent.model.device,
-        )
-        stack.callback(collector.shutdown)
+        collector = _collector(env, agent, config, state)
+        if collector:
+            stack.callback(collector.shutdown)
         if resume:  # last: it restores the global RNG too
             state = checkpointer.load_latest(agent.model, optimizer, buffer)
             _remove_stale_buffers(buffers, keep=session)
@@ -107,6 +98,34 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         trainer.run()
     folder.state_file.write_text(json.dumps(trainer.state.as_dict()))
     return trainer
+
+
+def _check_budget(state: TrainState, config: TrainConfig, run_dir: Path) -> None:
+    """A resumed run must have episodes left to collect, or updates and an evaluation owed
+    by its last checkpoint (a run killed right after its final checkpoint)."""
+    total = config.collect.total_episodes
+    owed = state.pending_updates > 0 or state.pending_eval
+    if state.episodes > total or (state.episodes == total and not owed):
+        raise ValueError(
+            f"The run in {run_dir} has collected {state.episodes} episodes already; ask for "
+            f"more than that in total (collect.total_episodes / --episodes, got {total})."
+        )
+
+
+def _collector(env, agent: Agent, config: TrainConfig, state: TrainState) -> Collector | list:
+    """The collector of the episodes left, or nothing to collect (``[]``) when the run only
+    owes the updates and evaluation of its last checkpoint."""
+    left = config.collect.total_episodes - state.episodes
+    if left == 0:
+        return []
+    return builders.build_collector(
+        env,
+        agent.policy,
+        config,
+        episodes=left,
+        random=max(config.collect.seed_episodes - state.episodes, 0),
+        device=agent.model.device,
+    )
 
 
 def _recorder_starts(state: TrainState, config: TrainConfig) -> tuple[int, int]:
