@@ -19,7 +19,7 @@ from gradcem_torchrl.study.aggregate import (
     study_table,
     summarize,
 )
-from gradcem_torchrl.study.cells import CellError, CellPaths, cell_status, read_log, run_cell
+from gradcem_torchrl.study.cells import CellPaths, cell_status, read_log, run_cell
 from gradcem_torchrl.study.curves import (
     Curve,
     CurvePoint,
@@ -136,12 +136,13 @@ def test_an_interrupted_cell_resumes_from_its_checkpoint(debug_study, tmp_path, 
     assert cell_status(paths) == "finished" and paths.cross.exists()
 
 
-def test_a_cell_killed_before_its_last_updates_is_an_error(tmp_path, monkeypatch):
+def test_a_cell_killed_before_its_last_updates_finishes_them(tmp_path, monkeypatch):
     paths = CellPaths(CELL, tmp_path / "out", tmp_path / "runs")
     kill_after_checkpoint(monkeypatch, paths, episodes=4)  # the last episode's checkpoint
-    with pytest.raises(CellError, match=re.escape(str(paths.run_dir))):
-        run_cell(paths)
-    assert not paths.curve.exists()
+    assert cell_status(paths) == "interrupted" and not paths.curve.exists()
+    curve, was_finished = run_cell(paths)
+    assert not was_finished and len(curve.points) == CELL.grid.budget(CELL.task).evaluations
+    assert cell_status(paths) == "finished"
 
 
 CORRUPTIONS = {

@@ -131,16 +131,12 @@ def run_cell(paths: CellPaths) -> tuple[Curve, bool]:
         return finished_curve(paths), True
     config, run_dir = paths.cell.config(), paths.run_dir
     state = _checkpoint_state(config, run_dir)
-    if state is None or state.episodes < config.collect.total_episodes:
+    owed = state is not None and (state.pending_updates > 0 or state.pending_eval)
+    if state is None or state.episodes < config.collect.total_episodes or owed:
+        # A run killed after its last checkpoint resumes and makes the updates it owed.
         run_dir.mkdir(parents=True, exist_ok=True)
         with EvalClock(run_dir, kept_below=0 if state is None else state.frames):
             train(config, run_dir, resume=state is not None)
-    elif state.pending_updates or state.pending_eval:
-        raise CellError(
-            f"{run_dir}: the run was killed between its last checkpoint and its last "
-            "updates or evaluation, which train() cannot resume (it refuses a total reached): "
-            "delete the run folder to train the cell again."
-        )
     episodes = paths.cell.grid.cross_episodes
     if episodes and not paths.cross.exists():
         write_cross(paths.cross, cell_header(paths.cell), cross_evaluate(paths, episodes))
