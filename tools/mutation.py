@@ -70,7 +70,12 @@ GROUPS: dict[str, Group] = {
     ),
     "mcap": Group(
         ("gradcem_torchrl/logging/reader.py", "gradcem_torchrl/logging/scan.py"),
-        ("tests/test_mcap_logging.py", "tests/test_mcap_fuzz.py", "tests/test_mcap_reader.py"),
+        (
+            "tests/test_mcap_logging.py",
+            "tests/test_mcap_fuzz.py",
+            "tests/test_mcap_reader.py",
+            "tests/test_mcap_messages.py",
+        ),
     ),
     "checkpointing": Group(
         ("gradcem_torchrl/training/checkpointing.py",),
