@@ -143,3 +143,35 @@ def test_a_ram_buffer_is_on_the_given_device_and_a_memmap_one_on_disk(tmp_path):
     assert build_replay_buffer(ram, None, "meta").storage.device == torch.device("meta")
     disk = build_replay_buffer(DEBUG.replay, tmp_path, "meta").storage.device
     assert disk == torch.device("cpu")
+
+
+def test_a_checkpoint_written_on_a_gpu_loads_on_a_cpu_machine(tmp_path, monkeypatch):
+    """The tensors of a GPU run's checkpoint say cuda:0: loading maps them to the model."""
+    from test_training import _as_if_written_on_cuda
+
+    from gradcem_torchrl.training.inference import export_checkpoint
+
+    train(DEBUG, tmp_path / "run")
+    exported = export_checkpoint(tmp_path / "run", tmp_path / "shipped")
+    _as_if_written_on_cuda(exported)
+    _, agent = load_agent(exported, device="cpu")
+    assert agent.model.device == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="no CUDA device"):
+        load_agent(exported, device="cuda")
+
+
+def test_rng_state_with_cuda_generators_restores_the_others_on_a_cpu_machine(monkeypatch):
+    from torchrl.checkpoint import GlobalRNGState
+
+    from gradcem_torchrl.training.checkpointing import PortableRNGState
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    torch.manual_seed(7)
+    saved = {**GlobalRNGState().state_dict(), "torch_cuda": [torch.zeros(16, dtype=torch.uint8)]}
+    expected = torch.rand(3)
+    with pytest.raises(RuntimeError, match="CUDA is unavailable"):
+        GlobalRNGState().load_state_dict(saved)  # TorchRL's own refuses
+    with pytest.warns(UserWarning, match="CUDA ones are not"):
+        PortableRNGState().load_state_dict(saved)
+    assert torch.equal(torch.rand(3), expected)

@@ -9,6 +9,7 @@ import shutil
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.checkpoint import Checkpoint
 
 from gradcem_torchrl.envs import EnvConfig
 from gradcem_torchrl.training import (
@@ -151,6 +152,40 @@ def test_checkpoint_round_trip_restores_parameters(tmp_path):
         agent.model.state_dict().values(), other.model.state_dict().values(), strict=True
     ):
         assert torch.equal(a, b)
+    # The components keep the names every checkpoint was written with (older ones load).
+    saved = checkpointer.latest()
+    names = set(Checkpoint.manifest(saved)["components"])
+    assert names == {"model", "optimizer", "rng", "state", "config", "buffer"}
+    # Written on a GPU (the tensors say cuda:0), loaded on this CPU: onto the model's device.
+    _as_if_written_on_cuda(saved)
+    third = build_agent(DEBUG)
+    optimizer = torch.optim.Adam(third.model.parameters())
+    checkpointer.load_latest(third.model, optimizer, None)
+    for a, b in zip(agent.model.parameters(), third.model.parameters(), strict=True):
+        assert torch.equal(a, b) and b.device == torch.device("cpu")
+    # Without the buffer when asked: a buffer passed to save is left out.
+    lean = RunCheckpointer(tmp_path / "lean", DEBUG.to_dict(), include_buffer=False)
+    path = lean.save(TrainState(), agent.model, torch.optim.Adam(agent.model.parameters()), buffer)
+    assert "buffer" not in Checkpoint.manifest(path)["components"]
+    # keep_last defaults to 2.
+    rotation = RunCheckpointer(tmp_path / "rotation", DEBUG.to_dict())
+    for frames in (1, 2, 3):
+        rotation.save(TrainState(frames=frames), agent.model, optimizer, None)
+    assert sorted(p.name for p in (tmp_path / "rotation").iterdir()) == [
+        "checkpoint-000000000002",
+        "checkpoint-000000000003",
+    ]
+
+
+def _as_if_written_on_cuda(checkpoint) -> None:
+    """Marks every saved tensor of ``checkpoint`` as saved from ``cuda:0`` (what a GPU run
+    writes) and rewrites its checksums: loading it here needs the map to the CPU."""
+    from gradcem_torchrl.training.checkpointing import write_checksums
+
+    for schema in checkpoint.glob("components/*/state.json"):
+        text = schema.read_text()
+        schema.write_text(text.replace('"device":"cpu"', '"device":"cuda:0"'))
+    write_checksums(checkpoint)
 
 
 def test_checkpoint_of_another_config_is_refused_and_changes_nothing(tmp_path):
@@ -160,11 +195,19 @@ def test_checkpoint_of_another_config_is_refused_and_changes_nothing(tmp_path):
     bigger = dataclasses.replace(DEBUG, model=dataclasses.replace(DEBUG.model, belief_size=32))
     target = build_agent(bigger)
     before = [p.clone() for p in target.model.parameters()]
-    with pytest.raises(CheckpointMismatchError, match="differs in: model"):
+    with pytest.raises(CheckpointMismatchError, match="differs in: model") as error:
         RunCheckpointer(tmp_path, bigger.to_dict()).load_latest(
             target.model, torch.optim.Adam(target.model.parameters()), None
         )
     assert all(torch.equal(a, b) for a, b in zip(before, target.model.parameters(), strict=True))
+    checkpoint = RunCheckpointer(tmp_path, DEBUG.to_dict()).latest()
+    assert str(error.value) == (
+        f"The checkpoint {checkpoint} was written by a run with another configuration "
+        "(differs in: model). Resume with the same configuration, or start a new run directory."
+    )
+    two = dataclasses.replace(bigger, seed=3)
+    with pytest.raises(CheckpointMismatchError, match=r"\(differs in: model, seed\)\."):
+        RunCheckpointer(tmp_path, two.to_dict()).read_state()
 
 
 @pytest.mark.parametrize(
@@ -654,15 +697,39 @@ def test_checksums_name_every_missing_and_changed_file(tmp_path):
     (folder / "components" / "b.bin").unlink()
     with pytest.raises(CheckpointCorruptError) as error:
         verify_checksums(folder)
-    message = str(error.value)
-    assert "missing components/b.bin" in message
-    assert "changed or truncated components/a.bin" in message and "manifest" not in message
+    assert str(error.value) == (
+        f"{folder} is damaged: missing components/b.bin; changed or truncated "
+        "components/a.bin. Delete it to resume from the previous checkpoint."
+    )
+    (folder / "components" / "c.bin").write_bytes(b"c")
+    write_checksums(folder)
+    (folder / "components" / "b.bin").write_bytes(b"b")
+    (folder / "components" / "a.bin").unlink()
+    (folder / "components" / "c.bin").unlink()
+    with pytest.raises(CheckpointCorruptError) as error:
+        verify_checksums(folder)
+    assert str(error.value) == (  # one kind of damage only, every file named
+        f"{folder} is damaged: missing components/a.bin, components/c.bin. Delete it to "
+        "resume from the previous checkpoint."
+    )
+    (folder / "components" / "a.bin").write_bytes(b"\x01")
+    (folder / "components" / "c.bin").write_bytes(b"C")
+    with pytest.raises(CheckpointCorruptError) as error:
+        verify_checksums(folder)
+    assert str(error.value) == (
+        f"{folder} is damaged: changed or truncated components/a.bin, components/c.bin. "
+        "Delete it to resume from the previous checkpoint."
+    )
     (folder / "checksums.json").write_text("{not json")
     with pytest.raises(CheckpointCorruptError, match=r"checksums\.json is unreadable"):
         verify_checksums(folder)
     (folder / "checksums.json").unlink()
-    with pytest.raises(CheckpointCorruptError, match=r"has no checksums\.json"):
+    with pytest.raises(CheckpointCorruptError) as error:
         verify_checksums(folder)
+    assert str(error.value) == (
+        f"{folder} has no checksums.json: it was interrupted while being written (or "
+        "predates checksums). Delete it to resume from the previous checkpoint."
+    )
     verify_checksums(folder, required=False)  # checkpoints from before checksums
 
 
@@ -676,6 +743,7 @@ def test_log_sizes_and_rotation_steps():
     assert _step(Path("checkpoint-000000000080.torchrl"), "checkpoint-") == 80
     assert _step(Path(".checkpoint-000000000080.stage-ab12"), "checkpoint-") == -1
     assert _step(Path("checkpoint-latest"), "checkpoint-") == -1
+    assert _step(Path("snapshots-000000000080"), "checkpoint-") == -1  # another prefix
 
 
 def test_log_sizes_are_the_bytes_of_every_csv(tmp_path):

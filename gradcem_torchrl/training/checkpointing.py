@@ -6,10 +6,13 @@ import dataclasses
 import hashlib
 import json
 import os
+import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
 from torch import nn, optim
 from torchrl.checkpoint import Checkpoint, CheckpointRotation, GlobalRNGState
 from torchrl.data import ReplayBuffer
@@ -18,6 +21,7 @@ __all__ = [
     "CHECKSUMS",
     "CheckpointCorruptError",
     "CheckpointMismatchError",
+    "PortableRNGState",
     "RunCheckpointer",
     "TrainState",
     "verify_checksums",
@@ -125,6 +129,23 @@ class TrainState:
         return dataclasses.asdict(self)
 
 
+class PortableRNGState(GlobalRNGState):
+    """TorchRL's process-global RNG state, loadable where the accelerator it was saved
+    with is missing: a run trained on a GPU resumes on a CPU machine (whose CUDA generators
+    it does not use), with a warning that those streams were not restored."""
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        if "torch_cuda" in state_dict and not torch.cuda.is_available():
+            warnings.warn(
+                "The checkpoint holds CUDA random-generator state but this machine has no "
+                "CUDA device: the CPU, NumPy and Python generators are restored, the CUDA "
+                "ones are not (they are not used here).",
+                stacklevel=2,
+            )
+            state_dict = {k: v for k, v in state_dict.items() if k != "torch_cuda"}
+        super().load_state_dict(state_dict)
+
+
 class RunCheckpointer:
     """Saves and restores world model, optimiser, replay buffer, RNG, counters and config.
 
@@ -168,15 +189,18 @@ class RunCheckpointer:
         optimizer: optim.Optimizer,
         buffer: ReplayBuffer | None,
         state: dict[str, Any],
-        config: dict[str, Any],
+        config: dict[str, Any] | None,
     ) -> Checkpoint:
+        """The components of a checkpoint, under the names every checkpoint was written
+        with; ``config=None`` leaves the configuration out (loading: it was checked)."""
         components: dict[str, Any] = {
             "model": model,
             "optimizer": optimizer,
-            "rng": GlobalRNGState(),
+            "rng": PortableRNGState(),
             "state": state,
-            "config": config,
         }
+        if config is not None:
+            components["config"] = config
         if buffer is not None and self.include_buffer:
             components["buffer"] = buffer
         return Checkpoint(**components)
@@ -243,15 +267,11 @@ class RunCheckpointer:
         """
         path = self._latest_checked()
         state: dict[str, Any] = {}
-        config: dict[str, Any] = {}
-        checkpoint = self._checkpoint(model, optimizer, buffer, state, config)
         # Parameters and moments go to the model's device, wherever they were saved from (a
-        # run may resume on another machine); the RNG states stay on the CPU, where torch
-        # keeps them, and the buffer in its own storage.
-        on_model = ["model", "optimizer"]
+        # run may resume on another machine); the RNG states are set from CPU copies and
+        # the buffer loads into its own storage, whatever the map.
         device = next(model.parameters()).device
-        checkpoint.load(path, components=on_model, map_location=device)
-        checkpoint.load(path, components=[c for c in checkpoint.components if c not in on_model])
+        self._checkpoint(model, optimizer, buffer, state, None).load(path, map_location=device)
         return TrainState(**state)
 
 
