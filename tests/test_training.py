@@ -22,6 +22,7 @@ from gradcem_torchrl.training import (
     train,
 )
 from gradcem_torchrl.training.builders import TRAJ_KEY, build_replay_buffer
+from gradcem_torchrl.training.checkpointing import CheckpointCorruptError
 from gradcem_torchrl.training.config import ReplayConfig
 from pipelines import train as train_cli
 
@@ -247,6 +248,21 @@ def test_resume_refuses_a_checkpoint_that_differs_in_each_section(tmp_path, sect
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="No checkpoint to resume from"):
         train(DEBUG, tmp_path / "empty", resume=True)
+    # A folder that is no checkpoint (another name) is not one; an unreadable checkpoint
+    # folder, even the only one (step 0), is damage, named.
+    rotation = tmp_path / "rotation"
+    (rotation / "notes").mkdir(parents=True)
+    checkpointer = RunCheckpointer(rotation, DEBUG.to_dict())
+    with pytest.raises(FileNotFoundError, match="No checkpoint to resume from"):
+        checkpointer.read_state()
+    (rotation / "checkpoint-000000000000").mkdir()
+    with pytest.raises(CheckpointCorruptError) as error:
+        checkpointer.read_state()
+    assert str(error.value) == (
+        f"{rotation / 'checkpoint-000000000000'} (step 0) is newer than the last readable "
+        "checkpoint (None) but its manifest is missing or damaged. Delete it to resume from "
+        "the older one."
+    )
 
 
 def test_a_fresh_run_never_mixes_with_an_existing_one_and_resume_needs_more_episodes(tmp_path):
