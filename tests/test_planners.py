@@ -449,3 +449,65 @@ def test_planners_plan_on_the_device_of_their_env(make, bounded):
         plan = planner.last_plan
         assert {value.device for value in plan.values()} == {device}
         assert planner(latent)["action"].device == device  # the warm start too
+
+
+class _KeyedDriftEnv(DriftEnv):
+    """:class:`DriftEnv` with its action under ``"push"`` and its reward under ``"gain"``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        from torchrl.data import Bounded, Composite, Unbounded
+
+        self.full_action_spec = Composite(push=Bounded(-1.0, 1.0, (self.dims,)))
+        self.full_reward_spec = Composite(gain=Unbounded((1,)))
+
+    def _step(self, tensordict):
+        out = super()._step(tensordict.set("action", tensordict["push"]))
+        return out.set("gain", out.pop("reward"))
+
+
+def test_a_planner_reads_the_reward_and_writes_the_action_under_its_keys():
+    """An env whose action and reward live under other keys plans as the default one."""
+    start = TensorDict({"position": torch.zeros(3)}, [])
+    torch.manual_seed(0)
+    expected = GradCEMPlanner(DriftEnv(), 5, 3, 12, 3)(start.clone())["action"]
+    torch.manual_seed(0)
+    planner = GradCEMPlanner(
+        _KeyedDriftEnv(), 5, 3, 12, 3, reward_key=("next", "gain"), action_key="push"
+    )
+    out = planner(start.clone())
+    torch.testing.assert_close(out["push"], expected)
+
+
+def test_bad_gradients_are_counted_over_every_gradient_step():
+    from gradcem_torchrl.planners.scoring import Scorer
+
+    def masked_sqrt(actions: torch.Tensor) -> torch.Tensor:  # finite returns, NaN gradients
+        safe = torch.where(actions > 10, actions.sqrt(), actions)
+        return safe.sum((-1, -2))
+
+    scorer = Scorer(masked_sqrt)
+    actions = -torch.ones(2, 4, 3, 1)  # sqrt(-1) in the masked branch: 24 NaN entries a call
+    for _ in range(2):
+        scorer.value_and_grad(actions)
+    with pytest.raises(FloatingPointError, match=r"NaN or infinite in 48 of 48 entries"):
+        scorer.raise_on_nan()
+
+
+def test_a_wrong_shape_from_the_objective_names_the_expected_one():
+    from gradcem_torchrl.planners.scoring import Scorer
+
+    scorer = Scorer(lambda actions: actions.sum(-1))  # [*batch, G, H]: one dim too many
+    with pytest.raises(ValueError) as error:
+        scorer.evaluate(torch.zeros(1, 2, 5, 4, 3))
+    assert str(error.value) == (
+        "The objective returned shape (1, 2, 5, 4) for actions of shape (1, 2, 5, 4, 3); "
+        "expected (1, 2, 5) ([*batch, G])."
+    )
+
+
+def test_a_traced_rollout_of_an_env_without_a_direct_one_names_the_env():
+    from gradcem_torchrl.planners.objective import compiled_rollout
+
+    with pytest.raises(ValueError, match=r"DriftEnv only has env\.rollout\. Use compile=False\."):
+        compiled_rollout(DriftEnv())

@@ -61,6 +61,10 @@ class SequencePlanner(MPCPlannerBase):
         if bounds not in ("clamp", "none"):
             raise ValueError(f"Unknown bounds mode {bounds!r}: use 'clamp' or 'none'.")
         super().__init__(env=env, action_key=action_key)
+        # TorchRL's base keeps env.action_spec, a Composite when the env's action is not
+        # under "action": the spec of the planner's key, when the env has one.
+        if action_key in env.full_action_spec.keys(True, True):
+            self.action_spec = env.full_action_spec[action_key]
         action_shape = self.action_spec.shape[len(env.batch_size) :]
         if len(action_shape) != 1:
             raise ValueError(
