@@ -8,6 +8,7 @@ import re
 import shutil
 
 import pytest
+from killing import run_until_killed_after_checkpoint
 
 from gradcem_torchrl.study import cells as cells_module
 from gradcem_torchrl.study.aggregate import (
@@ -28,15 +29,10 @@ from gradcem_torchrl.study.curves import (
     write_curve,
 )
 from gradcem_torchrl.study.grid import GRIDS
-from gradcem_torchrl.training.checkpointing import RunCheckpointer
 from pipelines import study as study_cli
 
 DEBUG = GRIDS["debug"]
 CELL = DEBUG.cell("cartpole-swingup/cem/seed-0")
-
-
-class Killed(Exception):
-    """Stands in for a kill."""
 
 
 @pytest.fixture(scope="module")
@@ -103,18 +99,7 @@ def test_a_finished_cell_is_skipped(debug_study, monkeypatch):
 
 def kill_after_checkpoint(monkeypatch, paths: CellPaths, episodes: int) -> None:
     """Runs the cell and dies right after its checkpoint at ``episodes``."""
-    save = RunCheckpointer.save
-
-    def save_then_die(self, state, *args):
-        path = save(self, state, *args)
-        if state.episodes == episodes:
-            raise Killed
-        return path
-
-    monkeypatch.setattr(RunCheckpointer, "save", save_then_die)
-    with pytest.raises(Killed):
-        run_cell(paths)
-    monkeypatch.setattr(RunCheckpointer, "save", save)
+    run_until_killed_after_checkpoint(monkeypatch, lambda: run_cell(paths), episodes=episodes)
 
 
 def test_an_interrupted_cell_resumes_from_its_checkpoint(debug_study, tmp_path, monkeypatch):

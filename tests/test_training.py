@@ -8,6 +8,7 @@ import shutil
 
 import pytest
 import torch
+from killing import Killed, run_until_killed_after_checkpoint
 from tensordict import TensorDict
 from torchrl.checkpoint import Checkpoint
 
@@ -102,24 +103,9 @@ def _check_debug_run_contents(run) -> None:
     assert all(bool((e["action"].abs() <= 1).all()) for e in episodes + evals)
 
 
-class Killed(Exception):
-    """Stands in for SIGKILL right after a checkpoint is written."""
-
-
 def kill_after_checkpoint(monkeypatch, run, *, episodes: int) -> None:
     """Trains ``DEBUG`` in ``run`` and dies right after the checkpoint at ``episodes``."""
-    save = RunCheckpointer.save
-
-    def save_then_die(self, state, *args):
-        path = save(self, state, *args)
-        if state.episodes == episodes:
-            raise Killed
-        return path
-
-    monkeypatch.setattr(RunCheckpointer, "save", save_then_die)
-    with pytest.raises(Killed):
-        train(DEBUG, run)
-    monkeypatch.setattr(RunCheckpointer, "save", save)
+    run_until_killed_after_checkpoint(monkeypatch, lambda: train(DEBUG, run), episodes=episodes)
 
 
 def test_resumed_run_makes_the_same_next_updates(tmp_path, monkeypatch):
