@@ -511,3 +511,19 @@ def test_a_traced_rollout_of_an_env_without_a_direct_one_names_the_env():
 
     with pytest.raises(ValueError, match=r"DriftEnv only has env\.rollout\. Use compile=False\."):
         compiled_rollout(DriftEnv())
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_the_plan_spec_describes_the_last_plan(name):
+    """What a policy passes on of ``last_plan``: the spec's entries, shapes and dtypes."""
+    planner = PLANNERS[name](DriftEnv())
+    planner(TensorDict({"position": torch.zeros(2, 3)}, [2]))
+    spec = planner.plan_spec()
+    assert set(spec.keys()) == {
+        "action_sequence",
+        "return",
+        "iteration_best_return",
+        "iteration_mean_return",
+    }
+    assert spec.expand(2).is_in(planner.last_plan.select(*spec.keys()))
+    assert spec["action_sequence"].shape == (5, 3) and spec["iteration_best_return"].shape == (4,)
