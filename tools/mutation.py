@@ -128,16 +128,23 @@ def prepare(name: str) -> Path:
     return folder
 
 
+_SURVIVED, _NO_TESTS = 0, 33
+"""mutmut's exit codes for a survivor and for a mutant no selected test covers."""
+
+
 def retest_survivors(name: str) -> list[str]:
-    """Forgets the verdicts of the survivors that are not listed as equivalent, so that they
-    are tested again (after tests were added); killed mutants stay killed. Returns their
-    names."""
+    """Forgets the verdicts of the survivors that are not listed as equivalent, and of the
+    mutants without tests, so that they are tested again (after tests were added), with
+    fresh coverage: mutmut only maps a new function to the tests added since its last full
+    stats run, which can leave older tests that would kill its mutants out. Killed mutants
+    stay killed. Returns their names."""
     folder, reasons = WORK / name, equivalent_reasons()
+    (folder / "mutants" / "mutmut-stats.json").unlink(missing_ok=True)
     names = []
     for meta in (folder / "mutants").rglob("*.meta"):
         data = json.loads(meta.read_text())
         codes = data["exit_code_by_key"]
-        for key in [key for key, code in codes.items() if code == 0]:
+        for key in [key for key, code in codes.items() if code in (_SURVIVED, _NO_TESTS)]:
             original, mutated = diff(name, key)
             if _entry(reasons, _function(key), mutated, original) is None:
                 codes[key] = None
