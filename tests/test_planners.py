@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import DirectDriftEnv, DriftEnv
+from conftest import GOAL, DirectDriftEnv, DriftEnv
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
@@ -527,3 +527,67 @@ def test_the_plan_spec_describes_the_last_plan(name):
     }
     assert spec.expand(2).is_in(planner.last_plan.select(*spec.keys()))
     assert spec["action_sequence"].shape == (5, 3) and spec["iteration_best_return"].shape == (4,)
+
+
+class _BatchedDriftEnv(DirectDriftEnv):
+    """:class:`DirectDriftEnv` with a batch size of 2: its specs are ``[2, ...]``."""
+
+    def __init__(self) -> None:
+        EnvBase.__init__(self, batch_size=(2,))
+        from torchrl.data import Bounded, Composite, Unbounded
+
+        self.dims, self.differentiable = 3, True
+        self.observation_spec = Composite(position=Unbounded((2, 3)), shape=(2,))
+        self.state_spec = Composite(position=Unbounded((2, 3)), shape=(2,))
+        self.action_spec = Bounded(-1.0, 1.0, (2, 3))
+        self.reward_spec = Unbounded((2, 1))
+
+
+def test_a_batched_env_plans_with_the_bounds_of_one_row():
+    env = _BatchedDriftEnv()
+    planner = GradCEMPlanner(env, 5, 3, 12, 3)
+    out = planner(TensorDict({"position": torch.zeros(2, 3)}, [2]))
+    assert out["action"].shape == (2, 3) and env.action_spec.is_in(out["action"])
+    torch.testing.assert_close(planner._low, -torch.ones(3))
+
+
+class _NestedDriftEnv(EnvBase):
+    """:class:`DriftEnv` under nested keys: state ``("agent", "position")``, action
+    ``("agent", "push")``, reward ``("agent", "gain")``."""
+
+    batch_locked = False
+
+    def __init__(self) -> None:
+        super().__init__(batch_size=())
+        from torchrl.data import Bounded, Composite, Unbounded
+
+        self.observation_spec = Composite(agent=Composite(position=Unbounded((3,))))
+        self.state_spec = Composite(agent=Composite(position=Unbounded((3,))))
+        self.full_action_spec = Composite(agent=Composite(push=Bounded(-1.0, 1.0, (3,))))
+        self.full_reward_spec = Composite(agent=Composite(gain=Unbounded((1,))))
+
+    def _reset(self, tensordict):
+        batch = tensordict.batch_size if tensordict is not None else self.batch_size
+        return TensorDict({"agent": {"position": torch.zeros(*batch, 3)}}, batch)
+
+    def _step(self, tensordict):
+        position = tensordict["agent", "position"] + 0.2 * tensordict["agent", "push"]
+        reward = -((position - GOAL) ** 2).sum(-1, keepdim=True)  # DriftEnv's dynamics
+        done = torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool)
+        out = {"agent": {"position": position, "gain": reward}, "done": done}
+        return TensorDict({**out, "terminated": done.clone()}, tensordict.batch_size)
+
+    def _set_seed(self, seed):
+        torch.manual_seed(seed)
+
+
+def test_a_planner_plans_under_nested_keys_as_under_flat_ones():
+    flat = GradCEMPlanner(DriftEnv(), 5, 3, 12, 3)
+    torch.manual_seed(0)
+    expected = flat(TensorDict({"position": torch.zeros(3)}, []))["action"]
+    env = _NestedDriftEnv()
+    keys = {"reward_key": ("next", "agent", "gain"), "action_key": ("agent", "push")}
+    planner = GradCEMPlanner(env, 5, 3, 12, 3, **keys)
+    assert planner.action_spec.shape == (3,)
+    torch.manual_seed(0)
+    torch.testing.assert_close(planner(env.reset())["agent", "push"], expected)
