@@ -159,19 +159,3 @@ def test_a_checkpoint_written_on_a_gpu_loads_on_a_cpu_machine(tmp_path, monkeypa
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     with pytest.raises(ValueError, match="no CUDA device"):
         load_agent(exported, device="cuda")
-
-
-def test_rng_state_with_cuda_generators_restores_the_others_on_a_cpu_machine(monkeypatch):
-    from torchrl.checkpoint import GlobalRNGState
-
-    from gradcem_torchrl.training.checkpointing import PortableRNGState
-
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    torch.manual_seed(7)
-    saved = {**GlobalRNGState().state_dict(), "torch_cuda": [torch.zeros(16, dtype=torch.uint8)]}
-    expected = torch.rand(3)
-    with pytest.raises(RuntimeError, match="CUDA is unavailable"):
-        GlobalRNGState().load_state_dict(saved)  # TorchRL's own refuses
-    with pytest.warns(UserWarning, match="CUDA ones are not"):
-        PortableRNGState().load_state_dict(saved)
-    assert torch.equal(torch.rand(3), expected)

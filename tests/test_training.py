@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import warnings
 
 import pytest
 import torch
@@ -117,7 +118,7 @@ def test_resumed_run_makes_the_same_next_updates(tmp_path, monkeypatch):
     assert resumed.state.episodes == 4 and resumed.state.updates == 9
 
 
-def test_checkpoint_round_trip_restores_parameters(tmp_path):
+def test_checkpoint_round_trip_restores_parameters(tmp_path, monkeypatch):
     agent = build_agent(DEBUG)
     optimizer = torch.optim.Adam(agent.model.parameters())
     buffer = build_replay_buffer(DEBUG.replay, tmp_path / "buffer")
@@ -162,6 +163,38 @@ def test_checkpoint_round_trip_restores_parameters(tmp_path):
         "checkpoint-000000000002",
         "checkpoint-000000000003",
     ]
+    _rng_state_of_a_gpu_run_loads_on_a_cpu_machine(monkeypatch)
+
+
+def _rng_state_of_a_gpu_run_loads_on_a_cpu_machine(monkeypatch) -> None:
+    """A GPU run's RNG state holds the CUDA generators': without CUDA, TorchRL's own state
+    refuses it; ours restores the others and says which it left."""
+    from torchrl.checkpoint import GlobalRNGState
+
+    from gradcem_torchrl.training.checkpointing import PortableRNGState
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    torch.manual_seed(7)
+    cpu_only = GlobalRNGState().state_dict()
+    saved = {**cpu_only, "torch_cuda": [torch.zeros(16, dtype=torch.uint8)]}
+    expected = torch.rand(3)
+    with pytest.raises(RuntimeError, match="CUDA is unavailable"):
+        GlobalRNGState().load_state_dict(saved)
+    with pytest.warns(UserWarning) as warned:
+        PortableRNGState().load_state_dict(saved)
+    assert torch.equal(torch.rand(3), expected)
+    (warning,) = warned
+    assert str(warning.message) == (
+        "The checkpoint holds CUDA random-generator state but this machine has no CUDA "
+        "device: the CPU, NumPy and Python generators are restored, the CUDA ones are not "
+        "(they are not used here)."
+    )
+    assert warning.filename == __file__  # the caller's line, not the library's
+    torch.manual_seed(8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing to leave out: no warning
+        PortableRNGState().load_state_dict(cpu_only)
+    assert torch.equal(torch.rand(3), expected)
 
 
 def _as_if_written_on_cuda(checkpoint) -> None:
