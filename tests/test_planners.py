@@ -446,6 +446,7 @@ def test_planners_plan_on_the_device_of_their_env(make, bounded):
         ).to(device)
         action = planner(latent)["action"]
         assert action.device == device and action.shape == (5, 2)
+        assert planner.plan_spec().device == device
         plan = planner.last_plan
         assert {value.device for value in plan.values()} == {device}
         assert planner(latent)["action"].device == device  # the warm start too
@@ -527,6 +528,17 @@ def test_the_plan_spec_describes_the_last_plan(name):
     }
     assert spec.expand(2).is_in(planner.last_plan.select(*spec.keys()))
     assert spec["action_sequence"].shape == (5, 3) and spec["iteration_best_return"].shape == (4,)
+    # The spec follows the env's action dtype (float64 here) and device.
+    env = DirectDriftEnv()
+    from torchrl.data import Bounded
+
+    env.action_spec = Bounded(-1.0, 1.0, (3,), dtype=torch.float64)
+    planner = PLANNERS[name](env)
+    planner(TensorDict({"position": torch.zeros(2, 3, dtype=torch.float64)}, [2]))
+    spec = planner.plan_spec()
+    assert {leaf.dtype for leaf in spec.values()} == {torch.float64}
+    assert spec.device == torch.device("cpu")
+    assert spec.expand(2).is_in(planner.last_plan.select(*spec.keys()))
 
 
 class _BatchedDriftEnv(DirectDriftEnv):
