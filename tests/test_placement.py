@@ -32,31 +32,40 @@ DEBUG = PRESETS["debug"]
 SHIPPED = Path(__file__).parents[1] / "checkpoints" / "cartpole-swingup"
 
 
-def _debug_on(device: str, *, memmap: bool, episodes: int = 4):
+STEPS = 10
+"""Steps per episode on the stand-in (every op there goes through a Python mode: slow)."""
+
+
+def _debug_on(device: str, *, memmap: bool, episodes: int = 3):
+    """The debug preset, shortened: 2 random episodes, then planned ones, of 10 steps."""
+    env = dataclasses.replace(DEBUG.env, max_episode_steps=STEPS)
     replay = dataclasses.replace(DEBUG.replay, memmap=memmap)
     collect = dataclasses.replace(DEBUG.collect, total_episodes=episodes)
-    return dataclasses.replace(DEBUG, device=device, replay=replay, collect=collect)
+    return dataclasses.replace(DEBUG, env=env, device=device, replay=replay, collect=collect)
 
 
 @pytest.mark.parametrize("memmap", [True, False], ids=["memmap-storage", "ram-storage"])
 def test_the_debug_preset_trains_and_resumes_with_the_model_on_an_accelerator(tmp_path, memmap):
     run = tmp_path / "run"
+    updates = DEBUG.optim.updates_per_iteration
     with MetaAccelerator() as device:
         first = train(_debug_on(device.type, memmap=memmap), run)
-        assert first.model.device == device and first.state.updates == 9
-        assert first.state.evaluations == 2
+        assert first.model.device == device and first.state.updates == 2 * updates
+        assert first.state.evaluations == 1
         # The buffer lives on the model's device unless it is memory-mapped (on disk).
         storage = first.buffer.storage
         assert storage.device == (torch.device("cpu") if memmap else device)
-        resumed = train(_debug_on(device.type, memmap=memmap, episodes=6), run, resume=True)
-    assert resumed.state.episodes == 6 and resumed.state.updates == 15
-    config = _debug_on("meta", memmap=memmap, episodes=6).to_dict()
-    assert RunCheckpointer(run / "checkpoints", config).read_state().episodes == 6
+        resumed = train(_debug_on(device.type, memmap=memmap, episodes=4), run, resume=True)
+    assert resumed.state.episodes == 4 and resumed.state.updates == 3 * updates
+    assert resumed.state.evaluations == 2
+    config = _debug_on("meta", memmap=memmap, episodes=4).to_dict()
+    assert RunCheckpointer(run / "checkpoints", config).read_state().episodes == 4
     # The policy's outputs crossed back to the env: the planned episodes carry the plans.
     logged = sorted((run / "episodes").rglob("episode_*.mcap"))
-    assert len(logged) == 6
+    assert len(logged) == 4
     planned = read_episode(logged[-1])
-    assert planned["planner", "action_sequence"].shape == (20, DEBUG.planner.planning_horizon, 1)
+    horizon = DEBUG.planner.planning_horizon
+    assert planned["planner", "action_sequence"].shape == (STEPS, horizon, 1)
     assert planned["action"].device == torch.device("cpu")
 
 
