@@ -13,6 +13,7 @@ from uuid import uuid4
 
 import torch
 from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
 from tqdm import tqdm
 
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo, episode_path
@@ -75,7 +76,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             config.env, agent.policy, seed=config.seed + 10_000, recorder=evaluations, render=render
         )
         collector = _collector(env, agent, config, state)
-        if collector:
+        if isinstance(collector, Collector):
             stack.callback(collector.shutdown)
         if resume:  # last: it restores the global RNG too
             state = checkpointer.load_latest(agent.model, optimizer, buffer)
@@ -112,7 +113,9 @@ def _check_budget(state: TrainState, config: TrainConfig, run_dir: Path) -> None
         )
 
 
-def _collector(env, agent: Agent, config: TrainConfig, state: TrainState) -> Collector | list:
+def _collector(
+    env: EnvBase, agent: Agent, config: TrainConfig, state: TrainState
+) -> Collector | list:
     """The collector of the episodes left, or nothing to collect (``[]``) when the run only
     owes the updates and evaluation of its last checkpoint."""
     left = config.collect.total_episodes - state.episodes
