@@ -3,6 +3,8 @@
     python -m pipelines.train --preset debug --run-dir runs/debug
     python -m pipelines.train --preset cpu --run-dir runs/cpu            # ~1 h on 2 cores
     python -m pipelines.train --preset cpu --run-dir runs/cpu --resume   # after a kill
+    python -m pipelines.train --preset debug --run-dir runs/multi \
+        --collector multisync --workers 2 --episodes-per-iteration 2     # 2 processes
     python -m pipelines.train --preset cpu --run-dir runs/offline \
         --offline runs/cpu/episodes --updates 2000                       # from MCAP logs
 
@@ -21,7 +23,9 @@ from pathlib import Path
 from gradcem_torchrl.envs import KNOWN_TASKS
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 from gradcem_torchrl.training import PRESETS, TrainConfig, train
+from gradcem_torchrl.training.config import COLLECTORS
 from gradcem_torchrl.training.offline import train_offline
+from pipelines.cli_types import positive_int
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -43,6 +47,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         action=argparse.BooleanOptionalAction,
         help="state-based runs: also render and log camera frames (to watch the episodes)",
     )
+    add_collection_arguments(parser)
     parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
     parser.add_argument("--updates", type=int, default=1000, help="offline: total updates")
     parser.add_argument("--checkpoint-every", type=int, default=250, help="offline: updates")
@@ -50,14 +55,34 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+def add_collection_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--collector``, ``--workers``, ``--envs-per-worker``, ``--episodes-per-iteration``:
+    the :class:`~gradcem_torchrl.training.CollectConfig` fields of the same names."""
+    group = parser.add_argument_group("collection")
+    group.add_argument("--collector", choices=COLLECTORS, help="default: single (one process)")
+    group.add_argument("--workers", type=positive_int, help="collection processes or Ray actors")
+    group.add_argument(
+        "--envs-per-worker", type=positive_int, help="envs each worker plans for in one call"
+    )
+    group.add_argument(
+        "--episodes-per-iteration",
+        type=positive_int,
+        help="episodes per collected batch (a multiple of the envs that fill it)",
+    )
+
+
+_COLLECT_FLAGS = ("collector", "workers", "envs_per_worker", "episodes_per_iteration")
+
+
 def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     """The preset with the command line's overrides (a new frozen config)."""
     env_changes = {"task": args.task, "from_pixels": args.pixels}
     env = dataclasses.replace(preset.env, **{k: v for k, v in env_changes.items() if v is not None})
     planner = planner_from_args(preset.planner, args)
-    collect = preset.collect
+    collect_changes = {k: getattr(args, k) for k in _COLLECT_FLAGS if getattr(args, k) is not None}
     if args.episodes is not None:
-        collect = dataclasses.replace(collect, total_episodes=args.episodes)
+        collect_changes["total_episodes"] = args.episodes
+    collect = dataclasses.replace(preset.collect, **collect_changes)
     log = preset.log
     if args.tensorboard is not None:
         log = dataclasses.replace(log, tensorboard=args.tensorboard)

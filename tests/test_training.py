@@ -42,6 +42,8 @@ def test_debug_preset_end_to_end(tmp_path):
         "pending_updates": 0,
         "evaluations": 2,
         "pending_eval": False,
+        "trajectories": 4,
+        "worker_episodes": {},
         "log_sizes": {},
     }
     assert config_from_dict(json.loads((run / "config.json").read_text())) == DEBUG

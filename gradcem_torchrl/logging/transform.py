@@ -27,6 +27,10 @@ class RecordSteps(Transform):
     Args:
         recorder (CollectorRecorder): where the steps go; its owner closes it (episodes
             still open are then closed without ``done``, or aborted as ``.part``).
+        owns_recorder (bool): the transform is the owner: closing the env closes the
+            recorder (a collector worker's env, closed when the collector shuts down; a
+            worker that dies leaves its open episode a ``.part`` of the flushed steps).
+            Defaults to ``False``.
 
     Examples:
         >>> import tempfile
@@ -44,9 +48,14 @@ class RecordSteps(Transform):
         (['episode_000000.mcap'], torch.Size([5]))
     """
 
-    def __init__(self, recorder: CollectorRecorder) -> None:
+    def __init__(self, recorder: CollectorRecorder, *, owns_recorder: bool = False) -> None:
         super().__init__()
         self.recorder = recorder
+        self.owns_recorder = owns_recorder
+
+    def close(self) -> None:
+        if self.owns_recorder:
+            self.recorder.close()
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         step = tensordict.exclude("next")

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import NestedKey
-from torchrl.collectors import Collector
 from torchrl.data import (
     LazyMemmapStorage,
     LazyTensorStorage,
@@ -16,7 +16,7 @@ from torchrl.data import (
     TensorDictReplayBuffer,
     TensorSpec,
 )
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
 from torchrl.modules.planners import MPCPlannerBase
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 
@@ -27,6 +27,7 @@ from gradcem_torchrl.planners import PlannerConfig, make_planner
 from gradcem_torchrl.training.checkpointing import RunCheckpointer
 from gradcem_torchrl.training.config import LogConfig, OptimConfig, ReplayConfig, TrainConfig
 from gradcem_torchrl.training.layout import RunFolder
+from gradcem_torchrl.training.trajectories import TRAJ_KEY
 from gradcem_torchrl.world_model import (
     LatentImaginationEnv,
     PlaNetPolicy,
@@ -36,8 +37,8 @@ from gradcem_torchrl.world_model import (
 
 __all__ = [
     "TRAJ_KEY",
+    "batched_env",
     "build_checkpointer",
-    "build_collector",
     "build_env",
     "build_loggers",
     "build_optimizer",
@@ -50,8 +51,6 @@ __all__ = [
     "replay_keys",
     "resolve_device",
 ]
-
-TRAJ_KEY: NestedKey = ("collector", "traj_ids")
 
 
 def resolve_device(name: str | None) -> torch.device:
@@ -78,17 +77,31 @@ def build_env(
     seed: int,
     recorder: CollectorRecorder | None = None,
     render: bool = False,
+    envs: int = 1,
 ) -> TransformedEnv:
     """The real environment, with the policy's belief carried from step to step, and every
     step written to ``recorder``'s episode files as it is made (when given). ``render``
-    adds camera frames to a state-based env (for the episode logs)."""
-    env = make_env(dataclasses.replace(config, seed=seed), render=render)
+    adds camera frames to a state-based env (for the episode logs); ``envs`` > 1 steps that
+    many (seeded ``seed``, ``seed + 1``, ...) together in a batched env, planned for in one
+    call."""
+    env = batched_env(config, seed, render, envs)
     if not isinstance(env, TransformedEnv):
         env = TransformedEnv(env)
     env.append_transform(policy.make_tensordict_primer())
     if recorder is not None:
         env.append_transform(RecordSteps(recorder))
     return env
+
+
+def batched_env(config: EnvConfig, seed: int, render: bool, envs: int) -> EnvBase:
+    """One env, or a :class:`~torchrl.envs.SerialEnv` of ``envs`` differently seeded ones."""
+    if envs == 1:
+        return make_env(dataclasses.replace(config, seed=seed), render=render)
+    makers = [
+        functools.partial(make_env, dataclasses.replace(config, seed=seed + i), render=render)
+        for i in range(envs)
+    ]
+    return SerialEnv(envs, makers)
 
 
 def episode_steps(config: EnvConfig) -> int:
@@ -146,35 +159,6 @@ def build_replay_buffer(
         storage=storage,
         sampler=sampler,
         batch_size=config.batch_sequences * config.sequence_length,
-    )
-
-
-def build_collector(
-    env: EnvBase,
-    policy: PlaNetPolicy,
-    config: TrainConfig,
-    *,
-    episodes: int,
-    random: int,
-    device: torch.device | str,
-) -> Collector:
-    """Collects ``episodes`` whole episodes per batch; the first ``random`` are random.
-
-    The policy runs on ``device`` (the model's) and the env on its own (the CPU for the
-    simulators): the collector moves each step's data between the two, and stores the
-    batches on the env's device (what the replay buffer and episode logs read).
-    """
-    steps = episode_steps(config.env)
-    env_device = env.device if env.device is not None else torch.device("cpu")
-    return Collector(
-        env,
-        policy,
-        frames_per_batch=steps * config.collect.episodes_per_iteration,
-        total_frames=steps * episodes,
-        init_random_frames=steps * random,
-        env_device=env_device,
-        policy_device=device,
-        storing_device=env_device,
     )
 
 

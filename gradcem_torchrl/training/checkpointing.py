@@ -121,6 +121,11 @@ class TrainState:
     """Evaluations done."""
     pending_eval: bool = False
     """An evaluation is due after the owed updates (a checkpoint sits before it)."""
+    trajectories: int = 0
+    """The next free trajectory id of the replay buffer (ids are unique over the run)."""
+    worker_episodes: dict[str, int] = dataclasses.field(default_factory=dict)
+    """Episodes stored from each collection worker (by index), whose episode files a
+    resume keeps (the rest it moves aside)."""
     log_sizes: dict[str, int] = dataclasses.field(default_factory=dict)
     """Bytes of each scalar log file (relative to the run's log folder) when the checkpoint
     was written: a resume cuts what came after, which the resumed run writes again."""

@@ -13,6 +13,7 @@ from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.world_model import WorldModelConfig
 
 __all__ = [
+    "COLLECTORS",
     "PRESETS",
     "CheckpointConfig",
     "CollectConfig",
@@ -23,6 +24,10 @@ __all__ = [
     "TrainConfig",
     "config_from_dict",
 ]
+
+
+COLLECTORS = ("single", "multisync", "multiasync", "ray")
+"""The collectors a run can use (:attr:`CollectConfig.collector`)."""
 
 
 @dataclass(frozen=True)
@@ -37,6 +42,54 @@ class CollectConfig:
     """Episodes to collect in the whole run, seed episodes included."""
     exploration_noise: float = 0.3
     """Std of the Gaussian noise added to planned actions while collecting."""
+    collector: str = "single"
+    """How steps are collected (TorchRL's collectors): ``single`` (one ``Collector`` in the
+    learner's process), ``multisync`` (``MultiSyncCollector``: every batch holds every
+    worker's share), ``multiasync`` (``MultiAsyncCollector``: each batch is one worker's,
+    the others keep collecting) or ``ray`` (``RayCollector`` on a Ray cluster, asynchronous
+    as ``multiasync``; ``pip install -e ".[ray]"``)."""
+    workers: int = 1
+    """Collection processes (``multisync``, ``multiasync``) or Ray actors (``ray``); each
+    plans with the learner's weights, sent after every round of updates."""
+    envs_per_worker: int = 1
+    """Environments each worker steps together (one batched planner call for all of them);
+    with ``single``, environments in the learner's process."""
+
+    def __post_init__(self) -> None:
+        if self.collector not in COLLECTORS:
+            raise ValueError(
+                f"collect.collector must be one of {', '.join(COLLECTORS)}, got {self.collector!r}."
+            )
+        if self.workers < 1 or self.envs_per_worker < 1:
+            raise ValueError(
+                f"collect.workers and collect.envs_per_worker must be at least 1, got "
+                f"{self.workers} and {self.envs_per_worker}."
+            )
+        if self.collector == "single" and self.workers != 1:
+            raise ValueError(
+                f"collect.workers={self.workers} needs a multi-worker collector "
+                "(--collector multisync, multiasync or ray); 'single' has one."
+            )
+        share = self.envs_per_batch
+        if self.episodes_per_iteration % share:
+            raise ValueError(
+                f"collect.episodes_per_iteration ({self.episodes_per_iteration}) must be a "
+                f"multiple of the {share} environments that fill one batch with whole "
+                f"episodes ({self._batch_envs_text()}): e.g. --episodes-per-iteration {share}."
+            )
+
+    @property
+    def envs_per_batch(self) -> int:
+        """Environments whose episodes make one collected batch: every worker's with
+        ``multisync``, one worker's with the asynchronous collectors."""
+        if self.collector == "multisync":
+            return self.workers * self.envs_per_worker
+        return self.envs_per_worker
+
+    def _batch_envs_text(self) -> str:
+        if self.collector == "multisync":
+            return f"{self.workers} workers x {self.envs_per_worker} envs per worker"
+        return f"{self.envs_per_worker} envs per worker, one worker per batch"
 
 
 @dataclass(frozen=True)

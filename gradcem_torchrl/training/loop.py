@@ -13,6 +13,11 @@ from torchrl.data import ReplayBuffer
 from torchrl.record.loggers import Logger
 
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
+from gradcem_torchrl.training.trajectories import (
+    WORKER_KEY,
+    renumber_trajectories,
+    worker_episode_counts,
+)
 
 __all__ = ["LoopSettings", "Trainer"]
 
@@ -63,6 +68,9 @@ class Trainer:
         state (TrainState): the counters (restored ones when resuming).
         store_keys (list[NestedKey]): the keys of a batch that go into the buffer.
         on_batch (callable, optional): called with each batch and the state (progress bars).
+        sync_weights (callable, optional): sends the model's weights to the collection
+            workers; called after every round of updates (e.g. the collector's
+            ``update_policy_weights_``).
         collect_metrics (callable, optional): extra metrics logged with each batch (e.g. the
             policy's planning latency).
 
@@ -86,6 +94,7 @@ class Trainer:
         evaluator: Evaluator | None = None,
         on_batch: Callable[[TensorDictBase, TrainState], None] | None = None,
         collect_metrics: Callable[[], dict[str, float]] | None = None,
+        sync_weights: Callable[[], None] | None = None,
     ) -> None:
         self.collector = collector
         self.buffer = buffer
@@ -100,6 +109,7 @@ class Trainer:
         self.evaluator = evaluator
         self.on_batch = on_batch
         self.collect_metrics = collect_metrics
+        self.sync_weights = sync_weights
         self.device = next(model.parameters()).device
         """Where samples go before the loss (a memory-mapped buffer's are on the CPU)."""
         self.history: list[dict[str, float]] = []
@@ -131,6 +141,8 @@ class Trainer:
             self.state.pending_updates = max(self.state.pending_updates - 1, 0)
             if self.state.updates % self.settings.log_every_updates == 0:
                 self.log({f"train/{k}": v for k, v in values.items()}, step=self.state.frames)
+        if count > 0 and self.sync_weights is not None:
+            self.sync_weights()
 
     def store(self, batch: TensorDictBase, seconds: float) -> None:
         """Adds a collected batch to the buffer and logs its episodes."""
@@ -142,7 +154,13 @@ class Trainer:
                 f"The collected batch lacks {missing}: the environment does not give what "
                 "the world model trains on (pixels vs state observations?)."
             )
-        self.buffer.extend(flat.select(*self.store_keys))
+        if ("next", WORKER_KEY) in batch.keys(include_nested=True):
+            for worker, count in worker_episode_counts(batch).items():
+                key = str(worker)
+                self.state.worker_episodes[key] = self.state.worker_episodes.get(key, 0) + count
+        stored = batch.select(*self.store_keys)  # a new TensorDict: the ids change in it only
+        self.state.trajectories = renumber_trajectories(stored, self.state.trajectories)
+        self.buffer.extend(stored.reshape(-1))
         self.state.frames += flat.numel()
         self.state.episodes += self.settings.episodes_per_batch
         reward = flat.get(("next", "reward")).sum().item() / self.settings.episodes_per_batch

@@ -8,11 +8,12 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
 from uuid import uuid4
 
 import torch
-from torchrl.collectors import Collector
+from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 from tqdm import tqdm
 
@@ -20,6 +21,13 @@ from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo, 
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
 from gradcem_torchrl.training.checkpointing import TrainState
+from gradcem_torchrl.training.collection import (
+    WORKER_SEED_STRIDE,
+    CollectionPlan,
+    WorkerEnvs,
+    build_collector,
+    worker_prefix,
+)
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.layout import RunFolder
@@ -67,16 +75,13 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         evaluations = stack.enter_context(
             CollectorRecorder(record, info, prefix="eval", start_index=starts[1])
         )
-        seed = config.seed + state.episodes
         render = config.record.enabled and config.record.render_frames
-        env = builders.build_env(
-            config.env, agent.policy, seed=seed, recorder=episodes, render=render
-        )
         eval_env = builders.build_env(
             config.env, agent.policy, seed=config.seed + 10_000, recorder=evaluations, render=render
         )
-        collector = _collector(env, agent, config, state)
-        if isinstance(collector, Collector):
+        envs = _env_makers(config, agent, state, episodes, record, info, render)
+        collector = _collector(envs, agent, config, state)
+        if isinstance(collector, BaseCollector):
             stack.callback(collector.shutdown)
         if resume:  # last: it restores the global RNG too
             state = checkpointer.load_latest(agent.model, optimizer, buffer)
@@ -95,6 +100,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             evaluator=lambda: _evaluate(agent, eval_env, config),
             on_batch=_progress(config, state),
             collect_metrics=lambda: {"collect/planning_ms": agent.policy.pop_planning_ms()},
+            sync_weights=_weight_sync(collector, config),
         )
         trainer.run()
     folder.state_file.write_text(json.dumps(trainer.state.as_dict()))
@@ -113,22 +119,69 @@ def _check_budget(state: TrainState, config: TrainConfig, run_dir: Path) -> None
         )
 
 
+def _env_makers(
+    config: TrainConfig,
+    agent: Agent,
+    state: TrainState,
+    recorder: CollectorRecorder,
+    record: RecorderConfig,
+    info: RunInfo,
+    render: bool,
+) -> list[Callable[[], EnvBase]]:
+    """The collection envs: the learner's own (``single``, recording through ``recorder``),
+    or one :class:`~gradcem_torchrl.training.collection.WorkerEnvs` recipe per worker, each
+    continuing its own episode files."""
+    collect = config.collect
+    seed = config.seed + state.episodes
+    if collect.collector == "single":
+        env = builders.build_env(
+            config.env,
+            agent.policy,
+            seed=seed,
+            recorder=recorder,
+            render=render,
+            envs=collect.envs_per_worker,
+        )
+        return [lambda: env]
+    primer = agent.policy.make_tensordict_primer()
+    return [
+        WorkerEnvs(
+            config.env,
+            primer,
+            seed=seed + worker * WORKER_SEED_STRIDE,
+            worker=worker,
+            envs=collect.envs_per_worker,
+            record=record,
+            run=info,
+            start_index=state.worker_episodes.get(str(worker), 0),
+            render=render,
+        )
+        for worker in range(collect.workers)
+    ]
+
+
 def _collector(
-    env: EnvBase, agent: Agent, config: TrainConfig, state: TrainState
-) -> Collector | list:
+    envs: list[Callable[[], EnvBase]], agent: Agent, config: TrainConfig, state: TrainState
+) -> BaseCollector | list:
     """The collector of the episodes left, or nothing to collect (``[]``) when the run only
     owes the updates and evaluation of its last checkpoint."""
     left = config.collect.total_episodes - state.episodes
     if left == 0:
         return []
-    return builders.build_collector(
-        env,
-        agent.policy,
-        config,
+    plan = CollectionPlan(
         episodes=left,
         random=max(config.collect.seed_episodes - state.episodes, 0),
-        device=agent.model.device,
+        steps=builders.episode_steps(config.env),
     )
+    return build_collector(config, plan, agent.policy, envs, device=agent.model.device)
+
+
+def _weight_sync(collector: BaseCollector | list, config: TrainConfig) -> Callable[[], None] | None:
+    """The learner's weights to the workers after each round of updates (``single``: the
+    collector plans with the learner's own policy object, nothing to send)."""
+    if config.collect.collector == "single" or not isinstance(collector, BaseCollector):
+        return None
+    return collector.update_policy_weights_
 
 
 def _recorder_starts(state: TrainState, config: TrainConfig) -> tuple[int, int]:
@@ -144,6 +197,9 @@ def _rewind(
     first_episode, first_eval = _recorder_starts(state, config)
     rewind_episode_files(folder, "episode", first_episode)
     rewind_episode_files(folder, "eval", first_eval)
+    for worker in range(config.collect.workers if config.collect.collector != "single" else 0):
+        kept = state.worker_episodes.get(str(worker), 0)
+        rewind_episode_files(folder, worker_prefix(worker), kept)
     rewind_logs(RunFolder(run_dir).logs, state.log_sizes)
 
 

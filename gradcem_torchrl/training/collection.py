@@ -1,0 +1,201 @@
+"""Collection through TorchRL's collectors: one process, several processes, or a Ray cluster.
+
+A run's ``collect.collector`` picks :class:`~torchrl.collectors.Collector` (``single``),
+:class:`~torchrl.collectors.MultiSyncCollector` (``multisync``),
+:class:`~torchrl.collectors.MultiAsyncCollector` (``multiasync``) or
+:class:`~torchrl.collectors.distributed.RayCollector` (``ray``). Every worker builds its own
+environments from a :class:`WorkerEnvs` factory (a picklable recipe), records the steps it
+makes to its own episode files (``episode-w{worker}_{index}.mcap``) and stamps every step
+with its worker index (:data:`WORKER_KEY`), so that the learner counts each worker's
+episodes (what a resume needs to rewind each worker's files) and the tests can check where
+a sequence came from. The learner sends its weights to the workers after every round of
+updates (:meth:`~torchrl.collectors.BaseCollector.update_policy_weights_`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import (
+    BaseCollector,
+    Collector,
+    MultiAsyncCollector,
+    MultiSyncCollector,
+)
+from torchrl.data import Unbounded
+from torchrl.envs import EnvBase, TensorDictPrimer, TransformedEnv
+from torchrl.envs.transforms import Transform
+from torchrl.weight_update import SharedMemWeightSyncScheme
+
+from gradcem_torchrl.envs import EnvConfig
+from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
+from gradcem_torchrl.logging.transform import RecordSteps
+from gradcem_torchrl.training.builders import batched_env
+from gradcem_torchrl.training.config import TrainConfig
+
+__all__ = [
+    "WORKER_KEY",
+    "CollectionPlan",
+    "WorkerEnvs",
+    "WorkerStamp",
+    "build_collector",
+    "worker_prefix",
+]
+
+from gradcem_torchrl.training.trajectories import WORKER_KEY
+
+WORKER_SEED_STRIDE = 1_000_003
+"""Worker ``w``'s environments are seeded from ``seed + w * WORKER_SEED_STRIDE`` (a prime
+well above any run's episode count, so that no two workers replay the same seeds)."""
+
+
+def worker_prefix(worker: int) -> str:
+    """The episode-file prefix of a worker: ``episode-w{worker}``."""
+    return f"episode-w{worker}"
+
+
+class WorkerStamp(Transform):
+    """Writes the worker index into every reset and step (:data:`WORKER_KEY`).
+
+    Args:
+        worker (int): the index.
+
+    Examples:
+        >>> from gradcem_torchrl.envs import EnvConfig
+        >>> env = TransformedEnv(make_env(EnvConfig("pendulum", max_episode_steps=3)),
+        ...                      WorkerStamp(1))
+        >>> env.rollout(3)["next", "worker"].flatten().tolist()
+        [1, 1, 1]
+    """
+
+    def __init__(self, worker: int) -> None:
+        super().__init__(in_keys=[], out_keys=[WORKER_KEY])
+        self.worker = worker
+
+    def _stamp(self, tensordict: TensorDictBase) -> TensorDictBase:
+        shape = (*tensordict.batch_size, 1)
+        value = torch.full(shape, self.worker, dtype=torch.int64, device=tensordict.device)
+        tensordict.set(WORKER_KEY, value)
+        return tensordict
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._stamp(next_tensordict)
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return self._stamp(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        shape = (*observation_spec.shape, 1)
+        observation_spec[WORKER_KEY] = Unbounded(
+            shape, dtype=torch.int64, device=observation_spec.device
+        )
+        return observation_spec
+
+
+@dataclass(frozen=True)
+class WorkerEnvs:
+    """The recipe of one worker's environments (picklable: it travels to the worker).
+
+    Called in the worker, it builds ``envs`` environments of ``env`` (one, or a
+    :class:`~torchrl.envs.SerialEnv` of them, planned for in one batched call), with the
+    policy's ``primer``, the worker's :class:`WorkerStamp` and, when ``record`` is on, a
+    :class:`~gradcem_torchrl.logging.RecordSteps` writing the worker's episode files (closed
+    with the env, when the collector shuts down).
+
+    Args:
+        env (EnvConfig): the task.
+        primer (TensorDictPrimer): the policy's carried entries (its belief).
+        seed (int): the seed of the worker's first environment (the others follow).
+        worker (int): the worker's index.
+        envs (int): environments stepped together.
+        record (RecorderConfig): the episode logs (``enabled=False``: none).
+        run (RunInfo): the run's metadata for the episode files.
+        start_index (int): the index of the worker's first episode file.
+        render (bool): add camera frames to state observations (for the logs).
+    """
+
+    env: EnvConfig
+    primer: TensorDictPrimer
+    seed: int
+    worker: int
+    envs: int
+    record: RecorderConfig
+    run: RunInfo
+    start_index: int = 0
+    render: bool = False
+
+    def __call__(self) -> TransformedEnv:
+        env = TransformedEnv(batched_env(self.env, self.seed, self.render, self.envs))
+        env.append_transform(self.primer.clone())
+        env.append_transform(WorkerStamp(self.worker))
+        if self.record.enabled:
+            prefix = worker_prefix(self.worker)
+            recorder = CollectorRecorder(
+                self.record, self.run, prefix=prefix, start_index=self.start_index
+            )
+            env.append_transform(RecordSteps(recorder, owns_recorder=True))
+        return env
+
+
+@dataclass(frozen=True)
+class CollectionPlan:
+    """What one collector must gather: ``episodes`` whole episodes per env row, the first
+    ``random`` of them with random actions, in batches of ``config.episodes_per_iteration``.
+    """
+
+    episodes: int
+    """Episodes left to collect."""
+    random: int
+    """Of which random (the seed episodes not yet collected)."""
+    steps: int
+    """Steps of one episode."""
+
+
+def build_collector(
+    config: TrainConfig,
+    plan: CollectionPlan,
+    policy: torch.nn.Module,
+    envs: list[Callable[[], EnvBase]],
+    *,
+    device: torch.device | str,
+) -> BaseCollector:
+    """The collector of ``config.collect.collector`` over ``envs`` (one maker per worker;
+    for ``single``, one maker of the learner's env).
+
+    Each batch holds ``config.collect.episodes_per_iteration`` whole episodes (of every
+    worker with ``multisync``, of one worker otherwise). The policy runs on ``device``, the
+    envs on the CPU (the simulators), and batches are stored on the CPU (what the replay
+    buffer and the episode logs read): the collectors move each step between the two.
+    """
+    collect = config.collect
+    common: dict[str, Any] = {
+        "frames_per_batch": plan.steps * collect.episodes_per_iteration,
+        "total_frames": plan.steps * plan.episodes,
+        "init_random_frames": plan.steps * plan.random,
+        "env_device": "cpu",
+        "policy_device": device,
+        "storing_device": "cpu",
+    }
+    if collect.collector == "single":
+        return Collector(envs[0], policy, **common)
+    if collect.collector == "ray":
+        from gradcem_torchrl.training.ray_collection import build_ray_collector
+
+        return build_ray_collector(envs, policy, common)
+    workers = {
+        # The learner keeps its thread setting, each worker plans on one thread.
+        "num_threads": torch.get_num_threads(),
+        "num_sub_threads": 1,
+        # Each worker plans with a private copy of the weights, replaced as a whole by
+        # update_policy_weights_(): never a mix of two versions while the learner steps.
+        "weight_sync_schemes": {"policy": SharedMemWeightSyncScheme(atomic=True)},
+    }
+    if collect.collector == "multisync":
+        return MultiSyncCollector(envs, policy, cat_results="stack", **workers, **common)
+    return MultiAsyncCollector(envs, policy, **workers, **common)

@@ -1,0 +1,334 @@
+"""Collection that scales out: TorchRL's multi-process collectors in the training pipeline.
+
+The bookkeeping (run-unique trajectory ids, per-worker episode counts and file names) is
+checked on small hand-made batches; the collectors themselves on the ``debug`` preset with
+two worker processes, end to end (collect, train, checkpoint, resume) and for the weight
+sync: a worker's next plan after ``update_policy_weights_`` uses the learner's new weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
+
+from gradcem_torchrl.envs import EnvConfig, make_env
+from gradcem_torchrl.logging import RecorderConfig, RunInfo, read_episode
+from gradcem_torchrl.training import PRESETS, build_agent, train
+from gradcem_torchrl.training.builders import build_replay_buffer
+from gradcem_torchrl.training.checkpointing import TrainState
+from gradcem_torchrl.training.collection import (
+    CollectionPlan,
+    WorkerEnvs,
+    WorkerStamp,
+    build_collector,
+    worker_prefix,
+)
+from gradcem_torchrl.training.config import CollectConfig, ReplayConfig
+from gradcem_torchrl.training.loop import LoopSettings, Trainer
+from gradcem_torchrl.training.trajectories import (
+    TRAJ_KEY,
+    WORKER_KEY,
+    renumber_trajectories,
+    worker_episode_counts,
+)
+from pipelines import train as train_cli
+
+DEBUG = PRESETS["debug"]
+
+
+def _multi(collector: str, workers: int = 2, envs: int = 1, **collect):
+    """The debug preset collected by ``workers`` processes, one batch per ``workers × envs``
+    episodes with ``multisync`` (``envs`` with the asynchronous collectors)."""
+    per_batch = workers * envs if collector == "multisync" else envs
+    changes = {"episodes_per_iteration": per_batch, "total_episodes": 2 * per_batch, **collect}
+    return dataclasses.replace(
+        DEBUG,
+        collect=dataclasses.replace(
+            DEBUG.collect,
+            collector=collector,
+            workers=workers,
+            envs_per_worker=envs,
+            seed_episodes=per_batch,
+            **changes,
+        ),
+    )
+
+
+# --- configuration --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"collector": "threads"}, "collect.collector must be one of single, multisync"),
+        ({"workers": 0}, "must be at least 1, got 0 and 1"),
+        ({"envs_per_worker": 0}, "must be at least 1, got 1 and 0"),
+        ({"workers": 2}, "collect.workers=2 needs a multi-worker collector"),
+        (
+            {"collector": "multisync", "workers": 2, "episodes_per_iteration": 3},
+            "(3) must be a multiple of the 2 environments that fill one batch with whole "
+            "episodes (2 workers x 1 envs per worker): e.g. --episodes-per-iteration 2",
+        ),
+        (
+            {"collector": "multiasync", "workers": 3, "envs_per_worker": 2},
+            "(1) must be a multiple of the 2 environments that fill one batch with whole "
+            "episodes (2 envs per worker, one worker per batch)",
+        ),
+    ],
+)
+def test_collect_config_refuses_what_cannot_run(fields, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        CollectConfig(**fields)
+
+
+def test_envs_per_batch_counts_every_worker_only_when_synchronous():
+    sync = CollectConfig(
+        collector="multisync", workers=3, envs_per_worker=2, episodes_per_iteration=6
+    )
+    asynchronous = CollectConfig(
+        collector="multiasync", workers=3, envs_per_worker=2, episodes_per_iteration=2
+    )
+    assert (sync.envs_per_batch, asynchronous.envs_per_batch) == (6, 2)
+
+
+def test_command_line_sets_the_collection_fields():
+    args = train_cli.parse_args(
+        [
+            *("--preset", "debug", "--run-dir", "x", "--collector", "multiasync"),
+            *("--workers", "3", "--envs-per-worker", "2", "--episodes-per-iteration", "4"),
+        ]
+    )
+    collect = train_cli.build_config(DEBUG, args).collect
+    assert (collect.collector, collect.workers, collect.envs_per_worker) == ("multiasync", 3, 2)
+    assert collect.episodes_per_iteration == 4
+    with pytest.raises(SystemExit, match=r"collect\.workers=2 needs a multi-worker collector"):
+        train_cli.main(["--preset", "debug", "--run-dir", "x", "--workers", "2"])
+
+
+# --- trajectory ids and worker counts ------------------------------------------------------
+
+
+def _steps(traj: list[list[int]], done: list[list[int]], worker: list[int] | None = None):
+    ids = torch.tensor(traj)
+    batch = TensorDict(
+        {
+            "collector": {"traj_ids": ids},
+            "next": {"done": torch.tensor(done).bool()[..., None]},
+        },
+        ids.shape,
+    )
+    if worker is not None:
+        rows = torch.tensor(worker)[:, None, None].expand(*ids.shape, 1)
+        batch.set(("next", WORKER_KEY), rows.clone())
+    return batch
+
+
+def test_renumbering_separates_rows_that_share_a_collector_id():
+    # Two Ray actors: each numbers its episodes from 0, so both rows say 0 then 1.
+    batch = _steps([[0, 0, 1, 1], [0, 0, 1, 1]], [[0, 1, 0, 1], [0, 1, 0, 1]])
+    assert renumber_trajectories(batch, first=0) == 4
+    assert batch.get(TRAJ_KEY).tolist() == [[0, 0, 1, 1], [2, 2, 3, 3]]
+
+
+def test_renumbering_cuts_after_done_and_continues_from_first():
+    batch = _steps([[5, 5, 5, 5]], [[0, 1, 0, 0]])  # a reset the ids did not show
+    assert renumber_trajectories(batch, first=10) == 12
+    assert batch.get(TRAJ_KEY).tolist() == [[10, 10, 11, 11]]
+    flat = _steps([[3, 3, 4]], [[0, 0, 1]]).reshape(-1)  # one env, batch [T]
+    assert renumber_trajectories(flat, first=0) == 2
+    assert flat.get(TRAJ_KEY).tolist() == [0, 0, 1]
+
+
+def test_renumbering_keeps_batched_env_rows_apart():
+    # [workers, envs, T]: four rows, every one its own trajectory.
+    ids = [[[0, 0], [1, 1]], [[2, 2], [3, 3]]]
+    batch = TensorDict(
+        {"collector": {"traj_ids": torch.tensor(ids)}, "next": {"done": torch.ones(2, 2, 2, 1)}},
+        [2, 2, 2],
+    )
+    batch.set(("next", "done"), torch.tensor([[[0, 1]] * 2] * 2).bool()[..., None])
+    assert renumber_trajectories(batch, first=1) == 5
+    assert batch.get(TRAJ_KEY).reshape(-1).tolist() == [1, 1, 2, 2, 3, 3, 4, 4]
+
+
+def test_worker_episode_counts_count_done_steps_by_worker():
+    batch = _steps([[0, 0, 1, 1], [2, 2, 2, 2]], [[0, 1, 0, 1], [0, 0, 0, 1]], worker=[1, 0])
+    assert worker_episode_counts(batch) == {0: 1, 1: 2}
+
+
+def test_stored_sequences_never_cross_a_worker_boundary(tmp_path):
+    """Two workers whose episodes carry the same collector ids, stored side by side: every
+    sampled sequence comes from one worker's one episode."""
+    steps = 8
+    replay = ReplayConfig(capacity=1000, batch_sequences=16, sequence_length=4, memmap=False)
+    buffer = build_replay_buffer(replay, None)
+    store = ["action", ("next", "done"), TRAJ_KEY, ("next", WORKER_KEY)]
+    settings = LoopSettings(
+        updates_per_batch=0, seed_episodes=1, episodes_per_batch=2, sequences=16, grad_clip=1.0
+    )
+    trainer = Trainer(
+        collector=[],
+        buffer=buffer,
+        model=torch.nn.Linear(1, 1),
+        loss=torch.nn.Identity(),
+        optimizer=torch.optim.SGD(torch.nn.Linear(1, 1).parameters(), lr=0.1),
+        loggers=[],
+        settings=settings,
+        state=TrainState(),
+        store_keys=store,
+    )
+    for batch_index in range(3):
+        batch = _steps([[0] * steps, [0] * steps], [[0] * (steps - 1) + [1]] * 2, worker=[0, 1])
+        batch.set("action", torch.arange(2 * steps).float().reshape(2, steps, 1) + batch_index)
+        batch.set(("next", "reward"), torch.zeros(2, steps, 1))
+        trainer.store(batch, seconds=1.0)
+    assert trainer.state.trajectories == 6
+    assert trainer.state.worker_episodes == {"0": 3, "1": 3}
+    for _ in range(20):
+        sample = buffer.sample().reshape(16, 4)
+        workers = sample.get(("next", WORKER_KEY))
+        ids = sample.get(TRAJ_KEY)
+        assert (workers == workers[:, :1]).all()
+        assert (ids == ids[:, :1]).all()
+        actions = sample.get("action")[..., 0]
+        assert (actions[:, 1:] - actions[:, :-1] == 1).all()  # consecutive steps of one row
+
+
+# --- the workers' environments -------------------------------------------------------------
+
+
+def test_worker_envs_stamp_record_and_name_their_episodes(tmp_path):
+    agent = build_agent(DEBUG)
+    record = RecorderConfig(folder=str(tmp_path), observation_keys=("observation",))
+    env_config = dataclasses.replace(DEBUG.env, max_episode_steps=5)
+    recipe = WorkerEnvs(
+        env_config,
+        agent.policy.make_tensordict_primer(),
+        seed=3,
+        worker=1,
+        envs=2,
+        record=record,
+        run=RunInfo("run"),
+        start_index=4,
+    )
+    env = recipe()
+    assert env.batch_size == torch.Size([2])
+    rollout = env.rollout(5, break_when_any_done=False)
+    env.close()
+    assert (rollout.get(("next", WORKER_KEY)) == 1).all()
+    first = rollout.get("observation")[:, 0]
+    assert not torch.equal(first[0], first[1])  # seeds 3 and 4
+    files = sorted(p.name for p in (tmp_path / "run").iterdir())
+    assert files == [f"{worker_prefix(1)}_000004.mcap", f"{worker_prefix(1)}_000005.mcap"]
+    assert read_episode(tmp_path / "run" / files[0]).shape == torch.Size([5])
+
+
+def test_worker_stamp_adds_a_spec_entry():
+    env = TransformedEnv(make_env(EnvConfig("pendulum", max_episode_steps=2)), WorkerStamp(3))
+    assert env.observation_spec[WORKER_KEY].dtype == torch.int64
+    assert env.reset().get(WORKER_KEY).tolist() == [3]
+
+
+# --- the collectors, end to end ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("collector", ["multisync", "multiasync", "ray"])
+def test_two_workers_train_checkpoint_and_resume(tmp_path, collector):
+    config = _multi(collector)
+    run = tmp_path / "run"
+    trainer = train(config, run)
+    per_batch = config.collect.episodes_per_iteration
+    assert trainer.state.episodes == 2 * per_batch
+    assert trainer.state.trajectories == 2 * per_batch
+    counts = trainer.state.worker_episodes
+    assert sum(counts.values()) == 2 * per_batch
+    if collector == "multisync":
+        assert counts == {"0": 2, "1": 2}
+    # A file written after the last checkpoint (by a worker of a killed run) goes aside.
+    folder = run / "episodes" / "run"
+    stale = folder / f"{worker_prefix(0)}_{counts.get('0', 0):06d}.mcap"
+    stale.write_bytes(b"not an episode of the checkpoint")
+    longer = dataclasses.replace(
+        config, collect=dataclasses.replace(config.collect, total_episodes=3 * per_batch)
+    )
+    resumed = train(longer, run, resume=True)
+    assert resumed.state.episodes == 3 * per_batch
+    assert resumed.state.trajectories == 3 * per_batch
+    assert stale.with_name(stale.name + ".after-checkpoint").exists()
+    for worker, count in resumed.state.worker_episodes.items():
+        names = sorted(p.name for p in folder.glob(f"{worker_prefix(int(worker))}_*.mcap"))
+        stored = [f"{worker_prefix(int(worker))}_{i:06d}.mcap" for i in range(count)]
+        # An asynchronous worker runs ahead: the episode it was collecting when the learner
+        # had enough is logged too (a whole episode, after those the buffer holds).
+        assert names[:count] == stored
+        assert len(names) - count <= (0 if collector == "multisync" else 1)
+    ids = resumed.buffer.storage[:].get(TRAJ_KEY)
+    changes = int((ids[1:] != ids[:-1]).sum()) + 1
+    assert changes == 3 * per_batch == len(set(ids.tolist()))  # unique over the run
+    assert json.loads((run / "state.json").read_text())["worker_episodes"] == {
+        k: v for k, v in resumed.state.worker_episodes.items()
+    }
+
+
+def _next_beliefs(model, batch: TensorDict) -> torch.Tensor:
+    """What ``model`` predicts for the recorded steps: the belief after each action."""
+    with torch.no_grad():
+        belief = batch.get("belief")
+        started = batch.get("is_init")
+        belief = torch.where(started, model.initial_belief(batch.batch_size), belief)
+        observation = model.preprocess(batch.get(model.config.observation_key))
+        state, _ = model.posterior(belief, model.encode(observation))
+        return model.transition(state, belief, batch.get("action"))[2]
+
+
+@pytest.mark.parametrize("collector", ["multisync", "multiasync", "ray"])
+def test_workers_plan_with_the_weights_sent_after_an_update(collector):
+    config = _multi(collector, total_episodes=40)
+    config = dataclasses.replace(
+        config, collect=dataclasses.replace(config.collect, seed_episodes=1)
+    )
+    agent = build_agent(config)
+    plan = CollectionPlan(episodes=40, random=0, steps=config.env.max_episode_steps)
+    primer = agent.policy.make_tensordict_primer()
+    record = dataclasses.replace(config.record, enabled=False)
+    envs = [
+        WorkerEnvs(config.env, primer, seed=w, worker=w, envs=1, record=record, run=RunInfo("r"))
+        for w in range(2)
+    ]
+    collector_ = build_collector(config, plan, agent.policy, envs, device="cpu")
+    try:
+        batches = iter(collector_)
+        before = next(batches).reshape(-1)
+        old = [p.detach().clone() for p in agent.model.parameters()]
+        assert torch.allclose(
+            before.get(("next", "belief")), _next_beliefs(agent.model, before), atol=1e-5
+        )
+        with torch.no_grad():
+            for parameter in agent.model.parameters():
+                parameter.add_(0.05 * torch.randn_like(parameter))
+        collector_.update_policy_weights_()
+        # Synchronous: the very next batch. Asynchronous: each worker may have one batch
+        # under way with the old weights; the one after it has the new ones.
+        tries = 1 if collector == "multisync" else 3
+        for _ in range(tries):
+            after = next(batches).reshape(-1)
+            predicted = _next_beliefs(agent.model, after)
+            if torch.allclose(after.get(("next", "belief")), predicted, atol=1e-5):
+                break
+        else:
+            pytest.fail(
+                f"no batch of the {tries} after the update was planned with the new weights"
+            )
+        with torch.no_grad():
+            for parameter, value in zip(agent.model.parameters(), old, strict=True):
+                parameter.copy_(value)
+        assert not torch.allclose(
+            after.get(("next", "belief")), _next_beliefs(agent.model, after), atol=1e-3
+        )
+    finally:
+        collector_.shutdown()
