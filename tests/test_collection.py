@@ -332,3 +332,20 @@ def test_workers_plan_with_the_weights_sent_after_an_update(collector):
         )
     finally:
         collector_.shutdown()
+
+
+def test_one_process_plans_for_two_envs_in_one_call(tmp_path):
+    config = dataclasses.replace(
+        DEBUG,
+        collect=dataclasses.replace(
+            DEBUG.collect, envs_per_worker=2, episodes_per_iteration=2, total_episodes=4
+        ),
+    )
+    trainer = train(config, tmp_path / "run")
+    assert trainer.state.episodes == 4 and trainer.state.trajectories == 4
+    ids = trainer.buffer.storage[:].get(TRAJ_KEY)
+    assert int((ids[1:] != ids[:-1]).sum()) + 1 == 4
+    names = sorted(p.name for p in (tmp_path / "run" / "episodes" / "run").glob("episode_*"))
+    assert names == [f"episode_{i:06d}.mcap" for i in range(4)]
+    episode = read_episode(tmp_path / "run" / "episodes" / "run" / names[2])
+    assert episode.shape == torch.Size([DEBUG.env.max_episode_steps])

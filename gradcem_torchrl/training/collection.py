@@ -65,7 +65,7 @@ class WorkerStamp(Transform):
         worker (int): the index.
 
     Examples:
-        >>> from gradcem_torchrl.envs import EnvConfig
+        >>> from gradcem_torchrl.envs import EnvConfig, make_env
         >>> env = TransformedEnv(make_env(EnvConfig("pendulum", max_episode_steps=3)),
         ...                      WorkerStamp(1))
         >>> env.rollout(3)["next", "worker"].flatten().tolist()

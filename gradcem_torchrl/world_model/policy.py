@@ -88,9 +88,12 @@ class PlaNetPolicy(TensorDictModuleBase):
         self.out_keys = ["state", action_key, ("next", "belief"), *diagnostics]
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
-        """The transform that gives the real env a zero ``belief`` at reset and carries it."""
+        """The transform that gives the real env a zero ``belief`` at reset and carries it
+        (one per env of a batched env)."""
         return TensorDictPrimer(
-            belief=Unbounded((self.model.config.belief_size,)), default_value=0.0
+            belief=Unbounded((self.model.config.belief_size,)),
+            default_value=0.0,
+            expand_specs=True,  # a batched env: one belief per env
         )
 
     def pop_planning_ms(self) -> float:

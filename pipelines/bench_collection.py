@@ -1,0 +1,142 @@
+"""Collection benchmark: env steps per second for 1 and 2 workers, in one process, in
+several (TorchRL's multi-process collectors) and on a local Ray cluster, with the
+learner's update time beside it and the worker count at which the learner saturates.
+
+    python -m pipelines.bench_collection --out docs/results/collection      # ~10 min
+    python -m pipelines.bench_collection --cases "state single 1" "state multisync 2"
+
+State cases train nothing: they collect planned episodes of cartpole-swingup with the
+``cpu`` preset's agent (Grad+CEM, H=12, T=2, G=200); pixel cases with the ``pixels-cpu``
+preset's (64×64 frames rendered every step, conv encoder). The first batch (start-up) is
+timed apart. Names the CPU; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from gradcem_torchrl.benchmarks.collection import (
+    CollectionCase,
+    case_config,
+    learner_bound_workers,
+    measure_case,
+    time_updates,
+)
+from gradcem_torchrl.benchmarks.timing import machine_info
+from gradcem_torchrl.training import PRESETS
+from gradcem_torchrl.training.config import COLLECTORS
+
+DEFAULT_CASES = [
+    f"{kind} {collector} {workers}"
+    for kind in ("state", "pixels")
+    for collector, workers in (("single", 1), ("multisync", 2), ("multiasync", 2), ("ray", 2))
+]
+PLANET_UPDATES_PER_EPISODE = 100
+"""PlaNet's schedule: 100 updates per collected episode (1 per 10 env steps at 1000 steps)."""
+
+
+def parse_case(text: str) -> CollectionCase:
+    """``"state|pixels COLLECTOR WORKERS"``, e.g. ``"pixels ray 2"``."""
+    parts = text.split()
+    if len(parts) != 3 or parts[0] not in ("state", "pixels") or parts[1] not in COLLECTORS:
+        raise argparse.ArgumentTypeError(
+            f"expected 'state|pixels COLLECTOR WORKERS' with COLLECTOR one of "
+            f"{', '.join(COLLECTORS)}, got {text!r}"
+        )
+    try:
+        workers = int(parts[2])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"WORKERS must be an integer in {text!r}") from None
+    return CollectionCase(parts[1], workers, pixels=parts[0] == "pixels")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cases", nargs="+", type=parse_case, default=None)
+    parser.add_argument("--episodes", type=int, default=4, help="measured episodes per case")
+    parser.add_argument("--updates", type=int, default=10, help="timed updates per model")
+    parser.add_argument("--out", type=Path, help="write results.json and table.md here")
+    args = parser.parse_args(argv)
+    args.cases = args.cases or [parse_case(text) for text in DEFAULT_CASES]
+    return args
+
+
+def _base(pixels: bool):
+    return PRESETS["pixels-cpu" if pixels else "cpu"]
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    rows = []
+    for case in args.cases:
+        print(f"[{case.name}] {args.episodes} episodes ...", flush=True)
+        rows.append(
+            {
+                "case": case.name,
+                **measure_case(case_config(_base(case.pixels), case), args.episodes),
+            }
+        )
+        print(f"  {rows[-1]}", flush=True)
+    updates = {}
+    for pixels in sorted({case.pixels for case in args.cases}):
+        kind = "pixels" if pixels else "state"
+        updates[kind] = time_updates(
+            case_config(_base(pixels), CollectionCase("single", 1, pixels)), args.updates
+        )
+        print(f"[{kind}] {updates[kind]:.0f} ms per update", flush=True)
+    return {"machine": machine_info("cpu"), "rows": rows, "update_ms": updates}
+
+
+def table(result: dict[str, Any]) -> str:
+    machine = result["machine"]
+    lines = [
+        f"CPU: {machine['device_name']}, {machine['cpu_count']} cores; one torch thread per "
+        "process (learner and each worker); torch "
+        f"{machine['torch']}, torchrl {machine['torchrl']}.",
+        "",
+        "| case | start-up s | env steps/s | s per episode | × single |",
+        "|---|---|---|---|---|",
+    ]
+    single = {row["case"].split()[0]: row for row in result["rows"] if " single " in row["case"]}
+    for row in result["rows"]:
+        base = single.get(row["case"].split()[0])
+        ratio = f"{row['steps_per_s'] / base['steps_per_s']:.2f}" if base else "not run"
+        lines.append(
+            f"| {row['case']} | {row['startup_s']:.1f} | {row['steps_per_s']:.1f} | "
+            f"{row['s_per_episode']:.1f} | {ratio} |"
+        )
+    lines += [
+        "",
+        "| model | ms per update | learner-bound workers at 100 updates/episode |",
+        "|---|---|---|",
+    ]
+    for kind, ms in result["update_ms"].items():
+        base = single.get(kind)
+        bound = (
+            f"{learner_bound_workers(base['s_per_episode'], ms, PLANET_UPDATES_PER_EPISODE):.1f}"
+            if base
+            else "not run"
+        )
+        lines.append(f"| {kind} | {ms:.0f} | {bound} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    result = run(args)
+    text = table(result)
+    print(text)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "results.json").write_text(json.dumps(result, indent=2))
+        (args.out / "table.md").write_text(text)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,57 @@
+"""The collection benchmark's parsing, measurement and table (its figures are not asserted)."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from gradcem_torchrl.benchmarks.collection import CollectionCase, case_config, measure_case
+from gradcem_torchrl.training import PRESETS
+from pipelines import bench_collection
+
+
+def test_cases_parse_and_bad_ones_are_named():
+    case = bench_collection.parse_case("pixels ray 2")
+    assert (case.collector, case.workers, case.pixels) == ("ray", 2, True)
+    assert case.name == "pixels ray x2"
+    for text in ("state threads 2", "depth single 1", "state single"):
+        with pytest.raises(argparse.ArgumentTypeError, match=r"expected 'state\|pixels"):
+            bench_collection.parse_case(text)
+    with pytest.raises(argparse.ArgumentTypeError, match="WORKERS must be an integer"):
+        bench_collection.parse_case("state multisync two")
+
+
+def test_case_config_fills_a_batch_with_one_episode_per_worker():
+    sync = case_config(PRESETS["cpu"], CollectionCase("multisync", 2, pixels=False))
+    assert (sync.collect.workers, sync.collect.episodes_per_iteration) == (2, 2)
+    asynchronous = case_config(PRESETS["cpu"], CollectionCase("multiasync", 3, pixels=True))
+    assert asynchronous.collect.episodes_per_iteration == 1 and asynchronous.env.from_pixels
+    assert not asynchronous.record.enabled
+
+
+def test_measure_case_times_episodes_after_the_warm_up():
+    config = case_config(PRESETS["debug"], CollectionCase("single", 1, pixels=False))
+    result = measure_case(config, episodes=2)
+    steps = config.env.max_episode_steps
+    assert result["episodes"] == 2
+    assert result["steps_per_s"] == pytest.approx(steps / result["s_per_episode"])
+    assert result["startup_s"] > 0
+
+
+def test_table_compares_with_single_and_marks_what_did_not_run():
+    result = {
+        "machine": {"device_name": "CPU X", "cpu_count": 2, "torch": "t", "torchrl": "r"},
+        "rows": [
+            {"case": "state single x1", "startup_s": 1, "steps_per_s": 10.0, "s_per_episode": 12.5},
+            {"case": "state ray x2", "startup_s": 9, "steps_per_s": 18.0, "s_per_episode": 6.9},
+            {"case": "pixels ray x2", "startup_s": 9, "steps_per_s": 5.0, "s_per_episode": 25.0},
+        ],
+        "update_ms": {"state": 50.0, "pixels": 1000.0},
+    }
+    text = bench_collection.table(result)
+    assert "| state ray x2 | 9.0 | 18.0 | 6.9 | 1.80 |" in text
+    assert "| pixels ray x2 | 9.0 | 5.0 | 25.0 | not run |" in text
+    assert "| state | 50 | 2.5 |" in text  # 12.5 s / (100 updates x 0.05 s)
+    assert "| pixels | 1000 | not run |" in text
+    assert text.startswith("CPU: CPU X, 2 cores")
