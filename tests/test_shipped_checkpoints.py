@@ -1,0 +1,33 @@
+"""Every model the study ships (``checkpoints/paper-state/TASK``) loads and plays its task."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from gradcem_torchrl.training.inference import load_agent
+from pipelines import evaluate
+
+STUDY = Path(__file__).parents[1] / "checkpoints" / "paper-state"
+TASKS = sorted(path.name for path in STUDY.iterdir() if path.is_dir())
+
+
+def test_the_study_ships_models_of_the_first_tasks_in_order():
+    assert TASKS[:2] == ["cartpole-swingup", "pendulum"]  # the issue's order, finished first
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_a_shipped_study_model_evaluates_on_its_task(task, tmp_path):
+    config, _ = load_agent(STUDY / task)
+    assert config.env.task == task and not config.env.from_pixels
+    out = tmp_path / "eval.json"
+    evaluate.main(
+        [
+            *(str(STUDY / task), "--planner", "cem", "--episodes", "1", "--optim-steps", "1"),
+            *("--num-candidates", "20", "--top-k", "4", "--json", str(out)),
+        ]
+    )
+    result = json.loads(out.read_text())
+    assert len(result["returns"]) == 1 and result["checkpoint"].endswith(task)
