@@ -72,25 +72,24 @@ def _base(pixels: bool):
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    torch.set_num_threads(1)
     rows = []
     for case in args.cases:
+        torch.set_num_threads(1)  # the learner's process; each worker plans on one thread
         print(f"[{case.name}] {args.episodes} episodes ...", flush=True)
-        rows.append(
-            {
-                "case": case.name,
-                **measure_case(case_config(_base(case.pixels), case), args.episodes),
-            }
-        )
+        measured = measure_case(case_config(_base(case.pixels), case), args.episodes)
+        rows.append({"case": case.name, **measured})
         print(f"  {rows[-1]}", flush=True)
-    updates = {}
+    updates, threads = {}, {}
     for pixels in sorted({case.pixels for case in args.cases}):
         kind = "pixels" if pixels else "state"
-        updates[kind] = time_updates(
-            case_config(_base(pixels), CollectionCase("single", 1, pixels)), args.updates
-        )
-        print(f"[{kind}] {updates[kind]:.0f} ms per update", flush=True)
-    return {"machine": machine_info("cpu"), "rows": rows, "update_ms": updates}
+        learner = case_config(_base(pixels), CollectionCase("single", 1, pixels))
+        for count in (2, 1):  # the learner's update on 2 threads, then on 1 (the default)
+            torch.set_num_threads(count)
+            threads.setdefault(kind, {})[str(count)] = time_updates(learner, args.updates)
+        updates[kind] = threads[kind]["1"]
+        print(f"[{kind}] ms per update by threads: {threads[kind]}", flush=True)
+    machine = machine_info("cpu")
+    return {"machine": machine, "rows": rows, "update_ms": updates, "update_ms_threads": threads}
 
 
 def table(result: dict[str, Any]) -> str:
@@ -124,6 +123,12 @@ def table(result: dict[str, Any]) -> str:
             else "not run"
         )
         lines.append(f"| {kind} | {ms:.0f} | {bound} |")
+    threads = result.get("update_ms_threads", {})
+    if threads:
+        lines += ["", "| model | ms per update, 1 thread | 2 threads | speed-up |"]
+        lines.append("|---|---|---|---|")
+        for kind, by in threads.items():
+            lines.append(f"| {kind} | {by['1']:.0f} | {by['2']:.0f} | {by['1'] / by['2']:.2f} |")
     return "\n".join(lines) + "\n"
 
 
