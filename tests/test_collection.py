@@ -349,3 +349,11 @@ def test_one_process_plans_for_two_envs_in_one_call(tmp_path):
     assert names == [f"episode_{i:06d}.mcap" for i in range(4)]
     episode = read_episode(tmp_path / "run" / "episodes" / "run" / names[2])
     assert episode.shape == torch.Size([DEBUG.env.max_episode_steps])
+
+
+def test_total_episodes_must_fill_whole_batches():
+    collect = dataclasses.replace(
+        DEBUG.collect, collector="multisync", workers=2, episodes_per_iteration=2, total_episodes=5
+    )
+    with pytest.raises(ValueError, match=r"total_episodes \(5\) must be a multiple of"):
+        dataclasses.replace(DEBUG, collect=collect)

@@ -195,6 +195,12 @@ class TrainConfig:
             raise ValueError("collect.seed_episodes must be at least 1 (the buffer starts empty).")
         if self.collect.total_episodes < self.collect.seed_episodes:
             raise ValueError("collect.total_episodes must include the seed episodes.")
+        if self.collect.total_episodes % self.collect.episodes_per_iteration:
+            raise ValueError(
+                f"collect.total_episodes ({self.collect.total_episodes}) must be a multiple of "
+                f"collect.episodes_per_iteration ({self.collect.episodes_per_iteration}): "
+                "batches hold whole sets of episodes."
+            )
         if self.replay.sequence_length < 2:
             raise ValueError("replay.sequence_length must be at least 2.")
         if not 0 <= self.seed < MAX_SEED:
