@@ -132,6 +132,22 @@ def table(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def plot(result: dict[str, Any], path: Path) -> None:
+    """Env steps per second of every case, state and pixel cases side by side."""
+    import matplotlib.pyplot as plt
+
+    rows = result["rows"]
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    names = [row["case"] for row in rows]
+    ax.barh(names, [row["steps_per_s"] for row in rows], color="tab:blue")
+    ax.invert_yaxis()
+    ax.set_xlabel("env steps per second (planned, after start-up)")
+    ax.set_title(f"Collection on {result['machine']['device_name']}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     result = run(args)
@@ -141,6 +157,7 @@ def main(argv: list[str] | None = None) -> None:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "results.json").write_text(json.dumps(result, indent=2))
         (args.out / "table.md").write_text(text)
+        plot(result, args.out / "collection.png")
 
 
 if __name__ == "__main__":

@@ -57,3 +57,12 @@ def test_table_compares_with_single_and_marks_what_did_not_run():
     assert "| pixels | 1000 | not run |" in text
     assert "| state | 50 | 40 | 1.25 |" in text
     assert text.startswith("CPU: CPU X, 2 cores")
+
+
+def test_plot_writes_a_figure(tmp_path):
+    result = {
+        "machine": {"device_name": "CPU X"},
+        "rows": [{"case": "state single x1", "steps_per_s": 10.0}],
+    }
+    bench_collection.plot(result, tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 1000
