@@ -230,6 +230,21 @@ def test_verdicts_follow_the_sign_and_the_paired_p_value():
     assert compare(one, one, "pendulum").verdict == "too few seeds"
 
 
+def test_a_verdict_on_fewer_seeds_than_the_grid_is_marked_preliminary(tmp_path):
+    grid = GRIDS["paper-state"]
+    for planner in ("cem", "gradcem"):
+        for seed, rows in CEM_ROWS.items():
+            if planner == "gradcem" and seed == 2:
+                continue  # a cell still to run
+            shifted = [value + (20.0 if planner == "gradcem" else 0.0) for value in rows]
+            cell = grid.cell(f"pendulum/{planner}/seed-{seed}")
+            write_curve(synthetic(shifted), CellPaths(cell, tmp_path, tmp_path).curve)
+    table = study_table(load_results(grid, tmp_path))
+    row = next(line for line in table.splitlines() if line.startswith("| pendulum "))
+    assert row.endswith("(preliminary: 2 of 3 seeds) |")
+    assert "(n=2)" in row and "(n=3)" in row
+
+
 def test_the_table_reports_cells_not_run_as_not_run(tmp_path):
     grid = GRIDS["paper-state"]
     for seed, rows in CEM_ROWS.items():

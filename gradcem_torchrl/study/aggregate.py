@@ -243,9 +243,23 @@ def study_table(results: StudyResults) -> str:
         randoms = [s.random_return for s in found if not math.isnan(s.random_return)]
         random = f"{np.mean(randoms):.1f}" if randoms else "—"
         row = [task, steps, *finals, *aucs, random, _p(comparison.welch[1])]
-        row += [_p(comparison.paired[1]), _claim(task), comparison.verdict]
+        row += [_p(comparison.paired[1]), _claim(task), _with_seeds(comparison, summaries, results)]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n\n" + cross_table(results)
+
+
+def _with_seeds(
+    comparison: Comparison, summaries: dict[str, PlannerSummary | None], results: StudyResults
+) -> str:
+    """The verdict, marked preliminary while a planner has fewer finished seeds than the
+    grid's (the cells still to run can change it)."""
+    if comparison.verdict in ("not run", "no claim", "too few seeds"):
+        return comparison.verdict
+    finished = min(len(s.seeds) if s else 0 for s in summaries.values())
+    wanted = len(results.grid.seeds)
+    if finished < wanted:
+        return f"{comparison.verdict} (preliminary: {finished} of {wanted} seeds)"
+    return comparison.verdict
 
 
 def _claim(task: str) -> str:
