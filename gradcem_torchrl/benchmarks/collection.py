@@ -17,8 +17,8 @@ import torch
 
 from gradcem_torchrl.logging import RunInfo
 from gradcem_torchrl.training import build_agent
-from gradcem_torchrl.training.builders import build_env, episode_steps
-from gradcem_torchrl.training.collection import CollectionPlan, WorkerEnvs, build_collector
+from gradcem_torchrl.training.builders import episode_steps
+from gradcem_torchrl.training.collection import CollectionPlan, build_collector, env_makers
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.world_model import PlaNetLoss
 
@@ -77,7 +77,11 @@ def measure_case(config: TrainConfig, episodes: int) -> dict[str, Any]:
     plan = CollectionPlan(episodes=batches * per_batch, random=0, steps=steps)
     started = time.perf_counter()
     collector = build_collector(
-        config, plan, agent.policy, _env_makers(config, agent), device="cpu"
+        config,
+        plan,
+        agent.policy,
+        env_makers(config, agent.policy, seed=config.seed, run=RunInfo("bench")),
+        device="cpu",
     )
     try:
         stamps, frames = [], []
@@ -94,25 +98,6 @@ def measure_case(config: TrainConfig, episodes: int) -> dict[str, Any]:
         "s_per_episode": seconds / (measured / steps),
         "episodes": measured // steps,
     }
-
-
-def _env_makers(config: TrainConfig, agent) -> list:
-    if config.collect.collector == "single":
-        env = build_env(config.env, agent.policy, seed=config.seed)
-        return [lambda: env]
-    primer = agent.policy.make_tensordict_primer()
-    return [
-        WorkerEnvs(
-            config.env,
-            primer,
-            seed=config.seed + 1000 * worker,
-            worker=worker,
-            envs=1,
-            record=config.record,
-            run=RunInfo("bench"),
-        )
-        for worker in range(config.collect.workers)
-    ]
 
 
 def time_updates(config: TrainConfig, updates: int) -> float:

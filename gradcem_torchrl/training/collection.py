@@ -34,7 +34,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from gradcem_torchrl.envs import EnvConfig
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
 from gradcem_torchrl.logging.transform import RecordSteps
-from gradcem_torchrl.training.builders import batched_env
+from gradcem_torchrl.training.builders import batched_env, build_env
 from gradcem_torchrl.training.config import TrainConfig
 
 __all__ = [
@@ -43,6 +43,7 @@ __all__ = [
     "WorkerEnvs",
     "WorkerStamp",
     "build_collector",
+    "env_makers",
     "worker_prefix",
 ]
 
@@ -141,6 +142,49 @@ class WorkerEnvs:
             )
             env.append_transform(RecordSteps(recorder, owns_recorder=True))
         return env
+
+
+def env_makers(
+    config: TrainConfig,
+    policy,
+    *,
+    seed: int,
+    run: RunInfo,
+    recorder: CollectorRecorder | None = None,
+    start_indices: dict[str, int] | None = None,
+    render: bool = False,
+) -> list[Callable[[], EnvBase]]:
+    """What :func:`build_collector` collects from: for ``single``, one maker of the learner's
+    env (``config.collect.envs_per_worker`` envs, recording through ``recorder``); else one
+    :class:`WorkerEnvs` recipe per worker, seeded ``seed + worker * WORKER_SEED_STRIDE``,
+    each continuing its episode files at ``start_indices[str(worker)]`` (default 0)."""
+    collect = config.collect
+    if collect.collector == "single":
+        env = build_env(
+            config.env,
+            policy,
+            seed=seed,
+            recorder=recorder,
+            render=render,
+            envs=collect.envs_per_worker,
+        )
+        return [lambda: env]
+    primer = policy.make_tensordict_primer()
+    starts = start_indices or {}
+    return [
+        WorkerEnvs(
+            config.env,
+            primer,
+            seed=seed + worker * WORKER_SEED_STRIDE,
+            worker=worker,
+            envs=collect.envs_per_worker,
+            record=config.record,
+            run=run,
+            start_index=starts.get(str(worker), 0),
+            render=render,
+        )
+        for worker in range(collect.workers)
+    ]
 
 
 @dataclass(frozen=True)

@@ -22,10 +22,9 @@ from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
 from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.collection import (
-    WORKER_SEED_STRIDE,
     CollectionPlan,
-    WorkerEnvs,
     build_collector,
+    env_makers,
     worker_prefix,
 )
 from gradcem_torchrl.training.config import TrainConfig
@@ -79,7 +78,15 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         eval_env = builders.build_env(
             config.env, agent.policy, seed=config.seed + 10_000, recorder=evaluations, render=render
         )
-        envs = _env_makers(config, agent, state, episodes, record, info, render)
+        envs = env_makers(
+            dataclasses.replace(config, record=record),
+            agent.policy,
+            seed=config.seed + state.episodes,
+            run=info,
+            recorder=episodes,
+            start_indices=state.worker_episodes,
+            render=render,
+        )
         collector = _collector(envs, agent, config, state)
         if isinstance(collector, BaseCollector):
             stack.callback(collector.shutdown)
@@ -117,47 +124,6 @@ def _check_budget(state: TrainState, config: TrainConfig, run_dir: Path) -> None
             f"The run in {run_dir} has collected {state.episodes} episodes already; ask for "
             f"more than that in total (collect.total_episodes / --episodes, got {total})."
         )
-
-
-def _env_makers(
-    config: TrainConfig,
-    agent: Agent,
-    state: TrainState,
-    recorder: CollectorRecorder,
-    record: RecorderConfig,
-    info: RunInfo,
-    render: bool,
-) -> list[Callable[[], EnvBase]]:
-    """The collection envs: the learner's own (``single``, recording through ``recorder``),
-    or one :class:`~gradcem_torchrl.training.collection.WorkerEnvs` recipe per worker, each
-    continuing its own episode files."""
-    collect = config.collect
-    seed = config.seed + state.episodes
-    if collect.collector == "single":
-        env = builders.build_env(
-            config.env,
-            agent.policy,
-            seed=seed,
-            recorder=recorder,
-            render=render,
-            envs=collect.envs_per_worker,
-        )
-        return [lambda: env]
-    primer = agent.policy.make_tensordict_primer()
-    return [
-        WorkerEnvs(
-            config.env,
-            primer,
-            seed=seed + worker * WORKER_SEED_STRIDE,
-            worker=worker,
-            envs=collect.envs_per_worker,
-            record=record,
-            run=info,
-            start_index=state.worker_episodes.get(str(worker), 0),
-            render=render,
-        )
-        for worker in range(collect.workers)
-    ]
 
 
 def _collector(
