@@ -224,23 +224,18 @@ class Cell:
         }
 
 
-# The paper-state budgets are ESTIMATES, to revise after the first cells have run (their
-# curve files record wall time). The cpu preset's README figure, ~1 h for 60 cartpole-swingup
-# episodes on 2 cores, is about 60 s an episode and was taken with a slower planner (T=8);
-# docs/results/training-phases.md measures, on one thread at the current T=2, 53 ms per
-# Grad+CEM action, 64 ms per update and ~5 ms per env step, i.e. ~11 s per planned cartpole
-# episode (125 steps, 50 updates). Between the two, with two cells sharing the 2 cores and
-# other jobs: a planned episode of S env steps ≈ 2 × (0.06 s × S × (1 + evaluation share)
-# + 50 × 0.064 s), Grad+CEM being the slower planner (CEM at T=2 plans ~3× faster); the
-# 5 random seed episodes cost seconds. Budgets sized for at most ~27 min a Grad+CEM cell:
-#   task              S    eval      per planned ep   episodes   estimate
-#   cartpole-swingup  125  2 per 10  ~35 s            50         ~26 min
-#   pendulum          100  2 per 10  ~29 s            60         ~27 min
-#   reacher-easy      250  2 per 10  ~64 s            30         ~27 min
-#   cartpole-balance  125  2 per 10  ~35 s            50         ~26 min
-#   halfcheetah       250  2 per 10  ~64 s            30         ~27 min
-#   walker-walk       500  2 per 5   ~140 s           15         ~27 min
-# These are 4-8 thousand env steps a task: a small fraction of the paper's (Figs. 4-5).
+# The paper-state budgets were sized before any cell ran, for at most ~30 min a cell on one
+# core: 4-8 thousand env steps a task (a small fraction of the paper's, Figs. 4-5). The first
+# full run (2026-12-16, two one-thread cells at a time on the 2-core Intel machine, with
+# other work beside them) took 4-15 min a CEM cell and 9-21 min a Grad+CEM cell; each
+# cell's wall time is the last `wall_s` of its curve file.
+#   task              steps/episode  eval       episodes
+#   cartpole-swingup  125            2 per 10   50
+#   pendulum          100            2 per 10   60
+#   reacher-easy      250            2 per 10   30
+#   cartpole-balance  125            2 per 10   50
+#   halfcheetah       250            2 per 10   30
+#   walker-walk       500            2 per 5    15
 _PAPER_STATE = (
     TaskBudget("cartpole-swingup", episodes=50, eval_every=10, eval_episodes=2),
     TaskBudget("pendulum", episodes=60, eval_every=10, eval_episodes=2),
