@@ -31,6 +31,10 @@ def draw_task(ax: Axes, task: str, summaries: dict[str, PlannerSummary | None]) 
             randoms.append(summary.random_return)
     if randoms:
         ax.axhline(float(np.mean(randoms)), color="grey", linestyle="--", label="random")
+    if all(summary is None for summary in summaries.values()):
+        ax.text(0.5, 0.5, "not run", ha="center", va="center", transform=ax.transAxes)
+        ax.set_xticks([])
+        ax.set_yticks([])
     ax.set_title(task)
     ax.set_xlabel("Env steps")
     ax.set_ylabel("Eval return")
