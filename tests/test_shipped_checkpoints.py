@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from gradcem_torchrl.study.grid import GRIDS
 from gradcem_torchrl.training.inference import load_agent
 from pipelines import evaluate
 
@@ -15,7 +16,9 @@ TASKS = sorted(path.name for path in STUDY.iterdir() if path.is_dir())
 
 
 def test_the_study_ships_models_of_the_first_tasks_in_order():
-    assert TASKS[:2] == ["cartpole-swingup", "pendulum"]  # the order, finished first
+    # Tasks finish in the order: what is shipped is a prefix of the grid's tasks.
+    order = GRIDS["paper-state"].tasks
+    assert len(TASKS) >= 2 and tuple(TASKS) == tuple(sorted(order[: len(TASKS)]))
 
 
 @pytest.mark.parametrize("task", TASKS)
