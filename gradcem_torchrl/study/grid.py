@@ -227,7 +227,7 @@ class Cell:
 # The paper-state budgets were sized before any cell ran, for at most ~30 min a cell on one
 # core: 4-8 thousand env steps a task (a small fraction of the paper's, Figs. 4-5). The first
 # full run (2026-12-16, two one-thread cells at a time on the 2-core Intel machine, with
-# other work beside them) took 4-15 min a CEM cell and 9-21 min a Grad+CEM cell; each
+# other work beside them) took 3-15 min a CEM cell and 7-21 min a Grad+CEM cell; each
 # cell's wall time is the last `wall_s` of its curve file.
 #   task              steps/episode  eval       episodes
 #   cartpole-swingup  125            2 per 10   50
