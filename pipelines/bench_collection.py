@@ -76,8 +76,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for case in args.cases:
         torch.set_num_threads(1)  # the learner's process; each worker plans on one thread
         print(f"[{case.name}] {args.episodes} episodes ...", flush=True)
-        measured = measure_case(case_config(_base(case.pixels), case), args.episodes)
-        rows.append({"case": case.name, **measured})
+        try:
+            config = case_config(_base(case.pixels), case)
+        except ValueError as error:  # a combination the pipeline refuses, with its reason
+            print(f"  not run: {error}", flush=True)
+            rows.append({"case": case.name, "not_run": str(error)})
+            continue
+        rows.append({"case": case.name, **measure_case(config, args.episodes)})
         print(f"  {rows[-1]}", flush=True)
     updates, threads = {}, {}
     for pixels in sorted({case.pixels for case in args.cases}):
@@ -104,6 +109,9 @@ def table(result: dict[str, Any]) -> str:
     ]
     single = {row["case"].split()[0]: row for row in result["rows"] if " single " in row["case"]}
     for row in result["rows"]:
+        if "not_run" in row:
+            lines.append(f"| {row['case']} | not run: refused by the pipeline | | | |")
+            continue
         base = single.get(row["case"].split()[0])
         ratio = f"{row['steps_per_s'] / base['steps_per_s']:.2f}" if base else "not run"
         lines.append(
@@ -136,7 +144,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
     """Env steps per second of every case, state and pixel cases side by side."""
     import matplotlib.pyplot as plt
 
-    rows = result["rows"]
+    rows = [row for row in result["rows"] if "not_run" not in row]
     fig, ax = plt.subplots(figsize=(7, 3.2))
     names = [row["case"] for row in rows]
     ax.barh(names, [row["steps_per_s"] for row in rows], color="tab:blue")

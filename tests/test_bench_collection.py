@@ -46,6 +46,7 @@ def test_table_compares_with_single_and_marks_what_did_not_run():
             {"case": "state single x1", "startup_s": 1, "steps_per_s": 10.0, "s_per_episode": 12.5},
             {"case": "state ray x2", "startup_s": 9, "steps_per_s": 18.0, "s_per_episode": 6.9},
             {"case": "pixels ray x2", "startup_s": 9, "steps_per_s": 5.0, "s_per_episode": 25.0},
+            {"case": "pixels ray x3", "not_run": "collect.collector='ray' cannot render"},
         ],
         "update_ms": {"state": 50.0, "pixels": 1000.0},
         "update_ms_threads": {"state": {"1": 50.0, "2": 40.0}},
@@ -55,6 +56,7 @@ def test_table_compares_with_single_and_marks_what_did_not_run():
     assert "| pixels ray x2 | 9.0 | 5.0 | 25.0 | not run |" in text
     assert "| state | 50 | 2.5 |" in text  # 12.5 s / (100 updates x 0.05 s)
     assert "| pixels | 1000 | not run |" in text
+    assert "| pixels ray x3 | not run: refused by the pipeline |" in text
     assert "| state | 50 | 40 | 1.25 |" in text
     assert text.startswith("CPU: CPU X, 2 cores")
 

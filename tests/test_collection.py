@@ -357,3 +357,13 @@ def test_total_episodes_must_fill_whole_batches():
     )
     with pytest.raises(ValueError, match=r"total_episodes \(5\) must be a multiple of"):
         dataclasses.replace(DEBUG, collect=collect)
+
+
+def test_ray_refuses_to_render_and_says_what_to_use():
+    pixels = dataclasses.replace(DEBUG.env, from_pixels=True)
+    collect = dataclasses.replace(DEBUG.collect, collector="ray", workers=2)
+    with pytest.raises(ValueError, match=r"cannot render .* Use --collector multisync"):
+        dataclasses.replace(DEBUG, env=pixels, collect=collect)
+    frames = dataclasses.replace(DEBUG.record, enabled=True, render_frames=True)
+    with pytest.raises(ValueError, match="EGL context"):
+        dataclasses.replace(DEBUG, record=frames, collect=collect)

@@ -201,6 +201,14 @@ class TrainConfig:
                 f"collect.episodes_per_iteration ({self.collect.episodes_per_iteration}): "
                 "batches hold whole sets of episodes."
             )
+        renders = self.env.from_pixels or (self.record.enabled and self.record.render_frames)
+        if self.collect.collector == "ray" and renders:
+            raise ValueError(
+                "collect.collector='ray' cannot render (pixel observations or recorded "
+                "frames): MuJoCo's EGL context is made current on a Ray actor's main thread "
+                "when its env is built, and Ray runs the collection on another thread. Use "
+                "--collector multisync or multiasync for pixels."
+            )
         if self.replay.sequence_length < 2:
             raise ValueError("replay.sequence_length must be at least 2.")
         if not 0 <= self.seed < MAX_SEED:
