@@ -270,9 +270,8 @@ def test_two_workers_train_checkpoint_and_resume(tmp_path, collector):
     ids = resumed.buffer.storage[:].get(TRAJ_KEY)
     changes = int((ids[1:] != ids[:-1]).sum()) + 1
     assert changes == 3 * per_batch == len(set(ids.tolist()))  # unique over the run
-    assert json.loads((run / "state.json").read_text())["worker_episodes"] == {
-        k: v for k, v in resumed.state.worker_episodes.items()
-    }
+    saved = json.loads((run / "state.json").read_text())["worker_episodes"]
+    assert saved == resumed.state.worker_episodes
 
 
 def _next_beliefs(model, batch: TensorDict) -> torch.Tensor:

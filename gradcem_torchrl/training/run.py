@@ -14,7 +14,6 @@ from uuid import uuid4
 
 import torch
 from torchrl.collectors import BaseCollector
-from torchrl.envs import EnvBase
 from tqdm import tqdm
 
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo, episode_path
@@ -78,16 +77,9 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         eval_env = builders.build_env(
             config.env, agent.policy, seed=config.seed + 10_000, recorder=evaluations, render=render
         )
-        envs = env_makers(
-            dataclasses.replace(config, record=record),
-            agent.policy,
-            seed=config.seed + state.episodes,
-            run=info,
-            recorder=episodes,
-            start_indices=state.worker_episodes,
-            render=render,
+        collector = _collector(
+            dataclasses.replace(config, record=record), agent, state, episodes, info
         )
-        collector = _collector(envs, agent, config, state)
         if isinstance(collector, BaseCollector):
             stack.callback(collector.shutdown)
         if resume:  # last: it restores the global RNG too
@@ -127,13 +119,23 @@ def _check_budget(state: TrainState, config: TrainConfig, run_dir: Path) -> None
 
 
 def _collector(
-    envs: list[Callable[[], EnvBase]], agent: Agent, config: TrainConfig, state: TrainState
+    config: TrainConfig, agent: Agent, state: TrainState, recorder: CollectorRecorder, info: RunInfo
 ) -> BaseCollector | list:
-    """The collector of the episodes left, or nothing to collect (``[]``) when the run only
-    owes the updates and evaluation of its last checkpoint."""
+    """The collector of the episodes left (``single``: recording through ``recorder``;
+    workers: each continuing its own episode files), or nothing to collect (``[]``) when the
+    run only owes the updates and evaluation of its last checkpoint."""
     left = config.collect.total_episodes - state.episodes
     if left == 0:
         return []
+    envs = env_makers(
+        config,
+        agent.policy,
+        seed=config.seed + state.episodes,
+        run=info,
+        recorder=recorder,
+        start_indices=state.worker_episodes,
+        render=config.record.enabled and config.record.render_frames,
+    )
     plan = CollectionPlan(
         episodes=left,
         random=max(config.collect.seed_episodes - state.episodes, 0),
