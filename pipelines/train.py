@@ -22,6 +22,7 @@ from pathlib import Path
 
 from gradcem_torchrl.envs import KNOWN_TASKS
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
+from gradcem_torchrl.precision import PRECISIONS
 from gradcem_torchrl.training import PRESETS, TrainConfig, train
 from gradcem_torchrl.training.config import COLLECTORS
 from gradcem_torchrl.training.offline import train_offline
@@ -46,6 +47,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--record-frames",
         action=argparse.BooleanOptionalAction,
         help="state-based runs: also render and log camera frames (to watch the episodes)",
+    )
+    parser.add_argument(
+        "--update-precision",
+        choices=PRECISIONS,
+        help="the world-model updates' compute dtype (optim.precision; bfloat16: autocast)",
     )
     add_collection_arguments(parser)
     parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
@@ -83,6 +89,9 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     if args.episodes is not None:
         collect_changes["total_episodes"] = args.episodes
     collect = dataclasses.replace(preset.collect, **collect_changes)
+    optim = preset.optim
+    if args.update_precision is not None:
+        optim = dataclasses.replace(optim, precision=args.update_precision)
     log = preset.log
     if args.tensorboard is not None:
         log = dataclasses.replace(log, tensorboard=args.tensorboard)
@@ -92,7 +101,7 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
         changes = {k: v for k, v in record.items() if v is not None}
         overrides["record"] = dataclasses.replace(preset.record, **changes)
     return dataclasses.replace(
-        preset, env=env, planner=planner, collect=collect, log=log, **overrides
+        preset, env=env, planner=planner, collect=collect, optim=optim, log=log, **overrides
     )
 
 

@@ -13,12 +13,13 @@ from typing import Any
 import torch
 from torchrl.data import Bounded, TensorSpec, Unbounded
 
+from gradcem_torchrl.precision import planning_dtype
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.loop import LoopSettings
 from gradcem_torchrl.world_model import PlaNetPolicy, PlaNetWorldModel, WorldModelConfig
 
-__all__ = ["Agent", "AgentSpec", "build_agent", "loop_settings"]
+__all__ = ["Agent", "AgentSpec", "build_agent", "loop_settings", "update_dtype"]
 
 
 @dataclass(frozen=True)
@@ -115,4 +116,14 @@ def loop_settings(config: TrainConfig) -> LoopSettings:
         log_every_updates=config.log.every_updates,
         eval_every_episodes=config.eval.every_episodes,
         checkpoint_every_episodes=config.checkpoint.every_episodes,
+        update_dtype=update_dtype(config),
     )
+
+
+def update_dtype(config: TrainConfig) -> torch.dtype:
+    """What ``config.optim.precision`` computes the updates in on the run's device: ``auto``
+    judges a pixel model (its convolutions) wide enough, a vector model by its layers."""
+    model = config.model
+    width = None if config.env.from_pixels else min(model.belief_size, model.hidden_size)
+    device = builders.resolve_device(config.device)
+    return planning_dtype(config.optim.precision, device, width=width)

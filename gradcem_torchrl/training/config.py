@@ -10,6 +10,7 @@ from typing import Any
 from gradcem_torchrl.envs import EnvConfig
 from gradcem_torchrl.logging import RecorderConfig
 from gradcem_torchrl.planners import PlannerConfig
+from gradcem_torchrl.precision import PRECISIONS, Precision
 from gradcem_torchrl.world_model import WorldModelConfig
 
 __all__ = [
@@ -118,6 +119,17 @@ class OptimConfig:
     """Gradient-norm clip."""
     updates_per_iteration: int = 100
     """Gradient updates after each collection round."""
+    precision: Precision = "float32"
+    """What the updates' forward pass computes in: ``float32``, ``bfloat16`` (under
+    ``torch.autocast``; weights, gradients and Adam's moments stay float32) or ``auto``
+    (bf16 where the device has bf16 matrix units and the model gains from them: pixel
+    models; vector models :data:`~gradcem_torchrl.precision.AUTO_MIN_WIDTH` wide)."""
+
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(
+                f"optim.precision must be one of {PRECISIONS}, got {self.precision!r}."
+            )
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -44,6 +45,9 @@ class LoopSettings:
     """Evaluation period (0: never)."""
     checkpoint_every_episodes: int = 0
     """Checkpoint period (0: only at the end)."""
+    update_dtype: torch.dtype = torch.float32
+    """What the loss's forward pass computes in: another dtype than float32 runs it under
+    ``torch.autocast`` (mixed precision; parameters and gradients stay float32)."""
 
 
 class Trainer:
@@ -127,7 +131,8 @@ class Trainer:
         for _ in range(count):
             batch = self.buffer.sample().reshape(self.settings.sequences, -1)  # [B, T]
             batch = batch.to(self.device)
-            losses = self.loss(batch)
+            with self._autocast():
+                losses = self.loss(batch)
             self.optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             params = [p for group in self.optimizer.param_groups for p in group["params"]]
@@ -143,6 +148,12 @@ class Trainer:
                 self.log({f"train/{k}": v for k, v in values.items()}, step=self.state.frames)
         if count > 0 and self.sync_weights is not None:
             self.sync_weights()
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        dtype = self.settings.update_dtype
+        if dtype == torch.float32:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=dtype)
 
     def store(self, batch: TensorDictBase, seconds: float) -> None:
         """Adds a collected batch to the buffer and logs its episodes."""
