@@ -20,7 +20,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from gradcem_torchrl.logging import (
     CollectorRecorder,
@@ -276,10 +276,12 @@ def _collect(
     step costs more than recording it on some machines (0.8 ms a call measured here).
     """
     torch.manual_seed(0)
-    env = SceneEnv(scene, max_steps=max(steps // 2, 1))  # two episodes per run
+    # Two episodes per run, in a transformed env as the pipelines' envs always are (their
+    # InitTracker among others): the per-step path costs the recording transform only.
+    env = TransformedEnv(SceneEnv(scene, max_steps=max(steps // 2, 1)), InitTracker())
     owned = None  # a per-step recorder, closed here at the end
     if per_step and recorder is not None:
-        env = TransformedEnv(env, RecordSteps(recorder))
+        env.append_transform(RecordSteps(recorder))
         recorder, owned = None, recorder
     batch = min(batch, steps)
     collector = Collector(

@@ -218,16 +218,30 @@ class StepLayout:
         entries = (tuple(keys), tuple(names), tuple(shapes), tuple(dtypes))
         return Stream(topic, role, *entries, schema, channels_first=channels_first)
 
-    def arrays(self, data: TensorDictBase) -> dict[Key, np.ndarray]:
+    def arrays(
+        self, data: TensorDictBase, next_data: TensorDictBase | None = None
+    ) -> dict[Key, np.ndarray]:
         """Numpy views (no copy, no mutation) of every logged entry, observations twice: at
-        the root and under ``"next"``."""
+        the root and under ``"next"``.
+
+        Args:
+            data (TensorDictBase): the steps, with their ``"next"`` entries.
+            next_data (TensorDictBase, optional): the ``"next"`` entries given apart (an
+                env transform's two tensordicts); ``data``'s own ``"next"`` is then unused.
+        """
         out = {}
         for stream in self.streams:
             for key in stream.keys:
-                out[key] = _numpy(data.get(key))
+                out[key] = _numpy(_get(data, next_data, key))
                 if stream.role == OBSERVATION:
-                    out[("next", *key)] = _numpy(data.get(("next", *key)))
+                    out[("next", *key)] = _numpy(_get(data, next_data, ("next", *key)))
         return out
+
+
+def _get(data: TensorDictBase, next_data: TensorDictBase | None, key: Key) -> torch.Tensor:
+    if next_data is not None and key[0] == "next":
+        return next_data.get(key[1:])
+    return data.get(key)
 
 
 def take(arrays: Mapping[Key, np.ndarray], index: int | slice | tuple) -> dict[Key, np.ndarray]:

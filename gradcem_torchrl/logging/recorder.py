@@ -26,6 +26,13 @@ def _segments(traj: np.ndarray, done: np.ndarray, valid: np.ndarray) -> list[tup
     return [(int(a), int(b)) for a, b in zip(starts, stops, strict=True) if valid[a]]
 
 
+def _merged(step: TensorDictBase, next_step: TensorDictBase) -> TensorDictBase:
+    """``step`` with ``next_step`` as its ``"next"`` (a new TensorDict; neither is modified)."""
+    merged = step.exclude("next")
+    merged.set("next", next_step)
+    return merged
+
+
 class CollectorRecorder(CloseOrAbort):
     """Writes the episodes of a collector's batches, one MCAP file each.
 
@@ -124,10 +131,17 @@ class CollectorRecorder(CloseOrAbort):
                     finished.append(self._close(int(traj[row, start])))
         return finished
 
-    def record_step(self, step: TensorDictBase) -> list[Path]:
+    def record_step(
+        self, step: TensorDictBase, next_step: TensorDictBase | None = None
+    ) -> list[Path]:
         """Writes one step of one environment (batch ``[]``): what :class:`RecordSteps`
         hands over at every ``env.step``. Same files as :meth:`record` of those steps, for
         a fraction of its per-call cost (no batch splitting, no reshaping).
+
+        Args:
+            step (TensorDictBase): the step, with its ``"next"`` entries.
+            next_step (TensorDictBase, optional): the ``"next"`` entries given apart (what
+                an env transform holds), saving the merge into ``step``.
 
         Returns:
             the file of the episode this step completed (``done``), or nothing.
@@ -139,15 +153,17 @@ class CollectorRecorder(CloseOrAbort):
                 f"record_step takes one step of one environment (batch []), got batch "
                 f"{tuple(step.batch_size)}: use record for batches"
             )
-        if self._layout is None or not self._open:
-            self._layout = StepLayout(self.config, step, batch_dims=0)
+        if self._layout is None or not self._open:  # an episode starts: merge once
+            whole = step if next_step is None else _merged(step, next_step)
+            self._layout = StepLayout(self.config, whole, batch_dims=0)
         traj = step.get(self.config.traj_key, None)
         traj_id = 0 if traj is None else int(traj.reshape(-1)[0])
-        arrays = {k: v[None] for k, v in self._layout.arrays(step).items()}  # [1, ...]
+        arrays = {k: v[None] for k, v in self._layout.arrays(step, next_step).items()}  # [1, ...]
         self._writer(traj_id).write_arrays(arrays, 1)
         done = arrays.get(as_tuple(self.config.done_key))  # logged, so already in numpy
         if done is None:
-            done = step.get(self.config.done_key, None)
+            whole = step if next_step is None else _merged(step, next_step)
+            done = whole.get(self.config.done_key, None)
         if done is not None and bool(done.any()):
             return [self._close(traj_id)]
         return []

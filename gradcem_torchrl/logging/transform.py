@@ -58,11 +58,11 @@ class RecordSteps(Transform):
             self.recorder.close()
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        step = tensordict.exclude("next")
-        step.set("next", next_tensordict)
-        if step.batch_dims == 0:
-            self.recorder.record_step(step)  # one environment: the fast path
+        if tensordict.batch_dims == 0:  # one environment: the fast path, nothing merged
+            self.recorder.record_step(tensordict, next_tensordict)
         else:
+            step = tensordict.exclude("next")
+            step.set("next", next_tensordict)
             self.recorder.record(step.unsqueeze(-1))  # [*batch, 1]: one step per row
         return next_tensordict
 

@@ -122,6 +122,13 @@ class EpisodeWriter(CloseOrAbort):
         self._steps = 0
         self._return = 0.0
         self._last_done: dict[str, bool] = {}
+        flags = ("terminated", "truncated", "done")
+        self._flag_keys = {
+            name: as_tuple(key)
+            for name in flags
+            if (key := getattr(self.config, f"{name}_key")) is not None
+        }
+        self._reward_key = as_tuple(self.config.reward_key)
         self._last_obs: dict[tuple, np.ndarray] = {}
         self._channel_ids: dict[str, int] = {}  # per file: a layout may serve several files
         self._closed = False
@@ -255,14 +262,12 @@ class EpisodeWriter(CloseOrAbort):
                 self._writer.add_message(self._channel_ids[stream.topic], now, data, now, 0)
 
     def _track(self, arrays: Mapping[tuple, np.ndarray], n: int) -> None:
-        config = self.config
         if n == 0:
             return
-        self._return += float(np.asarray(arrays[as_tuple(config.reward_key)][:n], np.float64).sum())
-        for name in ("terminated_key", "truncated_key", "done_key"):
-            key = getattr(config, name)
-            if key is not None and as_tuple(key) in arrays:
-                self._last_done[name[: -len("_key")]] = bool(arrays[as_tuple(key)][n - 1].any())
+        self._return += float(np.asarray(arrays[self._reward_key][:n], np.float64).sum())
+        for name, key in self._flag_keys.items():
+            if key in arrays:
+                self._last_done[name] = bool(arrays[key][n - 1].any())
 
     def close(self) -> Path:
         """Writes the ``episode_end`` metadata and the index, then renames ``.part`` away.
@@ -305,4 +310,10 @@ class EpisodeWriter(CloseOrAbort):
 
 
 def _equal(a: np.ndarray, b: np.ndarray) -> bool:
-    return a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind in "fc")
+    """Equal values (NaN equal to NaN). Compares the bytes first: one ``memcmp`` for the
+    usual case of a copy, where ``np.array_equal`` costs tens of µs per call."""
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return a.shape == b.shape and np.array_equal(a, b)
+    if a.tobytes() == b.tobytes():
+        return True
+    return np.array_equal(a, b, equal_nan=a.dtype.kind in "fc")

@@ -1,0 +1,77 @@
+"""Recording step by step (the pipelines' path, :class:`RecordSteps`) writes exactly what
+recording the same steps as a batch writes, and still refuses steps out of TorchRL's layout."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from test_mcap_logging import RUN, assert_bit_equal, make_steps
+from torchrl.envs import InitTracker, SerialEnv, TransformedEnv
+
+from gradcem_torchrl.benchmarks.mcap import SceneEnv
+from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RecordSteps, read_episode
+from gradcem_torchrl.logging.writer import _equal
+
+
+def _recorder(folder, **kwargs) -> CollectorRecorder:
+    config = RecorderConfig(folder=str(folder), observation_keys=("position",), **kwargs)
+    return CollectorRecorder(config, RUN)
+
+
+def test_a_step_with_its_next_given_apart_writes_what_a_batch_writes(tmp_path):
+    steps = make_steps(7)  # NaN, -0.0, inf, subnormals: only a bit-exact log keeps them
+    with _recorder(tmp_path / "batch") as batch:
+        batch.record(steps)
+    with _recorder(tmp_path / "merged") as merged:
+        for step in steps.unbind(0):
+            merged.record_step(step)
+    with _recorder(tmp_path / "apart", flush_every=2) as apart:
+        for step in steps.unbind(0):
+            closed = apart.record_step(step.exclude("next"), step.get("next"))
+    assert closed == apart.closed  # the done step closed the file
+    expected = read_episode(batch.closed[0])
+    assert_bit_equal(expected, steps.select(*expected.keys(True, True)))
+    for recorder in (merged, apart):
+        (path,) = recorder.closed
+        assert_bit_equal(read_episode(path), expected)
+
+
+def test_a_step_out_of_layout_is_refused_step_by_step(tmp_path):
+    steps = make_steps(4)
+    first, second = steps[0], steps[1].clone()
+    second["position"] = second["position"] + 1.0  # no longer ("next", "position") of step 0
+    with _recorder(tmp_path) as recorder:
+        recorder.record_step(first.exclude("next"), first.get("next"))
+        with pytest.raises(ValueError, match="TorchRL's layout"):
+            recorder.record_step(second.exclude("next"), second.get("next"))
+
+
+def test_equal_is_exact_with_nan_equal_to_nan():
+    nan = np.array([np.nan, 1.0, -0.0])
+    assert _equal(nan, nan.copy())
+    assert _equal(np.array([0.0]), np.array([-0.0]))  # equal values, other bits
+    assert not _equal(nan, np.array([np.nan, 1.0, 1e-300]))
+    assert not _equal(np.zeros(3), np.zeros(4))
+    assert not _equal(np.zeros((2, 2), np.uint8), np.ones((2, 2), np.uint8))
+    assert _equal(np.arange(3, dtype=np.int64), np.arange(3, dtype=np.int32))
+
+
+@pytest.mark.parametrize("envs", [1, 2])
+def test_record_steps_in_an_env_writes_what_its_rollout_holds(tmp_path, envs):
+    def make() -> SceneEnv:
+        return SceneEnv("tracking", max_steps=6)
+
+    base = make() if envs == 1 else SerialEnv(envs, make)
+    config = RecorderConfig(folder=str(tmp_path), observation_keys=("observation",))
+    with CollectorRecorder(config, RUN) as recorder:
+        env = TransformedEnv(base, InitTracker())
+        env.append_transform(RecordSteps(recorder))
+        torch.manual_seed(0)
+        rollout = env.rollout(6, break_when_any_done=False)  # [*envs, 6]: one episode each
+    assert len(recorder.closed) == envs
+    rows = rollout.reshape(-1, 6)
+    for row, path in zip(rows.unbind(0), sorted(recorder.closed), strict=True):
+        logged = read_episode(path)
+        assert_bit_equal(logged, row.select(*logged.keys(True, True)))
+    env.close()
