@@ -115,7 +115,8 @@ def test_auto_picks_bf16_for_pixel_models_on_fast_bf16_hardware(monkeypatch):
     pixels, state = PRESETS["pixels-cpu"], PRESETS["cpu"]
 
     def with_precision(config, precision):
-        return dataclasses.replace(config, optim=dataclasses.replace(config.optim, precision=precision))
+        optim = dataclasses.replace(config.optim, precision=precision)
+        return dataclasses.replace(config, optim=optim)
 
     monkeypatch.setattr(precision_module, "_cpu_flags", lambda: frozenset({"amx_bf16"}))
     assert update_dtype(with_precision(pixels, "auto")) == torch.bfloat16
