@@ -224,6 +224,15 @@ def summarise(latency: list | None, quality: dict | None, info: dict[str, Any]) 
     if latency:
         lines += ["### Latency: ms per planning call (ratio to TorchRL CEM, same rounds)", ""]
         lines += [report.latency_table(latency), ""]
+        if any(row.get("plan_return") is not None for row in latency):
+            lines += [
+                "### Plan quality: the planned sequence's model return (float32 scoring)",
+                "Mean ± s.e. over every call from the same start (warm-up included); the",
+                "planners warm-start from their previous plan, as they do in an episode.",
+                "",
+                report.plan_return_table(latency),
+                "",
+            ]
         if any(row["peak_mb"] is not None for row in latency):
             lines += ["### Peak memory per call (MB)", f"Method: {info['memory_method']}.", ""]
             lines += [report.memory_table(latency), ""]

@@ -21,13 +21,16 @@ from gradcem_torchrl.benchmarks import (
     matched_budgets,
     measure_case,
     peak_memory_bytes,
+    plan_returns,
     planner_spec,
     profile_call,
+    random_start,
     time_interleaved,
     time_to_target,
 )
 from gradcem_torchrl.planners import (
     ActionAscent,
+    PlannerConfig,
     SearchConfig,
     compiled_rollout,
     env_objective,
@@ -220,8 +223,8 @@ def test_latency_case_measures_every_planner_against_torchrl_cem(one_thread, mon
     # Our CEM's calls take 40 ms more than they would: the timing must see exactly that.
     planning_call = latency._planning_call
 
-    def slowed(planner, start):
-        call = planning_call(planner, start)
+    def slowed(planner, start, plans):
+        call = planning_call(planner, start, plans)
         if not isinstance(planner, CEMPlanner):
             return call
         return lambda: (time.sleep(0.04), call())[1]
@@ -245,6 +248,23 @@ def test_latency_case_measures_every_planner_against_torchrl_cem(one_thread, mon
     assert all(row["ms"] > 0 and row["peak_mb"] >= 0 and len(row["ms_all"]) == 3 for row in rows)
     assert baseline["matmul_ratio"] == pytest.approx(baseline["matmul_ms"] / baseline["ms"])
     assert all(row["matmul_ms"] > 0 for row in rows)
+    ours = [by_name[name] for name in ("gradcem", "cem", "grad")]
+    assert all(row["plan_return"] is not None and row["plan_return_se"] >= 0 for row in ours)
+    assert baseline["plan_return"] is None and by_name["torchrl_mppi"]["plan_return"] is None
+
+
+def test_plan_returns_score_the_plans_in_float32_from_the_start():
+    env = latent_planning_env(2, TINY, seed=0)
+    start = random_start(env, 2, seed=0)
+    generator = torch.Generator().manual_seed(0)
+    plans = [torch.rand(2, 5, 2, generator=generator) * 2 - 1 for _ in range(3)]  # [B, H, A]
+    found = plan_returns(env, start, [plan.to(torch.bfloat16) for plan in plans])
+    bf16_plans = torch.stack([plan.to(torch.bfloat16).float() for plan in plans], -3)
+    with torch.no_grad():
+        expected = env.rollout_returns(start, bf16_plans)  # [B, calls]
+    assert found["plan_return"] == pytest.approx(float(expected.mean()), rel=1e-5)
+    assert found["plan_return_se"] == pytest.approx(float(expected.std() / 6**0.5), rel=1e-4)
+    assert plan_returns(env, start, []) == {"plan_return": None, "plan_return_se": None}
 
 
 def test_quality_analysis():
@@ -316,11 +336,15 @@ def test_planner_specs_name_variants_and_refuse_bad_ones():
     )
     assert planner_spec("cem+cudagraphs").compile_mode == "reduce-overhead"
     assert planner_spec("cem").rank == "rescore" and not planner_spec("cem").compile
+    assert planner_spec("gradcem+gradtop", top_k=7).grad_top == 7
+    assert planner_spec("gradcem+gradtop").grad_top == PlannerConfig().top_k
+    assert planner_spec("gradcem").grad_top is None
     for bad, message in [
         ("cem+fast", "Unknown planner variant 'fast'"),
         ("ilqr", "Unknown planner 'ilqr'"),
         ("torchrl_cem+compile", "TorchRL's planners have no variants"),
         ("cem+stale", "only Grad+CEM ranks"),
+        ("grad+gradtop", "only Grad+CEM refits to elites"),
     ]:
         with pytest.raises(ValueError, match=re.escape(message)):
             planner_spec(bad)

@@ -8,6 +8,7 @@ from gradcem_torchrl.benchmarks.latency import (
     grid,
     latent_planning_env,
     measure_case,
+    plan_returns,
     planner_config,
     random_start,
 )
@@ -44,6 +45,7 @@ __all__ = [
     "observed_latents",
     "pareto_front",
     "peak_memory_bytes",
+    "plan_returns",
     "planner_config",
     "planner_spec",
     "profile_call",

@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
 from torchrl.data import Bounded
 from torchrl.modules.planners import MPCPlannerBase
 
@@ -175,7 +176,8 @@ def measure_case(
     env = latent_planning_env(case.action_dim, size, device=device, seed=seed)
     start = random_start(env, case.batch, seed=seed)
     built = {spec: _planner(planner_config(spec, case), env) for spec in planners}
-    calls = {spec: _planning_call(planner, start) for spec, planner in built.items()}
+    plans: dict[str, list[Tensor]] = {spec: [] for spec in planners}
+    calls = {spec: _planning_call(planner, start, plans[spec]) for spec, planner in built.items()}
     seconds = time_interleaved(calls, repeats=repeats, warmup=warmup, device=device)
     profiles = {spec: profile_call(call, device) for spec, call in calls.items()} if memory else {}
     base = median_ms(seconds[BASELINE]) if BASELINE in seconds else None
@@ -191,9 +193,27 @@ def measure_case(
                 "ms_all": [1000.0 * s for s in seconds[spec]],
                 "ratio": ms / base if base else None,
                 **_profiled(profiles.get(spec), base),
+                **plan_returns(env, start, plans[spec]),
             }
         )
     return rows
+
+
+def plan_returns(
+    env: LatentImaginationEnv, start: TensorDictBase, plans: Sequence[Tensor]
+) -> dict[str, float | None]:
+    """The mean and standard error over calls of the planned sequences' returns, scored by
+    ``env``'s model in float32 (whatever precision planned them): the quality side of a
+    latency row. ``None`` for planners that expose no plan (TorchRL's)."""
+    if not plans:
+        return {"plan_return": None, "plan_return_se": None}
+    with torch.no_grad():
+        sequences = torch.stack(list(plans), -3).to(torch.float32)  # [*batch, calls, H, A]
+        returns = env.model.imagine_returns(
+            start.get("state"), start.get("belief"), sequences, sample=False
+        ).flatten()  # one per (batch entry, call)
+    se = returns.std() / len(returns) ** 0.5 if len(returns) > 1 else torch.tensor(float("nan"))
+    return {"plan_return": float(returns.mean()), "plan_return_se": float(se)}
 
 
 def _profiled(found: dict[str, Any] | None, base: float | None) -> dict[str, Any]:
@@ -214,9 +234,17 @@ def _planner(config: PlannerConfig, env: LatentImaginationEnv) -> MPCPlannerBase
     return make_planner(config, env)
 
 
-def _planning_call(planner: MPCPlannerBase, start: TensorDictBase) -> Callable[[], Any]:
+def _planning_call(
+    planner: MPCPlannerBase, start: TensorDictBase, plans: list[Tensor]
+) -> Callable[[], Any]:
+    """One planning call from ``start``; our planners' plans are appended to ``plans``."""
+
     def call() -> Any:
         with torch.no_grad():  # as inside a collector
-            return planner(start.clone())
+            out = planner(start.clone())
+        plan = getattr(planner, "last_plan", None)
+        if plan is not None:
+            plans.append(plan["action_sequence"])
+        return out
 
     return call

@@ -15,6 +15,7 @@ __all__ = [
     "matched_table",
     "matmul_table",
     "memory_table",
+    "plan_return_table",
     "plot_latency",
     "plot_quality",
     "quality_table",
@@ -66,6 +67,25 @@ def matmul_table(rows: Sequence[Mapping[str, Any]]) -> str:
         | 10 | 12 | 1 | 1 | 3.0 (0.40×) |
     """
     return _case_table(rows, _matmul_cell)
+
+
+def plan_return_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The planned sequences' model return (float32, mean ± s.e. over the timed calls) per
+    case and planner; ``–`` for planners that expose no plan.
+
+    Examples:
+        >>> rows = [dict(candidates=10, horizon=12, action_dim=1, batch=1, planner="cem",
+        ...              plan_return=1.25, plan_return_se=0.05)]
+        >>> print(plan_return_table(rows).splitlines()[2])
+        | 10 | 12 | 1 | 1 | 1.250 ± 0.050 |
+    """
+    return _case_table(rows, _plan_return_cell)
+
+
+def _plan_return_cell(row: Mapping[str, Any]) -> str:
+    if row.get("plan_return") is None:
+        return "–"
+    return f"{row['plan_return']:.3f} ± {row['plan_return_se']:.3f}"
 
 
 def _latency_cell(row: Mapping[str, Any]) -> str:

@@ -14,12 +14,14 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "compile": {"compile": True},
     "cudagraphs": {"compile": True, "compile_mode": "reduce-overhead"},
     "stale": {"rank": "stale"},
+    "gradtop": {},  # grad_top = the budget's top_k, set in planner_spec
 }
 """What each variant changes in the :class:`~gradcem_torchrl.planners.PlannerConfig`:
 ``bf16`` imagines in bfloat16 (a learned model only), ``compile`` scores through
 :func:`torch.compile`, ``cudagraphs`` adds CUDA graphs, and
 ``stale`` ranks Grad+CEM's candidates by their returns before the gradient step (the
-authors' code) instead of rescoring them."""
+authors' code) instead of rescoring them, and ``gradtop`` scores all G first and takes
+Grad+CEM's gradient steps on the best K only (``grad_top = top_k``)."""
 
 
 def planner_spec(spec: str, **budget: Any) -> PlannerConfig:
@@ -29,6 +31,8 @@ def planner_spec(spec: str, **budget: Any) -> PlannerConfig:
         >>> config = planner_spec("gradcem+stale+compile", num_candidates=100, top_k=10)
         >>> config.name, config.rank, config.compile, config.num_candidates
         ('gradcem', 'stale', True, 100)
+        >>> planner_spec("gradcem+gradtop", num_candidates=100, top_k=10).grad_top
+        10
     """
     name, *variants = spec.split("+")
     if name not in PLANNER_NAMES:
@@ -44,7 +48,11 @@ def planner_spec(spec: str, **budget: Any) -> PlannerConfig:
         raise ValueError(f"{spec!r}: TorchRL's planners have no variants.")
     if "stale" in variants and name != "gradcem":
         raise ValueError(f"{spec!r}: only Grad+CEM ranks, so only it has a stale variant.")
+    if "gradtop" in variants and name != "gradcem":
+        raise ValueError(f"{spec!r}: only Grad+CEM refits to elites, so only it has gradtop.")
     overrides: dict[str, Any] = {}
     for variant in variants:
         overrides.update(VARIANTS[variant])
+    if "gradtop" in variants:
+        overrides["grad_top"] = budget.get("top_k", PlannerConfig().top_k)
     return dataclasses.replace(PlannerConfig(name=name), **budget, **overrides)  # type: ignore[arg-type]
