@@ -172,15 +172,7 @@ def _free_name(path: Path, suffix: str) -> Path:
 
 def read_log(run_dir: Path, name: str) -> list[tuple[int, float]]:
     """``(env step, value)`` rows of the run's CSV log ``name`` (e.g. ``eval/return_mean``)."""
-    path = RunFolder(run_dir).logs / "scalars" / f"{name}.csv"
-    if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        if line.strip():
-            step, value = line.split(",")
-            rows.append((int(float(step)), float(value)))
-    return rows
+    return RunFolder(run_dir).scalars(name)
 
 
 def _at(rows: list[tuple[int, float]], step: int) -> float:

@@ -48,6 +48,19 @@ class RunFolder:
         """The counters at the end of the last session."""
         return self.root / "state.json"
 
+    def scalars(self, name: str) -> list[tuple[int, float]]:
+        """``(env step, value)`` rows of the CSV log ``name`` (e.g. ``eval/return_mean``),
+        empty when the run never logged it."""
+        path = self.logs / "scalars" / f"{name}.csv"
+        if not path.exists():
+            return []
+        rows = []
+        for line in path.read_text().splitlines():
+            if line.strip():
+                step, value = line.split(",")
+                rows.append((int(float(step)), float(value)))
+        return rows
+
     def holds_a_run(self) -> bool:
         """Checkpoints or logs of a run are here (a fresh run would mix with them). A folder
         whose run died before writing either does not count: training there is safe."""

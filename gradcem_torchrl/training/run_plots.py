@@ -1,0 +1,124 @@
+"""Learning curves of training runs, read from their CSV logs: figures and tables.
+
+A run folder's ``logs/scalars`` hold what :func:`~gradcem_torchrl.training.train` logged at
+env steps: the evaluation returns, each collected episode's return and the losses. This
+module reads them back (:func:`read_run_curves`) and draws one figure for several runs
+(:func:`plot_runs`), e.g. two precisions of one preset.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from matplotlib.figure import Figure
+
+from gradcem_torchrl.training.layout import RunFolder
+
+__all__ = ["RunCurves", "curves_table", "plot_runs", "read_run_curves", "write_curve_csvs"]
+
+Rows = list[tuple[int, float]]
+
+
+@dataclass(frozen=True)
+class RunCurves:
+    """One run's logged curves, each ``(env step, value)`` rows in logging order."""
+
+    eval_return: Rows
+    """Mean deterministic evaluation return."""
+    collect_return: Rows
+    """Each collected episode's return."""
+    loss: Rows
+    """The world-model loss, every ``log.every_updates`` updates."""
+
+
+def read_run_curves(run_dir: Path) -> RunCurves:
+    """The curves of the run in ``run_dir``.
+
+    Raises:
+        FileNotFoundError: ``run_dir`` holds no training logs (not a run folder, or a run
+            that died before logging).
+    """
+    folder = RunFolder(Path(run_dir))
+    curves = RunCurves(
+        eval_return=folder.scalars("eval/return_mean"),
+        collect_return=folder.scalars("collect/episode_return"),
+        loss=folder.scalars("train/loss"),
+    )
+    if not (curves.eval_return or curves.collect_return):
+        raise FileNotFoundError(
+            f"{run_dir} holds no training logs ({folder.logs / 'scalars'} has no evaluation "
+            "or collection returns): pass a run folder of pipelines.train."
+        )
+    return curves
+
+
+def plot_runs(runs: Mapping[str, RunCurves], path: Path, *, title: str = "") -> Path:
+    """Evaluation returns (markers) over collected ones (faint), and the loss, against env
+    steps: one colour per run. Returns ``path``."""
+    figure = Figure(figsize=(11, 4), layout="constrained")
+    returns, loss = figure.subplots(1, 2)
+    for index, (label, curves) in enumerate(runs.items()):
+        colour = f"C{index}"
+        if curves.collect_return:
+            steps, values = zip(*curves.collect_return, strict=True)
+            returns.plot(steps, values, color=colour, alpha=0.3, linewidth=1)
+        if curves.eval_return:
+            steps, values = zip(*curves.eval_return, strict=True)
+            returns.plot(steps, values, color=colour, marker="o", label=f"{label}: evaluation")
+        if curves.loss:
+            steps, values = zip(*curves.loss, strict=True)
+            loss.plot(steps, values, color=colour, label=label)
+    returns.set_xlabel("Env steps")
+    returns.set_ylabel("Return (faint: collected episodes)")
+    returns.grid(alpha=0.3)
+    returns.legend(fontsize="small")
+    loss.set_xlabel("Env steps")
+    loss.set_ylabel("World-model loss")
+    loss.set_yscale("log")
+    loss.grid(alpha=0.3)
+    loss.legend(fontsize="small")
+    if title:
+        figure.suptitle(title)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    return path
+
+
+def curves_table(runs: Mapping[str, RunCurves]) -> str:
+    """A markdown table of the evaluation returns: one row per evaluation's env steps, one
+    column per run (``–`` where a run has no evaluation there).
+
+    Examples:
+        >>> a = RunCurves([(100, 10.0), (200, 30.5)], [], [])
+        >>> print(curves_table({"a": a, "b": RunCurves([(100, 12.0)], [], [])}))
+        | env steps | a | b |
+        |---|---|---|
+        | 100 | 10.0 | 12.0 |
+        | 200 | 30.5 | – |
+    """
+    steps = sorted({step for curves in runs.values() for step, _ in curves.eval_return})
+    lines = ["| env steps | " + " | ".join(runs) + " |", "|---|" + "---|" * len(runs)]
+    for step in steps:
+        cells = []
+        for curves in runs.values():
+            found = dict(curves.eval_return).get(step, math.nan)
+            cells.append("–" if math.isnan(found) else f"{found:.1f}")
+        lines.append(f"| {step} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_curve_csvs(curves: RunCurves, folder: Path) -> list[Path]:
+    """``eval_return.csv`` and ``collect_return.csv`` (``env_steps,return``) in ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, rows in (
+        ("eval_return", curves.eval_return),
+        ("collect_return", curves.collect_return),
+    ):
+        path = folder / f"{name}.csv"
+        path.write_text("env_steps,return\n" + "".join(f"{s},{v}\n" for s, v in rows))
+        written.append(path)
+    return written

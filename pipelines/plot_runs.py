@@ -1,0 +1,60 @@
+"""Learning curves of training runs from their CSV logs: one figure, one table.
+
+    python -m pipelines.plot_runs runs/cpu --out runs/cpu/curves.png
+    python -m pipelines.plot_runs runs/pixels-cpu-float32 runs/pixels-cpu-bfloat16 \\
+        --labels float32 bfloat16 --title "pixels-cpu" --out docs/figures/pixels-cpu.png \\
+        --csv docs/results/pixels-cpu
+
+Plots the evaluation returns (and, faint, each collected episode's) and the world-model
+loss against env steps, one colour per run, and prints the evaluation returns as a markdown
+table. ``--csv DIR`` also writes each run's ``eval_return.csv`` and ``collect_return.csv``
+to ``DIR/<label>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from gradcem_torchrl.training.run_plots import (
+    curves_table,
+    plot_runs,
+    read_run_curves,
+    write_curve_csvs,
+)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", type=Path, nargs="+", help="run folders of pipelines.train")
+    parser.add_argument("--labels", nargs="+", help="one per run (default: the folder names)")
+    parser.add_argument("--out", type=Path, required=True, help="the figure (.png)")
+    parser.add_argument("--title", default="")
+    parser.add_argument("--csv", type=Path, help="also write each run's curves here")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> str:
+    args = parse_args(argv)
+    labels = args.labels or [run.name for run in args.runs]
+    if len(labels) != len(args.runs):
+        raise SystemExit(
+            f"plot_runs: error: {len(labels)} labels for {len(args.runs)} runs: give one each."
+        )
+    try:
+        runs = {label: read_run_curves(run) for label, run in zip(labels, args.runs, strict=True)}
+    except FileNotFoundError as error:
+        raise SystemExit(f"plot_runs: error: {error}") from None
+    plot_runs(runs, args.out, title=args.title)
+    if args.csv is not None:
+        for label, curves in runs.items():
+            write_curve_csvs(curves, args.csv / label)
+    table = curves_table(runs)
+    print(table)
+    print(f"figure: {args.out}")
+    return table
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

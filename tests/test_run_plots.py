@@ -1,0 +1,48 @@
+"""Learning curves read back from a real run's logs, plotted, tabled and written as CSV."""
+
+from __future__ import annotations
+
+import pytest
+
+from gradcem_torchrl.training.layout import RunFolder
+from gradcem_torchrl.training.run_plots import read_run_curves
+from pipelines import plot_runs
+from pipelines import train as train_cli
+
+
+@pytest.fixture(scope="module")
+def debug_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("plots") / "run"
+    train_cli.main(["--preset", "debug", "--run-dir", str(run), "--no-tensorboard"])
+    return run
+
+
+def test_curves_are_what_the_run_logged(debug_run):
+    curves = read_run_curves(debug_run)
+    scalars = RunFolder(debug_run).logs / "scalars"
+    eval_lines = (scalars / "eval" / "return_mean.csv").read_text().split()
+    assert [f"{s},{v}" for s, v in curves.eval_return] == [
+        f"{int(float(line.split(',')[0]))},{float(line.split(',')[1])}" for line in eval_lines
+    ]
+    assert [s for s, _ in curves.eval_return] == [40, 80]  # the debug preset's schedule
+    assert len(curves.collect_return) == 4 and len(curves.loss) == 9
+
+
+def test_the_pipeline_plots_tables_and_writes_csvs(debug_run, tmp_path, capsys):
+    out = tmp_path / "fig" / "curves.png"
+    runs, csv = [str(debug_run), str(debug_run)], str(tmp_path / "csv")
+    table = plot_runs.main([*runs, "--labels", "a", "b", "--out", str(out), "--csv", csv])
+    assert out.stat().st_size > 10_000  # a drawn figure
+    first = read_run_curves(debug_run).eval_return[0][1]
+    assert table.splitlines()[2] == f"| 40 | {first:.1f} | {first:.1f} |"
+    assert "figure:" in capsys.readouterr().out
+    lines = (tmp_path / "csv" / "b" / "eval_return.csv").read_text().splitlines()
+    assert lines[0] == "env_steps,return" and len(lines) == 3
+    assert len((tmp_path / "csv" / "a" / "collect_return.csv").read_text().splitlines()) == 5
+
+
+def test_a_folder_without_logs_and_mismatched_labels_are_named(debug_run, tmp_path):
+    with pytest.raises(SystemExit, match="holds no training logs"):
+        plot_runs.main([str(tmp_path), "--out", str(tmp_path / "x.png")])
+    with pytest.raises(SystemExit, match="1 labels for 2 runs"):
+        plot_runs.main([str(debug_run), str(debug_run), "--labels", "a", "--out", "x.png"])
