@@ -13,7 +13,8 @@
 #
 # `run` writes runs/gpu/ (or $OUT/gpu/ under the device tool), one step after another;
 # a failing step is reported (steps.tsv: name, exit status, seconds) and the next runs:
-#   1. placement: the debug preset trained on CUDA, resumed, evaluated (Pendulum);
+#   1. placement: the debug preset trained on CUDA (also with bf16 autocast updates),
+#      resumed, evaluated (Pendulum);
 #   2. the shipped checkpoint evaluated on CUDA with both planners (needs dm_control);
 #   3. the latency grid at PlaNet's budget in eager mode, then the compiled paths.
 # Target on an H100 at G=1000, T=10, H=12: CEM <= 5 ms and Grad+CEM <= 15 ms per call.
@@ -54,6 +55,8 @@ run() {
     step train-debug python3 -m pipelines.train "${debug[@]}" --run-dir "$out/debug"
     step resume-debug python3 -m pipelines.train "${debug[@]}" --run-dir "$out/debug" \
         --resume --episodes 6
+    step train-debug-bf16 python3 -m pipelines.train "${debug[@]}" --run-dir "$out/debug-bf16" \
+        --update-precision bfloat16
     step evaluate-debug python3 -m pipelines.evaluate "$out/debug" --device cuda \
         --episodes 1 --json "$out/debug-eval.json"
     if python3 -c "import dm_control" 2> /dev/null; then
@@ -66,7 +69,8 @@ run() {
         printf 'demo\tskipped: no dm_control in the image\t0\n' | tee -a "$out/steps.tsv"
     fi
     step latency python3 -m pipelines.bench_planners --preset planet --device cuda \
-        --what latency --planners gradcem gradcem+stale cem grad torchrl_cem torchrl_mppi \
+        --what latency --planners gradcem gradcem+stale gradcem+bf16 gradcem+bf16+stale \
+        gradcem+bf16+gradtop cem cem+bf16 grad torchrl_cem torchrl_mppi \
         --out "$out/latency"
     step latency-compile python3 -m pipelines.bench_planners --preset planet --device cuda \
         --what latency --out "$out/latency-compile" --num-candidates 1000 --horizons 12 \
