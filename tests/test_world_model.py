@@ -280,3 +280,29 @@ def test_planet_loss_sums_a_pixel_error_over_channels_height_and_width(monkeypat
     monkeypatch.setattr(model, "observe", lambda batch: observed)
     losses = PlaNetLoss(model)(TensorDict({}, [1, 2]))
     assert float(losses["loss_reconstruction"]) == pytest.approx((4.0 + 2.0) / 2)
+
+
+def test_the_state_dict_holds_each_tensor_once_and_old_ones_with_aliases_load():
+    model = vector_model()
+    state = model.state_dict()
+    assert len({value.data_ptr() for value in state.values()}) == len(state)
+    assert not any(key.startswith("sequence_model.") for key in state)
+    assert len(state) == len(list(model.parameters())) + len(list(model.buffers()))
+    written_before = dict(state)  # what checkpoints held before: every tensor under both names
+    for alias, key in model._aliases.items():
+        written_before[alias] = state[key].clone()
+    assert len(written_before) == 2 * len(state)
+    batch = sequences(2, 5)
+
+    def reconstruct(m: PlaNetWorldModel) -> torch.Tensor:
+        torch.manual_seed(5)  # the posterior's samples
+        return m.observe(batch)["next", "reco_observation"]
+
+    expected = reconstruct(model)
+    for saved in (state, written_before):
+        torch.manual_seed(3)  # other initial weights
+        loaded = PlaNetWorldModel(model.config)
+        loaded.load_state_dict(saved)  # strict
+        # The sequence model (what observe runs) reads the loaded weights.
+        torch.testing.assert_close(reconstruct(loaded), expected)
+        assert not torch.equal(reconstruct(PlaNetWorldModel(model.config)), expected)

@@ -85,6 +85,11 @@ class PlaNetWorldModel(nn.Module):
         self.decoder = make_decoder(config)
         self.reward_head = LatentHead(config, 1)
         self.sequence_model = self._sequence_model()
+        # The sequence model wraps the modules above: its state-dict entries are the same
+        # tensors under other names. Saved once (half the checkpoint), filled in on load.
+        self._aliases = _alias_keys(self)
+        self.register_state_dict_post_hook(_drop_aliases)
+        self.register_load_state_dict_pre_hook(_restore_aliases)
 
     def _sequence_model(self) -> WorldModelWrapper:
         obs = self.config.observation_key
@@ -197,3 +202,27 @@ class PlaNetWorldModel(nn.Module):
             state = mean + torch.randn_like(std) * std
             total = total + self.reward(state, belief).squeeze(-1)
         return total
+
+
+def _alias_keys(module: nn.Module) -> dict[str, str]:
+    """State-dict keys whose tensor an earlier key holds already: alias → that key."""
+    first: dict[int, str] = {}
+    aliases = {}
+    for key, value in module.state_dict(keep_vars=True).items():
+        owner = first.setdefault(id(value), key)
+        if owner != key:
+            aliases[key] = owner
+    return aliases
+
+
+def _drop_aliases(module: PlaNetWorldModel, state: dict, prefix: str, metadata: dict) -> None:
+    for alias in module._aliases:
+        state.pop(prefix + alias, None)
+
+
+def _restore_aliases(module: PlaNetWorldModel, state: dict, prefix: str, *_: object) -> None:
+    """Fills the aliases in from the keys they share (checkpoints written before aliases
+    were dropped hold both, identical)."""
+    for alias, key in module._aliases.items():
+        if prefix + alias not in state and prefix + key in state:
+            state[prefix + alias] = state[prefix + key]
