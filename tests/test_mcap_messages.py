@@ -32,7 +32,7 @@ from gradcem_torchrl.logging import (
     read_episode_log,
     read_episodes,
 )
-from gradcem_torchrl.logging.reader import iter_episode_logs
+from gradcem_torchrl.logging.folder import iter_episode_logs
 from gradcem_torchrl.logging.scan import MAGIC, scan_file
 
 CHUNK, DATA_END, FOOTER, ATTACHMENT, CHANNEL = 0x06, 0x0F, 0x02, 0x09, 0x04

@@ -32,7 +32,8 @@ from gradcem_torchrl.logging import (
     read_episode_log,
     read_episodes,
 )
-from gradcem_torchrl.logging.reader import TopicInfo, iter_episode_logs, list_episode_files
+from gradcem_torchrl.logging.folder import iter_episode_logs, list_episode_files
+from gradcem_torchrl.logging.reader import TopicInfo
 from gradcem_torchrl.logging.schemas import TENSOR, RawImage, Tensor
 
 RUN = RunInfo("run-r", env="drift", planner="cem")

@@ -69,7 +69,11 @@ GROUPS: dict[str, Group] = {
         ("tests/test_world_model.py", "tests/test_planners.py", "tests/test_bench_planners.py"),
     ),
     "mcap": Group(
-        ("gradcem_torchrl/logging/reader.py", "gradcem_torchrl/logging/scan.py"),
+        (
+            "gradcem_torchrl/logging/reader.py",
+            "gradcem_torchrl/logging/folder.py",  # split from reader.py after the last run
+            "gradcem_torchrl/logging/scan.py",
+        ),
         (
             "tests/test_mcap_logging.py",
             "tests/test_mcap_fuzz.py",

@@ -18,8 +18,8 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from gradcem_torchrl.logging.errors import EpisodeFormatError
+from gradcem_torchrl.logging.folder import iter_episode_logs, list_episode_files
 from gradcem_torchrl.logging.layout import as_tuple
-from gradcem_torchrl.logging.reader import iter_episode_logs, list_episode_files
 from gradcem_torchrl.logging.summary import summarize
 
 __all__ = ["MANIFEST", "convert_to_buffer", "episodes_to_replay_buffer", "load_replay_buffer"]

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import json
 import warnings
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import NestedKey, TensorDict
-from tqdm import tqdm
+from tensordict import TensorDict
 
 from gradcem_torchrl.logging.config import RecorderConfig, from_json, to_json
 from gradcem_torchrl.logging.errors import (
@@ -32,19 +30,11 @@ from gradcem_torchrl.logging.schemas import (
 from gradcem_torchrl.logging.schemas import RawImage as RawImageMessage
 from gradcem_torchrl.logging.schemas import Tensor as TensorMessage
 from gradcem_torchrl.logging.schemas import TensorMap as TensorMapMessage
-from gradcem_torchrl.logging.writer import FORMAT, PART_SUFFIX
+from gradcem_torchrl.logging.writer import FORMAT
 
 _SCHEMAS = (RAW_IMAGE, TENSOR, TENSOR_MAP)
 
-__all__ = [
-    "EpisodeLog",
-    "TopicInfo",
-    "list_episode_files",
-    "log_from_scan",
-    "read_episode",
-    "read_episode_log",
-    "read_episodes",
-]
+__all__ = ["EpisodeLog", "TopicInfo", "log_from_scan", "read_episode", "read_episode_log"]
 
 
 @dataclass(frozen=True)
@@ -324,94 +314,3 @@ def read_episode(path: str | Path, **kwargs: Any) -> TensorDict:
         True
     """
     return read_episode_log(path, **kwargs).data
-
-
-def list_episode_files(path: str | Path, *, include_partial: bool = False) -> list[Path]:
-    """The episode files of a file or folder (searched recursively), in run/episode order.
-
-    Args:
-        path (str or Path): a file, or a folder of runs or of episodes.
-        include_partial (bool): also list ``.mcap.part`` files (crashed or aborted episodes).
-
-    Examples:
-        >>> import tempfile
-        >>> with tempfile.TemporaryDirectory() as tmp:
-        ...     list_episode_files(tmp)
-        []
-    """
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file or folder")
-    if path.is_file():
-        return [path]
-    patterns = ["*.mcap", f"*.mcap{PART_SUFFIX}"] if include_partial else ["*.mcap"]
-    return sorted({p for pattern in patterns for p in path.rglob(pattern) if p.is_file()})
-
-
-def iter_episode_logs(
-    path: str | Path, *, include_partial: bool = False, progress: bool = False, **kwargs: Any
-) -> Iterator[EpisodeLog]:
-    """Reads the episodes of a file or folder one by one (see :func:`read_episode_log`).
-
-    Examples:
-        >>> import tempfile, torch
-        >>> from tensordict import TensorDict
-        >>> from gradcem_torchrl.logging import EpisodeWriter, RunInfo
-        >>> obs = torch.randn(3, 1)
-        >>> steps = TensorDict({"obs": obs[:-1], "action": torch.randn(2, 1),
-        ...     "next": {"obs": obs[1:], "reward": torch.randn(2, 1)}}, [2])
-        >>> with tempfile.TemporaryDirectory() as tmp:
-        ...     with EpisodeWriter(f"{tmp}/run/episode_000000.mcap", run=RunInfo("run")) as w:
-        ...         w.write(steps)
-        ...     [(log.path.name, log.steps) for log in iter_episode_logs(tmp)]
-        [('episode_000000.mcap', 2)]
-    """
-    files = list_episode_files(path, include_partial=include_partial)
-    for file in tqdm(files, desc="episodes", unit="file", disable=not progress):
-        yield read_episode_log(file, **kwargs)
-
-
-def read_episodes(
-    path: str | Path,
-    *,
-    traj_key: NestedKey = ("collector", "traj_ids"),
-    include_partial: bool = False,
-    progress: bool = False,
-    **kwargs: Any,
-) -> TensorDict:
-    """Every episode of a file or folder, concatenated, with episode numbers as trajectory ids.
-
-    Args:
-        path (str or Path): a file or folder.
-        traj_key (NestedKey): where to store the episode number (0, 1, ... in file order).
-        include_partial (bool): also read ``.mcap.part`` files.
-        progress (bool): show a progress bar.
-
-    Examples:
-        >>> import tempfile, torch
-        >>> from tensordict import TensorDict
-        >>> from gradcem_torchrl.logging import EpisodeWriter, RunInfo
-        >>> obs = torch.randn(4, 1)
-        >>> steps = TensorDict({"obs": obs[:-1], "action": torch.randn(3, 1),
-        ...     "next": {"obs": obs[1:], "reward": torch.randn(3, 1)}}, [3])
-        >>> with tempfile.TemporaryDirectory() as tmp:
-        ...     for i in range(2):
-        ...         with EpisodeWriter(f"{tmp}/e{i}.mcap", run=RunInfo("demo")) as w:
-        ...             w.write(steps)
-        ...     data = read_episodes(tmp)
-        >>> data["collector", "traj_ids"].tolist()
-        [0, 0, 0, 1, 1, 1]
-    """
-    parts = []
-    logs = iter_episode_logs(path, include_partial=include_partial, progress=progress, **kwargs)
-    for index, log in enumerate(logs):
-        data = log.data
-        if not log.steps:
-            continue
-        data.set(traj_key, torch.full((log.steps,), index, dtype=torch.int64))
-        if parts and set(parts[0].keys(True, True)) != set(data.keys(True, True)):
-            raise EpisodeFormatError(log.path, "its entries differ from the first episode's")
-        parts.append(data)
-    if not parts:
-        raise FileNotFoundError(f"{path}: no episode files")
-    return torch.cat(parts, 0)

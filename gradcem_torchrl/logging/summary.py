@@ -13,7 +13,8 @@ from tqdm import tqdm
 
 from gradcem_torchrl.logging.config import from_json
 from gradcem_torchrl.logging.errors import CorruptLogError, EpisodeLogError, TruncatedEpisodeWarning
-from gradcem_torchrl.logging.reader import list_episode_files, read_episode_log
+from gradcem_torchrl.logging.folder import list_episode_files
+from gradcem_torchrl.logging.reader import read_episode_log
 from gradcem_torchrl.logging.writer import PART_SUFFIX
 
 __all__ = ["EpisodeSummary", "format_summary", "summarize"]
