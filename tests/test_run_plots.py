@@ -25,7 +25,8 @@ def test_curves_are_what_the_run_logged(debug_run):
         f"{int(float(line.split(',')[0]))},{float(line.split(',')[1])}" for line in eval_lines
     ]
     assert [s for s, _ in curves.eval_return] == [40, 80]  # the debug preset's schedule
-    assert len(curves.collect_return) == 4 and len(curves.loss) == 9
+    assert len(curves.collect_return) == 4
+    assert [updates for updates, _ in curves.loss] == list(range(1, 10))  # logged every update
 
 
 def test_the_pipeline_plots_tables_and_writes_csvs(debug_run, tmp_path, capsys):
@@ -42,6 +43,12 @@ def test_the_pipeline_plots_tables_and_writes_csvs(debug_run, tmp_path, capsys):
 
 
 def test_a_folder_without_logs_and_mismatched_labels_are_named(debug_run, tmp_path):
+    offline = tmp_path / "offline"
+    episodes = str(debug_run / "episodes")
+    flags = ["--no-tensorboard", "--offline", episodes, "--updates", "4"]
+    train_cli.main(["--preset", "debug", "--run-dir", str(offline), *flags])
+    only_losses = read_run_curves(offline)
+    assert [u for u, _ in only_losses.loss] == [1, 2, 3, 4] and not only_losses.eval_return
     with pytest.raises(SystemExit, match="holds no training logs"):
         plot_runs.main([str(tmp_path), "--out", str(tmp_path / "x.png")])
     with pytest.raises(SystemExit, match="1 labels for 2 runs"):

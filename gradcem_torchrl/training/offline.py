@@ -45,6 +45,7 @@ def train_offline(
     if updates < 1:
         raise ValueError(f"updates must be positive, got {updates}.")
     run_dir.mkdir(parents=True, exist_ok=True)
+    RunFolder(run_dir).config_file.write_text(config.to_json())
     torch.manual_seed(config.seed)
     agent = build_agent(config)
     sampler = SliceSampler(

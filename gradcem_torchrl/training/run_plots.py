@@ -1,13 +1,14 @@
 """Learning curves of training runs, read from their CSV logs: figures and tables.
 
-A run folder's ``logs/scalars`` hold what :func:`~gradcem_torchrl.training.train` logged at
-env steps: the evaluation returns, each collected episode's return and the losses. This
-module reads them back (:func:`read_run_curves`) and draws one figure for several runs
-(:func:`plot_runs`), e.g. two precisions of one preset.
+A run folder's ``logs/scalars`` hold what :func:`~gradcem_torchrl.training.train` (or
+offline training) logged: the evaluation returns and each collected episode's return at env
+steps, and the losses. This module reads them back (:func:`read_run_curves`) and draws one
+figure for several runs (:func:`plot_runs`), e.g. two precisions of one preset.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -15,6 +16,7 @@ from pathlib import Path
 
 from matplotlib.figure import Figure
 
+from gradcem_torchrl.training.config import config_from_dict
 from gradcem_torchrl.training.layout import RunFolder
 
 __all__ = ["RunCurves", "curves_table", "plot_runs", "read_run_curves", "write_curve_csvs"]
@@ -30,8 +32,8 @@ class RunCurves:
     """Mean deterministic evaluation return."""
     collect_return: Rows
     """Each collected episode's return."""
-    loss: Rows
-    """The world-model loss, every ``log.every_updates`` updates."""
+    loss: list[tuple[int, float]]
+    """``(updates, loss)``: the world-model loss, every ``log.every_updates`` updates."""
 
 
 def read_run_curves(run_dir: Path) -> RunCurves:
@@ -39,25 +41,31 @@ def read_run_curves(run_dir: Path) -> RunCurves:
 
     Raises:
         FileNotFoundError: ``run_dir`` holds no training logs (not a run folder, or a run
-            that died before logging).
+            that died before logging), or no ``config.json``.
     """
     folder = RunFolder(Path(run_dir))
-    curves = RunCurves(
+    losses = [value for _, value in folder.scalars("train/loss")]
+    if not (losses or folder.scalars("collect/episode_return")):
+        raise FileNotFoundError(
+            f"{run_dir} holds no training logs ({folder.logs / 'scalars'} has no losses or "
+            "collected returns): pass a run folder of pipelines.train."
+        )
+    if not folder.config_file.exists():
+        raise FileNotFoundError(
+            f"{folder.config_file} is missing: the run's logging period (log.every_updates) "
+            "places its losses; runs of pipelines.train write it."
+        )
+    every = config_from_dict(json.loads(folder.config_file.read_text())).log.every_updates
+    return RunCurves(
         eval_return=folder.scalars("eval/return_mean"),
         collect_return=folder.scalars("collect/episode_return"),
-        loss=folder.scalars("train/loss"),
+        loss=[(every * (index + 1), value) for index, value in enumerate(losses)],
     )
-    if not (curves.eval_return or curves.collect_return):
-        raise FileNotFoundError(
-            f"{run_dir} holds no training logs ({folder.logs / 'scalars'} has no evaluation "
-            "or collection returns): pass a run folder of pipelines.train."
-        )
-    return curves
 
 
 def plot_runs(runs: Mapping[str, RunCurves], path: Path, *, title: str = "") -> Path:
-    """Evaluation returns (markers) over collected ones (faint), and the loss, against env
-    steps: one colour per run. Returns ``path``."""
+    """Evaluation returns (markers) over collected ones (faint) against env steps, and the
+    loss against updates: one colour per run. Returns ``path``."""
     figure = Figure(figsize=(11, 4), layout="constrained")
     returns, loss = figure.subplots(1, 2)
     for index, (label, curves) in enumerate(runs.items()):
@@ -75,7 +83,7 @@ def plot_runs(runs: Mapping[str, RunCurves], path: Path, *, title: str = "") -> 
     returns.set_ylabel("Return (faint: collected episodes)")
     returns.grid(alpha=0.3)
     returns.legend(fontsize="small")
-    loss.set_xlabel("Env steps")
+    loss.set_xlabel("Updates")
     loss.set_ylabel("World-model loss")
     loss.set_yscale("log")
     loss.grid(alpha=0.3)
