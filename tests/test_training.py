@@ -444,6 +444,9 @@ def test_offline_training_from_logged_episodes(tmp_path):
     logs = tmp_path / "online" / "episodes"
     trainer = train_offline(DEBUG, logs, tmp_path / "offline", updates=6, checkpoint_every=3)
     assert trainer.state.updates == 6 and len(trainer.history) == 6
+    # Numbered by updates (no frames offline): the rotation keeps both, not one overwritten.
+    names = sorted(path.name for path in (tmp_path / "offline" / "checkpoints").iterdir())
+    assert names == ["checkpoint-000000000003", "checkpoint-000000000006"]
     assert len(trainer.buffer) == 6 * 20  # four collected and two evaluation episodes
     # The buffer holds exactly the logged steps.
     from gradcem_torchrl.logging import read_episode

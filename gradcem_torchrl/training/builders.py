@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from tensordict import NestedKey
@@ -195,9 +195,11 @@ def build_checkpointer(
     *,
     agent: dict[str, Any] | None = None,
     include_buffer: bool | None = None,
+    step_by: Literal["frames", "updates"] = "frames",
 ) -> RunCheckpointer:
     """Rotated checkpoints under ``run_dir/checkpoints`` that carry the whole config, and
-    ``agent`` (:meth:`AgentSpec.to_dict <gradcem_torchrl.training.agent.AgentSpec.to_dict>`)."""
+    ``agent`` (:meth:`AgentSpec.to_dict <gradcem_torchrl.training.agent.AgentSpec.to_dict>`),
+    numbered by ``step_by``."""
     keep = config.checkpoint.include_buffer if include_buffer is None else include_buffer
     return RunCheckpointer(
         RunFolder(run_dir).checkpoints,
@@ -206,4 +208,5 @@ def build_checkpointer(
         include_buffer=keep,
         logs=RunFolder(run_dir).logs,
         agent=agent,
+        step_by=step_by,
     )

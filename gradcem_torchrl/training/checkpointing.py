@@ -10,7 +10,7 @@ import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import nn, optim
@@ -170,6 +170,9 @@ class RunCheckpointer:
         agent (dict, optional): what the agent knows of its environment
             (:meth:`~gradcem_torchrl.training.agent.AgentSpec.to_dict`), written with every
             checkpoint as the component ``agent`` so that loading one builds no environment.
+        step_by (str): the counter that numbers the checkpoints: ``"frames"`` (online
+            training) or ``"updates"`` (offline training, which collects no frames).
+            Defaults to ``"frames"``.
     """
 
     def __init__(
@@ -181,7 +184,11 @@ class RunCheckpointer:
         include_buffer: bool = True,
         logs: Path | None = None,
         agent: dict[str, Any] | None = None,
+        step_by: Literal["frames", "updates"] = "frames",
     ) -> None:
+        if step_by not in ("frames", "updates"):
+            raise ValueError(f"step_by must be 'frames' or 'updates', got {step_by!r}.")
+        self.step_by = step_by
         self.rotation = CheckpointRotation(directory, keep_last=keep_last)
         self.agent = agent
         self.logs = logs
@@ -217,12 +224,13 @@ class RunCheckpointer:
         optimizer: optim.Optimizer,
         buffer: ReplayBuffer | None,
     ) -> Path:
-        """Writes a checkpoint at ``state.frames`` and prunes old ones; returns its path."""
+        """Writes a checkpoint at ``state.frames`` (or ``updates``, see ``step_by``) and
+        prunes old ones; returns its path."""
         counters = {**state.as_dict(), "log_sizes": log_sizes(self.logs)}
         checkpoint = self._checkpoint(model, optimizer, buffer, counters, self.config)
         if self.agent is not None:
             checkpoint.register(AGENT_COMPONENT, self.agent)
-        path = self.rotation.save(checkpoint, step=state.frames)
+        path = self.rotation.save(checkpoint, step=getattr(state, self.step_by))
         write_checksums(path)
         return path
 

@@ -58,7 +58,7 @@ def train_offline(
     optimizer = builders.build_optimizer(config.optim, agent.model)
     # No buffer in the checkpoints: the buffer is the logs, converted again at will.
     checkpointer = builders.build_checkpointer(
-        config, run_dir, agent=agent.spec.to_dict(), include_buffer=False
+        config, run_dir, agent=agent.spec.to_dict(), include_buffer=False, step_by="updates"
     )
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
     trainer = Trainer(
