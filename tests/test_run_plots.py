@@ -49,6 +49,9 @@ def test_a_folder_without_logs_and_mismatched_labels_are_named(debug_run, tmp_pa
     train_cli.main(["--preset", "debug", "--run-dir", str(offline), *flags])
     only_losses = read_run_curves(offline)
     assert [u for u, _ in only_losses.loss] == [1, 2, 3, 4] and not only_losses.eval_return
+    figure = tmp_path / "offline.png"
+    assert plot_runs.main([str(offline), "--out", str(figure)]).count("\n") == 1  # no rows
+    assert figure.stat().st_size > 10_000  # the loss panel alone
     with pytest.raises(SystemExit, match="holds no training logs"):
         plot_runs.main([str(tmp_path), "--out", str(tmp_path / "x.png")])
     with pytest.raises(SystemExit, match="1 labels for 2 runs"):

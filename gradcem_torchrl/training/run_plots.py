@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from gradcem_torchrl.training.config import config_from_dict
@@ -65,24 +66,24 @@ def read_run_curves(run_dir: Path) -> RunCurves:
 
 def plot_runs(runs: Mapping[str, RunCurves], path: Path, *, title: str = "") -> Path:
     """Evaluation returns (markers) over collected ones (faint) against env steps, and the
-    loss against updates: one colour per run. Returns ``path``."""
-    figure = Figure(figsize=(11, 4), layout="constrained")
-    returns, loss = figure.subplots(1, 2)
+    loss against updates: one colour per run; runs without returns (offline training) get
+    the loss panel only. Returns ``path``."""
+    with_returns = any(curves.eval_return or curves.collect_return for curves in runs.values())
+    figure = Figure(figsize=(11 if with_returns else 6, 4), layout="constrained")
+    axes = figure.subplots(1, 2 if with_returns else 1, squeeze=False)[0]
+    loss = axes[-1]
     for index, (label, curves) in enumerate(runs.items()):
         colour = f"C{index}"
-        if curves.collect_return:
-            steps, values = zip(*curves.collect_return, strict=True)
-            returns.plot(steps, values, color=colour, alpha=0.3, linewidth=1)
-        if curves.eval_return:
-            steps, values = zip(*curves.eval_return, strict=True)
-            returns.plot(steps, values, color=colour, marker="o", label=f"{label}: evaluation")
+        if with_returns:
+            _draw_returns(axes[0], label, curves, colour)
         if curves.loss:
             steps, values = zip(*curves.loss, strict=True)
             loss.plot(steps, values, color=colour, label=label)
-    returns.set_xlabel("Env steps")
-    returns.set_ylabel("Return (faint: collected episodes)")
-    returns.grid(alpha=0.3)
-    returns.legend(fontsize="small")
+    if with_returns:
+        axes[0].set_xlabel("Env steps")
+        axes[0].set_ylabel("Return (faint: collected episodes)")
+        axes[0].grid(alpha=0.3)
+        axes[0].legend(fontsize="small")
     loss.set_xlabel("Updates")
     loss.set_ylabel("World-model loss")
     loss.set_yscale("log")
@@ -93,6 +94,15 @@ def plot_runs(runs: Mapping[str, RunCurves], path: Path, *, title: str = "") -> 
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=110)
     return path
+
+
+def _draw_returns(ax: Axes, label: str, curves: RunCurves, colour: str) -> None:
+    if curves.collect_return:
+        steps, values = zip(*curves.collect_return, strict=True)
+        ax.plot(steps, values, color=colour, alpha=0.3, linewidth=1)
+    if curves.eval_return:
+        steps, values = zip(*curves.eval_return, strict=True)
+        ax.plot(steps, values, color=colour, marker="o", label=f"{label}: evaluation")
 
 
 def curves_table(runs: Mapping[str, RunCurves]) -> str:
