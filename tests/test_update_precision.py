@@ -125,7 +125,8 @@ def test_auto_picks_bf16_for_pixel_models_on_fast_bf16_hardware(monkeypatch):
     monkeypatch.setattr(precision_module, "_cpu_flags", lambda: frozenset({"avx2"}))
     assert update_dtype(with_precision(pixels, "auto")) == torch.float32
     assert update_dtype(with_precision(pixels, "bfloat16")) == torch.bfloat16  # asked: always
-    assert update_dtype(pixels) == torch.float32  # the default
+    assert pixels.optim.precision == "auto" and OptimConfig().precision == "float32"
+    assert update_dtype(pixels) == torch.float32  # the preset's auto, without AMX
 
 
 def test_update_precision_from_the_command_line_and_bad_values():

@@ -293,15 +293,16 @@ PRESETS: dict[str, TrainConfig] = {
         checkpoint=CheckpointConfig(every_episodes=10, keep_last=2),
     ),
     # cartpole-swingup from 64×64 pixels sized for 2 CPU cores: 16 conv channels (PlaNet: 32)
-    # and 16 sequences of 32 frames per update (PlaNet: 50 × 50), about 1 s an update on one
-    # core; the planner of the cpu preset.
+    # and 16 sequences of 32 frames per update (PlaNet: 50 × 50), about 0.9 s an update on
+    # one core, 0.6 s with bf16 autocast (auto: where the CPU or GPU has bf16 matrix units;
+    # docs/results/precision.md); the planner of the cpu preset.
     "pixels-cpu": dataclasses.replace(
         _PLANET,
         model=WorldModelConfig(belief_size=100, state_size=30, hidden_size=100, cnn_channels=16),
         planner=PlannerConfig(planning_horizon=12, optim_steps=2, num_candidates=200, top_k=20),
         collect=CollectConfig(seed_episodes=5, total_episodes=100),
         replay=ReplayConfig(capacity=100_000, batch_sequences=16, sequence_length=32, memmap=False),
-        optim=OptimConfig(updates_per_iteration=50),
+        optim=OptimConfig(updates_per_iteration=50, precision="auto"),
         eval=EvalConfig(every_episodes=10, episodes=1),
         checkpoint=CheckpointConfig(every_episodes=10, keep_last=2),
     ),
