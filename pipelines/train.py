@@ -49,6 +49,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="state-based runs: also render and log camera frames (to watch the episodes)",
     )
     parser.add_argument(
+        "--updates-per-iteration",
+        type=positive_int,
+        help="world-model updates after each collected batch (optim.updates_per_iteration)",
+    )
+    parser.add_argument(
         "--update-precision",
         choices=PRECISIONS,
         help="the world-model updates' compute dtype (optim.precision; bfloat16: autocast)",
@@ -89,9 +94,13 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     if args.episodes is not None:
         collect_changes["total_episodes"] = args.episodes
     collect = dataclasses.replace(preset.collect, **collect_changes)
-    optim = preset.optim
-    if args.update_precision is not None:
-        optim = dataclasses.replace(optim, precision=args.update_precision)
+    optim_changes = {
+        "precision": args.update_precision,
+        "updates_per_iteration": args.updates_per_iteration,
+    }
+    optim = dataclasses.replace(
+        preset.optim, **{k: v for k, v in optim_changes.items() if v is not None}
+    )
     log = preset.log
     if args.tensorboard is not None:
         log = dataclasses.replace(log, tensorboard=args.tensorboard)

@@ -134,6 +134,12 @@ def test_update_precision_from_the_command_line_and_bad_values():
     config = train_cli.build_config(PRESETS["debug"], args)
     assert config.optim.precision == "bfloat16"
     assert config.planner.precision == PRESETS["debug"].planner.precision  # a separate choice
+    assert config.optim.updates_per_iteration == PRESETS["debug"].optim.updates_per_iteration
+    args = train_cli.parse_args(["--run-dir", "r", "--updates-per-iteration", "7"])
+    optim = train_cli.build_config(PRESETS["pixels-cpu"], args).optim
+    assert optim == dataclasses.replace(PRESETS["pixels-cpu"].optim, updates_per_iteration=7)
+    with pytest.raises(SystemExit):
+        train_cli.parse_args(["--run-dir", "r", "--updates-per-iteration", "0"])
     with pytest.raises(ValueError, match=r"optim\.precision must be one of"):
         OptimConfig(precision="half")
     with pytest.raises(SystemExit):
