@@ -213,6 +213,11 @@ def _analysed(rows: list[dict[str, Any]], about: dict[str, Any]) -> dict[str, An
     }
 
 
+def _section(title: str, table: str, *notes: str) -> list[str]:
+    """A summary section's lines: its heading, notes, a blank line, the table, a blank line."""
+    return [f"### {title}", *notes, "", table, ""]
+
+
 def summarise(latency: list | None, quality: dict | None, info: dict[str, Any]) -> str:
     """The markdown summary: machine, latency and memory tables, quality findings."""
     lines = [
@@ -222,29 +227,30 @@ def summarise(latency: list | None, quality: dict | None, info: dict[str, Any]) 
         "",
     ]
     if latency:
-        lines += ["### Latency: ms per planning call (ratio to TorchRL CEM, same rounds)", ""]
-        lines += [report.latency_table(latency), ""]
+        lines += _section(
+            "Latency: ms per planning call (ratio to TorchRL CEM, same rounds)",
+            report.latency_table(latency),
+        )
         if any(row.get("plan_return") is not None for row in latency):
-            lines += [
-                "### Plan quality: the planned sequence's model return (float32 scoring)",
+            lines += _section(
+                "Plan quality: the planned sequence's model return (float32 scoring)",
+                report.plan_return_table(latency),
                 "Mean ± s.e. over every call from the same start (warm-up included); the",
                 "planners warm-start from their previous plan, as they do in an episode.",
-                "",
-                report.plan_return_table(latency),
-                "",
-            ]
+            )
         if any(row["peak_mb"] is not None for row in latency):
-            lines += ["### Peak memory per call (MB)", f"Method: {info['memory_method']}.", ""]
-            lines += [report.memory_table(latency), ""]
+            lines += _section(
+                "Peak memory per call (MB)",
+                report.memory_table(latency),
+                f"Method: {info['memory_method']}.",
+            )
         if any(row.get("matmul_ms") is not None for row in latency):
-            lines += [
-                "### Time in matrix products (ms per call; over TorchRL CEM's time)",
+            lines += _section(
+                "Time in matrix products (ms per call; over TorchRL CEM's time)",
+                report.matmul_table(latency),
                 "A planner's matrix products are fixed by its budget (our CEM computes the same",
                 "ones as TorchRL's): their time over TorchRL CEM's is the floor of its ratio.",
-                "",
-                report.matmul_table(latency),
-                "",
-            ]
+            )
     for name, panel in (quality or {}).items():
         lines += [f"### Quality per compute: {name}", "", report.quality_table(panel["rows"]), ""]
         lines += [
