@@ -1,6 +1,8 @@
-"""Planning precision: float32, or bfloat16 where the hardware multiplies it fast.
+"""Compute precision: float32, or bfloat16 where the hardware multiplies it fast.
 
-Imports torch only, so that the planners' configuration and the world model can both use it.
+One rule for the planners' imagination (``PlannerConfig.precision``) and the world-model
+updates (``OptimConfig.precision``, under autocast). Imports torch only, so that the
+planners' configuration, the world model and the training loop can all use it.
 """
 
 from __future__ import annotations
