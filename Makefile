@@ -19,6 +19,8 @@ demo: setup
 		--frames runs/demo/gradcem-episode.png --json runs/demo/gradcem.json
 	$(PY) -m pipelines.evaluate checkpoints/cartpole-swingup --planner cem --episodes 1 \
 		--optim-steps 8 --no-warm-start --json runs/demo/cem.json
+	$(PY) -m pipelines.evaluate checkpoints/cartpole-swingup-pixels --episodes 1 \
+		--frames runs/demo/pixels-episode.png --json runs/demo/pixels.json
 	$(PY) -m pipelines.toy --experiment dims --preset demo --out runs/demo/toy-dims
 	$(PY) -m pipelines.toy --experiment obstacles --preset demo --out runs/demo/toy-obstacles
 

@@ -1,4 +1,5 @@
-"""Every model the study ships (``checkpoints/paper-state/TASK``) loads and plays its task."""
+"""The shipped models load and play their tasks: the study's (`checkpoints/paper-state/TASK`) and
+the pixel model (`checkpoints/cartpole-swingup-pixels`)."""
 
 from __future__ import annotations
 
@@ -34,3 +35,21 @@ def test_a_shipped_study_model_evaluates_on_its_task(task, tmp_path):
     )
     result = json.loads(out.read_text())
     assert len(result["returns"]) == 1 and result["checkpoint"].endswith(task)
+
+
+PIXELS = Path(__file__).parents[1] / "checkpoints" / "cartpole-swingup-pixels"
+
+
+def test_the_shipped_pixel_model_plans_from_camera_frames(tmp_path):
+    config, agent = load_agent(PIXELS)
+    assert config.env.task == "cartpole-swingup" and config.env.from_pixels
+    assert agent.model.config.observation == "pixels"
+    out = tmp_path / "eval.json"
+    evaluate.main(
+        [
+            *(str(PIXELS), "--planner", "cem", "--episodes", "1", "--optim-steps", "1"),
+            *("--num-candidates", "20", "--top-k", "4", "--json", str(out)),
+        ]
+    )
+    result = json.loads(out.read_text())
+    assert len(result["returns"]) == 1 and result["checkpoint"].endswith(PIXELS.name)

@@ -295,12 +295,13 @@ PRESETS: dict[str, TrainConfig] = {
     # cartpole-swingup from 64×64 pixels sized for 2 CPU cores: 16 conv channels (PlaNet: 32)
     # and 16 sequences of 32 frames per update (PlaNet: 50 × 50), about 0.9 s an update on
     # one core, 0.6 s with bf16 autocast (auto: where the CPU or GPU has bf16 matrix units;
-    # docs/results/precision.md); the planner of the cpu preset.
+    # docs/results/precision.md); the planner of the cpu preset. 120 episodes: 2 h on one
+    # core to a 5-episode evaluation of 441 (docs/results/pixels-cpu).
     "pixels-cpu": dataclasses.replace(
         _PLANET,
         model=WorldModelConfig(belief_size=100, state_size=30, hidden_size=100, cnn_channels=16),
         planner=PlannerConfig(planning_horizon=12, optim_steps=2, num_candidates=200, top_k=20),
-        collect=CollectConfig(seed_episodes=5, total_episodes=100),
+        collect=CollectConfig(seed_episodes=5, total_episodes=120),
         replay=ReplayConfig(capacity=100_000, batch_sequences=16, sequence_length=32, memmap=False),
         optim=OptimConfig(updates_per_iteration=50, precision="auto"),
         eval=EvalConfig(every_episodes=10, episodes=1),
