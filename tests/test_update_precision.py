@@ -51,7 +51,7 @@ def _episodes(episodes: int, length: int, observation_dim: int) -> TensorDict:
 
 
 def _trainer(tmp_path, dtype: torch.dtype) -> tuple[Trainer, SpyLoss]:
-    torch.manual_seed(0)
+    torch.manual_seed(0)  # the initial weights and, after them, the sampler's draws
     config = WorldModelConfig(
         "vector", observation_dim=3, action_dim=1, belief_size=16, state_size=4, hidden_size=16
     )
@@ -102,7 +102,6 @@ def test_bf16_updates_follow_the_float32_losses(tmp_path):
     """Same samples, same start: the bf16 losses stay within a few percent of float32's."""
     histories = {}
     for dtype in (torch.float32, torch.bfloat16):
-        torch.manual_seed(1)  # the sampler's draws
         trainer, _ = _trainer(tmp_path / str(dtype), dtype)
         trainer.update(5)
         histories[dtype] = torch.tensor([h["loss"] for h in trainer.history])
