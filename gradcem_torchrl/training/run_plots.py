@@ -46,7 +46,8 @@ def read_run_curves(run_dir: Path) -> RunCurves:
     """
     folder = RunFolder(Path(run_dir))
     losses = [value for _, value in folder.scalars("train/loss")]
-    if not (losses or folder.scalars("collect/episode_return")):
+    collected = folder.scalars("collect/episode_return")
+    if not (losses or collected):
         raise FileNotFoundError(
             f"{run_dir} holds no training logs ({folder.logs / 'scalars'} has no losses or "
             "collected returns): pass a run folder of pipelines.train."
@@ -59,7 +60,7 @@ def read_run_curves(run_dir: Path) -> RunCurves:
     every = config_from_dict(json.loads(folder.config_file.read_text())).log.every_updates
     return RunCurves(
         eval_return=folder.scalars("eval/return_mean"),
-        collect_return=folder.scalars("collect/episode_return"),
+        collect_return=collected,
         loss=[(every * (index + 1), value) for index, value in enumerate(losses)],
     )
 
