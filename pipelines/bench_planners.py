@@ -43,6 +43,7 @@ from gradcem_torchrl.benchmarks import (
     matched_budgets,
     measure_case,
     observed_latents,
+    precision_pairs,
     random_start,
     report,
     sweep_quality,
@@ -107,9 +108,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--threads", type=positive_int, help="torch threads (default: 1 on CPU, torch's on CUDA)"
     )
     parser.add_argument("--repeats", type=positive_int, help="timed rounds per latency case")
-    parser.add_argument("--planners", nargs="+", help="latency: NAME, NAME+compile, ...")
     parser.add_argument(
-        "--num-candidates", type=positive_int, nargs="+", help="latency grid: G values"
+        "--planners", nargs="+", help="latency and quality: NAME, NAME+compile, NAME+bf16, ..."
+    )
+    parser.add_argument(
+        "--num-candidates", type=positive_int, nargs="+", help="G values (latency and quality)"
+    )
+    parser.add_argument(
+        "--optim-steps", type=positive_int, nargs="+", help="quality sweep: T values"
     )
     parser.add_argument("--horizons", type=positive_int, nargs="+", help="latency grid: H values")
     parser.add_argument(
@@ -118,7 +124,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--batches", type=positive_int, nargs="+", help="latency grid: env batches")
     parser.add_argument("--no-memory", action="store_true", help="skip peak memory")
     parser.add_argument("--checkpoint", type=Path, help="world model for the quality sweep")
-    parser.add_argument("--toy-dims", type=int, nargs="+")
+    parser.add_argument(
+        "--toy-dims", type=positive_int, nargs="*", help="quality: toy env D values (none: skip)"
+    )
     parser.add_argument("--runs", type=positive_int, help="quality: planning calls per point")
     parser.add_argument("--seed", type=int, default=0)
     return parser.parse_args(argv)
@@ -140,8 +148,17 @@ def resolve(args: argparse.Namespace) -> BenchConfig:
             changes[name] = tuple(value) if isinstance(value, list) else value
     if args.no_memory:
         changes["memory"] = False
-    if args.runs is not None:
-        changes["sweep"] = dataclasses.replace(config.sweep, runs=args.runs)
+    # TorchRL's planners expose no plan to score: the quality sweep takes ours only.
+    ours = tuple(spec for spec in args.planners or () if not spec.startswith("torchrl"))
+    sweep = {
+        "runs": args.runs,
+        "planners": ours or None,
+        "candidates": tuple(args.num_candidates) if args.num_candidates else None,
+        "iterations": tuple(args.optim_steps) if args.optim_steps else None,
+    }
+    sweep = {name: value for name, value in sweep.items() if value is not None}
+    if sweep:
+        changes["sweep"] = dataclasses.replace(config.sweep, **sweep)
     return dataclasses.replace(config, **changes)
 
 
@@ -210,6 +227,7 @@ def _analysed(rows: list[dict[str, Any]], about: dict[str, Any]) -> dict[str, An
         "rows": rows,
         "time_to_target": time_to_target(rows),
         "gradcem_small_vs_cem_large": matched_budgets(rows),
+        "precision": precision_pairs(rows),
     }
 
 
@@ -259,6 +277,13 @@ def summarise(latency: list | None, quality: dict | None, info: dict[str, Any]) 
             report.target_table(panel["time_to_target"]),
         ]
         lines += ["", report.matched_table(panel["gradcem_small_vs_cem_large"]), ""]
+        if panel["precision"]:
+            lines += _section(
+                "bf16 against float32: the plans' returns under the model in float32",
+                report.precision_table(panel["precision"]),
+                "Mean over runs from the same starts and seeds; the difference is paired by",
+                "run (± its standard error); bf16 time is the ratio of median ms per call.",
+            )
     return "\n".join(lines)
 
 

@@ -22,12 +22,16 @@ from gradcem_torchrl.benchmarks import (
     measure_case,
     peak_memory_bytes,
     plan_returns,
+    planner_on,
     planner_spec,
+    precision_pairs,
     profile_call,
     random_start,
+    sweep_quality,
     time_interleaved,
     time_to_target,
 )
+from gradcem_torchrl.envs import PointMassEnv
 from gradcem_torchrl.planners import (
     ActionAscent,
     PlannerConfig,
@@ -267,6 +271,66 @@ def test_plan_returns_score_the_plans_in_float32_from_the_start():
     assert plan_returns(env, start, []) == {"plan_return": None, "plan_return_se": None}
 
 
+def test_quality_sweep_scores_bf16_plans_in_float32_and_pairs_them(one_thread):
+    env = latent_planning_env(2, TINY, seed=0)
+    starts = random_start(env, 3, seed=1)
+    sweep = QualitySweep(candidates=(12,), iterations=(2,), planners=("cem", "cem+bf16"), runs=3)
+    rows = sweep_quality(env, starts, 5, sweep, seed=4)
+    full, low = rows
+    assert low["planner"] == "cem+bf16" and len(low["plan_returns"]) == 3
+    # Run i of either planner starts from starts[i % 3] with the seed 4 + i: replaying run 1
+    # of the float32 planner gives its plan, whose float32 return is the one recorded.
+    planner = planner_on(
+        planner_spec("cem", planning_horizon=5, optim_steps=2, num_candidates=12, top_k=2), env
+    )
+    torch.manual_seed(5)
+    with torch.no_grad():
+        planner(starts[1].clone())
+        expected = env.rollout_returns(starts[1], planner.last_plan["action_sequence"][None])
+    assert full["plan_returns"][1] == pytest.approx(float(expected), rel=1e-5)
+    assert full["plan_returns"][1] == pytest.approx(full["returns"][1], rel=1e-5)
+    (pair,) = precision_pairs(rows)
+    differences = [a - b for a, b in zip(low["plan_returns"], full["plan_returns"], strict=True)]
+    assert pair["planner"] == "cem" and pair["runs"] == 3
+    assert pair["difference"] == pytest.approx(sum(differences) / 3)
+    assert pair["ms_ratio"] == pytest.approx(low["ms"] / full["ms"])
+    # The toy env has no learned model: no float32 rescoring, and no bf16 planning.
+    toy = PointMassEnv.single_obstacle(dims=2, horizon=5)
+    toy_rows = sweep_quality(
+        toy,
+        toy.reset().unsqueeze(0),
+        5,
+        QualitySweep(candidates=(8,), iterations=(1,), planners=("cem",), runs=1),
+    )
+    assert toy_rows[0]["plan_returns"] is None and precision_pairs(toy_rows) == []
+    with pytest.raises(ValueError, match="needs a learned model"):
+        sweep_quality(
+            toy,
+            toy.reset().unsqueeze(0),
+            5,
+            QualitySweep(candidates=(8,), iterations=(1,), planners=("cem+bf16",), runs=1),
+        )
+
+
+def test_precision_pairs_match_twins_at_the_same_budget_only():
+    def row(planner, candidates, scored, ms=1.0):
+        return dict(
+            planner=planner, candidates=candidates, iterations=2, plan_returns=scored, ms=ms
+        )
+
+    rows = [
+        row("gradcem+stale", 10, [1.0, 2.0]),
+        row("gradcem+bf16+stale", 10, [2.0, 4.0], ms=3.0),  # twin: gradcem+stale at G=10
+        row("gradcem+bf16", 10, [0.0, 0.0]),  # no float32 gradcem in the rows
+        row("cem+bf16", 20, [1.0, 1.0]),  # cem only at G=10
+        row("cem", 10, [1.0, 1.0]),
+    ]
+    (pair,) = precision_pairs(rows)
+    assert (pair["planner"], pair["float32"], pair["bfloat16"]) == ("gradcem+stale", 1.5, 3.0)
+    assert pair["difference"] == 1.5 and pair["difference_sem"] == pytest.approx(0.5)
+    assert pair["ms_ratio"] == 3.0
+
+
 def test_quality_analysis():
     def row(planner, candidates, iterations, ms, ret):
         return dict(
@@ -320,6 +384,15 @@ def test_benchmark_presets_and_overrides():
     config = bench_planners.resolve(args)
     assert [c.label for c in config.cases] == ["G=10 H=30 A=6 B=1", "G=100 H=30 A=6 B=1"]
     assert config.planners == ("cem",)
+    assert config.sweep.planners == ("cem",) and config.sweep.candidates == (10, 100)
+    assert config.sweep.iterations == QualitySweep().iterations  # not asked: the preset's
+    args = bench_planners.parse_args(
+        ["--out", "x", "--planners", "cem+bf16", "torchrl_cem", "--optim-steps", "10", "--toy-dims"]
+    )
+    config = bench_planners.resolve(args)
+    assert config.planners == ("cem+bf16", "torchrl_cem")  # latency: against TorchRL's
+    assert config.sweep.planners == ("cem+bf16",)  # quality: TorchRL's expose no plan
+    assert config.sweep.iterations == (10,) and config.toy_dims == ()
     full = bench_planners.PRESETS["planet"].cases
     assert len(full) == 4 * 2 * 3 * 2 and LatencyCase(1000, 12, 1, 1) in full
     assert QualitySweep().top_k(1000) == 100

@@ -5,6 +5,7 @@ from gradcem_torchrl.benchmarks.latency import (
     LATENCY_PLANNERS,
     LatencyCase,
     ModelSize,
+    float32_returns,
     grid,
     latent_planning_env,
     measure_case,
@@ -17,10 +18,11 @@ from gradcem_torchrl.benchmarks.quality import (
     matched_budgets,
     observed_latents,
     pareto_front,
+    precision_pairs,
     sweep_quality,
     time_to_target,
 )
-from gradcem_torchrl.benchmarks.specs import VARIANTS, planner_spec
+from gradcem_torchrl.benchmarks.specs import VARIANTS, planner_on, planner_spec
 from gradcem_torchrl.benchmarks.timing import (
     machine_info,
     median_ms,
@@ -36,6 +38,7 @@ __all__ = [
     "LatencyCase",
     "ModelSize",
     "QualitySweep",
+    "float32_returns",
     "grid",
     "latent_planning_env",
     "machine_info",
@@ -47,7 +50,9 @@ __all__ = [
     "peak_memory_bytes",
     "plan_returns",
     "planner_config",
+    "planner_on",
     "planner_spec",
+    "precision_pairs",
     "profile_call",
     "random_start",
     "sweep_quality",

@@ -21,9 +21,9 @@ from torch import Tensor
 from torchrl.data import Bounded
 from torchrl.modules.planners import MPCPlannerBase
 
-from gradcem_torchrl.benchmarks.specs import planner_spec
+from gradcem_torchrl.benchmarks.specs import planner_on, planner_spec
 from gradcem_torchrl.benchmarks.timing import median_ms, profile_call, time_interleaved
-from gradcem_torchrl.planners import PlannerConfig, make_planner
+from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.world_model import LatentImaginationEnv, PlaNetWorldModel, WorldModelConfig
 
 __all__ = [
@@ -31,6 +31,7 @@ __all__ = [
     "LATENCY_PLANNERS",
     "LatencyCase",
     "ModelSize",
+    "float32_returns",
     "grid",
     "latent_planning_env",
     "measure_case",
@@ -175,7 +176,7 @@ def measure_case(
     """
     env = latent_planning_env(case.action_dim, size, device=device, seed=seed)
     start = random_start(env, case.batch, seed=seed)
-    built = {spec: _planner(planner_config(spec, case), env) for spec in planners}
+    built = {spec: planner_on(planner_config(spec, case), env) for spec in planners}
     plans: dict[str, list[Tensor]] = {spec: [] for spec in planners}
     calls = {spec: _planning_call(planner, start, plans[spec]) for spec, planner in built.items()}
     seconds = time_interleaved(calls, repeats=repeats, warmup=warmup, device=device)
@@ -207,13 +208,26 @@ def plan_returns(
     latency row. ``None`` for planners that expose no plan (TorchRL's)."""
     if not plans:
         return {"plan_return": None, "plan_return_se": None}
-    with torch.no_grad():
-        sequences = torch.stack(list(plans), -3).to(torch.float32)  # [*batch, calls, H, A]
-        returns = env.model.imagine_returns(
-            start.get("state"), start.get("belief"), sequences, sample=False
-        ).flatten()  # one per (batch entry, call)
+    sequences = torch.stack(list(plans), -3)  # [*batch, calls, H, A]
+    returns = float32_returns(env, start, sequences).flatten()  # one per (batch entry, call)
     se = returns.std() / len(returns) ** 0.5 if len(returns) > 1 else torch.tensor(float("nan"))
     return {"plan_return": float(returns.mean()), "plan_return_se": float(se)}
+
+
+def float32_returns(env: LatentImaginationEnv, start: TensorDictBase, sequences: Tensor) -> Tensor:
+    """The returns of ``sequences [*batch, n, H, A]`` from ``start`` (batch ``[*batch]``)
+    under ``env``'s model in float32, along the prior's means: how a plan made in any
+    precision scores under the model itself.
+
+    Examples:
+        >>> env = latent_planning_env(1, ModelSize(16, 6, 24))
+        >>> float32_returns(env, random_start(env, 2), torch.zeros(2, 3, 4, 1)).shape
+        torch.Size([2, 3])
+    """
+    with torch.no_grad():
+        return env.model.imagine_returns(
+            start.get("state"), start.get("belief"), sequences.to(torch.float32), sample=False
+        )
 
 
 def _profiled(found: dict[str, Any] | None, base: float | None) -> dict[str, Any]:
@@ -225,13 +239,6 @@ def _profiled(found: dict[str, Any] | None, base: float | None) -> dict[str, Any
         "matmul_ms": matmul,
         "matmul_ratio": matmul / base if matmul is not None and base else None,
     }
-
-
-def _planner(config: PlannerConfig, env: LatentImaginationEnv) -> MPCPlannerBase:
-    """The planner of ``config`` over ``env``'s model, in ``config.precision``."""
-    if config.precision != env.precision:
-        env = LatentImaginationEnv(env.model, env.action_spec, precision=config.precision)
-    return make_planner(config, env)
 
 
 def _planning_call(

@@ -4,7 +4,9 @@ For each planner and each budget ``(G, T)`` of a sweep, ``runs`` independent pla
 calls (batch 1, seeds ``seed + run``) are made from the given start states; each gives
 the return of the plan it acts on (``planner.last_plan["return"]``: the objective's value
 of the best evaluated sequence, i.e. the env's return for the toy env and the model's
-predicted return for a world model) and its wall time.
+predicted return for a world model) and its wall time. On a world model the acted-on plan
+is also scored by the model in float32, so that a bf16 planner (``+bf16``) is compared with
+its float32 twin on the same scale (:func:`precision_pairs`).
 """
 
 from __future__ import annotations
@@ -19,17 +21,19 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
+from torchrl.modules.planners import MPCPlannerBase
 
-from gradcem_torchrl.benchmarks.specs import planner_spec
+from gradcem_torchrl.benchmarks.latency import float32_returns
+from gradcem_torchrl.benchmarks.specs import planner_on, planner_spec
 from gradcem_torchrl.benchmarks.timing import synchronize
-from gradcem_torchrl.planners import make_planner
-from gradcem_torchrl.world_model import PlaNetWorldModel
+from gradcem_torchrl.world_model import LatentImaginationEnv, PlaNetWorldModel
 
 __all__ = [
     "QualitySweep",
     "matched_budgets",
     "observed_latents",
     "pareto_front",
+    "precision_pairs",
     "sweep_quality",
     "time_to_target",
 ]
@@ -74,7 +78,9 @@ def sweep_quality(
 
     Returns:
         one row per planner, G and T: ``return_mean``, ``return_std``, ``return_sem``,
-        ``returns`` (every run), ``ms`` (median wall time per call) and ``ms_all``.
+        ``returns`` (every run), ``plan_returns`` (on a learned model: every run's acted-on
+        plan scored by the model in float32, whatever precision planned it; else ``None``),
+        ``ms`` (median wall time per call) and ``ms_all``.
 
     Examples:
         >>> from gradcem_torchrl.envs import PointMassEnv
@@ -85,7 +91,6 @@ def sweep_quality(
         [('cem', 10, 2, 2)]
     """
     rows = []
-    device = torch.device(env.device) if env.device is not None else torch.device("cpu")
     for name in sweep.planners:
         for candidates in sweep.candidates:
             for iterations in sweep.iterations:
@@ -96,25 +101,38 @@ def sweep_quality(
                     num_candidates=candidates,
                     top_k=sweep.top_k(candidates),
                 )
-                planner = make_planner(config, env)
-                returns, seconds = [], []
-                for run in range(sweep.runs):
-                    torch.manual_seed(seed + run)
-                    start = starts[run % starts.batch_size[0]].clone()
-                    synchronize(device)
-                    begin = time.perf_counter()
-                    with torch.no_grad():
-                        planner(start)
-                    synchronize(device)
-                    seconds.append(time.perf_counter() - begin)
-                    returns.append(float(planner.last_plan["return"]))
-                rows.append(_row(name, candidates, iterations, config.top_k, returns, seconds))
+                planner = planner_on(config, env)
+                runs = [_plan_once(planner, starts, env, seed, run) for run in range(sweep.runs)]
+                rows.append(_row(name, candidates, iterations, config.top_k, runs))
     return rows
 
 
+def _plan_once(
+    planner: MPCPlannerBase, starts: TensorDictBase, env: EnvBase, seed: int, run: int
+) -> tuple[float, float, float | None]:
+    """Run ``run``'s planning call: its return, seconds and (learned models) float32 return."""
+    device = torch.device(env.device) if env.device is not None else torch.device("cpu")
+    planner.reset()  # independent runs: no warm start from the previous run's plan
+    torch.manual_seed(seed + run)
+    start = starts[run % starts.batch_size[0]].clone()
+    synchronize(device)
+    begin = time.perf_counter()
+    with torch.no_grad():
+        planner(start)
+    synchronize(device)
+    seconds = time.perf_counter() - begin
+    plan = planner.last_plan
+    scored = None
+    if isinstance(env, LatentImaginationEnv):
+        sequence = plan["action_sequence"][None]  # [1, H, A]: one candidate
+        scored = float(float32_returns(env, start, sequence))
+    return float(plan["return"]), seconds, scored
+
+
 def _row(
-    name: str, candidates: int, iterations: int, top_k: int, returns: list[float], seconds: list
+    name: str, candidates: int, iterations: int, top_k: int, runs: list[tuple]
 ) -> dict[str, Any]:
+    returns, seconds, scored = (list(column) for column in zip(*runs, strict=True))
     std = statistics.pstdev(returns) if len(returns) > 1 else 0.0
     return {
         "planner": name,
@@ -125,9 +143,61 @@ def _row(
         "return_std": std,
         "return_sem": std / math.sqrt(max(len(returns) - 1, 1)),
         "returns": returns,
+        "plan_returns": None if scored[0] is None else scored,
         "ms": 1000.0 * statistics.median(seconds),
         "ms_all": [1000.0 * s for s in seconds],
     }
+
+
+def precision_pairs(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each ``+bf16`` planner against the same spec in float32 at the same G and T.
+
+    Both plan from the same starts with the same seeds, so the per-run differences of
+    their plans' float32 returns (``plan_returns``) are paired; ``difference`` is their
+    mean, ``difference_sem`` its standard error.
+
+    Examples:
+        >>> rows = [dict(planner=p, candidates=10, iterations=2, plan_returns=r, ms=ms)
+        ...         for p, r, ms in [("cem", [1.0, 2.0, 3.0], 9.0),
+        ...                          ("cem+bf16", [1.0, 1.5, 3.5], 4.0)]]
+        >>> pair = precision_pairs(rows)[0]
+        >>> pair["planner"], pair["difference"], pair["ms_ratio"]
+        ('cem', 0.0, 0.4444444444444444)
+    """
+    pairs = []
+    for row in rows:
+        variants = row["planner"].split("+")
+        if "bf16" not in variants or row.get("plan_returns") is None:
+            continue
+        base_name = "+".join(v for v in variants if v != "bf16")
+        base = next(
+            (
+                r
+                for r in rows
+                if r["planner"] == base_name
+                and (r["candidates"], r["iterations"]) == (row["candidates"], row["iterations"])
+            ),
+            None,
+        )
+        if base is None or base.get("plan_returns") is None:
+            continue
+        low, full = row["plan_returns"], base["plan_returns"]
+        differences = [a - b for a, b in zip(low, full, strict=True)]
+        spread = statistics.pstdev(differences) if len(differences) > 1 else 0.0
+        pairs.append(
+            {
+                "planner": base_name,
+                "candidates": row["candidates"],
+                "iterations": row["iterations"],
+                "float32": statistics.fmean(full),
+                "bfloat16": statistics.fmean(low),
+                "difference": statistics.fmean(differences),
+                "difference_sem": spread / math.sqrt(max(len(differences) - 1, 1)),
+                "runs": len(differences),
+                "ms_ratio": row["ms"] / base["ms"],
+            }
+        )
+    return pairs
 
 
 def pareto_front(rows: Sequence[dict[str, Any]], planner: str) -> list[dict[str, Any]]:

@@ -18,6 +18,7 @@ __all__ = [
     "plan_return_table",
     "plot_latency",
     "plot_quality",
+    "precision_table",
     "quality_table",
     "target_table",
 ]
@@ -122,6 +123,29 @@ def quality_table(rows: Sequence[Mapping[str, Any]]) -> str:
         lines.append(
             f"| {label(row['planner'])} | {row['candidates']} | {row['iterations']} | "
             f"{row['return_mean']:.3f} ± {row['return_std']:.3f} | {row['ms']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def precision_table(pairs: Sequence[Mapping[str, Any]]) -> str:
+    """Each bf16 planner's plans against its float32 twin's (paired, float32-scored).
+
+    Examples:
+        >>> pairs = [dict(planner="cem", candidates=10, iterations=2, float32=1.0,
+        ...               bfloat16=0.9, difference=-0.1, difference_sem=0.05, runs=8,
+        ...               ms_ratio=0.5)]
+        >>> print(precision_table(pairs).splitlines()[2])
+        | CEM | 10 | 2 | 1.000 | 0.900 | -0.100 ± 0.050 | 8 | 0.50× |
+    """
+    lines = [
+        "| planner | G | T | float32 | bf16 | bf16 − float32 (paired) | runs | bf16 time |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for p in pairs:
+        lines.append(
+            f"| {label(p['planner'])} | {p['candidates']} | {p['iterations']} | "
+            f"{p['float32']:.3f} | {p['bfloat16']:.3f} | {p['difference']:+.3f} ± "
+            f"{p['difference_sem']:.3f} | {p['runs']} | {p['ms_ratio']:.2f}× |"
         )
     return "\n".join(lines)
 

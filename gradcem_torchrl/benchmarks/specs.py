@@ -5,9 +5,13 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from gradcem_torchrl.planners import PLANNER_NAMES, PlannerConfig
+from torchrl.envs import EnvBase
+from torchrl.modules.planners import MPCPlannerBase
 
-__all__ = ["VARIANTS", "planner_spec"]
+from gradcem_torchrl.planners import PLANNER_NAMES, PlannerConfig, make_planner
+from gradcem_torchrl.world_model import LatentImaginationEnv
+
+__all__ = ["VARIANTS", "planner_on", "planner_spec"]
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "bf16": {"precision": "bfloat16"},
@@ -56,3 +60,28 @@ def planner_spec(spec: str, **budget: Any) -> PlannerConfig:
     if "gradtop" in variants:
         overrides["grad_top"] = budget.get("top_k", PlannerConfig().top_k)
     return dataclasses.replace(PlannerConfig(name=name), **budget, **overrides)  # type: ignore[arg-type]
+
+
+def planner_on(config: PlannerConfig, env: EnvBase) -> MPCPlannerBase:
+    """The planner of ``config`` over ``env``; a latent imagination env is rebuilt over its
+    model in ``config.precision`` when that differs from the env's.
+
+    Raises:
+        ValueError: a precision other than float32 asked of an env without a learned model.
+
+    Examples:
+        >>> from gradcem_torchrl.envs import PointMassEnv
+        >>> planner_on(planner_spec("cem+bf16"), PointMassEnv.single_obstacle(dims=2))
+        Traceback (most recent call last):
+        ...
+        ValueError: 'bfloat16' needs a learned model (LatentImaginationEnv), not PointMassEnv.
+    """
+    if isinstance(env, LatentImaginationEnv):
+        if config.precision != env.precision:
+            env = LatentImaginationEnv(env.model, env.action_spec, precision=config.precision)
+    elif config.precision != "float32":
+        raise ValueError(
+            f"{config.precision!r} needs a learned model (LatentImaginationEnv), not "
+            f"{type(env).__name__}."
+        )
+    return make_planner(config, env)
