@@ -16,8 +16,10 @@ weights, timed round-robin (median of ``--repeats``), each as a ratio to TorchRL
 measured in the same rounds, and peak memory per call. Quality (``--what quality``): the
 return of the plan against the planning time over a sweep of G and T, on the toy
 point-mass env at several D and on a world model (``--checkpoint``; without it, a
-randomly initialised one). Writes ``latency.json`` / ``quality.json``, ``latency.png`` /
-``quality.png`` and ``summary.md`` (also printed) to ``--out``.
+randomly initialised one); a ``+bf16`` planner next to its float32 twin is compared on the
+plans' float32 returns, paired by run (``precision.png``). Writes ``latency.json`` /
+``quality.json``, ``latency.png`` / ``quality.png`` and ``summary.md`` (also printed) to
+``--out``.
 """
 
 from __future__ import annotations
@@ -321,6 +323,9 @@ def _run(args: argparse.Namespace, config: BenchConfig, device: torch.device) ->
         _write(args.out / "quality.json", {"machine": info, "panels": results["quality"]})
         panels = {name: panel["rows"] for name, panel in results["quality"].items()}
         report.plot_quality(panels, args.out / "quality.png")
+        pairs = {name: panel["precision"] for name, panel in results["quality"].items()}
+        if any(pairs.values()):
+            report.plot_precision(pairs, args.out / "precision.png", title=info["device_name"])
     summary = summarise(results.get("latency"), results.get("quality"), info)
     (args.out / "summary.md").write_text(summary + "\n")
     print(summary)

@@ -27,6 +27,7 @@ from gradcem_torchrl.benchmarks import (
     precision_pairs,
     profile_call,
     random_start,
+    report,
     sweep_quality,
     time_interleaved,
     time_to_target,
@@ -271,7 +272,7 @@ def test_plan_returns_score_the_plans_in_float32_from_the_start():
     assert plan_returns(env, start, []) == {"plan_return": None, "plan_return_se": None}
 
 
-def test_quality_sweep_scores_bf16_plans_in_float32_and_pairs_them(one_thread):
+def test_quality_sweep_scores_bf16_plans_in_float32_and_pairs_them(one_thread, tmp_path):
     env = latent_planning_env(2, TINY, seed=0)
     starts = random_start(env, 3, seed=1)
     sweep = QualitySweep(candidates=(12,), iterations=(2,), planners=("cem", "cem+bf16"), runs=3)
@@ -294,6 +295,7 @@ def test_quality_sweep_scores_bf16_plans_in_float32_and_pairs_them(one_thread):
     assert pair["planner"] == "cem" and pair["runs"] == 3
     assert pair["difference"] == pytest.approx(sum(differences) / 3)
     assert pair["ms_ratio"] == pytest.approx(low["ms"] / full["ms"])
+    assert report.plot_precision({"tiny": [pair]}, tmp_path / "p.png").stat().st_size > 0
     # The toy env has no learned model: no float32 rescoring, and no bf16 planning.
     toy = PointMassEnv.single_obstacle(dims=2, horizon=5)
     toy_rows = sweep_quality(

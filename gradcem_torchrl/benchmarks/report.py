@@ -17,6 +17,7 @@ __all__ = [
     "memory_table",
     "plan_return_table",
     "plot_latency",
+    "plot_precision",
     "plot_quality",
     "precision_table",
     "quality_table",
@@ -248,6 +249,36 @@ def plot_quality(
         ax.legend(fontsize=7)
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_precision(
+    panels: Mapping[str, Sequence[Mapping[str, Any]]], path: str | Path, *, title: str = ""
+) -> Path:
+    """bf16 planners against their float32 twins (:func:`~gradcem_torchrl.benchmarks.
+    quality.precision_pairs`): the paired difference of the plans' float32 returns in % of
+    the float32 return, ± 2 standard errors, one group of bars per model (panel)."""
+    fig = Figure(figsize=(1.2 + 1.6 * max(len(panels), 1), 3.4))
+    ax = fig.add_subplot(1, 1, 1)
+    planners = list(dict.fromkeys(p["planner"] for pairs in panels.values() for p in pairs))
+    width = 0.8 / max(len(planners), 1)
+    for offset, planner in enumerate(planners):
+        xs, ys, errors = [], [], []
+        for group, pairs in enumerate(panels.values()):
+            for pair in (p for p in pairs if p["planner"] == planner):
+                scale = 100.0 / abs(pair["float32"]) if pair["float32"] else float("nan")
+                xs.append(group + (offset - (len(planners) - 1) / 2) * width)
+                ys.append(pair["difference"] * scale)
+                errors.append(2 * pair["difference_sem"] * scale)
+        ax.bar(xs, ys, width, yerr=errors, capsize=3, label=label(planner))
+    ax.axhline(0.0, color="black", linewidth=0.8)
+    ax.set_xticks(range(len(panels)), list(panels), fontsize=8)
+    ax.set_ylabel("bf16 − float32 plan return (%)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
 
