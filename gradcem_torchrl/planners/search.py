@@ -10,7 +10,6 @@ and Gradient-Based Optimization", L4DC 2020, Algorithm 1.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -23,6 +22,15 @@ from gradcem_torchrl.planners.ascent import (
     GradientOptimizer,
     clip_per_step,
     scatter_candidates,
+)
+from gradcem_torchrl.planners.population import (
+    Clamp,
+    RunningBest,
+    bounds,
+    first_ranked,
+    gather,
+    resample,
+    sample,
 )
 from gradcem_torchrl.planners.scoring import NonDifferentiableObjectiveError, Objective, Scorer
 
@@ -40,7 +48,6 @@ __all__ = [
 Method = Literal["gradcem", "cem", "grad"]
 Rank = Literal["rescore", "stale"]
 ActOn = Literal["best", "final"]
-_Clamp = Callable[[Tensor], Tensor]
 METHODS: tuple[str, ...] = ("gradcem", "cem", "grad")
 
 
@@ -235,7 +242,7 @@ def optimize_sequences(
     config.check(method)
     schedule = _Schedule.of(method, config)
     with torch.no_grad():  # only the gradient steps record a graph (see Scorer)
-        return _search(Scorer(objective), mean, std, config, schedule, _bounds(low, high))
+        return _search(Scorer(objective), mean, std, config, schedule, bounds(low, high))
 
 
 def _search(
@@ -244,22 +251,22 @@ def _search(
     std: Tensor,
     config: SearchConfig,
     schedule: _Schedule,
-    clamp: _Clamp,
+    clamp: Clamp,
 ) -> TensorDict:
     """The loop of :func:`optimize_sequences`; populations are updated in place."""
     num_candidates, horizon_dims = config.num_candidates, mean.shape[-2:]
     batch_dims = mean.dim() - 2
     # Sample phase: the initial population, [*batch, G, H, A].
-    actions = clamp(_sample(mean, std, num_candidates))
+    actions = clamp(sample(mean, std, num_candidates))
     steps = schedule.grad_steps
     ascent = ActionAscent(config.optimizer, config.lr, actions) if steps else None
-    best = _RunningBest(actions.shape[:batch_dims], horizon_dims, actions)
+    best = RunningBest(actions.shape[:batch_dims], horizon_dims, actions)
     history: list[Tensor] = []
     replace: Tensor | None = None  # [*batch, G - K] candidates to redraw, or None: all
     for iteration in range(config.optim_steps):
         if iteration > 0 and schedule.resample != "none":
             reset = ascent if config.reset_redrawn else None
-            actions = _resample(actions, mean, std, replace, clamp, reset)
+            actions = resample(actions, mean, std, replace, clamp, reset)
         # Gradient phase: J ascent steps on every candidate (or on the scored best M).
         if steps == 0:
             returns = None
@@ -277,11 +284,7 @@ def _search(
         history.append(torch.stack([returns.amax(-1), returns.mean(-1)], -1))
         # Refit phase: the Gaussian follows the top K.
         if schedule.resample != "none":
-            order = returns.argsort(dim=-1, descending=True)  # [*batch, G]
-            elites = _gather(actions, order[..., : config.top_k])  # [*batch, K, H, A]
-            mean = elites.mean(-3)
-            std = elites.std(-3, correction=0).clamp_min(config.min_std)
-            replace = order[..., config.top_k :] if schedule.resample == "bottom" else None
+            mean, std, replace = _refit(actions, returns, config, schedule)
     scorer.raise_on_nan()
     if bool((best.returns == -torch.inf).any()):
         raise FloatingPointError(
@@ -291,10 +294,7 @@ def _search(
     stats = torch.stack(history, -2)  # [*batch, T, 2]
     acted, acted_return = best.actions, best.returns
     if config.act_on == "final":
-        acted = mean if steps == 0 else _first_ranked(actions, returns)
-        # Scored once, for the diagnostics only: the choice above never looked at it.
-        acted_return = scorer.evaluate(acted.unsqueeze(-3)).squeeze(-1)
-        scorer.raise_on_nan()
+        acted, acted_return = _final(scorer, actions, returns, mean, steps)
     return TensorDict(
         {
             "action_sequence": acted,
@@ -308,15 +308,40 @@ def _search(
     )
 
 
+def _refit(
+    actions: Tensor, returns: Tensor, config: SearchConfig, schedule: _Schedule
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """The Gaussian of the top K (mean, std ``[*batch, H, A]``) and the candidates to redraw
+    next (``[*batch, G - K]``, or ``None``: all)."""
+    order = returns.argsort(dim=-1, descending=True)  # [*batch, G]
+    elites = gather(actions, order[..., : config.top_k])  # [*batch, K, H, A]
+    mean = elites.mean(-3)
+    std = elites.std(-3, correction=0).clamp_min(config.min_std)
+    replace = order[..., config.top_k :] if schedule.resample == "bottom" else None
+    return mean, std, replace
+
+
+def _final(
+    scorer: Scorer, actions: Tensor, returns: Tensor, mean: Tensor, steps: int
+) -> tuple[Tensor, Tensor]:
+    """``act_on="final"``: the authors' choice (CEM's mean, or the first-ranked slot after its
+    last step) and its return, scored once for the diagnostics only (the choice never
+    looked at it)."""
+    acted = mean if steps == 0 else first_ranked(actions, returns)
+    acted_return = scorer.evaluate(acted.unsqueeze(-3)).squeeze(-1)
+    scorer.raise_on_nan()
+    return acted, acted_return
+
+
 def _ascend(
     scorer: Scorer,
     actions: Tensor,
     index: Tensor | None,
     steps: int,
     config: SearchConfig,
-    clamp: _Clamp,
+    clamp: Clamp,
     ascent: ActionAscent,
-    best: _RunningBest,
+    best: RunningBest,
 ) -> Tensor:
     """``steps`` (J >= 1) gradient steps on ``actions`` in place (the candidates ``index`` of
     the population, or all); returns the returns before the last step."""
@@ -334,9 +359,9 @@ def _ascend_top(
     actions: Tensor,
     steps: int,
     config: SearchConfig,
-    clamp: _Clamp,
+    clamp: Clamp,
     ascent: ActionAscent,
-    best: _RunningBest,
+    best: RunningBest,
 ) -> Tensor:
     """Scores all G, takes the J steps on the best ``grad_top`` only, writes them back.
 
@@ -346,70 +371,10 @@ def _ascend_top(
     returns = scorer.evaluate(actions)  # [*batch, G]
     best.update(actions, returns)
     top = returns.topk(config.grad_top, dim=-1).indices  # [*batch, M]
-    chosen = _gather(actions, top)  # [*batch, M, H, A], a copy
+    chosen = gather(actions, top)  # [*batch, M, H, A], a copy
     chosen_returns = _ascend(scorer, chosen, top, steps, config, clamp, ascent, best)
     if config.rank == "rescore":
         chosen_returns = scorer.evaluate(chosen)
         best.update(chosen, chosen_returns)
     scatter_candidates(actions, top, chosen, inplace=True)
     return returns.scatter(-1, top, chosen_returns)
-
-
-def _first_ranked(actions: Tensor, returns: Tensor) -> Tensor:
-    """The slot with the highest last ranking return, as it is now (after its last
-    gradient step): what the authors' Grad and Grad+CEM act on. ``[*batch, H, A]``."""
-    first = returns.argmax(dim=-1, keepdim=True)  # [*batch, 1]
-    return _gather(actions, first).squeeze(-3)
-
-
-class _RunningBest:
-    """The best evaluated sequence so far per batch entry."""
-
-    def __init__(self, batch: torch.Size, sequence: torch.Size, like: Tensor) -> None:
-        self.actions = like.new_zeros(*batch, *sequence)  # [*batch, H, A]
-        self.returns = like.new_full(batch, -torch.inf)  # [*batch]
-
-    def update(self, actions: Tensor, returns: Tensor) -> None:
-        value, index = returns.max(dim=-1)  # [*batch]
-        improved = value > self.returns
-        candidate = _gather(actions, index.unsqueeze(-1)).squeeze(-3)  # [*batch, H, A]
-        self.actions = torch.where(improved[..., None, None], candidate, self.actions)
-        self.returns = torch.where(improved, value, self.returns)
-
-
-def _sample(mean: Tensor, std: Tensor, n: int) -> Tensor:
-    """``n`` draws per batch entry: ``[*batch, H, A]`` → ``[*batch, n, H, A]``."""
-    noise = torch.randn(*mean.shape[:-2], n, *mean.shape[-2:], dtype=mean.dtype, device=mean.device)
-    return noise.mul_(std.unsqueeze(-3)).add_(mean.unsqueeze(-3))
-
-
-def _resample(
-    actions: Tensor,
-    mean: Tensor,
-    std: Tensor,
-    replace: Tensor | None,
-    clamp: _Clamp,
-    ascent: ActionAscent | None,
-) -> Tensor:
-    """Resample phase: redraws the candidates ``replace`` (or all) from the Gaussian."""
-    if replace is None:
-        if ascent is not None:
-            ascent.reset()
-        return clamp(_sample(mean, std, actions.shape[-3]))
-    if ascent is not None:
-        ascent.reset(replace)
-    fresh = clamp(_sample(mean, std, replace.shape[-1]))  # [*batch, G - K, H, A]
-    return scatter_candidates(actions, replace, fresh, inplace=True)
-
-
-def _gather(actions: Tensor, index: Tensor) -> Tensor:
-    """Candidates ``index`` (``[*batch, n]``) of ``actions`` ``[*batch, G, H, A]``."""
-    expanded = index[..., None, None].expand(*index.shape, *actions.shape[-2:])
-    return actions.gather(index.dim() - 1, expanded)
-
-
-def _bounds(low: Tensor | None, high: Tensor | None) -> _Clamp:
-    """Clamps a population in place (populations are the search's own tensors)."""
-    if low is None and high is None:
-        return lambda actions: actions
-    return lambda actions: actions.clamp_(low, high)
