@@ -202,6 +202,33 @@ def test_compiled_rollout_and_planner_match_eager(one_thread):
         torch.testing.assert_close(plans[1][key], plans[0][key], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+def test_compiled_rollout_in_bf16_follows_the_models_weights(one_thread):
+    # The bf16 copy is built and refreshed outside the compiled graph, at every call.
+    env = tiny_env(action_dim=2)
+    low = LatentImaginationEnv(env.model, env.action_spec, precision="bfloat16")
+    td = start((2,))
+    actions = (torch.rand(2, 6, 2, 2) * 2 - 1).requires_grad_(True)
+    compiled = compiled_rollout(low)
+
+    def value_and_grad(rollout):
+        returns = rollout(td, actions)
+        return returns.detach(), torch.autograd.grad(returns.sum(), actions)[0]
+
+    for _ in range(2):  # before and after a weight update
+        fast, fast_grad = value_and_grad(compiled)  # first: the copy is built here
+        eager, eager_grad = value_and_grad(low.rollout_returns)
+        assert fast.dtype == torch.float32
+        torch.testing.assert_close(fast, eager, rtol=0.02, atol=0.01)  # bf16 rounding
+        torch.testing.assert_close(fast_grad, eager_grad, rtol=0.05, atol=2e-3)
+        with torch.no_grad():
+            reference = env.rollout_returns(td, actions)
+            for parameter in env.model.parameters():
+                parameter.mul_(1.5)
+        torch.testing.assert_close(fast, reference, rtol=0.05, atol=0.02)
+    assert not torch.allclose(fast, value_and_grad(compiled)[0], atol=1e-3)  # new weights
+
+
 def test_compiling_needs_a_direct_rollout():
     with pytest.raises(ValueError, match="rollout_returns"):
         compiled_rollout(DriftEnv())

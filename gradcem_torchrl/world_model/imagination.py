@@ -118,8 +118,13 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         )
         return returns.to(actions.dtype)
 
+    @torch.compiler.disable
     def _model_in(self, dtype: torch.dtype) -> PlaNetWorldModel:
-        """The copy of the model in ``dtype``, with the model's current weights."""
+        """The copy of the model in ``dtype``, with the model's current weights.
+
+        Outside any compiled graph (:func:`~gradcem_torchrl.planners.compiled_rollout`):
+        building the copy and refreshing its weights run eagerly at every call, and the
+        compiled rollout then reads the copy's weights."""
         device = self.model.device
         if not self._copies or self._copies[0].device != device:
             copy = PlaNetWorldModel(self.model.config).to(device, dtype)
