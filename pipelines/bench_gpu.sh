@@ -15,7 +15,8 @@
 # a failing step is reported (steps.tsv: name, exit status, seconds) and the next runs:
 #   1. placement: the debug preset trained on CUDA (also with bf16 autocast updates),
 #      resumed, evaluated (Pendulum);
-#   2. the shipped checkpoint evaluated on CUDA with both planners (needs dm_control);
+#   2. the shipped checkpoints evaluated on CUDA (the state one with both planners, as
+#      `make demo`), and 7 episodes of the pixels-cpu preset (these need dm_control);
 #   3. the latency grid at PlaNet's budget in eager mode, then the compiled paths.
 # Target on an H100 at G=1000, T=10, H=12: CEM <= 5 ms and Grad+CEM <= 15 ms per call.
 set -uo pipefail
@@ -65,6 +66,11 @@ run() {
         step demo-cem python3 -m pipelines.evaluate checkpoints/cartpole-swingup \
             --device cuda --planner cem --optim-steps 8 --no-warm-start --episodes 1 \
             --json "$out/demo-cem.json"
+        step demo-pixels python3 -m pipelines.evaluate checkpoints/cartpole-swingup-pixels \
+            --device cuda --episodes 1 --json "$out/demo-pixels.json"
+        # 5 random seed episodes and 2 planned ones, each followed by its 50 updates.
+        step train-pixels-cpu python3 -m pipelines.train --preset pixels-cpu --device cuda \
+            --episodes 7 --no-tensorboard --run-dir "$out/pixels-cpu"
     else
         printf 'demo\tskipped: no dm_control in the image\t0\n' | tee -a "$out/steps.tsv"
     fi

@@ -452,13 +452,27 @@ def test_planner_specs_name_variants_and_refuse_bad_ones():
             planner_spec(bad)
 
 
-def test_prepared_gpu_script_names_valid_planners_and_options():
+def _script_commands(module: str) -> list[list[str]]:
+    """The argv of every ``python3 -m MODULE`` call of the prepared GPU script."""
     script = (Path(__file__).parents[1] / "pipelines" / "bench_gpu.sh").read_text()
-    commands = script.replace("\\\n", " ").split("python3 -m pipelines.bench_planners")[1:]
+    debug = re.search(r"local debug=\((.*)\)", script).group(1)  # the bash array
+    script = script.replace('"${debug[@]}"', debug).replace("\\\n", " ")
+    commands = script.split(f"python3 -m {module} ")[1:]
+    return [c.split("\n")[0].replace('"$out', "out").replace('"', "").split() for c in commands]
+
+
+def test_prepared_gpu_script_names_valid_planners_and_options():
+    commands = _script_commands("pipelines.bench_planners")
     assert len(commands) == 2
-    for command in commands:
-        argv = command.split("\n")[0].replace('"$out', "out").replace('"', "").split()
+    for argv in commands:
         args = bench_planners.parse_args(argv)
         assert args.device == "cuda" and args.what == ["latency"]
         for spec in args.planners:
             planner_spec(spec)
+    from pipelines import evaluate, train
+
+    runs = [train.parse_args(argv) for argv in _script_commands("pipelines.train")]
+    assert {args.preset for args in runs} == {"debug", "pixels-cpu"}
+    checked = [evaluate.parse_args(argv) for argv in _script_commands("pipelines.evaluate")]
+    assert len(checked) == 4
+    assert all(args.device == "cuda" for args in [*runs, *checked])
