@@ -10,7 +10,14 @@ from test_mcap_logging import RUN, assert_bit_equal, make_steps
 from torchrl.envs import InitTracker, SerialEnv, TransformedEnv
 
 from gradcem_torchrl.benchmarks.mcap import SceneEnv
-from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RecordSteps, read_episode
+from gradcem_torchrl.logging import (
+    CollectorRecorder,
+    RecorderConfig,
+    RecordSteps,
+    read_episode,
+    read_episode_log,
+)
+from gradcem_torchrl.logging.scan import scan_file
 from gradcem_torchrl.logging.writer import _equal
 
 
@@ -45,6 +52,39 @@ def test_a_step_out_of_layout_is_refused_step_by_step(tmp_path):
         recorder.record_step(first.exclude("next"), first.get("next"))
         with pytest.raises(ValueError, match="TorchRL's layout"):
             recorder.record_step(second.exclude("next"), second.get("next"))
+
+
+def test_steps_given_one_at_a_time_are_copied_and_reach_the_file_at_each_flush(tmp_path):
+    steps = make_steps(12)
+    # An env that reuses its output tensors in place (shared buffers): a recorder that kept
+    # views instead of copies would log the last step twelve times.
+    reused = steps[0].clone()
+    with _recorder(tmp_path, flush_every=5) as recorder:
+        for t, step in enumerate(steps.unbind(0)):
+            reused.update_(step)
+            recorder.record_step(reused.exclude("next"), reused.get("next"))
+            if t < 11:
+                (writer,) = recorder.open_episodes.values()
+                assert writer.steps == t + 1
+                chunks = scan_file(writer.part_path).chunks
+                assert chunks == (t + 1) // 5, t  # on disk at steps 5 and 10, not before
+    (path,) = recorder.closed
+    logged = read_episode(path)
+    assert_bit_equal(logged, steps.select(*logged.keys(True, True)))
+
+
+def test_a_step_of_another_shape_is_refused_and_the_steps_before_it_are_kept(tmp_path):
+    steps = make_steps(4)
+    wider = steps[3].clone().exclude("action")
+    wider["action"] = torch.zeros(steps["action"].shape[-1] + 1)
+    refused = r"step 3: \('action',\) has shape \(3,\)"
+    with pytest.raises(ValueError, match=refused), _recorder(tmp_path) as recorder:
+        for step in [*steps[:3].unbind(0), wider]:
+            recorder.record_step(step.exclude("next"), step.get("next"))
+    (part,) = tmp_path.rglob("*.mcap.part")  # aborted: the three steps before are on disk
+    log = read_episode_log(part)
+    assert log.steps == 3 and log.end["clean_close"] is False
+    assert_bit_equal(read_episode(part), steps[:3].select(*read_episode(part).keys(True, True)))
 
 
 def test_equal_is_exact_with_nan_equal_to_nan():

@@ -161,6 +161,21 @@ class StepLayout:
         if len(set(topics)) != len(topics):
             raise ValueError(f"two recorded entries map to the same topic: {topics}")
         del self._data
+        self.observations = [s for s in self.streams if s.role == OBSERVATION]
+        """The observation streams (one message per step index ``0..T``)."""
+        self.step_streams = [s for s in self.streams if s.role != OBSERVATION]
+        """The other streams (one message per step ``0..T-1``)."""
+        self._reads = [_read(key) for key in self.keys()]
+
+    def keys(self) -> list[Key]:
+        """Every logged entry, observations twice: at the root and under ``"next"``."""
+        keys = []
+        for stream in self.streams:
+            for key in stream.keys:
+                keys.append(key)
+                if stream.role == OBSERVATION:
+                    keys.append(("next", *key))
+        return keys
 
     def _obs_keys(self, keys: set[Key], pixels: Key | None) -> list[Key]:
         config = self.config
@@ -229,19 +244,23 @@ class StepLayout:
             next_data (TensorDictBase, optional): the ``"next"`` entries given apart (an
                 env transform's two tensordicts); ``data``'s own ``"next"`` is then unused.
         """
+        # Called at every step by the per-step recorder: keys resolved once, one conversion
+        # per entry (``numpy(force=True)``: detach and copy to the CPU only where needed).
         out = {}
-        for stream in self.streams:
-            for key in stream.keys:
-                out[key] = _numpy(_get(data, next_data, key))
-                if stream.role == OBSERVATION:
-                    out[("next", *key)] = _numpy(_get(data, next_data, ("next", *key)))
+        for key, full, inner in self._reads:
+            source = data if inner is None or next_data is None else next_data
+            out[key] = source.get(full if source is data else inner).numpy(force=True)
         return out
 
 
-def _get(data: TensorDictBase, next_data: TensorDictBase | None, key: Key) -> torch.Tensor:
-    if next_data is not None and key[0] == "next":
-        return next_data.get(key[1:])
-    return data.get(key)
+def _read(key: Key) -> tuple[Key, NestedKey, NestedKey | None]:
+    """How :meth:`StepLayout.arrays` reads ``key``: the key itself, as the cheapest
+    tensordict key (a string where one suffices), and the same inside ``"next"`` (or ``None``)."""
+    full = key[0] if len(key) == 1 else key
+    inner = None
+    if key[0] == "next" and len(key) > 1:
+        inner = key[1] if len(key) == 2 else key[1:]
+    return key, full, inner
 
 
 def take(arrays: Mapping[Key, np.ndarray], index: int | slice | tuple) -> dict[Key, np.ndarray]:

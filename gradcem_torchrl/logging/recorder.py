@@ -85,6 +85,7 @@ class CollectorRecorder(CloseOrAbort):
         self._next_index = self._first_free_index() if start_index is None else start_index
         self._open: dict[int, EpisodeWriter] = {}
         self._layout: StepLayout | None = None
+        self._done_key = as_tuple(config.done_key)
         self.closed: list[Path] = []
         """Every episode file this recorder closed, in order."""
 
@@ -158,9 +159,9 @@ class CollectorRecorder(CloseOrAbort):
             self._layout = StepLayout(self.config, whole, batch_dims=0)
         traj = step.get(self.config.traj_key, None)
         traj_id = 0 if traj is None else int(traj.reshape(-1)[0])
-        arrays = {k: v[None] for k, v in self._layout.arrays(step, next_step).items()}  # [1, ...]
-        self._writer(traj_id).write_arrays(arrays, 1)
-        done = arrays.get(as_tuple(self.config.done_key))  # logged, so already in numpy
+        arrays = self._layout.arrays(step, next_step)
+        self._writer(traj_id).write_step_arrays(arrays)
+        done = arrays.get(self._done_key)  # logged, so already in numpy
         if done is None:
             whole = step if next_step is None else _merged(step, next_step)
             done = whole.get(self.config.done_key, None)

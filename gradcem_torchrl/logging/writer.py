@@ -23,6 +23,7 @@ __all__ = ["FORMAT", "PART_SUFFIX", "CloseOrAbort", "EpisodeWriter", "episode_pa
 FORMAT = "gradcem_torchrl.episode/1"
 PART_SUFFIX = ".part"
 _CHUNK_LIMIT = 32 * 2**20  # chunks close at flushes, this only caps memory
+_BUFFERED_STEPS = 128  # steps given one at a time are encoded together, at most this many
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,
@@ -72,7 +73,9 @@ class EpisodeWriter(CloseOrAbort):
     ``config.flush_every`` steps the current chunk is closed and flushed to the OS, so a crash
     loses at most that many steps. Observations (and pixels) are logged once per step index
     ``0..T`` from the root entry of the first step and the ``"next"`` entries of every step;
-    action, reward, done flags and planner diagnostics once per step ``0..T-1``.
+    action, reward, done flags and planner diagnostics once per step ``0..T-1``. Steps given
+    one at a time are checked and copied as they come, and encoded together at the next
+    flush (or :meth:`close` / :meth:`abort`): what reaches the file, and when, is the same.
     Used as a context manager, an exception aborts the episode (:meth:`abort`).
 
     Args:
@@ -130,6 +133,7 @@ class EpisodeWriter(CloseOrAbort):
         }
         self._reward_key = as_tuple(self.config.reward_key)
         self._last_obs: dict[tuple, np.ndarray] = {}
+        self._buffer: _StepBuffer | None = None  # steps given one at a time, not yet encoded
         self._channel_ids: dict[str, int] = {}  # per file: a layout may serve several files
         self._closed = False
         self._wall = time.perf_counter()
@@ -158,8 +162,8 @@ class EpisodeWriter(CloseOrAbort):
 
     @property
     def steps(self) -> int:
-        """Steps written so far."""
-        return self._steps
+        """Steps written so far (those buffered for the next flush included)."""
+        return self._steps + self._buffered()
 
     @property
     def closed(self) -> bool:
@@ -168,7 +172,13 @@ class EpisodeWriter(CloseOrAbort):
     @property
     def episode_return(self) -> float:
         """Sum of the rewards written so far (in float64)."""
-        return self._return
+        if not self._buffered():
+            return self._return
+        rewards = self._buffer.arrays[self._reward_key][: self._buffer.count]
+        return self._return + float(np.asarray(rewards, np.float64).sum())
+
+    def _buffered(self) -> int:
+        return 0 if self._buffer is None else self._buffer.count
 
     def write(self, steps: TensorDictBase) -> None:
         """Appends one step (batch ``[]``) or consecutive steps (batch ``[T]``).
@@ -183,27 +193,59 @@ class EpisodeWriter(CloseOrAbort):
         if self._layout is None:
             self._layout = StepLayout(self.config, steps, batch_dims=steps.batch_dims)
         arrays = self._layout.arrays(steps)
-        if steps.batch_dims == 0:  # one step: cheaper than steps.unsqueeze(0)
-            self.write_arrays({k: v[None] for k, v in arrays.items()}, 1)
+        if steps.batch_dims == 0:
+            self.write_step_arrays(arrays)
         else:
             self.write_arrays(arrays, steps.batch_size[0])
 
     def write_arrays(self, arrays: Mapping[tuple, np.ndarray], n: int) -> None:
         """Appends ``n`` steps given as numpy arrays ``[n, ...]`` keyed like
         :meth:`StepLayout.arrays` (the fast path of :class:`CollectorRecorder`)."""
+        self._check_open()
+        self._write_buffered()
+        self._check_layout(arrays, n, self._layout.observations)
+        self._encode(arrays, n)
+
+    def write_step_arrays(self, arrays: Mapping[tuple, np.ndarray]) -> None:
+        """Appends one step given as numpy arrays without the step dimension, keyed like
+        :meth:`StepLayout.arrays` (the per-step path of :class:`RecordSteps`). The step is
+        checked and copied now, and encoded with the others at the next flush."""
+        self._check_open()
+        for stream in self._layout.observations:
+            key = stream.keys[0]
+            previous = self._last_obs.get(key)
+            if previous is not None and not _equal(arrays[key], previous):
+                raise ValueError(_layout_error(self.path, key))
+        if self._buffer is None:
+            capacity = min(self.config.flush_every, _BUFFERED_STEPS)
+            self._buffer = _StepBuffer(arrays, capacity)
+        self._buffer.add(arrays, f"{self.path}, step {self._steps + self._buffer.count}")
+        for stream in self._layout.observations:
+            key = stream.keys[0]
+            self._last_obs[key] = np.array(arrays[("next", *key)])
+        stored = self._steps + self._buffer.count
+        if self._buffer.count == self._buffer.capacity or stored % self.config.flush_every == 0:
+            self._write_buffered()
+
+    def _check_open(self) -> None:
         if self._closed:
             raise RuntimeError(f"{self.path}: the episode is closed")
         if self._layout is None:
-            raise RuntimeError("write_arrays needs a layout: call write first or pass one")
+            raise RuntimeError("writing arrays needs a layout: call write first or pass one")
+
+    def _write_buffered(self) -> None:
+        if self._buffered():
+            self._encode(*self._buffer.take())
+
+    def _encode(self, arrays: Mapping[tuple, np.ndarray], n: int) -> None:
+        """Encodes and adds ``n`` checked steps, flushing every ``flush_every`` steps."""
         if self._steps == 0 and n > 0:
             self._register(arrays)
         add, frame_id, period = self._writer.add_message, self.config.frame_id, self._period
         ids = self._channel_ids
-        observations = [s for s in self._layout.streams if s.role == OBSERVATION]
-        step_streams = [s for s in self._layout.streams if s.role != OBSERVATION]
+        observations, step_streams = self._layout.observations, self._layout.step_streams
         next_values = [arrays[("next", *s.keys[0])] for s in observations]
         step_values = [[arrays[k] for k in s.keys] for s in step_streams]
-        self._check_layout(arrays, n, observations)
         for i in range(n):
             t = self._steps
             now = self.start_time + t * period
@@ -236,11 +278,7 @@ class EpisodeWriter(CloseOrAbort):
             if not _equal(root[1:], after[:-1]) or (
                 previous is not None and n and not _equal(root[0], previous)
             ):
-                raise ValueError(
-                    f"{self.path}: {key} at the root of a step differs from ('next', {key}) of "
-                    "the step before; episode logs expect TorchRL's layout (consecutive steps "
-                    "of one episode, as collectors return them)"
-                )
+                raise ValueError(_layout_error(self.path, key))
             if n:
                 self._last_obs[key] = after[n - 1].copy()
 
@@ -276,6 +314,7 @@ class EpisodeWriter(CloseOrAbort):
             the final path.
         """
         if not self._closed:
+            self._write_buffered()
             self._finish(clean=True, reason="")
             os.replace(self.part_path, self.path)
         return self.path
@@ -288,6 +327,7 @@ class EpisodeWriter(CloseOrAbort):
             the ``.part`` path.
         """
         if not self._closed:
+            self._write_buffered()  # checked when they came: they encode
             self._finish(clean=False, reason=reason)
         return self.part_path
 
@@ -307,6 +347,42 @@ class EpisodeWriter(CloseOrAbort):
         os.fsync(self._file.fileno())
         self._file.close()
         self._closed = True
+
+
+class _StepBuffer:
+    """Steps given one at a time, copied into one preallocated ``[capacity, ...]`` array per
+    logged entry until they are encoded together."""
+
+    def __init__(self, first: Mapping[tuple, np.ndarray], capacity: int) -> None:
+        self.arrays = {k: np.empty((capacity, *v.shape), v.dtype) for k, v in first.items()}
+        self.capacity = capacity
+        self.count = 0
+
+    def add(self, step: Mapping[tuple, np.ndarray], where: str) -> None:
+        i = self.count
+        for key, array in self.arrays.items():
+            value = step[key]
+            if value.shape != array.shape[1:]:
+                raise ValueError(
+                    f"{where}: {key} has shape {tuple(value.shape)}; the episode's steps "
+                    f"have {tuple(array.shape[1:])}"
+                )
+        for key, array in self.arrays.items():
+            array[i] = step[key]
+        self.count = i + 1
+
+    def take(self) -> tuple[dict[tuple, np.ndarray], int]:
+        """The buffered steps (views, valid until the next :meth:`add`), and their count."""
+        n, self.count = self.count, 0
+        return {k: v[:n] for k, v in self.arrays.items()}, n
+
+
+def _layout_error(path: Path, key: tuple) -> str:
+    return (
+        f"{path}: {key} at the root of a step differs from ('next', {key}) of the step "
+        "before; episode logs expect TorchRL's layout (consecutive steps of one episode, as "
+        "collectors return them)"
+    )
 
 
 def _equal(a: np.ndarray, b: np.ndarray) -> bool:
