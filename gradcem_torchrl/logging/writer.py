@@ -219,7 +219,7 @@ class EpisodeWriter(CloseOrAbort):
         if self._buffer is None:
             capacity = min(self.config.flush_every, _BUFFERED_STEPS)
             self._buffer = _StepBuffer(arrays, capacity)
-        self._buffer.add(arrays, f"{self.path}, step {self._steps + self._buffer.count}")
+        self._buffer.add(arrays, self.path, self._steps)
         for stream in self._layout.observations:
             key = stream.keys[0]
             self._last_obs[key] = np.array(arrays[("next", *key)])
@@ -358,17 +358,19 @@ class _StepBuffer:
         self.capacity = capacity
         self.count = 0
 
-    def add(self, step: Mapping[tuple, np.ndarray], where: str) -> None:
+    def add(self, step: Mapping[tuple, np.ndarray], path: Path, written: int) -> None:
+        """Copies ``step`` into the next slot (``written``: the episode's steps before the
+        buffered ones, for the error message). A step of another shape is refused whole: the
+        slot it half filled is not counted."""
         i = self.count
         for key, array in self.arrays.items():
             value = step[key]
             if value.shape != array.shape[1:]:
                 raise ValueError(
-                    f"{where}: {key} has shape {tuple(value.shape)}; the episode's steps "
-                    f"have {tuple(array.shape[1:])}"
+                    f"{path}, step {written + i}: {key} has shape {tuple(value.shape)}; the "
+                    f"episode's steps have {tuple(array.shape[1:])}"
                 )
-        for key, array in self.arrays.items():
-            array[i] = step[key]
+            array[i] = value
         self.count = i + 1
 
     def take(self) -> tuple[dict[tuple, np.ndarray], int]:
