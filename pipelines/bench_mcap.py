@@ -91,8 +91,9 @@ def main(argv: list[str] | None = None) -> dict:
                 f"({100 * o['overhead_wall']:+.1f} % in wall time) recording each returned "
                 f"batch, {o['step_cpu_on']:.2f} / {100 * o['step_overhead_cpu']:+.1f} % "
                 f"({100 * o['step_overhead_wall']:+.1f} % wall) recording every step in the env "
-                f"(RecordSteps, the pipelines' path); CPU time inside the batch recorder: "
-                f"{100 * o['recording_share']:.1f} % of the rest"
+                f"(RecordSteps, the pipelines' path); time inside the recorder: "
+                f"{100 * o['recording_share']:.1f} % of the rest (CPU, batches), "
+                f"{100 * o['step_recording_share']:.1f} % (wall, every step)"
             )
     return results
 

@@ -502,6 +502,7 @@ def test_bench_script_runs_in_a_tiny_configuration(tmp_path, capsys):
     assert results["static"]["bytes_per_step"] > 0 and results["static"]["read_steps_per_s"] > 0
     assert results["overhead"]["steps"] == 6
     assert "RecordSteps" in out and results["overhead"]["step_cpu_on"] > 0
+    assert 0 < results["overhead"]["step_recording_share"] < 10  # the recorder's own time
     # Both recording paths wrote the same collected steps (two episodes of 3, each run).
     from gradcem_torchrl.logging import read_episode
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
@@ -260,6 +260,21 @@ def _policy() -> TensorDictModule:
     )
 
 
+class _TimedRecordSteps(RecordSteps):
+    """:class:`RecordSteps` adding up the wall-clock seconds spent inside it (the recorder's
+    own time per step; ``perf_counter`` costs well under a µs, the CPU clock more)."""
+
+    def __init__(self, recorder: CollectorRecorder) -> None:
+        super().__init__(recorder)
+        self.seconds = 0.0
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        tick = time.perf_counter()
+        out = super()._step(tensordict, next_tensordict)
+        self.seconds += time.perf_counter() - tick
+        return out
+
+
 def _collect(
     steps: int,
     scene: str,
@@ -272,16 +287,18 @@ def _collect(
 
     ``per_step``: the env records every step as it is made (:class:`RecordSteps`, the
     pipelines' path); otherwise each collector batch is recorded when it comes back. The
-    recorder's own CPU time is only counted for batches: reading the CPU clock around every
-    step costs more than recording it on some machines (0.8 ms a call measured here).
+    recorder's own time is CPU time for batches, and wall time inside the recording transform
+    for steps: reading the CPU clock around every step costs more than recording it on some
+    machines (0.8 ms a call measured here).
     """
     torch.manual_seed(0)
     # Two episodes per run, in a transformed env as the pipelines' envs always are (their
     # InitTracker among others): the per-step path costs the recording transform only.
     env = TransformedEnv(SceneEnv(scene, max_steps=max(steps // 2, 1)), InitTracker())
-    owned = None  # a per-step recorder, closed here at the end
+    owned, transform = None, None  # a per-step recorder, closed here at the end
     if per_step and recorder is not None:
-        env.append_transform(RecordSteps(recorder))
+        transform = _TimedRecordSteps(recorder)
+        env.append_transform(transform)
         recorder, owned = None, recorder
     batch = min(batch, steps)
     collector = Collector(
@@ -303,7 +320,9 @@ def _collect(
             recorder.close()
             recording += time.process_time() - tick
         if owned is not None:
+            tick = time.perf_counter()
             owned.close()
+            recording = transform.seconds + time.perf_counter() - tick
     collector.shutdown()
     return timer, recording
 
@@ -314,9 +333,11 @@ def bench_overhead(steps: int, folder: Path, scene: str, repeats: int, batch: in
     each, one torch thread (as a single-environment collector runs). Each overhead is the
     ratio of the medians against the run without recording, in CPU time (robust to other
     processes on the machine) and in wall time; ``recording_share`` is the CPU time inside
-    the batch recorder over the rest."""
+    the batch recorder over the rest, ``step_recording_share`` the wall time inside the
+    recording transform over the rest (both steadier than the overheads, which carry the
+    machine's run-to-run noise)."""
     runs: dict[str, list[Timer]] = {"off": [], "batch": [], "step": []}
-    shares: list[float] = []
+    shares: dict[str, list[float]] = {"batch": [], "step": []}
     run = RunInfo("overhead", env="synthetic", planner="cem")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -327,8 +348,8 @@ def bench_overhead(steps: int, folder: Path, scene: str, repeats: int, batch: in
                 recorder = CollectorRecorder(_config(folder / path), run)
                 timer, recording = _collect(steps, scene, recorder, batch, per_step=path == "step")
                 runs[path].append(timer)
-                if path == "batch":
-                    shares.append(recording / (timer.cpu - recording))
+                total = timer.cpu if path == "batch" else timer.wall
+                shares[path].append(recording / (total - recording))
     finally:
         torch.set_num_threads(threads)
 
@@ -340,5 +361,6 @@ def bench_overhead(steps: int, folder: Path, scene: str, repeats: int, batch: in
         result[f"{prefix}cpu_on"] = median(path, "cpu")
         result[f"{prefix}overhead_cpu"] = median(path, "cpu") / median("off", "cpu") - 1
         result[f"{prefix}overhead_wall"] = median(path, "wall") / median("off", "wall") - 1
-    result["recording_share"] = statistics.median(shares)
+    result["recording_share"] = statistics.median(shares["batch"])
+    result["step_recording_share"] = statistics.median(shares["step"])
     return result
