@@ -65,7 +65,9 @@ def test_steps_given_one_at_a_time_are_copied_and_reach_the_file_at_each_flush(t
             recorder.record_step(reused.exclude("next"), reused.get("next"))
             if t < 11:
                 (writer,) = recorder.open_episodes.values()
-                assert writer.steps == t + 1
+                assert writer.steps == t + 1  # the buffered steps count, and their rewards
+                rewards = steps["next", "reward"][: t + 1].double().sum().item()
+                assert writer.episode_return == pytest.approx(rewards, rel=1e-12)
                 chunks = scan_file(writer.part_path).chunks
                 assert chunks == (t + 1) // 5, t  # on disk at steps 5 and 10, not before
     (path,) = recorder.closed
