@@ -22,9 +22,9 @@ from gradcem_torchrl.logging.schemas import (
     RAW_IMAGE,
     TENSOR,
     TENSOR_MAP,
+    ImageEncoder,
     TensorEncoder,
     TensorMapEncoder,
-    encode_image,
 )
 
 __all__ = ["StepLayout", "Stream", "as_tuple", "key_topic", "take"]
@@ -82,6 +82,7 @@ class Stream:
         self._single = (
             TensorEncoder(self.shapes[0], self.dtypes[0]) if self.schema == TENSOR else None
         )
+        self._image: ImageEncoder | None = None  # built at the first frames, for their frame id
 
     def channel_metadata(self) -> dict[str, str]:
         """Channel metadata: what the reader needs to rebuild the TensorDict entries."""
@@ -96,16 +97,25 @@ class Stream:
 
     def encode(self, values: Sequence[np.ndarray], log_time: int, frame_id: str) -> bytes:
         """Serializes one step: ``values`` holds one array per entry."""
+        return self.encode_rows([np.asarray(v)[None] for v in values], [log_time], frame_id)[0]
+
+    def encode_rows(
+        self, values: Sequence[np.ndarray], log_times: Sequence[int], frame_id: str
+    ) -> list[bytes]:
+        """Serializes ``n`` steps: ``values`` holds one ``[n, ...]`` array per entry, and
+        ``log_times`` the steps' times (ns; images carry them); one message per step."""
         if self._single is not None:
-            return self._single.encode(values[0])
+            return self._single.encode_rows(values[0])
         if self._map is not None:
-            return self._map.encode(values)
-        if values[0].shape != self.shapes[0]:
+            return self._map.encode_rows(list(values))
+        if values[0].shape[1:] != self.shapes[0]:
             raise ValueError(
-                f"{self.topic}: expected {self.shapes[0]} frames, got {values[0].shape}"
+                f"{self.topic}: expected {self.shapes[0]} frames, got {values[0].shape[1:]}"
             )
-        frame = values[0].transpose(1, 2, 0) if self.channels_first else values[0]
-        return encode_image(frame, log_time, frame_id)
+        frames = values[0].transpose(0, 2, 3, 1) if self.channels_first else values[0]
+        if self._image is None or self._image.frame_id != frame_id:
+            self._image = ImageEncoder(frames.shape[1:], frame_id)
+        return self._image.encode_rows(frames, log_times)
 
 
 def _channels_first(shape: tuple[int, ...]) -> bool:

@@ -14,6 +14,8 @@ Two protobuf schemas, each stored in the MCAP file as a self-contained ``FileDes
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
@@ -22,6 +24,7 @@ __all__ = [
     "RAW_IMAGE",
     "TENSOR",
     "TENSOR_MAP",
+    "ImageEncoder",
     "TensorEncoder",
     "TensorMapEncoder",
     "decode_image",
@@ -174,6 +177,11 @@ def _varint(value: int) -> bytes:
     return bytes(out)
 
 
+def _flat_bytes(array: np.ndarray) -> np.ndarray:
+    """The bytes of a C-contiguous array as a flat ``uint8`` view (no copy)."""
+    return array.reshape(-1).view(np.uint8)
+
+
 class TensorEncoder:
     """Encodes arrays of one fixed shape and dtype as ``Tensor`` messages, fast.
 
@@ -201,15 +209,29 @@ class TensorEncoder:
         self._prefix = Tensor(
             name=name, shape=self.shape, dtype=self.dtype_name
         ).SerializeToString()
+        self.nbytes = int(np.prod(self.shape, dtype=np.int64)) * self.dtype.itemsize
+        """The data bytes of one array."""
+        self.header = self._prefix + (b"\x22" + _varint(self.nbytes) if self.nbytes else b"")
+        """Every message's bytes before the data: the fixed fields and the data's framing."""
 
     def encode(self, array: np.ndarray) -> bytes:
         """Serializes one array of the encoder's shape and dtype."""
         if array.shape != self.shape:
             raise ValueError(f"expected an array of shape {self.shape}, got {array.shape}")
-        data = np.ascontiguousarray(array, dtype=self.dtype).tobytes()
-        if not data:
-            return self._prefix
-        return b"".join((self._prefix, b"\x22", _varint(len(data)), data))
+        return self.header + np.ascontiguousarray(array, dtype=self.dtype).tobytes()
+
+    def encode_rows(self, rows: np.ndarray) -> list[bytes]:
+        """Serializes each row of ``rows`` (``[n, *shape]``): the messages of
+        :meth:`encode` of every row, converted to bytes once for all of them."""
+        return [self.header + data for data in self.row_data(rows)]
+
+    def row_data(self, rows: np.ndarray) -> list[memoryview]:
+        """The data bytes of each row of ``rows`` (``[n, *shape]``), as views of one copy."""
+        if rows.shape[1:] != self.shape:
+            raise ValueError(f"expected rows of shape {self.shape}, got {rows.shape[1:]}")
+        data = memoryview(_flat_bytes(np.ascontiguousarray(rows, dtype=self.dtype)))
+        size = self.nbytes
+        return [data[i * size : (i + 1) * size] for i in range(rows.shape[0])]
 
 
 class TensorMapEncoder:
@@ -227,13 +249,76 @@ class TensorMapEncoder:
 
     def __init__(self, entries: list[tuple[str, tuple[int, ...], np.dtype]]) -> None:
         self.encoders = [TensorEncoder(shape, dtype, name) for name, shape, dtype in entries]
+        # Each entry's framing (field 1, its length) and its Tensor header: fixed sizes.
+        self._headers = [
+            b"\x0a" + _varint(len(e.header) + e.nbytes) + e.header for e in self.encoders
+        ]
 
     def encode(self, arrays: list[np.ndarray]) -> bytes:
-        parts = []
-        for encoder, array in zip(self.encoders, arrays, strict=True):
-            data = encoder.encode(array)
-            parts += (b"\x0a", _varint(len(data)), data)
-        return b"".join(parts)
+        """Serializes one step: one array per entry."""
+        return self.encode_rows([np.asarray(a)[None] for a in arrays])[0]
+
+    def encode_rows(self, rows: list[np.ndarray]) -> list[bytes]:
+        """Serializes ``n`` steps: one ``[n, *shape]`` array per entry; one message per row."""
+        if len(rows) != len(self.encoders):
+            raise ValueError(f"expected {len(self.encoders)} entries, got {len(rows)}")
+        columns = [e.row_data(r) for e, r in zip(self.encoders, rows, strict=True)]
+        headers = self._headers
+        return [
+            b"".join([part for pair in zip(headers, row, strict=True) for part in pair])
+            for row in zip(*columns, strict=True)
+        ]
+
+
+class ImageEncoder:
+    """Encodes ``[H, W, C]`` uint8 frames of one shape as ``foxglove.RawImage``, fast.
+
+    The bytes are those of ``RawImage(...).SerializeToString()`` (fields in number order:
+    timestamp, width, height, encoding, step, data, frame_id): only the timestamp and the
+    pixels change between messages; the rest is serialized once.
+
+    Args:
+        shape (tuple of int): ``(H, W, C)``, ``C`` = 1 (``mono8``), 3 (``rgb8``) or 4
+            (``rgba8``).
+        frame_id (str): the coordinate frame Foxglove shows.
+
+    Examples:
+        >>> enc = ImageEncoder((4, 5, 3))
+        >>> frames = np.zeros((2, 4, 5, 3), np.uint8)
+        >>> [decode_image(data).shape for data in enc.encode_rows(frames, [0, 10**9])]
+        [(4, 5, 3), (4, 5, 3)]
+    """
+
+    def __init__(self, shape: tuple[int, ...], frame_id: str = "camera") -> None:
+        height, width, channels = _image_shape(np.empty(shape, np.uint8))
+        self.shape = (height, width, channels)
+        self.frame_id = frame_id
+        encoding = {c: e for e, c in IMAGE_CHANNELS.items()}[channels]
+        size = height * width * channels
+        self._middle = RawImage(
+            width=width, height=height, encoding=encoding, step=width * channels
+        ).SerializeToString() + (b"\x32" + _varint(size) if size else b"")
+        self._tail = RawImage(frame_id=frame_id).SerializeToString()
+        self._size = size
+
+    def encode_rows(self, frames: np.ndarray, log_times: Sequence[int]) -> list[bytes]:
+        """Serializes ``frames`` (``[n, H, W, C]``), stamped with ``log_times`` (ns)."""
+        if frames.dtype != np.uint8 or frames.shape[1:] != self.shape:
+            raise ValueError(
+                f"expected uint8 frames [n, {', '.join(map(str, self.shape))}], got "
+                f"{frames.dtype} {list(frames.shape)}"
+            )
+        if len(log_times) != len(frames):
+            raise ValueError(f"{len(frames)} frames but {len(log_times)} times")
+        data = memoryview(_flat_bytes(np.ascontiguousarray(frames)))
+        size, middle, tail = self._size, self._middle, self._tail
+        out = []
+        for i, log_time in enumerate(log_times):
+            seconds, nanos = divmod(int(log_time), 10**9)
+            stamp = Timestamp(seconds=seconds, nanos=nanos).SerializeToString()
+            parts = (b"\x0a", _varint(len(stamp)), stamp, middle, data[i * size : (i + 1) * size])
+            out.append(b"".join((*parts, tail)))
+        return out
 
 
 def encode_tensor(array: np.ndarray) -> bytes:
@@ -269,18 +354,8 @@ def encode_image(frame: np.ndarray, log_time: int, frame_id: str = "camera") -> 
         >>> decode_image(encode_image(frame, 10**9)).shape
         (4, 5, 3)
     """
-    height, width, channels = _image_shape(frame)
-    encoding = {c: e for e, c in IMAGE_CHANNELS.items()}[channels]
-    seconds, nanos = divmod(int(log_time), 10**9)
-    return RawImage(
-        timestamp=Timestamp(seconds=seconds, nanos=nanos),
-        frame_id=frame_id,
-        width=width,
-        height=height,
-        encoding=encoding,
-        step=width * channels,
-        data=np.ascontiguousarray(frame).tobytes(),
-    ).SerializeToString()
+    encoder = ImageEncoder(_image_shape(frame), frame_id)
+    return encoder.encode_rows(np.asarray(frame)[None], [log_time])[0]
 
 
 def _image_shape(frame: np.ndarray) -> tuple[int, int, int]:

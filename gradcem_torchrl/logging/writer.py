@@ -15,7 +15,7 @@ from tensordict import TensorDictBase
 
 from gradcem_torchrl import __version__
 from gradcem_torchrl.logging.config import RecorderConfig, RunInfo, json_float, to_json
-from gradcem_torchrl.logging.layout import OBSERVATION, StepLayout, Stream, as_tuple
+from gradcem_torchrl.logging.layout import OBSERVATION, StepLayout, Stream, as_tuple, take
 from gradcem_torchrl.logging.schemas import ENCODING, schema_data
 
 __all__ = ["FORMAT", "PART_SUFFIX", "CloseOrAbort", "EpisodeWriter", "episode_path"]
@@ -23,7 +23,7 @@ __all__ = ["FORMAT", "PART_SUFFIX", "CloseOrAbort", "EpisodeWriter", "episode_pa
 FORMAT = "gradcem_torchrl.episode/1"
 PART_SUFFIX = ".part"
 _CHUNK_LIMIT = 32 * 2**20  # chunks close at flushes, this only caps memory
-_BUFFERED_STEPS = 128  # steps given one at a time are encoded together, at most this many
+_BUFFERED_STEPS = 128  # steps encoded together at most (given one at a time, or in a batch)
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,
@@ -241,30 +241,35 @@ class EpisodeWriter(CloseOrAbort):
         """Encodes and adds ``n`` checked steps, flushing every ``flush_every`` steps."""
         if self._steps == 0 and n > 0:
             self._register(arrays)
+        for start in range(0, n, _BUFFERED_STEPS):  # a long batch: bounded message memory
+            block = slice(start, min(start + _BUFFERED_STEPS, n))
+            self._add_messages(take(arrays, block), block.stop - block.start)
+        self._track(arrays, n)
+
+    def _add_messages(self, arrays: Mapping[tuple, np.ndarray], n: int) -> None:
+        """Encodes the ``n`` steps of ``arrays`` and adds their messages."""
         add, frame_id, period = self._writer.add_message, self.config.frame_id, self._period
-        ids = self._channel_ids
-        observations, step_streams = self._layout.observations, self._layout.step_streams
-        next_values = [arrays[("next", *s.keys[0])] for s in observations]
-        step_values = [[arrays[k] for k in s.keys] for s in step_streams]
+        ids, first = self._channel_ids, self._steps
+        times = [self.start_time + (first + i) * period for i in range(n + 1)]
+        # Every stream's n messages at once (one conversion per entry), then added step by
+        # step in the file's order: the step's entries at its time, its next observations after.
+        steps = [
+            (ids[s.topic], s.encode_rows([arrays[k][:n] for k in s.keys], times[:n], frame_id))
+            for s in self._layout.step_streams
+        ]
+        observations = [
+            (ids[s.topic], s.encode_rows([arrays[("next", *s.keys[0])][:n]], times[1:], frame_id))
+            for s in self._layout.observations
+        ]
         for i in range(n):
-            t = self._steps
-            now = self.start_time + t * period
-            for stream, members in zip(step_streams, step_values, strict=True):
-                data = stream.encode([m[i] for m in members], now, frame_id)
-                add(ids[stream.topic], now, data, now, t)
-            after = now + period
-            for stream, values in zip(observations, next_values, strict=True):
-                add(
-                    ids[stream.topic],
-                    after,
-                    stream.encode([values[i]], after, frame_id),
-                    after,
-                    t + 1,
-                )
-            self._steps = t + 1
+            now, after = times[i], times[i + 1]
+            for channel, messages in steps:
+                add(channel, now, messages[i], now, first + i)
+            for channel, messages in observations:
+                add(channel, after, messages[i], after, first + i + 1)
+            self._steps = first + i + 1
             if self._steps % self.config.flush_every == 0:
                 self._writer.flush()
-        self._track(arrays, n)
 
     def _check_layout(
         self, arrays: Mapping[tuple, np.ndarray], n: int, observations: list[Stream]
