@@ -158,7 +158,7 @@ class CollectorRecorder(CloseOrAbort):
             whole = step if next_step is None else _merged(step, next_step)
             self._layout = StepLayout(self.config, whole, batch_dims=0)
         traj = step.get(self.config.traj_key, None)
-        traj_id = 0 if traj is None else int(traj.reshape(-1)[0])
+        traj_id = 0 if traj is None else int(traj.item())  # one environment: one id
         arrays = self._layout.arrays(step, next_step)
         self._writer(traj_id).write_step_arrays(arrays)
         done = arrays.get(self._done_key)  # logged, so already in numpy
