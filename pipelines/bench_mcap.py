@@ -3,6 +3,7 @@ of recording a simulated collection loop (measured in the same process).
 
     python -m pipelines.bench_mcap                                   # 3 episodes of 1000 steps
     python -m pipelines.bench_mcap --steps 20 --episodes 1 --overhead-steps 20   # CI-sized
+    python -m pipelines.bench_mcap --compression lz4     # faster chunks, ~2.5x the bytes
 
 Episodes hold 64×64 RGB frames of a synthetic rendered scene (:class:`SceneRenderer`, with a
 panning ``tracking`` camera and a fixed ``static`` one, see
@@ -41,16 +42,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
     parser.add_argument("--overhead-steps", type=int, default=1000, help="0: skip")
     parser.add_argument("--repeats", type=int, default=3, help="overhead runs, each way")
+    parser.add_argument(
+        "--compression",
+        choices=("zstd", "lz4", "none"),
+        default="zstd",
+        help="chunk compression (RecorderConfig.compression; the recorder's default: zstd)",
+    )
     parser.add_argument("--out", type=Path, help="keep the files here (default: a temp dir)")
     return parser.parse_args(argv)
 
 
-def bench_scene(scene: str, root: Path, steps: int, episodes: int, batch: int) -> dict:
+def bench_scene(
+    scene: str, root: Path, steps: int, episodes: int, batch: int, compression: str
+) -> dict:
     """Write (collector batches, and one step at a time), read back, and size, for a scene."""
     episode = make_episode(steps, scene)
-    written = bench_write(episode, root / scene, episodes, batch)
+    written = bench_write(episode, root / scene, episodes, batch, compression)
     read = bench_read(written["files"], episode)
-    one = bench_step_write(episode, root / scene)
+    one = bench_step_write(episode, root / scene, compression)
     n = written["steps"]
     return {
         "write_steps_per_s": n / written["timer"].wall,
@@ -70,9 +79,11 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
         for scene in args.scenes:
-            r = results[scene] = bench_scene(scene, root, args.steps, args.episodes, args.batch)
+            r = results[scene] = bench_scene(
+                scene, root, args.steps, args.episodes, args.batch, args.compression
+            )
             print(
-                f"[{scene}] {args.episodes} × {args.steps} steps: "
+                f"[{scene}, {args.compression}] {args.episodes} × {args.steps} steps: "
                 f"write {r['write_steps_per_s']:.0f} steps/s ({r['write_steps_per_cpu_s']:.0f} per "
                 f"CPU second; batches of {args.batch}; {r['write_single_steps_per_s']:.0f} steps/s "
                 f"one step at a time), read {r['read_steps_per_s']:.0f} steps/s "
@@ -82,10 +93,16 @@ def main(argv: list[str] | None = None) -> dict:
         if args.overhead_steps:
             scene = args.scenes[0]
             o = results["overhead"] = bench_overhead(
-                args.overhead_steps, root / "overhead", scene, args.repeats, args.batch
+                args.overhead_steps,
+                root / "overhead",
+                scene,
+                args.repeats,
+                args.batch,
+                args.compression,
             )
             print(
-                f"[overhead, {scene}] collection of {o['steps']} steps (CEM planner + rendering, "
+                f"[overhead, {scene}, {args.compression}] collection of {o['steps']} steps "
+                "(CEM planner + rendering, "
                 f"{1e3 * o['cpu_off'] / o['steps']:.2f} CPU ms/step): {o['cpu_off']:.2f} CPU s "
                 f"without recording, {o['cpu_on']:.2f} with: {100 * o['overhead_cpu']:+.1f} % "
                 f"({100 * o['overhead_wall']:+.1f} % in wall time) recording each returned "

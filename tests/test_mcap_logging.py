@@ -515,6 +515,20 @@ def test_bench_script_runs_in_a_tiny_configuration(tmp_path, capsys):
         assert torch.equal(read_episode(a)["action"], read_episode(b)["action"])
 
 
+def test_bench_script_writes_with_the_compression_it_is_given(tmp_path, capsys):
+    from pipelines import bench_mcap
+
+    argv = ["--steps", "6", "--episodes", "1", "--overhead-steps", "4", "--repeats", "1"]
+    bench_mcap.main([*argv, "--scenes", "static", "--compression", "lz4", "--out", str(tmp_path)])
+    assert "[static, lz4]" in capsys.readouterr().out
+    files = sorted(tmp_path.rglob("*.mcap"))
+    assert len(files) >= 4  # the written episodes, one step at a time, both overhead paths
+    for path in files:
+        with open(path, "rb") as f:
+            chunks = make_reader(f).get_summary().chunk_indexes
+        assert chunks and {c.compression for c in chunks} == {"lz4"}, path
+
+
 def test_channels_first_pixels_round_trip_and_show_as_images(tmp_path):
     steps = make_steps(9)
     chw = steps["pixels"].permute(0, 3, 1, 2).contiguous()

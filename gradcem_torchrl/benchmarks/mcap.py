@@ -127,14 +127,18 @@ class Timer:
         self.cpu = time.process_time() - self._cpu
 
 
-def _config(folder: Path, **kwargs) -> RecorderConfig:
-    return RecorderConfig(folder=str(folder), observation_keys=("observation",), **kwargs)
+def _config(folder: Path, compression: str = "zstd") -> RecorderConfig:
+    return RecorderConfig(
+        folder=str(folder), observation_keys=("observation",), compression=compression
+    )
 
 
-def bench_write(episode: TensorDict, folder: Path, episodes: int, batch: int) -> dict:
+def bench_write(
+    episode: TensorDict, folder: Path, episodes: int, batch: int, compression: str = "zstd"
+) -> dict:
     """Writes ``episodes`` copies through :class:`CollectorRecorder` in collector batches."""
     run = RunInfo("bench", env="synthetic", planner="cem", seed=0)
-    recorder = CollectorRecorder(_config(folder), run)
+    recorder = CollectorRecorder(_config(folder, compression), run)
     steps = episode.batch_size[0]
     batches = [episode[first : first + batch] for first in range(0, steps, batch)]
     with Timer() as timer:
@@ -146,9 +150,9 @@ def bench_write(episode: TensorDict, folder: Path, episodes: int, batch: int) ->
     return {"timer": timer, "steps": steps * episodes, "bytes": size, "files": files}
 
 
-def bench_step_write(episode: TensorDict, folder: Path) -> Timer:
+def bench_step_write(episode: TensorDict, folder: Path, compression: str = "zstd") -> Timer:
     """Writes the episode one step TensorDict at a time (EpisodeWriter.write)."""
-    config = _config(folder)
+    config = _config(folder, compression)
     steps = episode.unbind(0)
     with (
         Timer() as timer,
@@ -327,7 +331,9 @@ def _collect(
     return timer, recording
 
 
-def bench_overhead(steps: int, folder: Path, scene: str, repeats: int, batch: int) -> dict:
+def bench_overhead(
+    steps: int, folder: Path, scene: str, repeats: int, batch: int, compression: str = "zstd"
+) -> dict:
     """Alternates collection runs without recording, recording each returned batch, and
     recording every step in the env (:class:`RecordSteps`, the pipelines' path), ``repeats``
     each, one torch thread (as a single-environment collector runs). Each overhead is the
@@ -345,7 +351,7 @@ def bench_overhead(steps: int, folder: Path, scene: str, repeats: int, batch: in
         for _ in range(repeats):
             runs["off"].append(_collect(steps, scene, None, batch)[0])
             for path in ("batch", "step"):
-                recorder = CollectorRecorder(_config(folder / path), run)
+                recorder = CollectorRecorder(_config(folder / path, compression), run)
                 timer, recording = _collect(steps, scene, recorder, batch, per_step=path == "step")
                 runs[path].append(timer)
                 total = timer.cpu if path == "batch" else timer.wall
