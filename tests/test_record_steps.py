@@ -18,7 +18,7 @@ from gradcem_torchrl.logging import (
     read_episode_log,
 )
 from gradcem_torchrl.logging.scan import scan_file
-from gradcem_torchrl.logging.writer import _equal
+from gradcem_torchrl.logging.step_buffer import equal_arrays as _equal
 
 
 def _recorder(folder, **kwargs) -> CollectorRecorder:

@@ -290,7 +290,7 @@ class ImageEncoder:
     """
 
     def __init__(self, shape: tuple[int, ...], frame_id: str = "camera") -> None:
-        height, width, channels = _image_shape(np.empty(shape, np.uint8))
+        height, width, channels = _image_shape(tuple(shape), np.dtype(np.uint8))
         self.shape = (height, width, channels)
         self.frame_id = frame_id
         encoding = {c: e for e, c in IMAGE_CHANNELS.items()}[channels]
@@ -354,17 +354,18 @@ def encode_image(frame: np.ndarray, log_time: int, frame_id: str = "camera") -> 
         >>> decode_image(encode_image(frame, 10**9)).shape
         (4, 5, 3)
     """
-    encoder = ImageEncoder(_image_shape(frame), frame_id)
+    encoder = ImageEncoder(_image_shape(frame.shape, frame.dtype), frame_id)
     return encoder.encode_rows(np.asarray(frame)[None], [log_time])[0]
 
 
-def _image_shape(frame: np.ndarray) -> tuple[int, int, int]:
-    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[-1] not in (1, 3, 4):
+def _image_shape(shape: tuple[int, ...], dtype: np.dtype) -> tuple[int, int, int]:
+    """``(H, W, C)`` of frames of this shape and dtype, or a clear error."""
+    if dtype != np.uint8 or len(shape) != 3 or shape[-1] not in (1, 3, 4):
         raise ValueError(
-            f"pixels must be uint8 [H, W, C] with C in (1, 3, 4), got {frame.dtype} "
-            f"{tuple(frame.shape)}; log other arrays as observations (Tensor messages)"
+            f"pixels must be uint8 [H, W, C] with C in (1, 3, 4), got {dtype} "
+            f"{tuple(shape)}; log other arrays as observations (Tensor messages)"
         )
-    return frame.shape[0], frame.shape[1], frame.shape[2]
+    return int(shape[0]), int(shape[1]), int(shape[2])
 
 
 def decode_image(data: bytes) -> np.ndarray:

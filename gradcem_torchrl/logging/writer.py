@@ -17,6 +17,7 @@ from gradcem_torchrl import __version__
 from gradcem_torchrl.logging.config import RecorderConfig, RunInfo, json_float, to_json
 from gradcem_torchrl.logging.layout import OBSERVATION, StepLayout, Stream, as_tuple, take
 from gradcem_torchrl.logging.schemas import ENCODING, schema_data
+from gradcem_torchrl.logging.step_buffer import StepBuffer, equal_arrays
 
 __all__ = ["FORMAT", "PART_SUFFIX", "CloseOrAbort", "EpisodeWriter", "episode_path"]
 
@@ -133,7 +134,7 @@ class EpisodeWriter(CloseOrAbort):
         }
         self._reward_key = as_tuple(self.config.reward_key)
         self._last_obs: dict[tuple, np.ndarray] = {}
-        self._buffer: _StepBuffer | None = None  # steps given one at a time, not yet encoded
+        self._buffer: StepBuffer | None = None  # steps given one at a time, not yet encoded
         self._channel_ids: dict[str, int] = {}  # per file: a layout may serve several files
         self._closed = False
         self._wall = time.perf_counter()
@@ -214,11 +215,11 @@ class EpisodeWriter(CloseOrAbort):
         for stream in self._layout.observations:
             key = stream.keys[0]
             previous = self._last_obs.get(key)
-            if previous is not None and not _equal(arrays[key], previous):
+            if previous is not None and not equal_arrays(arrays[key], previous):
                 raise ValueError(_layout_error(self.path, key))
         if self._buffer is None:
             capacity = min(self.config.flush_every, _BUFFERED_STEPS)
-            self._buffer = _StepBuffer(arrays, capacity)
+            self._buffer = StepBuffer(arrays, capacity)
         self._buffer.add(arrays, self.path, self._steps)
         for stream in self._layout.observations:
             key = stream.keys[0]
@@ -280,8 +281,8 @@ class EpisodeWriter(CloseOrAbort):
             key = stream.keys[0]
             root, after = arrays[key][:n], arrays[("next", *key)][:n]
             previous = self._last_obs.get(key)
-            if not _equal(root[1:], after[:-1]) or (
-                previous is not None and n and not _equal(root[0], previous)
+            if not equal_arrays(root[1:], after[:-1]) or (
+                previous is not None and n and not equal_arrays(root[0], previous)
             ):
                 raise ValueError(_layout_error(self.path, key))
             if n:
@@ -354,49 +355,9 @@ class EpisodeWriter(CloseOrAbort):
         self._closed = True
 
 
-class _StepBuffer:
-    """Steps given one at a time, copied into one preallocated ``[capacity, ...]`` array per
-    logged entry until they are encoded together."""
-
-    def __init__(self, first: Mapping[tuple, np.ndarray], capacity: int) -> None:
-        self.arrays = {k: np.empty((capacity, *v.shape), v.dtype) for k, v in first.items()}
-        self.capacity = capacity
-        self.count = 0
-
-    def add(self, step: Mapping[tuple, np.ndarray], path: Path, written: int) -> None:
-        """Copies ``step`` into the next slot (``written``: the episode's steps before the
-        buffered ones, for the error message). A step of another shape is refused whole: the
-        slot it half filled is not counted."""
-        i = self.count
-        for key, array in self.arrays.items():
-            value = step[key]
-            if value.shape != array.shape[1:]:
-                raise ValueError(
-                    f"{path}, step {written + i}: {key} has shape {tuple(value.shape)}; the "
-                    f"episode's steps have {tuple(array.shape[1:])}"
-                )
-            array[i] = value
-        self.count = i + 1
-
-    def take(self) -> tuple[dict[tuple, np.ndarray], int]:
-        """The buffered steps (views, valid until the next :meth:`add`), and their count."""
-        n, self.count = self.count, 0
-        return {k: v[:n] for k, v in self.arrays.items()}, n
-
-
 def _layout_error(path: Path, key: tuple) -> str:
     return (
         f"{path}: {key} at the root of a step differs from ('next', {key}) of the step "
         "before; episode logs expect TorchRL's layout (consecutive steps of one episode, as "
         "collectors return them)"
     )
-
-
-def _equal(a: np.ndarray, b: np.ndarray) -> bool:
-    """Equal values (NaN equal to NaN). Compares the bytes first: one ``memcmp`` for the
-    usual case of a copy, where ``np.array_equal`` costs tens of µs per call."""
-    if a.shape != b.shape or a.dtype != b.dtype:
-        return a.shape == b.shape and np.array_equal(a, b)
-    if a.tobytes() == b.tobytes():
-        return True
-    return np.array_equal(a, b, equal_nan=a.dtype.kind in "fc")
