@@ -13,14 +13,13 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-import torch
-
+from gradcem_torchrl.benchmarks.updates import synthetic_batch, update_step
 from gradcem_torchrl.logging import RunInfo
 from gradcem_torchrl.training import build_agent
+from gradcem_torchrl.training.agent import update_dtype
 from gradcem_torchrl.training.builders import episode_steps
 from gradcem_torchrl.training.collection import CollectionPlan, build_collector, env_makers
 from gradcem_torchrl.training.config import TrainConfig
-from gradcem_torchrl.world_model import PlaNetLoss
 
 __all__ = ["CollectionCase", "case_config", "learner_bound_workers", "measure_case", "time_updates"]
 
@@ -102,37 +101,12 @@ def measure_case(config: TrainConfig, episodes: int) -> dict[str, Any]:
 
 def time_updates(config: TrainConfig, updates: int) -> float:
     """Milliseconds per world-model update (loss, backward, Adam) of ``config``'s model and
-    batch, on synthetic sequences of the right shapes (the cost does not depend on the data)."""
-    agent = build_agent(config)
-    model = agent.model
-    batch, length = config.replay.batch_sequences, config.replay.sequence_length
-    obs_key = model.config.observation_key
-    if model.config.observation == "pixels":
-        size = config.env.resolved().image_size
-        obs = torch.randint(0, 256, (batch, length, 3, size, size), dtype=torch.uint8)
-    else:
-        obs = torch.randn(batch, length, model.config.observation_dim)
-    from tensordict import TensorDict
-
-    data = TensorDict(
-        {
-            "action": torch.rand(batch, length, model.config.action_dim) * 2 - 1,
-            "next": {
-                obs_key: obs,
-                "reward": torch.randn(batch, length, 1),
-                "done": torch.zeros(batch, length, 1, dtype=torch.bool),
-            },
-        },
-        [batch, length],
+    batch at its update precision, on synthetic sequences of the right shapes (the cost does
+    not depend on the data)."""
+    model = build_agent(config).model
+    step = update_step(
+        model, synthetic_batch(config, model), lr=config.optim.lr, dtype=update_dtype(config)
     )
-    loss = PlaNetLoss(model)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.optim.lr)
-
-    def step() -> None:
-        optimizer.zero_grad(set_to_none=True)
-        loss(data)["loss"].backward()
-        optimizer.step()
-
     step()  # warm-up
     started = time.perf_counter()
     for _ in range(updates):

@@ -5,6 +5,7 @@ from __future__ import annotations
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torch.distributions import Normal, kl_divergence
+from torch.nn import functional as F
 
 from gradcem_torchrl.world_model.model import PlaNetWorldModel
 
@@ -49,8 +50,10 @@ class PlaNetLoss(nn.Module):
         kl = kl_divergence(posterior, prior).sum(-1).clamp_min(config.free_nats).mean()
         obs = config.observation_key
         event_dims = 3 if config.observation == "pixels" else 1
-        error = (td["next", f"reco_{obs}"] - td["next", obs]).pow(2)
-        reconstruction = error.flatten(-event_dims).sum(-1).mean()
+        prediction, target = td["next", f"reco_{obs}"], td["next", obs]
+        # Summed over the event, averaged over the rest: one fused pass each way.
+        steps = prediction.shape[:-event_dims].numel()
+        reconstruction = F.mse_loss(prediction, target, reduction="sum") / steps
         reward = (td["next", "reward_prediction"] - td["next", "reward"]).pow(2).mean()
         total = config.kl_weight * kl + reconstruction + config.reward_weight * reward
         losses = {"loss": total, "loss_kl": kl, "loss_reconstruction": reconstruction}

@@ -6,6 +6,12 @@ and :class:`~torchrl.modules.ObsDecoder` are used as they are. The prior is our 
 ``Linear(hidden, hidden)`` (so it only works with ``hidden_size == belief_size``) and calls
 ``GRUCell`` on the raw input (so it only takes one batch dimension, while planning needs
 ``[*batch, G]``).
+
+The pixel encoder and decoder are TorchRL's, laid out for speed: their weights are
+channels-last (oneDNN's and cuDNN's fast layout for bf16 convolutions), and the decoder's
+first transposed convolution, whose input is always ``1×1``, runs as the one matrix
+product it is (:class:`LatentConvTranspose2d`; oneDNN took ~130 ms for it per pixels-cpu
+update, the product takes a few). Parameters and state-dict keys are TorchRL's.
 """
 
 from __future__ import annotations
@@ -17,7 +23,13 @@ from torchrl.modules import MLP, ObsDecoder, ObsEncoder
 
 from gradcem_torchrl.world_model.config import WorldModelConfig
 
-__all__ = ["LatentHead", "TransitionPrior", "make_decoder", "make_encoder"]
+__all__ = [
+    "LatentConvTranspose2d",
+    "LatentHead",
+    "TransitionPrior",
+    "make_decoder",
+    "make_encoder",
+]
 
 
 class TransitionPrior(nn.Module):
@@ -89,10 +101,60 @@ class LatentHead(nn.Module):
         return self.mlp(torch.cat([state, belief], dim=-1))
 
 
+class LatentConvTranspose2d(nn.ConvTranspose2d):
+    """A ``ConvTranspose2d`` that computes a ``1×1`` input as the matrix product it is.
+
+    With a ``1×1`` input and no padding, ``out[n, c, i, j] = bias[c] + Σ_k x[n, k] ·
+    weight[k, c, i, j]`` for every stride: one ``[N, C_in] @ [C_in, C_out·kH·kW]`` product.
+    Other inputs take the convolution. Same parameters, so the same state dict, as the
+    layer it replaces (:meth:`from_layer`).
+
+    Examples:
+        >>> layer = nn.ConvTranspose2d(8, 4, 5, stride=2)
+        >>> fast = LatentConvTranspose2d.from_layer(layer)
+        >>> x = torch.randn(3, 8, 1, 1)
+        >>> fast(x).shape, bool(torch.allclose(fast(x), layer(x), atol=1e-6))
+        (torch.Size([3, 4, 5, 5]), True)
+    """
+
+    @classmethod
+    def from_layer(cls, layer: nn.ConvTranspose2d) -> LatentConvTranspose2d:
+        """The fast layer sharing ``layer``'s weight and bias (no copy)."""
+        if (
+            any(layer.padding)
+            or any(layer.output_padding)
+            or layer.dilation != (1, 1)
+            or layer.groups != 1
+            or layer.bias is None
+        ):
+            raise ValueError(
+                "LatentConvTranspose2d takes a transposed convolution with a bias and no "
+                f"padding, output padding, dilation or groups; got {layer}."
+            )
+        fast = cls(
+            layer.in_channels,
+            layer.out_channels,
+            layer.kernel_size,
+            stride=layer.stride,
+            device="meta",  # no initialisation (and no draw from the RNG): shared below
+        )
+        fast.weight, fast.bias = layer.weight, layer.bias
+        return fast
+
+    def forward(self, input: Tensor, output_size: list[int] | None = None) -> Tensor:
+        if input.shape[-2:] != (1, 1) or output_size is not None:
+            return super().forward(input, output_size)
+        kernel = self.weight.shape[-2] * self.weight.shape[-1]
+        bias = self.bias.repeat_interleave(kernel)  # [C_out·kH·kW]
+        out = torch.addmm(bias, input.flatten(-3), self.weight.flatten(1))
+        return out.unflatten(-1, self.weight.shape[1:])  # [N, C_out, kH, kW]
+
+
 def make_encoder(config: WorldModelConfig) -> nn.Module:
     """Pixels ``[*, 3, 64, 64]`` or vectors ``[*, n]`` → embeddings ``[*, embedding_size]``."""
     if config.observation == "pixels":
-        return ObsEncoder(channels=config.cnn_channels, num_layers=4, in_channels=3)
+        encoder = ObsEncoder(channels=config.cnn_channels, num_layers=4, in_channels=3)
+        return encoder.to(memory_format=torch.channels_last)
     return MLP(
         in_features=config.observation_dim,
         out_features=config.embedding_size,
@@ -104,9 +166,11 @@ def make_encoder(config: WorldModelConfig) -> nn.Module:
 def make_decoder(config: WorldModelConfig) -> nn.Module:
     """``(state, belief)`` → the reconstructed observation."""
     if config.observation == "pixels":
-        return ObsDecoder(
+        decoder = ObsDecoder(
             channels=config.cnn_channels,
             num_layers=4,
             latent_dim=config.state_size + config.belief_size,
         )
+        decoder.decoder[0] = LatentConvTranspose2d.from_layer(decoder.decoder[0])
+        return decoder.to(memory_format=torch.channels_last)
     return LatentHead(config, config.observation_dim)
