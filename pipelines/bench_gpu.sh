@@ -16,7 +16,8 @@
 #   1. placement: the debug preset trained on CUDA (also with bf16 autocast updates),
 #      resumed, evaluated (Pendulum);
 #   2. the shipped checkpoints evaluated on CUDA (the state one with both planners, as
-#      `make demo`), and 7 episodes of the pixels-cpu preset (these need dm_control);
+#      `make demo`), 7 episodes of the pixels-cpu preset and its update time against
+#      TorchRL's layout (these need dm_control);
 #   3. the latency grid at PlaNet's budget in eager mode, then the compiled paths.
 # Target on an H100 at G=1000, T=10, H=12: CEM <= 5 ms and Grad+CEM <= 15 ms per call.
 set -uo pipefail
@@ -71,6 +72,8 @@ run() {
         # 5 random seed episodes and 2 planned ones, each followed by its 50 updates.
         step train-pixels-cpu python3 -m pipelines.train --preset pixels-cpu --device cuda \
             --episodes 7 --no-tensorboard --run-dir "$out/pixels-cpu"
+        step updates python3 -m pipelines.bench_updates --presets pixels-cpu --device cuda \
+            --out "$out/updates"
     else
         printf 'demo\tskipped: no dm_control in the image\t0\n' | tee -a "$out/steps.tsv"
     fi
