@@ -14,7 +14,6 @@ timed apart. Names the CPU; asserts nothing.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -31,6 +30,7 @@ from gradcem_torchrl.benchmarks.collection import (
 from gradcem_torchrl.benchmarks.timing import machine_info
 from gradcem_torchrl.training import PRESETS
 from gradcem_torchrl.training.config import COLLECTORS
+from pipelines.outputs import write_results
 
 DEFAULT_CASES = [
     f"{kind} {collector} {workers}"
@@ -161,10 +161,8 @@ def main(argv: list[str] | None = None) -> None:
     result = run(args)
     text = table(result)
     print(text)
+    write_results(args.out, result, text)
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "results.json").write_text(json.dumps(result, indent=2))
-        (args.out / "table.md").write_text(text)
         plot(result, args.out / "collection.png")
 
 

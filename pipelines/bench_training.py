@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,7 @@ import torch
 from gradcem_torchrl.benchmarks.timing import machine_info
 from gradcem_torchrl.benchmarks.training import PHASES, bench_config, measure_training
 from gradcem_torchrl.training import PRESETS
+from pipelines.outputs import write_results
 
 _UNIT = {"env": "step", "plan": "call", "update": "update", "record": "step"}
 
@@ -91,10 +91,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     text = table(rows)
     print(f"\n{info['device_name']}, torch {torch.__version__}, {args.threads} thread(s)\n")
     print(text)
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "results.json").write_text(json.dumps({"machine": info, "rows": rows}))
-        (args.out / "table.md").write_text(text + "\n")
+    write_results(args.out, {"machine": info, "rows": rows}, text + "\n")
     return rows
 
 

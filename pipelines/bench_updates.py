@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,8 @@ from gradcem_torchrl.benchmarks.updates import measure_updates
 from gradcem_torchrl.precision import has_fast_bfloat16
 from gradcem_torchrl.training import PRESETS, build_agent
 from gradcem_torchrl.training.builders import resolve_device
+from pipelines.cli_types import positive_int
+from pipelines.outputs import write_results
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
@@ -36,14 +37,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--presets", nargs="+", choices=sorted(PRESETS), default=["pixels-cpu"])
     parser.add_argument("--dtypes", nargs="+", choices=sorted(DTYPES), default=list(DTYPES))
-    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (median)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--repeats", type=positive_int, default=5, help="timed rounds (median)")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     parser.add_argument("--device", help="cpu, cuda, ... (default: the preset's)")
     parser.add_argument("--out", type=Path, help="write results.json and table.md here")
-    args = parser.parse_args(argv)
-    if args.repeats < 1 or args.threads < 1:
-        parser.error("--repeats and --threads must be at least 1")
-    return args
+    return parser.parse_args(argv)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -91,10 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     result = run(args)
     text = table(result)
     print(text)
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "results.json").write_text(json.dumps(result, indent=2))
-        (args.out / "table.md").write_text(text)
+    write_results(args.out, result, text)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,8 @@ channels-last weights, the exact pixel preprocessing, and the update benchmark's
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 from torch import nn
@@ -16,6 +18,7 @@ from gradcem_torchrl.world_model import (
     preprocess_pixels,
 )
 from gradcem_torchrl.world_model.networks import LatentConvTranspose2d
+from pipelines import bench_updates
 
 SMALL_PIXELS = dict(belief_size=16, state_size=6, hidden_size=24, cnn_channels=4)
 
@@ -105,3 +108,19 @@ def test_measure_updates_times_both_layouts_at_each_dtype():
         assert row["ratio"] == pytest.approx(row["ours_ms"] / row["torchrl_layout_ms"])
     # The timed updates train copies: the model handed in is left as it was.
     assert all(torch.equal(before[key], value) for key, value in model.state_dict().items())
+
+
+def test_bench_updates_writes_its_table_and_refuses_bad_counts(tmp_path, capsys):
+    for bad in (["--repeats", "0"], ["--threads", "-1"]):
+        with pytest.raises(SystemExit):
+            bench_updates.parse_args(bad)
+    assert "expected a positive integer" in capsys.readouterr().err
+    out = tmp_path / "updates"
+    bench_updates.main(
+        ["--presets", "debug", "--dtypes", "float32", "--repeats", "1", "--out", str(out)]
+    )
+    table = (out / "table.md").read_text()
+    assert table.startswith("Measured on ") and "bf16 matrix units" in table
+    assert "| debug | float32 |" in table
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert [(row["preset"], row["dtype"]) for row in rows] == [("debug", "float32")]
