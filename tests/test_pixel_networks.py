@@ -43,11 +43,12 @@ def test_latent_layer_matches_the_transposed_convolution_and_its_gradients(kerne
         torch.testing.assert_close(ours, theirs)
 
 
-def test_latent_layer_takes_the_convolution_for_larger_inputs():
+def test_latent_layer_takes_the_convolution_for_other_inputs():
     torch.manual_seed(0)
     layer = nn.ConvTranspose2d(4, 3, 5, stride=2)
-    x = torch.randn(2, 4, 3, 3)
-    torch.testing.assert_close(LatentConvTranspose2d.from_layer(layer)(x), layer(x))
+    fast = LatentConvTranspose2d.from_layer(layer)
+    for x in (torch.randn(2, 4, 3, 3), torch.randn(4, 1, 1)):  # larger; unbatched
+        torch.testing.assert_close(fast(x), layer(x))
 
 
 @pytest.mark.parametrize(

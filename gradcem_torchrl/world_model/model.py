@@ -29,9 +29,8 @@ def preprocess_pixels(pixels: Tensor, bit_depth: int = 5, *, noise: bool = False
     if pixels.is_floating_point():
         return pixels
     levels = 2**bit_depth
-    # floor(p / 2^(8-b)) / 2^b - 0.5 as an integer shift and in-place passes: exact (the
-    # scales are powers of two), and ~3x fewer passes over a batch's frames than the
-    # float floor-and-divide.
+    # floor(p / 2^(8-b)) / 2^b - 0.5 as an integer shift and in-place float passes: exact
+    # (the scales are powers of two), with one frame-sized float allocation, not five.
     quantised = torch.bitwise_right_shift(pixels, 8 - bit_depth).float()
     quantised.mul_(1.0 / levels).sub_(0.5)
     if noise:

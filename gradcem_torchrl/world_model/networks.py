@@ -106,8 +106,8 @@ class LatentConvTranspose2d(nn.ConvTranspose2d):
 
     With a ``1×1`` input and no padding, ``out[n, c, i, j] = bias[c] + Σ_k x[n, k] ·
     weight[k, c, i, j]`` for every stride: one ``[N, C_in] @ [C_in, C_out·kH·kW]`` product.
-    Other inputs take the convolution. Same parameters, so the same state dict, as the
-    layer it replaces (:meth:`from_layer`).
+    Other inputs (larger, or unbatched) take the convolution. Same parameters, so the same
+    state dict, as the layer it replaces (:meth:`from_layer`).
 
     Examples:
         >>> layer = nn.ConvTranspose2d(8, 4, 5, stride=2)
@@ -142,7 +142,7 @@ class LatentConvTranspose2d(nn.ConvTranspose2d):
         return fast
 
     def forward(self, input: Tensor, output_size: list[int] | None = None) -> Tensor:
-        if input.shape[-2:] != (1, 1) or output_size is not None:
+        if input.dim() != 4 or input.shape[-2:] != (1, 1) or output_size is not None:
             return super().forward(input, output_size)
         kernel = self.weight.shape[-2] * self.weight.shape[-1]
         bias = self.bias.repeat_interleave(kernel)  # [C_out·kH·kW]
