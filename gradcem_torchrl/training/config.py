@@ -293,8 +293,8 @@ PRESETS: dict[str, TrainConfig] = {
         checkpoint=CheckpointConfig(every_episodes=10, keep_last=2),
     ),
     # cartpole-swingup from 64×64 pixels sized for 2 CPU cores: 16 conv channels (PlaNet: 32)
-    # and 16 sequences of 32 frames per update (PlaNet: 50 × 50), about 0.9 s an update on
-    # one core, 0.6 s with bf16 autocast (auto: where the CPU or GPU has bf16 matrix units;
+    # and 16 sequences of 32 frames per update (PlaNet: 50 × 50), about 0.66 s an update on
+    # one core, 0.40 s with bf16 autocast (auto: where the CPU or GPU has bf16 matrix units;
     # docs/results/precision.md); the planner of the cpu preset. 120 episodes: 2 h on one
     # core to a 5-episode evaluation of 441 (docs/results/pixels-cpu).
     "pixels-cpu": dataclasses.replace(
