@@ -7,13 +7,14 @@ planners' configuration, the world model and the training loop can all use it.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from pathlib import Path
 from typing import Literal
 
 import torch
 
-__all__ = ["PRECISIONS", "Precision", "has_fast_bfloat16", "planning_dtype"]
+__all__ = ["PRECISIONS", "Precision", "has_fast_bfloat16", "planning_dtype", "update_autocast"]
 
 Precision = Literal["float32", "bfloat16", "auto"]
 """``auto``: bfloat16 where the device has bf16 matrix units and the model is wide enough
@@ -73,3 +74,17 @@ def _cpu_flags() -> frozenset[str]:
         if line.startswith("flags"):
             return frozenset(line.split(":", 1)[1].split())
     return frozenset()
+
+
+def update_autocast(device: torch.device, dtype: torch.dtype) -> contextlib.AbstractContextManager:
+    """The context a world-model update runs in: ``torch.autocast`` to ``dtype`` on
+    ``device``, or nothing for float32 (parameters and gradients stay float32 either way).
+
+    Examples:
+        >>> with update_autocast(torch.device("cpu"), torch.bfloat16):
+        ...     (torch.ones(2, 2) @ torch.ones(2, 2)).dtype
+        torch.bfloat16
+    """
+    if dtype == torch.float32:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=dtype)

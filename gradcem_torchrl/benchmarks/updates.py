@@ -11,16 +11,15 @@ both are timed in one process on the same batch.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
 from tensordict import TensorDict
-from torch import nn
 
 from gradcem_torchrl.benchmarks.timing import median_ms, time_interleaved
+from gradcem_torchrl.precision import update_autocast
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.world_model import PlaNetLoss, PlaNetWorldModel
 from gradcem_torchrl.world_model.networks import LatentConvTranspose2d
@@ -61,15 +60,10 @@ def update_step(
     under autocast to ``dtype`` (none for float32), backward, Adam."""
     loss = PlaNetLoss(model).train()
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    device_type = model.device.type
+    device = model.device
 
     def step() -> None:
-        autocast = (
-            contextlib.nullcontext()
-            if dtype == torch.float32
-            else torch.autocast(device_type=device_type, dtype=dtype)
-        )
-        with autocast:
+        with update_autocast(device, dtype):
             total = loss(batch)["loss"]
         optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -87,15 +81,7 @@ def torchrl_layout(model: PlaNetWorldModel) -> PlaNetWorldModel:
     layers = twin.decoder.decoder
     for index, layer in enumerate(layers):
         if isinstance(layer, LatentConvTranspose2d):
-            plain = nn.ConvTranspose2d(
-                layer.in_channels,
-                layer.out_channels,
-                layer.kernel_size,
-                stride=layer.stride,
-                device="meta",
-            )
-            plain.weight, plain.bias = layer.weight, layer.bias
-            layers[index] = plain
+            layers[index] = layer.plain()
     for module in (twin.encoder, twin.decoder):
         module.to(memory_format=torch.contiguous_format)
     return twin

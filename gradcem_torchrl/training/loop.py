@@ -13,6 +13,7 @@ from torch import nn, optim
 from torchrl.data import ReplayBuffer
 from torchrl.record.loggers import Logger
 
+from gradcem_torchrl.precision import update_autocast
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
 from gradcem_torchrl.training.trajectories import (
     WORKER_KEY,
@@ -150,10 +151,7 @@ class Trainer:
             self.sync_weights()
 
     def _autocast(self) -> contextlib.AbstractContextManager:
-        dtype = self.settings.update_dtype
-        if dtype == torch.float32:
-            return contextlib.nullcontext()
-        return torch.autocast(device_type=self.device.type, dtype=dtype)
+        return update_autocast(self.device, self.settings.update_dtype)
 
     def store(self, batch: TensorDictBase, seconds: float) -> None:
         """Adds a collected batch to the buffer and logs its episodes."""

@@ -131,15 +131,11 @@ class LatentConvTranspose2d(nn.ConvTranspose2d):
                 "LatentConvTranspose2d takes a transposed convolution with a bias and no "
                 f"padding, output padding, dilation or groups; got {layer}."
             )
-        fast = cls(
-            layer.in_channels,
-            layer.out_channels,
-            layer.kernel_size,
-            stride=layer.stride,
-            device="meta",  # no initialisation (and no draw from the RNG): shared below
-        )
-        fast.weight, fast.bias = layer.weight, layer.bias
-        return fast
+        return _sharing(cls, layer)
+
+    def plain(self) -> nn.ConvTranspose2d:
+        """The plain ``ConvTranspose2d`` sharing this layer's weight and bias (no copy)."""
+        return _sharing(nn.ConvTranspose2d, self)
 
     def forward(self, input: Tensor, output_size: list[int] | None = None) -> Tensor:
         if input.dim() != 4 or input.shape[-2:] != (1, 1) or output_size is not None:
@@ -148,6 +144,19 @@ class LatentConvTranspose2d(nn.ConvTranspose2d):
         bias = self.bias.repeat_interleave(kernel)  # [C_out·kH·kW]
         out = torch.addmm(bias, input.flatten(-3), self.weight.flatten(1))
         return out.unflatten(-1, self.weight.shape[1:])  # [N, C_out, kH, kW]
+
+
+def _sharing(cls: type[nn.ConvTranspose2d], layer: nn.ConvTranspose2d) -> nn.ConvTranspose2d:
+    """A ``cls`` layer of ``layer``'s shape holding ``layer``'s own parameters."""
+    twin = cls(
+        layer.in_channels,
+        layer.out_channels,
+        layer.kernel_size,
+        stride=layer.stride,
+        device="meta",  # no initialisation (and no draw from the RNG): shared below
+    )
+    twin.weight, twin.bias = layer.weight, layer.bias
+    return twin
 
 
 def make_encoder(config: WorldModelConfig) -> nn.Module:
