@@ -71,19 +71,47 @@ def convert_to_buffer(
         (12, [0, 1])
     """
     out = Path(out)
-    if (out / MANIFEST).exists() and not overwrite:
-        raise FileExistsError(f"{out} holds a converted buffer (pass overwrite=True)")
-    (out / MANIFEST).unlink(missing_ok=True)
-    if (out / "storage").exists():  # an earlier (overwritten or interrupted) conversion
-        shutil.rmtree(out / "storage")
+    _clear(out, overwrite=overwrite)
     files = list_episode_files(path, include_partial=include_partial)
     if not files:
         raise FileNotFoundError(f"{path}: no episode files")
     total = sum(s.steps for s in summarize(path, include_partial=include_partial))
     storage = LazyMemmapStorage(max(total, 1), scratch_dir=out / "storage")
-    buffer = TensorDictReplayBuffer(storage=storage)
-    episodes, row = [], 0
     logs = iter_episode_logs(path, include_partial=include_partial, progress=progress)
+    episodes = _extend(TensorDictReplayBuffer(storage=storage), logs, traj_key, total)
+    steps = sum(e["steps"] for e in episodes)
+    if not steps:
+        raise EpisodeFormatError(
+            Path(path), f"none of its {len(files)} episode files holds a complete step"
+        )
+    storage.dumps(out / "storage")
+    manifest = {
+        "format": _FORMAT,
+        "steps": steps,
+        "traj_key": list(as_tuple(traj_key)),
+        "episodes": episodes,
+    }
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
+    return out
+
+
+def _clear(out: Path, *, overwrite: bool) -> None:
+    """Refuses a finished conversion in ``out`` unless ``overwrite``; drops a partial one."""
+    if (out / MANIFEST).exists() and not overwrite:
+        raise FileExistsError(f"{out} holds a converted buffer (pass overwrite=True)")
+    (out / MANIFEST).unlink(missing_ok=True)
+    if (out / "storage").exists():  # an earlier (overwritten or interrupted) conversion
+        shutil.rmtree(out / "storage")
+
+
+def _extend(
+    buffer: TensorDictReplayBuffer, logs, traj_key: NestedKey, total: int
+) -> list[dict[str, Any]]:
+    """Writes each non-empty episode into ``buffer`` numbered by its index under ``traj_key``.
+
+    Returns the manifest's episode entries (file, first row, steps, ids).
+    """
+    episodes, row = [], 0
     for index, log in enumerate(logs):
         if log.steps == 0:
             continue
@@ -94,19 +122,7 @@ def convert_to_buffer(
         buffer.extend(data)
         episodes.append({"file": str(log.path), "row": row, "steps": log.steps, **_ids(log)})
         row += log.steps
-    if not row:
-        raise EpisodeFormatError(
-            Path(path), f"none of its {len(files)} episode files holds a complete step"
-        )
-    storage.dumps(out / "storage")
-    manifest = {
-        "format": _FORMAT,
-        "steps": row,
-        "traj_key": list(as_tuple(traj_key)),
-        "episodes": episodes,
-    }
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
-    return out
+    return episodes
 
 
 def _ids(log) -> dict[str, Any]:

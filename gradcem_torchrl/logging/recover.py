@@ -103,18 +103,7 @@ def recover_episode(
         raise FileExistsError(f"{out} exists (pass overwrite=True to replace it)")
     scan = scan_file(source, on_corrupt="stop")
     log, dropped = log_from_scan(scan)
-    reward = as_tuple(RecorderConfig().reward_key)
-    rewards = log.data.get(reward) if reward in log.data.keys(include_nested=True) else None
-    end = {
-        **(log.end or {}),
-        "length": log.steps,
-        "return": json_float(float(rewards.double().sum())) if rewards is not None else None,
-        "clean_close": bool((log.end or {}).get("clean_close")) and scan.complete and not dropped,
-        "recovered": True,
-        "recovered_from": source.name,
-        "dropped_messages": dropped,
-        "damage": str(scan.damage or ""),
-    }
+    end = _recovered_end(log, scan, dropped, source)
     # Not ``out + ".part"``: for ``X.mcap.part`` that is the source itself.
     temporary = out.with_name(f".{out.name}.{os.getpid()}.recovering")
     try:
@@ -130,6 +119,22 @@ def recover_episode(
         retired = source.with_name(source.name + RETIRED_SUFFIX)
         os.replace(source, retired)
     return RecoveryReport(source, out, log.steps, dropped, scan.complete, end["damage"], retired)
+
+
+def _recovered_end(log, scan: ScanResult, dropped: int, source: Path) -> dict:
+    """The ``episode_end`` metadata of the recovered file: kept length and return, provenance."""
+    reward = as_tuple(RecorderConfig().reward_key)
+    rewards = log.data.get(reward) if reward in log.data.keys(include_nested=True) else None
+    return {
+        **(log.end or {}),
+        "length": log.steps,
+        "return": json_float(float(rewards.double().sum())) if rewards is not None else None,
+        "clean_close": bool((log.end or {}).get("clean_close")) and scan.complete and not dropped,
+        "recovered": True,
+        "recovered_from": source.name,
+        "dropped_messages": dropped,
+        "damage": str(scan.damage or ""),
+    }
 
 
 def _rewrite(scan: ScanResult, stream, steps: int, end: dict) -> None:

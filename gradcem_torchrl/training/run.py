@@ -54,9 +54,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     agent = build_agent(config)
-    buffers = folder.buffers
-    # Unique per process and call: a resume in the same second must not meet the old files.
-    session = buffers / f"session-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{uuid4().hex[:8]}"
+    buffers, session = folder.buffers, _session_dir(folder.buffers)
     buffer = builders.build_replay_buffer(config.replay, session, agent.model.device)
     optimizer = builders.build_optimizer(config.optim, agent.model)
     checkpointer = builders.build_checkpointer(config, run_dir, agent=agent.spec.to_dict())
@@ -104,6 +102,13 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         trainer.run()
     folder.state_file.write_text(json.dumps(trainer.state.as_dict()))
     return trainer
+
+
+def _session_dir(buffers: Path) -> Path:
+    """This call's replay-buffer folder, unique per process and call: a resume in the same
+    second must not meet the old files."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return buffers / f"session-{stamp}-{os.getpid()}-{uuid4().hex[:8]}"
 
 
 def _check_budget(state: TrainState, config: TrainConfig, run_dir: Path) -> None:
