@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shutil
 import warnings
 
@@ -400,11 +401,11 @@ def test_evaluate_rejects_a_folder_without_checkpoints(tmp_path):
         evaluate_cli.main([str(tmp_path / "missing")])
 
 
-def test_a_batch_without_the_model_keys_is_a_clear_error(tmp_path):
+def _small_trainer(tmp_path, store_keys):
     from gradcem_torchrl.training import LoopSettings, Trainer, TrainState
 
     agent = build_agent(DEBUG)
-    trainer = Trainer(
+    return Trainer(
         collector=[],
         buffer=build_replay_buffer(DEBUG.replay, tmp_path / "buffer"),
         model=agent.model,
@@ -413,12 +414,29 @@ def test_a_batch_without_the_model_keys_is_a_clear_error(tmp_path):
         loggers=[],
         settings=LoopSettings(1, 1, 1, 4, 1.0),
         state=TrainState(),
-        store_keys=["action", ("next", "pixels"), ("next", "reward")],
+        store_keys=store_keys,
     )
+
+
+def test_a_batch_without_the_model_keys_is_a_clear_error(tmp_path):
+    keys = ["action", ("next", "pixels"), ("next", "reward"), ("next", "done"), TRAJ_KEY]
+    trainer = _small_trainer(tmp_path, keys)
     batch = _fake_episodes(1, 10)
     with pytest.raises(KeyError, match=r"lacks \[\('next', 'pixels'\)\]"):
         trainer.store(batch, seconds=1.0)
     assert len(trainer.buffer) == 0
+
+
+@pytest.mark.parametrize("left_out", [("next", "done"), TRAJ_KEY])
+def test_store_keys_without_ids_or_done_flags_are_refused(tmp_path, left_out):
+    keys = ["action", ("next", "observation"), ("next", "reward"), ("next", "done"), TRAJ_KEY]
+    trainer = _small_trainer(tmp_path, [key for key in keys if key != left_out])
+    with pytest.raises(ValueError, match=re.escape(f"store_keys must include [{left_out!r}]")):
+        trainer.store(_fake_episodes(1, 10), seconds=1.0)
+    assert len(trainer.buffer) == 0
+    trainer = _small_trainer(tmp_path / "all", keys)
+    trainer.store(_fake_episodes(1, 10), seconds=1.0)  # all there: stored
+    assert len(trainer.buffer) == 10
 
 
 def test_episode_logs_match_the_buffer_and_do_not_change_training(tmp_path):

@@ -8,7 +8,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDictBase, unravel_key
 from torch import nn, optim
 from torchrl.data import ReplayBuffer
 from torchrl.record.loggers import Logger
@@ -16,6 +16,7 @@ from torchrl.record.loggers import Logger
 from gradcem_torchrl.precision import update_autocast
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
 from gradcem_torchrl.training.trajectories import (
+    TRAJ_KEY,
     WORKER_KEY,
     renumber_trajectories,
     worker_episode_counts,
@@ -24,6 +25,7 @@ from gradcem_torchrl.training.trajectories import (
 __all__ = ["LoopSettings", "Trainer"]
 
 Evaluator = Callable[[], dict[str, float]]
+DONE_KEY: NestedKey = ("next", "done")
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,49 @@ class Trainer:
 
     Episodes are recorded by the environment as its steps are made
     (:class:`~gradcem_torchrl.logging.RecordSteps`), not by the loop.
+
+    Examples:
+        Any collaborators will do: here three 4-step episodes from a list, and a linear
+        model learning the reward from the observation.
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+        >>> _ = torch.manual_seed(0)
+        >>> traj = ("collector", "traj_ids")
+        >>> def episode():
+        ...     obs, done = torch.randn(4, 2), torch.tensor([[False]] * 3 + [[True]])
+        ...     nxt = {"obs": obs, "reward": obs.sum(-1, keepdim=True), "done": done}
+        ...     return TensorDict({"action": torch.randn(4, 1), "next": nxt,
+        ...                        traj: torch.zeros(4, dtype=torch.int64)}, [4])
+        >>> class RewardLoss(nn.Module):
+        ...     def __init__(self, model):
+        ...         super().__init__()
+        ...         self.model = model
+        ...     def forward(self, batch):  # [B, T]
+        ...         error = self.model(batch["next", "obs"]) - batch["next", "reward"]
+        ...         return TensorDict({"loss": error.pow(2).mean()})
+        >>> model = nn.Linear(2, 1)
+        >>> sampler = SliceSampler(slice_len=4, traj_key=traj, strict_length=True)
+        >>> trainer = Trainer(
+        ...     collector=[episode() for _ in range(3)],
+        ...     buffer=TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=sampler,
+        ...                                   batch_size=8),
+        ...     model=model,
+        ...     loss=RewardLoss(model),
+        ...     optimizer=torch.optim.Adam(model.parameters(), lr=0.1),
+        ...     loggers=[],
+        ...     settings=LoopSettings(updates_per_batch=20, seed_episodes=1,
+        ...                           episodes_per_batch=1, sequences=2, grad_clip=10.0),
+        ...     state=TrainState(),
+        ...     store_keys=["action", ("next", "obs"), ("next", "reward"), ("next", "done"), traj],
+        ... )
+        >>> state = trainer.run()
+        >>> state.episodes, state.updates, len(trainer.buffer)
+        (3, 60, 12)
+        >>> trainer.history[-1]["loss"] < trainer.history[0]["loss"] / 10
+        True
     """
 
     def __init__(
@@ -155,6 +200,13 @@ class Trainer:
 
     def store(self, batch: TensorDictBase, seconds: float) -> None:
         """Adds a collected batch to the buffer and logs its episodes."""
+        stored_keys = {unravel_key(key) for key in self.store_keys}
+        needed = [key for key in (TRAJ_KEY, DONE_KEY) if unravel_key(key) not in stored_keys]
+        if needed:
+            raise ValueError(
+                f"store_keys must include {needed}: the loop renumbers the trajectories it "
+                "stores by their ids and done flags, and the sampler cuts slices at them."
+            )
         flat = batch.reshape(-1)
         present = set(flat.keys(include_nested=True, leaves_only=True))
         missing = [key for key in self.store_keys if key not in present]
