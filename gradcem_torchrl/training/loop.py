@@ -73,7 +73,8 @@ class Trainer:
         evaluator (callable, optional): runs evaluation episodes, returns metrics.
         settings (LoopSettings): the schedule.
         state (TrainState): the counters (restored ones when resuming).
-        store_keys (list[NestedKey]): the keys of a batch that go into the buffer.
+        store_keys (list[NestedKey]): the keys of a batch that go into the buffer; with the
+            trajectory ids and ``("next", "done")``, which the renumbering reads.
         on_batch (callable, optional): called with each batch and the state (progress bars).
         sync_weights (callable, optional): sends the model's weights to the collection
             workers; called after every round of updates (e.g. the collector's
