@@ -16,6 +16,7 @@ from torchrl.record.loggers import Logger
 from gradcem_torchrl.precision import update_autocast
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
 from gradcem_torchrl.training.trajectories import (
+    DONE_KEY,
     TRAJ_KEY,
     WORKER_KEY,
     renumber_trajectories,
@@ -25,7 +26,6 @@ from gradcem_torchrl.training.trajectories import (
 __all__ = ["LoopSettings", "Trainer"]
 
 Evaluator = Callable[[], dict[str, float]]
-DONE_KEY: NestedKey = ("next", "done")
 
 
 @dataclass(frozen=True)

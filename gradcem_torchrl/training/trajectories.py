@@ -13,18 +13,19 @@ from __future__ import annotations
 import torch
 from tensordict import NestedKey, TensorDictBase
 
-__all__ = ["TRAJ_KEY", "WORKER_KEY", "renumber_trajectories", "worker_episode_counts"]
+__all__ = ["DONE_KEY", "TRAJ_KEY", "WORKER_KEY", "renumber_trajectories", "worker_episode_counts"]
 
 TRAJ_KEY: NestedKey = ("collector", "traj_ids")
 """Where TorchRL's collectors put trajectory ids (and where the replay buffer reads them)."""
+
+DONE_KEY: NestedKey = ("next", "done")
+"""Where a step's done flag is (what cuts one trajectory from the next)."""
 
 WORKER_KEY: NestedKey = "worker"
 """The index of the worker that made a step (an int64 ``[1]`` entry of every step)."""
 
 
-def renumber_trajectories(
-    batch: TensorDictBase, first: int, done_key: NestedKey = ("next", "done")
-) -> int:
+def renumber_trajectories(batch: TensorDictBase, first: int, done_key: NestedKey = DONE_KEY) -> int:
     """Gives the trajectories of ``batch`` (``[*envs, T]``, time last) the ids ``first``,
     ``first + 1``, ... in place, and returns the next free id.
 
@@ -49,9 +50,7 @@ def renumber_trajectories(
     return first + int(new.sum())
 
 
-def worker_episode_counts(
-    batch: TensorDictBase, done_key: NestedKey = ("next", "done")
-) -> dict[int, int]:
+def worker_episode_counts(batch: TensorDictBase, done_key: NestedKey = DONE_KEY) -> dict[int, int]:
     """Episodes that end in ``batch``, by the worker that made them (``("next", WORKER_KEY)``).
 
     Examples:
