@@ -137,15 +137,17 @@ class TwoDoneEnv(EnvBase):
         torch.manual_seed(seed)
 
 
-def test_the_generic_objective_masks_the_rewards_after_any_done_flag():
-    from gradcem_torchrl.planners import env_objective
+def test_the_root_done_takes_precedence_over_a_nested_one_as_in_torchrl():
+    from gradcem_torchrl.planners import env_objective, planning_done_keys
 
     env = TwoDoneEnv()
+    # As TorchRL: the ancestor group's done ends a rollout, a finished agent does not.
+    assert planning_done_keys(env) == [("next", "done")]
     start = env.reset(TensorDict(batch_size=[2]))  # a batch of two starts
     start["position"] = torch.tensor([[0.0], [0.5]])
     objective = env_objective(env, start, reward_key=("next", "reward"), action_key="action")
     # Per start, 3 candidates of 3 steps: stays in (-1, 1); crosses 1 (flat done) at step
-    # 2; crosses -1 (nested done) at step 1. Rewards of later steps are dropped.
+    # 2; crosses -1 (only the nested done) at step 1. Rewards after the flat done are dropped.
     steps = torch.tensor([[0.1, 0.1, 0.1], [0.6, 0.6, 0.6], [-1.6, 0.0, 0.0]])
     actions = steps.expand(2, 3, 3).unsqueeze(-1)  # [batch, G, H, A]
     returns = objective(actions)
@@ -157,10 +159,89 @@ def test_the_generic_objective_masks_the_rewards_after_any_done_flag():
             for action in candidate:
                 position += action
                 total += 3 * position  # the reward's two entries: p' + 2p'
-                if position > 1.0 or position < -1.0:
+                if position > 1.0:
                     break
             row.append(total)
         expected.append(row)
     torch.testing.assert_close(returns, torch.tensor(expected))
     # The flat done comes at step 2 from 0.0 (0.6, 1.2) and at step 1 from 0.5 (1.1).
     assert returns[0, 1] != returns[1, 1]
+
+
+class AgentsEnv(EnvBase):
+    """Two agents on a line, ``p_i' = p_i + a_i``, each with its own reward (1 a step) and
+    done flag (``p_i' > 1``), under ``"agents"``; no root done."""
+
+    batch_locked = False
+
+    def __init__(self) -> None:
+        super().__init__(batch_size=())
+        self.observation_spec = Composite(agents=Composite(position=Unbounded((2, 1))))
+        self.action_spec = Bounded(-2.0, 2.0, (2,))
+        self.reward_spec = Composite(agents=Composite(reward=Unbounded((2, 1))))
+        flag = Categorical(2, shape=(2, 1), dtype=torch.bool)
+        self.done_spec = Composite(agents=Composite(done=flag, terminated=flag.clone()))
+
+    def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        batch = tensordict.batch_size if tensordict is not None else self.batch_size
+        done = torch.zeros(*batch, 2, 1, dtype=torch.bool)
+        agents = {"position": torch.zeros(*batch, 2, 1), "done": done, "terminated": done}
+        return TensorDict({"agents": agents}, batch_size=batch)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        position = tensordict["agents", "position"] + tensordict["action"].unsqueeze(-1)
+        done = position > 1.0
+        reward = torch.ones_like(position)
+        agents = {"position": position, "reward": reward, "done": done, "terminated": done}
+        return TensorDict({"agents": agents}, batch_size=tensordict.batch_size)
+
+    def _set_seed(self, seed: int | None) -> None:
+        torch.manual_seed(seed)
+
+
+def test_per_agent_done_flags_mask_only_their_own_agents_rewards():
+    from gradcem_torchrl.planners import env_objective
+
+    env = AgentsEnv()
+    objective = env_objective(env, env.reset(), reward_key=("next", "agents", "reward"))
+    # Agent 0 crosses 1 at step 2 (0.6, 1.2: its step 3 is dropped); agent 1 never does.
+    actions = torch.tensor([[[0.6, 0.1], [0.6, 0.1], [0.6, 0.1]]])  # [G=1, H=3, A=2]
+    torch.testing.assert_close(objective(actions), torch.tensor([2.0 + 3.0]))
+
+
+@pytest.mark.parametrize("planner_class", [CEMPlanner, GradCEMPlanner])
+def test_a_wrapped_direct_rollout_env_plans_through_its_transforms(planner_class):
+    from torchrl.envs import Transform, TransformedEnv
+
+    from gradcem_torchrl.envs import PointMassEnv
+    from gradcem_torchrl.planners import env_objective
+
+    class NegateReward(Transform):
+        def __init__(self) -> None:
+            super().__init__(in_keys=["reward"], out_keys=["reward"])
+
+        def _apply_transform(self, reward: torch.Tensor) -> torch.Tensor:
+            return -reward
+
+    base = PointMassEnv.single_obstacle(dims=2)
+    env = TransformedEnv(base, NegateReward())
+    start, actions = env.reset(), torch.rand(3, 20, 2) * 2 - 1
+    direct = base.rollout_returns(base.reset(), actions)
+    # The wrapper's rollout, not the base env's direct one that would skip the transform.
+    torch.testing.assert_close(env_objective(env, start)(actions), -direct)
+    torch.manual_seed(0)
+    planner = planner_class(env, 20, 2, 16, 4)
+    planner(env.reset())
+    plan = planner.last_plan
+    scored = env_objective(env, env.reset())(plan["action_sequence"].unsqueeze(0))
+    torch.testing.assert_close(plan["return"].reshape(1), scored)
+
+
+@pytest.mark.parametrize("planner_class", [CEMPlanner, GradCEMPlanner, GradPlanner])
+def test_one_sided_action_bounds_give_finite_actions_within_them(planner_class):
+    env = NestedDoneEnv()
+    inf = float("inf")
+    env.action_spec = Bounded(torch.tensor([0.0, -inf]), torch.tensor([inf, inf]), (2,))
+    torch.manual_seed(0)
+    action = planner_class(env, 3, 2, 8, 2)(env.reset())["action"]
+    assert action.isfinite().all() and action[0] >= 0, action

@@ -210,7 +210,9 @@ def test_the_search_errors_say_exactly_what_went_wrong():
     assert raised(lambda a: a.detach().sum((-2, -1))) == (
         "The planning objective's returns do not depend differentiably on the actions: a "
         "gradient planner (GradCEMPlanner, GradPlanner) needs an environment whose step is "
-        "differentiable. Use CEMPlanner for non-differentiable environments."
+        "differentiable (use CEMPlanner for non-differentiable environments), and returns "
+        "that depend on the actions within the planning horizon (with planning_horizon=1 and "
+        "a reward of the state before the action they do not)."
     )
     weight = torch.nn.Parameter(torch.ones(()))
     assert raised(lambda a: weight * torch.ones(a.shape[:-2])) == (

@@ -8,6 +8,8 @@ from gradcem_torchrl.planners.objective import (
     RolloutReturns,
     compiled_rollout,
     env_objective,
+    has_direct_rollout,
+    planning_done_keys,
 )
 from gradcem_torchrl.planners.planners import CEMPlanner, GradCEMPlanner, GradPlanner
 from gradcem_torchrl.planners.search import (
@@ -32,6 +34,8 @@ __all__ = [
     "SequencePlanner",
     "compiled_rollout",
     "env_objective",
+    "has_direct_rollout",
     "make_planner",
     "optimize_sequences",
+    "planning_done_keys",
 ]

@@ -225,7 +225,9 @@ class SequencePlanner(MPCPlannerBase):
             return None, None, torch.zeros(self._action_dim, dtype=dtype, device=device)
         low = spec.space.low.reshape(-1, self._action_dim)[0]
         high = spec.space.high.reshape(-1, self._action_dim)[0]
-        centre = (low + high) / 2
+        # The midpoint where both bounds are finite; else the point of [low, high] nearest 0.
+        finite = low.isfinite() & high.isfinite()
+        centre = torch.where(finite, (low + high) / 2, torch.zeros_like(low).clamp(low, high))
         if mode == "none":
             return None, None, centre
         return low, high, centre

@@ -19,7 +19,14 @@ from torchrl.envs import EnvBase
 
 from gradcem_torchrl.planners.search import Objective
 
-__all__ = ["DirectRollout", "RolloutReturns", "compiled_rollout", "env_objective"]
+__all__ = [
+    "DirectRollout",
+    "RolloutReturns",
+    "compiled_rollout",
+    "env_objective",
+    "has_direct_rollout",
+    "planning_done_keys",
+]
 
 RolloutReturns = Callable[[TensorDictBase, Tensor], Tensor]
 """Maps a start state (batch ``[*batch]``) and actions ``[*batch, G, H, A]`` to ``[*batch, G]``."""
@@ -32,6 +39,16 @@ class DirectRollout(Protocol):
     def rollout_returns(self, tensordict: TensorDictBase, actions: Tensor) -> Tensor:
         """Returns ``[*batch, G]`` of actions ``[*batch, G, H, A]`` from ``tensordict``'s state."""
         ...
+
+
+def has_direct_rollout(env: EnvBase) -> bool:
+    """Whether ``env``'s own class has ``rollout_returns`` (:class:`DirectRollout`).
+
+    The class, not the instance: a :class:`~torchrl.envs.TransformedEnv` forwards attribute
+    lookups to its base env, whose direct rollout would skip the transforms (a reward
+    transform, an action scaling, a step counter), so a wrapped env takes ``env.rollout``.
+    """
+    return callable(getattr(type(env), "rollout_returns", None))
 
 
 def env_objective(
@@ -64,7 +81,7 @@ def env_objective(
     """
     if rollout is not None:
         return lambda actions: rollout(tensordict, actions)
-    if isinstance(env, DirectRollout):
+    if has_direct_rollout(env):
         return lambda actions: env.rollout_returns(tensordict, actions)
     return _RolloutObjective(env, tensordict, reward_key, action_key)
 
@@ -87,7 +104,7 @@ def compiled_rollout(env: EnvBase, *, mode: str | None = None) -> RolloutReturns
     Keyword Args:
         mode (str, optional): the :func:`torch.compile` mode; ``None`` is its default.
     """
-    if not isinstance(env, DirectRollout):
+    if not has_direct_rollout(env):
         raise ValueError(
             f"A compiled planning path needs an environment with a rollout_returns method; "
             f"{type(env).__name__} only has env.rollout. Use compile=False."
@@ -139,10 +156,7 @@ class _RolloutObjective:
         self._env = env
         self._reward_key = reward_key
         self._action_key = action_key
-        # Every "done" entry of the env, nested ones included (as TorchRL's planners mask).
-        self._done_keys = [
-            ("next", *_as_tuple(key)) for key in env.done_keys if _as_tuple(key)[-1] == "done"
-        ]
+        self._done_keys = planning_done_keys(env)
 
     def __call__(self, actions: Tensor) -> Tensor:
         batch_dims = self._start.batch_dims
@@ -156,31 +170,73 @@ class _RolloutObjective:
             auto_reset=False,
             break_when_any_done=False,
         )
-        reward = rollout.get(self._reward_key)  # [*batch, G, H, ...]
-        reward = reward.reshape(*reward.shape[: batch_dims + 2], -1)  # [*batch, G, H, r]
-        done = _any_done(rollout, self._done_keys, batch_dims + 2)  # [*batch, G, H] or None
+        reward = rollout.get(self._reward_key)  # [*batch, G, H, *r]
+        flags = [rollout.get(key, None) for key in self._done_keys]  # each [*batch, G, H, *d]
+        flags = [flag for flag in flags if flag is not None]
+        done = _done_like(reward, flags, batch_dims + 2)  # [*batch, G, H, *r] or None
         if done is not None:
             # Keep the reward of the first done step, drop the ones after it.
             done = done.long()
             after = done.cumsum(batch_dims + 1) > done
-            reward = torch.where(after.unsqueeze(-1), 0.0, reward)
+            reward = torch.where(after, 0.0, reward)
         return reward.flatten(batch_dims + 1).sum(-1)
+
+
+def planning_done_keys(env: EnvBase) -> list[tuple[str, ...]]:
+    """The ``("next", ..., "done")`` entries that end a planned rollout, as TorchRL masks.
+
+    Every done group's ``"done"`` (so a truncation ends it too, not only a termination),
+    except where an ancestor group has one: ``("next", "done")`` takes precedence over
+    ``("next", "agent", "done")``, so a finished agent does not end its parent's rollout.
+    Sibling groups both count.
+
+    Examples:
+        >>> from gradcem_torchrl.envs import PointMassEnv
+        >>> planning_done_keys(PointMassEnv.single_obstacle(dims=2))
+        [('next', 'done')]
+    """
+    keys = [_as_tuple(key) for key in env.done_keys]
+    groups = [key[:-1] for key in keys if key[-1] == "done"]
+    kept = [
+        group
+        for group in groups
+        if not any(len(other) < len(group) and group[: len(other)] == other for other in groups)
+    ]
+    return [("next", *group, "done") for group in kept]
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:
     return (key,) if isinstance(key, str) else tuple(key)
 
 
-def _any_done(rollout: TensorDictBase, keys: list[NestedKey], dims: int) -> Tensor | None:
-    """The logical or of the ``done`` entries, each reduced to its first ``dims`` dims."""
-    flags = [rollout.get(key, None) for key in keys]
-    flags = [flag.reshape(*flag.shape[:dims], -1).any(-1) for flag in flags if flag is not None]
-    if not flags:
-        return None
-    done = flags[0]
-    for flag in flags[1:]:
-        done = done | flag
+def _done_like(reward: Tensor, flags: list[Tensor], lead: int) -> Tensor | None:
+    """The logical or of the done ``flags``, broadcast to ``reward``'s shape.
+
+    All share the ``lead`` dims ``[*batch, G, H]``. A flag whose trailing dims broadcast
+    to the reward's (a per-agent flag and reward, or ``[1]`` against ``[2]``) masks entry
+    by entry; a flag of one entry a step masks the whole step; any other flag masks the
+    step when any of its entries is set.
+    """
+    done = None
+    trailing = reward.shape[lead:]
+    for flag in flags:
+        entries = flag.shape[lead:]
+        if entries.numel() == 1:
+            flag = flag.reshape(*flag.shape[:lead], *(1,) * len(trailing))
+        elif not _broadcasts(entries, trailing):
+            flag = flag.flatten(lead).any(-1).reshape(*flag.shape[:lead], *(1,) * len(trailing))
+        flag = flag.expand_as(reward)
+        done = flag if done is None else done | flag
     return done
+
+
+def _broadcasts(shape: torch.Size, target: torch.Size) -> bool:
+    if len(shape) > len(target):
+        return False
+    try:
+        return torch.broadcast_shapes(shape, target) == target
+    except RuntimeError:
+        return False
 
 
 class _Sequence:

@@ -49,8 +49,10 @@ class Scorer:
                 raise NonDifferentiableObjectiveError(
                     "The planning objective's returns do not depend differentiably on the "
                     "actions: a gradient planner (GradCEMPlanner, GradPlanner) needs an "
-                    "environment whose step is differentiable. Use CEMPlanner for "
-                    "non-differentiable environments."
+                    "environment whose step is differentiable (use CEMPlanner for "
+                    "non-differentiable environments), and returns that depend on the "
+                    "actions within the planning horizon (with planning_horizon=1 and a "
+                    "reward of the state before the action they do not)."
                 )
             (grad,) = torch.autograd.grad(returns.sum(), leaf, allow_unused=True)
         if grad is None:  # the returns depend on parameters, not on the actions
