@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from gradcem_torchrl.logging import (
     EpisodeLogError,
+    LeftOutEntriesWarning,
     TruncatedEpisodeWarning,
     convert_to_buffer,
     format_summary,
@@ -50,13 +51,22 @@ def cmd_summary(args: argparse.Namespace) -> None:
 
 
 def cmd_convert(args: argparse.Namespace) -> None:
-    out = convert_to_buffer(
-        args.path,
-        args.out,
-        include_partial=args.include_partial,
-        overwrite=args.overwrite,
-        progress=True,
-    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", LeftOutEntriesWarning)
+        out = convert_to_buffer(
+            args.path,
+            args.out,
+            include_partial=args.include_partial,
+            overwrite=args.overwrite,
+            progress=True,
+        )
+    for warning in caught:
+        if issubclass(warning.category, LeftOutEntriesWarning):
+            print(f"note: {warning.message}")
+        else:  # not ours to handle: shown as it would have been
+            warnings.showwarning(
+                warning.message, warning.category, warning.filename, warning.lineno
+            )
     print(f"replay buffer in {out}")
 
 
@@ -153,7 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args.func(args)
     except (EpisodeLogError, OSError, IndexError, KeyError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        # A KeyError's str() is its message quoted: print the message itself.
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"error: {message}", file=sys.stderr)
         return 1
     return 0
 

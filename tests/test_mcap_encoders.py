@@ -9,6 +9,7 @@ from mcap.reader import make_reader
 from tensordict import TensorDict
 
 from gradcem_torchrl.logging import EpisodeWriter, RecorderConfig, RunInfo
+from gradcem_torchrl.logging.layout import as_numpy
 from gradcem_torchrl.logging.schemas import (
     DTYPES,
     ImageEncoder,
@@ -18,6 +19,7 @@ from gradcem_torchrl.logging.schemas import (
     TensorMap,
     TensorMapEncoder,
     Timestamp,
+    dtype_name,
     encode_image,
 )
 
@@ -26,13 +28,20 @@ SHAPES = [(), (3,), (2, 3), (2, 0)]
 
 def _reference_tensor(array: np.ndarray, name: str = "") -> Tensor:
     data = np.ascontiguousarray(array, array.dtype.newbyteorder("<")).tobytes()
-    return Tensor(name=name, shape=list(array.shape), dtype=array.dtype.name, data=data)
+    return Tensor(name=name, shape=list(array.shape), dtype=dtype_name(array.dtype), data=data)
+
+
+def _rows(dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    values = np.random.default_rng(0).standard_normal((5, *shape)) * 50
+    if dtype == "bfloat16":  # numpy has none: its bits, as the writer's layout hands them over
+        return as_numpy(torch.from_numpy(values).bfloat16())
+    return values.astype(dtype)
 
 
 @pytest.mark.parametrize("dtype", sorted(DTYPES))
 @pytest.mark.parametrize("shape", SHAPES)
 def test_tensor_rows_are_protobufs_bytes(dtype, shape):
-    rows = (np.random.default_rng(0).standard_normal((5, *shape)) * 50).astype(dtype)
+    rows = _rows(dtype, shape)
     encoder = TensorEncoder(shape, rows.dtype, "entry")
     expected = [_reference_tensor(row, "entry").SerializeToString() for row in rows]
     assert encoder.encode_rows(rows) == expected

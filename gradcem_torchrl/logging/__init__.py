@@ -29,6 +29,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "CorruptLogError": "gradcem_torchrl.logging.errors",
         "EpisodeFormatError": "gradcem_torchrl.logging.errors",
         "EpisodeLogError": "gradcem_torchrl.logging.errors",
+        "LeftOutEntriesWarning": "gradcem_torchrl.logging.errors",
         "NotAnMcapFileError": "gradcem_torchrl.logging.errors",
         "TruncatedEpisodeWarning": "gradcem_torchrl.logging.errors",
         "TruncatedLogError": "gradcem_torchrl.logging.errors",

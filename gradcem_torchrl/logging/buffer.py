@@ -3,24 +3,33 @@
 Reading MCAP per sample would be far too slow for training: :func:`convert_to_buffer` decodes
 every episode once into a ``LazyMemmapStorage`` folder, and :func:`load_replay_buffer` maps it
 back in milliseconds. Offline training calls :func:`episodes_to_replay_buffer`.
+
+A buffer holds one set of entries: those common to every converted episode. A run's folder
+mixes random seed episodes (no planner diagnostics) with planned ones (with them): the
+diagnostics are then left out, with a :class:`LeftOutEntriesWarning` naming them and the
+manifest recording them.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+import warnings
+from collections import Counter
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import NestedKey
+from tensordict import NestedKey, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 
-from gradcem_torchrl.logging.errors import EpisodeFormatError
+from gradcem_torchrl.logging.errors import EpisodeFormatError, LeftOutEntriesWarning
 from gradcem_torchrl.logging.folder import iter_episode_logs, list_episode_files
 from gradcem_torchrl.logging.layout import as_tuple
-from gradcem_torchrl.logging.summary import summarize
+from gradcem_torchrl.logging.reader import Entry, EpisodeLog, Key, data_entries
+from gradcem_torchrl.logging.summary import EpisodeSummary, summarize
 
 __all__ = ["MANIFEST", "convert_to_buffer", "episodes_to_replay_buffer", "load_replay_buffer"]
 
@@ -41,8 +50,11 @@ def convert_to_buffer(
 
     Each episode's steps get its number (0, 1, ... in file order) under ``traj_key``, so a
     ``SliceSampler(traj_key=traj_key, strict_length=True)`` never crosses episodes.
-    ``out/episodes.json`` lists the episodes (file, first row, steps, return); it is written
-    last, so a folder without it is an interrupted conversion.
+    The buffer holds the entries every episode (with steps) holds; the others are left out
+    with a :class:`LeftOutEntriesWarning`. ``out/episodes.json`` lists the episodes (file,
+    first row, steps, return), the entries kept (``"entries"``) and those left out
+    (``"left_out"``: each with the number of episodes that hold it); it is written last, so
+    a folder without it is an interrupted conversion.
 
     Args:
         path (str or Path): an episode file or folder.
@@ -54,6 +66,10 @@ def convert_to_buffer(
 
     Returns:
         ``out``.
+
+    Raises:
+        EpisodeFormatError: an entry every episode holds has another shape or dtype in one
+            of them (named, with the entry).
 
     Examples:
         >>> import tempfile, torch
@@ -75,24 +91,77 @@ def convert_to_buffer(
     files = list_episode_files(path, include_partial=include_partial)
     if not files:
         raise FileNotFoundError(f"{path}: no episode files")
-    total = sum(s.steps for s in summarize(path, include_partial=include_partial))
+    summaries = summarize(path, include_partial=include_partial)
+    total = sum(s.steps for s in summaries)
+    stored, left_out = _common_entries(summaries)
     storage = LazyMemmapStorage(max(total, 1), scratch_dir=out / "storage")
     logs = iter_episode_logs(path, include_partial=include_partial, progress=progress)
-    episodes = _extend(TensorDictReplayBuffer(storage=storage), logs, traj_key, total)
+    buffer = TensorDictReplayBuffer(storage=storage)
+    episodes = _extend(buffer, logs, stored, traj_key=traj_key, total=total)
     steps = sum(e["steps"] for e in episodes)
     if not steps:
         raise EpisodeFormatError(
             Path(path), f"none of its {len(files)} episode files holds a complete step"
         )
+    if left_out:
+        warnings.warn(_left_out_note(path, left_out, len(episodes)), LeftOutEntriesWarning, 2)
     storage.dumps(out / "storage")
     manifest = {
         "format": _FORMAT,
         "steps": steps,
         "traj_key": list(as_tuple(traj_key)),
+        **_entries_manifest(stored, left_out),
         "episodes": episodes,
     }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
     return out
+
+
+def _entries_manifest(stored: dict[Key, Entry], left_out: dict[Key, int]) -> dict[str, list]:
+    return {
+        "entries": [list(k) for k in sorted(stored)],
+        "left_out": [{"entry": list(k), "episodes": n} for k, n in sorted(left_out.items())],
+    }
+
+
+def _common_entries(
+    summaries: Sequence[EpisodeSummary],
+) -> tuple[dict[Key, Entry], dict[Key, int]]:
+    """The entries every episode with steps holds, with their shape and dtype, and the
+    others with the number of episodes that hold them.
+
+    Raises:
+        EpisodeFormatError: a common entry of another shape or dtype in some episode.
+    """
+    episodes = [s for s in summaries if s.steps]
+    counts = Counter(key for s in episodes for key in s.entries)
+    stored = {}
+    for key in sorted(k for k, n in counts.items() if n == len(episodes)):
+        first = episodes[0]
+        for other in episodes[1:]:
+            if other.entries[key] != first.entries[key]:
+                raise EpisodeFormatError(
+                    other.path,
+                    f"entry {key} is {_describe(other.entries[key])}, but "
+                    f"{_describe(first.entries[key])} in {first.path}: one buffer cannot hold "
+                    "both (convert these episodes apart)",
+                )
+        stored[key] = first.entries[key]
+    left_out = {k: n for k, n in counts.items() if n < len(episodes)}
+    return stored, left_out
+
+
+def _describe(entry: Entry) -> str:
+    shape, dtype = entry
+    return f"{dtype} of shape {list(shape)}"
+
+
+def _left_out_note(path: str | Path, left_out: dict[Key, int], episodes: int) -> str:
+    entries = ", ".join(f"{k} (in {n} of {episodes})" for k, n in sorted(left_out.items()))
+    return (
+        f"{path}: left out of the buffer the {len(left_out)} entries that not every episode "
+        f"holds: {entries}; it keeps the entries common to all {episodes} episodes"
+    )
 
 
 def _clear(out: Path, *, overwrite: bool) -> None:
@@ -105,9 +174,15 @@ def _clear(out: Path, *, overwrite: bool) -> None:
 
 
 def _extend(
-    buffer: TensorDictReplayBuffer, logs, traj_key: NestedKey, total: int
+    buffer: TensorDictReplayBuffer,
+    logs: Iterable[EpisodeLog],
+    stored: dict[Key, Entry],
+    *,
+    traj_key: NestedKey,
+    total: int,
 ) -> list[dict[str, Any]]:
-    """Writes each non-empty episode into ``buffer`` numbered by its index under ``traj_key``.
+    """Writes the ``stored`` entries of each non-empty episode into ``buffer``, numbered by
+    its index under ``traj_key``.
 
     Returns the manifest's episode entries (file, first row, steps, ids).
     """
@@ -115,7 +190,7 @@ def _extend(
     for index, log in enumerate(logs):
         if log.steps == 0:
             continue
-        data = log.data
+        data = _stored(log, stored)
         data.set(traj_key, torch.full((log.steps,), index, dtype=torch.int64))
         if row + log.steps > total:
             raise EpisodeFormatError(log.path, "holds more steps than its summary said")
@@ -125,7 +200,19 @@ def _extend(
     return episodes
 
 
-def _ids(log) -> dict[str, Any]:
+def _stored(log: EpisodeLog, stored: dict[Key, Entry]) -> TensorDictBase:
+    """The ``stored`` entries of an episode, checked against its summary's."""
+    entries = data_entries(log.data)
+    for key, expected in stored.items():
+        if entries.get(key) != expected:
+            found = "missing" if key not in entries else _describe(entries[key])
+            raise EpisodeFormatError(
+                log.path, f"entry {key} is {found}, but its summary said {_describe(expected)}"
+            )
+    return log.data.select(*stored)
+
+
+def _ids(log: EpisodeLog) -> dict[str, Any]:
     end = log.end or {}
     return {
         "run_id": log.start.get("run_id"),
@@ -213,4 +300,20 @@ def episodes_to_replay_buffer(
     buffer_dir = Path(buffer_dir)
     if not (buffer_dir / MANIFEST).exists():
         convert_to_buffer(path, buffer_dir, progress=progress)
+    else:
+        _check_same_sources(path, buffer_dir)
     return load_replay_buffer(buffer_dir, sampler=sampler, batch_size=batch_size, **kwargs)
+
+
+def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
+    """Refuses to reuse a conversion of other episode files than those under ``path``."""
+    manifest = json.loads((buffer_dir / MANIFEST).read_text())
+    converted = {Path(episode["file"]).resolve() for episode in manifest["episodes"]}
+    listed = {Path(file).resolve() for file in list_episode_files(path)}
+    if converted != listed:
+        raise ValueError(
+            f"{buffer_dir} holds a conversion of other episode files than those under {path} "
+            f"({len(converted - listed)} converted files are not there, {len(listed - converted)}"
+            " there were not converted): pass the episodes it was converted from, or convert "
+            "them into another folder."
+        )

@@ -8,6 +8,7 @@ __all__ = [
     "CorruptLogError",
     "EpisodeFormatError",
     "EpisodeLogError",
+    "LeftOutEntriesWarning",
     "NotAnMcapFileError",
     "TruncatedEpisodeWarning",
     "TruncatedLogError",
@@ -71,3 +72,8 @@ class EpisodeFormatError(EpisodeLogError):
 
 class TruncatedEpisodeWarning(UserWarning):
     """Warned when a file without footer is read: only its complete chunks are recovered."""
+
+
+class LeftOutEntriesWarning(UserWarning):
+    """Warned when converting episodes into a replay buffer leaves out the entries that only
+    some of them hold (e.g. the planner diagnostics, which the random seed episodes lack)."""

@@ -18,6 +18,7 @@ import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
 
 from gradcem_torchrl.logging.config import RecorderConfig
+from gradcem_torchrl.logging.dtypes import BFLOAT16, DTYPES, dtype_name
 from gradcem_torchrl.logging.schemas import (
     RAW_IMAGE,
     TENSOR,
@@ -27,7 +28,7 @@ from gradcem_torchrl.logging.schemas import (
     TensorMapEncoder,
 )
 
-__all__ = ["StepLayout", "Stream", "as_tuple", "key_topic", "take"]
+__all__ = ["StepLayout", "Stream", "as_numpy", "as_tuple", "key_topic", "take"]
 
 OBSERVATION = "observation"  # one message per step index 0..T (the last one is the final obs)
 STEP = "step"  # one message per step index 0..T-1
@@ -91,7 +92,7 @@ class Stream:
             "keys": json.dumps([list(k) for k in self.keys]),
             "names": json.dumps(list(self.names)),
             "shapes": json.dumps([list(s) for s in self.shapes]),
-            "dtypes": json.dumps([np.dtype(d).name for d in self.dtypes]),
+            "dtypes": json.dumps([dtype_name(d) for d in self.dtypes]),
             "channels_first": json.dumps(self.channels_first),
         }
 
@@ -104,10 +105,13 @@ class Stream:
     ) -> list[bytes]:
         """Serializes ``n`` steps: ``values`` holds one ``[n, ...]`` array per entry, and
         ``log_times`` the steps' times (ns; images carry them); one message per step."""
-        if self._single is not None:
-            return self._single.encode_rows(values[0])
-        if self._map is not None:
-            return self._map.encode_rows(list(values))
+        try:
+            if self._single is not None:
+                return self._single.encode_rows(values[0])
+            if self._map is not None:
+                return self._map.encode_rows(list(values))
+        except ValueError as err:  # another shape or dtype: say which topic
+            raise ValueError(f"{self.topic}: {err}") from err
         if values[0].shape[1:] != self.shapes[0]:
             raise ValueError(
                 f"{self.topic}: expected {self.shapes[0]} frames, got {values[0].shape[1:]}"
@@ -123,8 +127,30 @@ def _channels_first(shape: tuple[int, ...]) -> bool:
     return len(shape) == 3 and shape[0] in (1, 3, 4) and shape[-1] not in (1, 3, 4)
 
 
-def _numpy(tensor: torch.Tensor) -> np.ndarray:
-    return tensor.detach().cpu().numpy()
+def as_numpy(tensor: torch.Tensor) -> np.ndarray:
+    """A numpy view of a tensor (copied to the CPU where needed); ``bfloat16`` as its bits
+    (:data:`~gradcem_torchrl.logging.dtypes.BFLOAT16`).
+
+    Examples:
+        >>> as_numpy(torch.tensor([1.5], dtype=torch.bfloat16))["bfloat16"].tolist()
+        [16320]
+    """
+    if tensor.dtype == torch.bfloat16:
+        return tensor.view(torch.int16).numpy(force=True).view(BFLOAT16)
+    return tensor.numpy(force=True)
+
+
+def _entry_dtype(key: Key, value: torch.Tensor) -> np.dtype:
+    """The numpy dtype ``key``'s arrays travel as, or an error naming the entry."""
+    try:
+        dtype = as_numpy(value.reshape(-1)[:0]).dtype
+        dtype_name(dtype)
+    except TypeError:
+        raise TypeError(
+            f"cannot log {key} of dtype {value.dtype}: supported dtypes are "
+            f"{', '.join(sorted(DTYPES))}; cast it to one of them"
+        ) from None
+    return dtype
 
 
 class StepLayout:
@@ -171,6 +197,19 @@ class StepLayout:
         if len(set(topics)) != len(topics):
             raise ValueError(f"two recorded entries map to the same topic: {topics}")
         del self._data
+        self.specs = {
+            full: (shape, dtype)
+            for stream in self.streams
+            for key, shape, dtype in zip(stream.keys, stream.shapes, stream.dtypes, strict=True)
+            for full in ((key, ("next", *key)) if stream.role == OBSERVATION else (key,))
+        }
+        """Every logged entry's shape and numpy dtype (keyed like :meth:`arrays`): those of
+        the first data, which every later step must have."""
+        self.signature = tuple(
+            (s.topic, s.role, s.keys, s.names, s.shapes, s.dtypes, s.schema, s.channels_first)
+            for s in self.streams
+        )
+        """Equal for two layouts that write the same streams (one may serve both)."""
         self.observations = [s for s in self.streams if s.role == OBSERVATION]
         """The observation streams (one message per step index ``0..T``)."""
         self.step_streams = [s for s in self.streams if s.role != OBSERVATION]
@@ -225,7 +264,7 @@ class StepLayout:
         for key in keys:
             value = self._data.get(key)
             shapes.append(tuple(value.shape[self._dims :]))
-            dtypes.append(_numpy(value.reshape(-1)[:0]).dtype)
+            dtypes.append(_entry_dtype(key, value))
         channels_first = image and _channels_first(shapes[0])
         if image and (
             dtypes[0] != np.uint8
@@ -244,7 +283,7 @@ class StepLayout:
         return Stream(topic, role, *entries, schema, channels_first=channels_first)
 
     def arrays(
-        self, data: TensorDictBase, next_data: TensorDictBase | None = None
+        self, data: TensorDictBase, next_data: TensorDictBase | None = None, *, where: object = ""
     ) -> dict[Key, np.ndarray]:
         """Numpy views (no copy, no mutation) of every logged entry, observations twice: at
         the root and under ``"next"``.
@@ -253,14 +292,29 @@ class StepLayout:
             data (TensorDictBase): the steps, with their ``"next"`` entries.
             next_data (TensorDictBase, optional): the ``"next"`` entries given apart (an
                 env transform's two tensordicts); ``data``'s own ``"next"`` is then unused.
+            where (object): the episode file(s), for the error message of a missing entry.
+
+        Raises:
+            KeyError: an entry the episode records is missing.
         """
         # Called at every step by the per-step recorder: keys resolved once, one conversion
         # per entry (``numpy(force=True)``: detach and copy to the CPU only where needed).
         out = {}
         for key, full, inner in self._reads:
             source = data if inner is None or next_data is None else next_data
-            out[key] = source.get(full if source is data else inner).numpy(force=True)
+            value = source.get(full if source is data else inner, None)
+            if value is None:
+                raise KeyError(self._missing(key, where))
+            out[key] = as_numpy(value)
         return out
+
+    def _missing(self, key: Key, where: object) -> str:
+        prefix = f"{where}: " if where else ""
+        return (
+            f"{prefix}the step has no {key}, which the episode records (its first step had "
+            f"it); every step of an episode must hold the entries of its first: "
+            f"{sorted(self.specs)}"
+        )
 
 
 def _read(key: Key) -> tuple[Key, NestedKey, NestedKey | None]:

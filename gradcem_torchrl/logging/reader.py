@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+from mcap.records import Channel, Schema
 from tensordict import TensorDict
 
 from gradcem_torchrl.logging.config import RecorderConfig, from_json, to_json
+from gradcem_torchrl.logging.dtypes import DTYPES
 from gradcem_torchrl.logging.errors import (
     CorruptLogError,
     EpisodeFormatError,
@@ -21,7 +24,6 @@ from gradcem_torchrl.logging.errors import (
 from gradcem_torchrl.logging.layout import OBSERVATION, STEP, as_tuple
 from gradcem_torchrl.logging.scan import Message, ScanResult, scan_file
 from gradcem_torchrl.logging.schemas import (
-    DTYPES,
     IMAGE_CHANNELS,
     RAW_IMAGE,
     TENSOR,
@@ -33,8 +35,21 @@ from gradcem_torchrl.logging.schemas import TensorMap as TensorMapMessage
 from gradcem_torchrl.logging.writer import FORMAT
 
 _SCHEMAS = (RAW_IMAGE, TENSOR, TENSOR_MAP)
+_NAMES = {dtype: name for name, dtype in DTYPES.items()}
 
-__all__ = ["EpisodeLog", "TopicInfo", "log_from_scan", "read_episode", "read_episode_log"]
+Key = tuple[str, ...]
+Entry = tuple[tuple[int, ...], str]
+"""An entry's shape (without the step dimension) and dtype name."""
+
+__all__ = [
+    "EpisodeLog",
+    "TopicInfo",
+    "channel_entries",
+    "data_entries",
+    "log_from_scan",
+    "read_episode",
+    "read_episode_log",
+]
 
 
 @dataclass(frozen=True)
@@ -83,14 +98,25 @@ class _Entries:
 
 
 def _stream_info(scan: ScanResult) -> list[tuple[int, _Entries]]:
+    streams = _channel_entries(scan.path, scan.channels, scan.schemas)
+    start = scan.metadata_record("episode_start") or {}
+    if not streams and start.get("format") != to_json(FORMAT):
+        raise EpisodeFormatError(scan.path, "no episode topics: not an episode log of this package")
+    return streams  # empty for an episode that ended (or crashed) before its first step
+
+
+def _channel_entries(
+    path: Path, channels: Mapping[int, Channel], schemas: Mapping[int, Schema]
+) -> list[tuple[int, _Entries]]:
+    """What each channel this package wrote holds, by channel id (from the metadata)."""
     streams = []
-    for channel_id, channel in sorted(scan.channels.items()):
+    for channel_id, channel in sorted(channels.items()):
         meta = channel.metadata
         if meta.get("role") not in (OBSERVATION, STEP) or "keys" not in meta:
             continue  # a channel this package did not write: ignored
-        schema = scan.schemas.get(channel.schema_id)
+        schema = schemas.get(channel.schema_id)
         if schema is None or schema.name not in _SCHEMAS or schema.encoding != "protobuf":
-            raise EpisodeFormatError(scan.path, f"topic {channel.topic} has no known schema")
+            raise EpisodeFormatError(path, f"topic {channel.topic} has no known schema")
         try:
             entries = _Entries(
                 meta["role"],
@@ -102,20 +128,52 @@ def _stream_info(scan: ScanResult) -> list[tuple[int, _Entries]]:
                 json.loads(meta.get("channels_first", "false")),
             )
         except (KeyError, TypeError, json.JSONDecodeError) as err:
-            raise EpisodeFormatError(scan.path, f"bad metadata of {channel.topic}: {err}") from err
+            raise EpisodeFormatError(path, f"bad metadata of {channel.topic}: {err}") from err
         if any(d not in DTYPES for d in entries.dtypes):
-            raise EpisodeFormatError(scan.path, f"unknown dtype in {entries.dtypes}")
+            raise EpisodeFormatError(path, f"unknown dtype in {entries.dtypes}")
         sizes = {len(entries.keys), len(entries.names), len(entries.shapes), len(entries.dtypes)}
         if len(sizes) != 1:
             raise EpisodeFormatError(
-                scan.path,
+                path,
                 f"bad metadata of {channel.topic}: keys, names, shapes, dtypes differ in length",
             )
         streams.append((channel_id, entries))
-    start = scan.metadata_record("episode_start") or {}
-    if not streams and start.get("format") != to_json(FORMAT):
-        raise EpisodeFormatError(scan.path, "no episode topics: not an episode log of this package")
-    return streams  # empty for an episode that ended (or crashed) before its first step
+    return streams
+
+
+def channel_entries(
+    path: str | Path, channels: Mapping[int, Channel], schemas: Mapping[int, Schema]
+) -> dict[Key, Entry]:
+    """The entries (shape, dtype name) of the ``[T]`` TensorDict the reader makes of a file
+    with these channels, without reading a message: e.g. from its summary section.
+
+    Raises:
+        EpisodeFormatError: a channel of this package with bad metadata.
+    """
+    entries: dict[Key, Entry] = {}
+    for _, stream in _channel_entries(Path(path), channels, schemas):
+        for key, shape, dtype in zip(stream.keys, stream.shapes, stream.dtypes, strict=True):
+            entries[key] = (tuple(shape), dtype)
+            if stream.role == OBSERVATION:
+                entries[("next", *key)] = (tuple(shape), dtype)
+    flags = _done_flags(entries)
+    if flags:
+        entries[as_tuple(RecorderConfig().done_key)] = entries[flags[0]]
+    return entries
+
+
+def data_entries(data: TensorDict) -> dict[Key, Entry]:
+    """The entries (shape without the step dimension, dtype name) of an episode's data.
+
+    Examples:
+        >>> data_entries(TensorDict({"a": torch.zeros(4, 2, dtype=torch.bfloat16)}, [4]))
+        {('a',): ((2,), 'bfloat16')}
+    """
+    out = {}
+    for key in data.keys(include_nested=True, leaves_only=True):
+        value = data.get(key)
+        out[as_tuple(key)] = (tuple(value.shape[1:]), _NAMES.get(value.dtype, str(value.dtype)))
+    return out
 
 
 def _contiguous(messages: list[Message]) -> int:
@@ -264,16 +322,24 @@ def log_from_scan(scan: ScanResult) -> tuple[EpisodeLog, int]:
     return log, ours - used
 
 
-def _add_done(data: TensorDict) -> None:
+def _done_flags(keys: Collection[Key]) -> list[Key]:
+    """The flags whose "or" the reader gives as ``done`` when it was not logged (none when
+    it was)."""
     config = RecorderConfig()
+    if as_tuple(config.done_key) in keys:
+        return []
     flags = [as_tuple(k) for k in (config.terminated_key, config.truncated_key)]
-    done = as_tuple(config.done_key)
-    present = [data.get(k) for k in flags if k in data.keys(include_nested=True)]
-    if done not in data.keys(include_nested=True) and present:
+    return [k for k in flags if k in keys]
+
+
+def _add_done(data: TensorDict) -> None:
+    keys = {as_tuple(k) for k in data.keys(include_nested=True, leaves_only=True)}
+    present = [data.get(k) for k in _done_flags(keys)]
+    if present:
         value = present[0].clone()
         for other in present[1:]:
             value |= other
-        data.set(done, value)
+        data.set(RecorderConfig().done_key, value)
 
 
 def _warn_partial(scan: ScanResult, steps: int, dropped: int) -> None:

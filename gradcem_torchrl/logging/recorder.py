@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -83,8 +84,8 @@ class CollectorRecorder(CloseOrAbort):
         self.prefix = prefix
         self.folder = Path(config.folder) / run.run_id
         self._next_index = self._first_free_index() if start_index is None else start_index
-        self._open: dict[int, EpisodeWriter] = {}
-        self._layout: StepLayout | None = None
+        self._open: dict[int, EpisodeWriter] = {}  # by trajectory id; each has its layout
+        self._rows: dict[int, int] = {}  # the environment row of each open episode
         self._done_key = as_tuple(config.done_key)
         self.closed: list[Path] = []
         """Every episode file this recorder closed, in order."""
@@ -104,6 +105,12 @@ class CollectorRecorder(CloseOrAbort):
     def record(self, batch: TensorDictBase) -> list[Path]:
         """Writes a batch; returns the files of the episodes it completed.
 
+        Each episode records the entries of its first step: one that continues from an
+        earlier batch keeps its entries (it ignores entries that appear later, e.g. planner
+        diagnostics once the seed steps are over), one that starts in this batch gets this
+        batch's. A continuing episode whose entries are missing from the batch is refused
+        with a ``KeyError`` before anything of the batch is written.
+
         Args:
             batch (TensorDictBase): a collector batch ``[T]`` or ``[*envs, T]``.
         """
@@ -111,26 +118,70 @@ class CollectorRecorder(CloseOrAbort):
             return []
         if batch.batch_dims == 0:
             batch = batch.unsqueeze(0)
-        if self._layout is None or not self._open:
-            # Between episodes the recorded entries may change (random seed episodes carry
-            # no planner diagnostics, planned ones do): each episode gets the layout of its
-            # first step.
-            self._layout = StepLayout(self.config, batch, batch_dims=batch.batch_dims)
         steps = batch.batch_size[-1]
         rows = batch.numel() // steps
-        arrays = {
-            k: v.reshape(rows, steps, *v.shape[batch.batch_dims :])
-            for k, v in self._layout.arrays(batch).items()
-        }
         traj, done, valid = self._flags(batch, rows, steps)
+        segments = [
+            (row, start, stop)
+            for row in range(rows)
+            for start, stop in _segments(traj[row], done[row], valid[row])
+        ]
+        layouts = self._segment_layouts(batch, segments, traj, done)
+        arrays = {}  # per layout, computed once for the whole batch: rows grouped by layout
+        for layout in layouts:
+            if id(layout) not in arrays:
+                arrays[id(layout)] = self._batch_arrays(layout, batch, rows, steps)
         finished = []
-        for row in range(rows):
-            for start, stop in _segments(traj[row], done[row], valid[row]):
-                writer = self._writer(int(traj[row, start]))
-                writer.write_arrays(take(arrays, (row, slice(start, stop))), stop - start)
-                if done[row, stop - 1]:
-                    finished.append(self._close(int(traj[row, start])))
+        for (row, start, stop), layout in zip(segments, layouts, strict=True):
+            traj_id = int(traj[row, start])
+            writer = self._writer(traj_id, layout, row)
+            writer.write_arrays(take(arrays[id(layout)], (row, slice(start, stop))), stop - start)
+            if done[row, stop - 1]:
+                finished.append(self._close(traj_id))
         return finished
+
+    def _segment_layouts(
+        self,
+        batch: TensorDictBase,
+        segments: list[tuple[int, int, int]],
+        traj: np.ndarray,
+        done: np.ndarray,
+    ) -> list[StepLayout]:
+        """The layout of each segment's episode: the open episode's, or (an episode that
+        starts in this batch) one resolved from the batch, the same for all of them."""
+        current = {traj_id: writer.layout for traj_id, writer in self._open.items()}
+        fresh: StepLayout | None = None
+        out = []
+        for row, start, stop in segments:
+            traj_id = int(traj[row, start])
+            layout = current.get(traj_id)
+            if layout is None:
+                if fresh is None:
+                    fresh = self._shared(StepLayout(self.config, batch, batch.batch_dims))
+                layout = current[traj_id] = fresh
+            out.append(layout)
+            if done[row, stop - 1]:  # the episode ends here: a later segment starts one
+                del current[traj_id]
+        return out
+
+    def _shared(self, layout: StepLayout) -> StepLayout:
+        """An open episode's layout equal to ``layout`` if there is one (one conversion of
+        each batch serves both), else ``layout``."""
+        for writer in self._open.values():
+            if writer.layout is not None and writer.layout.signature == layout.signature:
+                return writer.layout
+        return layout
+
+    def _batch_arrays(
+        self, layout: StepLayout, batch: TensorDictBase, rows: int, steps: int
+    ) -> dict[tuple, np.ndarray]:
+        """``layout``'s entries of the whole batch, each ``[rows, steps, ...]``."""
+        users = [str(w.path) for w in self._open.values() if w.layout is layout]
+        where = ", ".join(users[:3]) + (f" (and {len(users) - 3} more)" if len(users) > 3 else "")
+        return {
+            k: v.reshape(rows, steps, *v.shape[batch.batch_dims :])
+            for k, v in layout.arrays(batch, where=where).items()
+        }
 
     def record_step(
         self, step: TensorDictBase, next_step: TensorDictBase | None = None
@@ -154,13 +205,14 @@ class CollectorRecorder(CloseOrAbort):
                 f"record_step takes one step of one environment (batch []), got batch "
                 f"{tuple(step.batch_size)}: use record for batches"
             )
-        if self._layout is None or not self._open:  # an episode starts: merge once
-            whole = step if next_step is None else _merged(step, next_step)
-            self._layout = StepLayout(self.config, whole, batch_dims=0)
         traj = step.get(self.config.traj_key, None)
         traj_id = 0 if traj is None else int(traj.item())  # one environment: one id
-        arrays = self._layout.arrays(step, next_step)
-        self._writer(traj_id).write_step_arrays(arrays)
+        writer = self._open.get(traj_id)
+        if writer is None:  # an episode starts: its layout, from its first step (merged once)
+            whole = step if next_step is None else _merged(step, next_step)
+            writer = self._writer(traj_id, StepLayout(self.config, whole, batch_dims=0), 0)
+        arrays = writer.layout.arrays(step, next_step, where=writer.path)
+        writer.write_step_arrays(arrays)
         done = arrays.get(self._done_key)  # logged, so already in numpy
         if done is None:
             whole = step if next_step is None else _merged(step, next_step)
@@ -168,6 +220,22 @@ class CollectorRecorder(CloseOrAbort):
         if done is not None and bool(done.any()):
             return [self._close(traj_id)]
         return []
+
+    def end_rows(self, rows: Iterable[int] | None = None) -> list[Path]:
+        """Closes the open episodes of environment rows (all with ``rows=None``): they end
+        without ``done``, e.g. when the environment is reset mid-episode; the next step of
+        such a row opens a new episode file.
+
+        Args:
+            rows (iterable of int, optional): flat row indices (of the batch dimensions of
+                the steps given to :meth:`record` or :meth:`record_step`, which has row 0).
+
+        Returns:
+            the files closed.
+        """
+        chosen = None if rows is None else {int(r) for r in rows}
+        ending = [t for t, row in self._rows.items() if chosen is None or row in chosen]
+        return [self._close(traj_id) for traj_id in ending]
 
     def _flags(
         self, batch: TensorDictBase, rows: int, steps: int
@@ -188,7 +256,8 @@ class CollectorRecorder(CloseOrAbort):
         valid = np.ones((rows, steps), bool) if valid is None else valid.all(-1)
         return traj, done, valid
 
-    def _writer(self, traj_id: int) -> EpisodeWriter:
+    def _writer(self, traj_id: int, layout: StepLayout, row: int) -> EpisodeWriter:
+        """The open episode of ``traj_id``, or a new one with ``layout`` (from ``row``)."""
         writer = self._open.get(traj_id)
         if writer is None:
             index = self._next_index
@@ -199,12 +268,14 @@ class CollectorRecorder(CloseOrAbort):
                 episode=index,
                 config=self.config,
                 extra={"traj_id": traj_id},
-                layout=self._layout,
+                layout=layout,
             )
             self._open[traj_id] = writer
+            self._rows[traj_id] = row
         return writer
 
     def _close(self, traj_id: int) -> Path:
+        self._rows.pop(traj_id, None)
         path = self._open.pop(traj_id).close()
         self.closed.append(path)
         return path
@@ -218,4 +289,5 @@ class CollectorRecorder(CloseOrAbort):
         """Finishes the open episodes as ``.part`` files (not a clean close)."""
         paths = [writer.abort(reason) for writer in self._open.values()]
         self._open.clear()
+        self._rows.clear()
         return paths

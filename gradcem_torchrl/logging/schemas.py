@@ -7,7 +7,8 @@ Two protobuf schemas, each stored in the MCAP file as a self-contained ``FileDes
   defines it, so Foxglove shows the pixels topic as video.
 * ``gradcem_torchrl.logging.Tensor``: any array, bit-exact: ``name`` (empty, or the entry's
   name inside a ``TensorMap``), ``shape`` (repeated uint32), ``dtype`` (a numpy name:
-  ``float32``, ``int64``, ``bool``, ...) and ``data`` (the elements in C order, little-endian).
+  ``float32``, ``int64``, ``bool``, ..., or ``bfloat16``) and ``data`` (the elements in C
+  order, little-endian; ``bfloat16``: their 16 bits, as torch stores them).
 * ``gradcem_torchrl.logging.TensorMap``: several named ``Tensor``s logged together (the done
   flags, the planner diagnostics), in one message per step.
 """
@@ -17,10 +18,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import torch
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
 
+from gradcem_torchrl.logging.dtypes import BFLOAT16, DTYPES, check_dtype, dtype_name, numpy_dtype
+
 __all__ = [
+    "BFLOAT16",
+    "DTYPES",
     "RAW_IMAGE",
     "TENSOR",
     "TENSOR_MAP",
@@ -40,22 +44,6 @@ TENSOR_MAP = "gradcem_torchrl.logging.TensorMap"
 ENCODING = "protobuf"
 #: image encodings of ``foxglove.RawImage`` this package writes and reads, with their channels.
 IMAGE_CHANNELS = {"mono8": 1, "rgb8": 3, "rgba8": 4}
-#: dtypes a ``Tensor`` message may carry (numpy names) and their torch equivalents.
-DTYPES: dict[str, torch.dtype] = {
-    name: getattr(torch, name)
-    for name in (
-        "bool",
-        "uint8",
-        "int8",
-        "int16",
-        "int32",
-        "int64",
-        "float16",
-        "float32",
-        "float64",
-    )
-}
-
 _F = descriptor_pb2.FieldDescriptorProto
 _TIMESTAMP_FILE = "google/protobuf/timestamp.proto"
 
@@ -161,13 +149,6 @@ def schema_data(name: str) -> bytes:
     return descriptor_pb2.FileDescriptorSet(file=_FILES[name]).SerializeToString()
 
 
-def _dtype_name(dtype: np.dtype) -> str:
-    name = np.dtype(dtype).name
-    if name not in DTYPES:
-        raise TypeError(f"cannot log arrays of dtype {name}; supported: {sorted(DTYPES)}")
-    return name
-
-
 def _varint(value: int) -> bytes:
     out = bytearray()
     while value > 0x7F:
@@ -204,7 +185,7 @@ class TensorEncoder:
     def __init__(self, shape: tuple[int, ...], dtype: np.dtype, name: str = "") -> None:
         self.shape = tuple(int(s) for s in shape)
         self.dtype = np.dtype(dtype).newbyteorder("<")
-        self.dtype_name = _dtype_name(self.dtype)
+        self.dtype_name = dtype_name(self.dtype)
         self.name = name
         self._prefix = Tensor(
             name=name, shape=self.shape, dtype=self.dtype_name
@@ -217,7 +198,11 @@ class TensorEncoder:
     def encode(self, array: np.ndarray) -> bytes:
         """Serializes one array of the encoder's shape and dtype."""
         if array.shape != self.shape:
-            raise ValueError(f"expected an array of shape {self.shape}, got {array.shape}")
+            raise ValueError(
+                f"{self.name or 'tensor'}: expected an array of shape {self.shape}, got "
+                f"{array.shape}"
+            )
+        check_dtype(array, self.dtype, self.name)
         return self.header + np.ascontiguousarray(array, dtype=self.dtype).tobytes()
 
     def encode_rows(self, rows: np.ndarray) -> list[bytes]:
@@ -228,7 +213,11 @@ class TensorEncoder:
     def row_data(self, rows: np.ndarray) -> list[memoryview]:
         """The data bytes of each row of ``rows`` (``[n, *shape]``), as views of one copy."""
         if rows.shape[1:] != self.shape:
-            raise ValueError(f"expected rows of shape {self.shape}, got {rows.shape[1:]}")
+            raise ValueError(
+                f"{self.name or 'tensor'}: expected rows of shape {self.shape}, got "
+                f"{rows.shape[1:]}"
+            )
+        check_dtype(rows, self.dtype, self.name)
         data = memoryview(_flat_bytes(np.ascontiguousarray(rows, dtype=self.dtype)))
         size = self.nbytes
         return [data[i * size : (i + 1) * size] for i in range(rows.shape[0])]
@@ -332,11 +321,10 @@ def encode_tensor(array: np.ndarray) -> bytes:
 
 
 def decode_tensor(data: bytes) -> np.ndarray:
-    """Parses a ``Tensor`` message into a read-only numpy array (bit-exact)."""
+    """Parses a ``Tensor`` message into a read-only numpy array (bit-exact; ``bfloat16``
+    ones as :data:`BFLOAT16`, their bits)."""
     message = Tensor.FromString(data)
-    if message.dtype not in DTYPES:
-        raise ValueError(f"unknown tensor dtype {message.dtype!r}")
-    dtype = np.dtype(message.dtype).newbyteorder("<")
+    dtype = numpy_dtype(message.dtype)
     return np.frombuffer(message.data, dtype=dtype).reshape(tuple(message.shape))
 
 

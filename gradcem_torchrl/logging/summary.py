@@ -14,7 +14,7 @@ from tqdm import tqdm
 from gradcem_torchrl.logging.config import from_json
 from gradcem_torchrl.logging.errors import CorruptLogError, EpisodeLogError, TruncatedEpisodeWarning
 from gradcem_torchrl.logging.folder import list_episode_files
-from gradcem_torchrl.logging.reader import read_episode_log
+from gradcem_torchrl.logging.reader import channel_entries, data_entries, read_episode_log
 from gradcem_torchrl.logging.writer import PART_SUFFIX
 
 __all__ = ["EpisodeSummary", "format_summary", "summarize"]
@@ -36,6 +36,9 @@ class EpisodeSummary:
     topics: dict[str, tuple[str, int]] = field(default_factory=dict)
     """Topic → (schema name, message count)."""
     error: str = ""
+    entries: dict[tuple[str, ...], tuple[tuple[int, ...], str]] = field(default_factory=dict)
+    """Entry → (shape without the step dimension, dtype name) of the episode's TensorDict
+    (from the channels' metadata); empty for a damaged or invalid file."""
 
 
 def _fast(path: Path) -> EpisodeSummary | None:
@@ -49,6 +52,10 @@ def _fast(path: Path) -> EpisodeSummary | None:
         return None  # no readable summary section: the full, validating read decides
     if summary is None or summary.statistics is None or "episode_end" not in metadata:
         return None
+    try:
+        entries = channel_entries(path, summary.channels, summary.schemas)
+    except EpisodeLogError:
+        return None  # bad channel metadata: the full read names it
     start = from_json(metadata.get("episode_start", {}))
     end = from_json(metadata["episode_end"])
     counts = summary.statistics.channel_message_counts
@@ -65,6 +72,7 @@ def _fast(path: Path) -> EpisodeSummary | None:
         run_id=str(start.get("run_id", "")),
         episode=start.get("episode"),
         topics=topics,
+        entries=entries,
     )
 
 
@@ -94,6 +102,7 @@ def _scanned(path: Path) -> EpisodeSummary:
         episode=log.start.get("episode"),
         topics={t: (i.schema, i.messages) for t, i in log.topics.items()},
         error=" ".join(str(w.message) for w in caught),
+        entries=data_entries(log.data),
     )
 
 

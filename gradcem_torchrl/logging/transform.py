@@ -20,9 +20,11 @@ class RecordSteps(Transform):
     """Writes every ``env.step`` to episode files through ``recorder``.
 
     Each environment row (batch entry) is one trajectory: its episode file opens at its
-    first step and closes at its ``done`` step; the next episode of that row gets the next
-    file. The step's action and the policy's outputs (planner diagnostics) are taken from
-    the input tensordict, the observations from both sides of the step.
+    first step and closes at its ``done`` step, or when the row is reset before it (e.g. a
+    second ``env.rollout(n)`` that stopped short of ``done``: the episode is closed without
+    ``done``); the next episode of that row gets the next file. The step's action and the
+    policy's outputs (planner diagnostics) are taken from the input tensordict, the
+    observations from both sides of the step.
 
     Args:
         recorder (CollectorRecorder): where the steps go; its owner closes it (episodes
@@ -72,4 +74,14 @@ class RecordSteps(Transform):
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
+        """Ends the open episodes of the rows being reset: every row of an environment of
+        batch ``[]`` or reset without a ``"_reset"`` mask, else the rows the mask selects."""
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if tensordict_reset.batch_dims == 0 or mask is None:
+            self.recorder.end_rows()
+        else:
+            rows = tensordict_reset.batch_size.numel()
+            chosen = mask.reshape(rows, -1).any(-1)
+            if chosen.any():
+                self.recorder.end_rows(chosen.nonzero().flatten().tolist())
         return tensordict_reset

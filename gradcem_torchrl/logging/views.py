@@ -10,24 +10,50 @@ from matplotlib.figure import Figure
 from PIL import Image
 from tensordict import NestedKey, TensorDictBase
 
+from gradcem_torchrl.logging.layout import as_tuple
 from gradcem_torchrl.logging.reader import read_episode
 
 __all__ = ["frame_strip", "plot_episode", "save_frames"]
 
 
-def _episode(episode: TensorDictBase | str | Path) -> TensorDictBase:
-    return read_episode(episode) if isinstance(episode, (str, Path)) else episode
+def _episode(episode: TensorDictBase | str | Path) -> tuple[TensorDictBase, str]:
+    """The episode's data, and what to call it in messages (its file, where it has one)."""
+    if isinstance(episode, (str, Path)):
+        return read_episode(episode), str(episode)
+    return episode, "the episode"
 
 
-def _frames(data: TensorDictBase, key: NestedKey) -> np.ndarray:
+def _entry(data: TensorDictBase, key: NestedKey, where: str, what: str) -> torch.Tensor:
+    """``data[key]``, or an error naming the episode and what it lacks.
+
+    Raises:
+        ValueError: the episode has no complete step (e.g. its writer crashed before the
+            first flush).
+        KeyError: it has steps, but no ``key``.
+    """
+    if data.batch_dims != 1 or data.batch_size[0] == 0:
+        raise ValueError(
+            f"{where}: no complete step (batch {list(data.batch_size)}; a writer that crashed "
+            f"before its first flush leaves none): no {what} to show"
+        )
+    value = data.get(key, None)
+    if value is None:
+        entries = ", ".join(sorted(str(as_tuple(k)) for k in data.keys(True, True)))
+        raise KeyError(f"{where}: no {what} under {key!r}; entries: {entries}")
+    return value
+
+
+def _frames(data: TensorDictBase, key: NestedKey, where: str) -> np.ndarray:
     """All frames ``0..T`` (the last one from ``"next"``) as uint8 ``[T + 1, H, W, C]``."""
-    if key not in data.keys(include_nested=True):
-        raise KeyError(f"no frames under {key!r}; entries: {sorted(map(str, data.keys(True)))}")
-    frames = torch.cat([data.get(key), data.get(("next", key))[-1:]]).numpy()
+    first = _entry(data, key, where, "frames")
+    last = _entry(data, ("next", *((key,) if isinstance(key, str) else key)), where, "frames")
+    frames = torch.cat([first, last[-1:]]).numpy()
     if frames.ndim == 4 and frames.shape[1] in (1, 3, 4) and frames.shape[-1] not in (1, 3, 4):
         frames = frames.transpose(0, 2, 3, 1)  # [T, C, H, W] -> [T, H, W, C]
     if frames.dtype != np.uint8 or frames.ndim != 4:
-        raise ValueError(f"{key!r} is not uint8 [T, H, W, C] frames: {frames.dtype} {frames.shape}")
+        raise ValueError(
+            f"{where}: {key!r} is not uint8 [T, H, W, C] frames: {frames.dtype} {frames.shape}"
+        )
     return frames
 
 
@@ -80,7 +106,8 @@ def save_frames(
         (52, 16)
     """
     out = Path(out)
-    frames = _frames(_episode(episode), key)
+    data, where = _episode(episode)
+    frames = _frames(data, key, where)
     if frames.shape[-1] == 1:
         frames = frames.repeat(3, axis=-1)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -122,9 +149,12 @@ def plot_episode(
         >>> len(plot_episode(episode).axes)  # reward, its cumulative twin, actions
         3
     """
-    data = _episode(episode)
-    reward = data.get(reward_key).double().reshape(data.batch_size[0], -1).sum(-1).numpy()
-    action = data.get(action_key).double().reshape(data.batch_size[0], -1).numpy()
+    data, where = _episode(episode)
+    reward, action = (
+        _entry(data, k, where, w).double().reshape(data.batch_size[0], -1)
+        for k, w in ((reward_key, "reward"), (action_key, "actions"))
+    )
+    reward, action = reward.sum(-1).numpy(), action.numpy()
     steps = np.arange(len(reward))
     fig = Figure(figsize=(8, 5), layout="constrained")
     top, bottom = fig.subplots(2, 1, sharex=True)

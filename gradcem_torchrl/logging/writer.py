@@ -15,9 +15,10 @@ from tensordict import TensorDictBase
 
 from gradcem_torchrl import __version__
 from gradcem_torchrl.logging.config import RecorderConfig, RunInfo, json_float, to_json
+from gradcem_torchrl.logging.dtypes import as_float64
 from gradcem_torchrl.logging.layout import OBSERVATION, StepLayout, Stream, as_tuple, take
 from gradcem_torchrl.logging.schemas import ENCODING, schema_data
-from gradcem_torchrl.logging.step_buffer import StepBuffer, equal_arrays
+from gradcem_torchrl.logging.step_buffer import StepBuffer, check_arrays, equal_arrays
 
 __all__ = ["FORMAT", "PART_SUFFIX", "CloseOrAbort", "EpisodeWriter", "episode_path"]
 
@@ -77,6 +78,9 @@ class EpisodeWriter(CloseOrAbort):
     action, reward, done flags and planner diagnostics once per step ``0..T-1``. Steps given
     one at a time are checked and copied as they come, and encoded together at the next
     flush (or :meth:`close` / :meth:`abort`): what reaches the file, and when, is the same.
+    Every step must hold the entries of the first, with their shapes and dtypes (values are
+    never cast); a step that does not, or that breaks TorchRL's layout, is refused whole
+    before anything of it is kept: the episode goes on from the step before it.
     Used as a context manager, an exception aborts the episode (:meth:`abort`).
 
     Args:
@@ -171,12 +175,17 @@ class EpisodeWriter(CloseOrAbort):
         return self._closed
 
     @property
+    def layout(self) -> StepLayout | None:
+        """The streams of the episode: given, or resolved from the first :meth:`write`."""
+        return self._layout
+
+    @property
     def episode_return(self) -> float:
         """Sum of the rewards written so far (in float64)."""
         if not self._buffered():
             return self._return
         rewards = self._buffer.arrays[self._reward_key][: self._buffer.count]
-        return self._return + float(np.asarray(rewards, np.float64).sum())
+        return self._return + float(as_float64(rewards).sum())
 
     def _buffered(self) -> int:
         return 0 if self._buffer is None else self._buffer.count
@@ -193,7 +202,7 @@ class EpisodeWriter(CloseOrAbort):
             raise ValueError(f"expected a batch [] or [T], got {tuple(steps.batch_size)}")
         if self._layout is None:
             self._layout = StepLayout(self.config, steps, batch_dims=steps.batch_dims)
-        arrays = self._layout.arrays(steps)
+        arrays = self._layout.arrays(steps, where=self.path)
         if steps.batch_dims == 0:
             self.write_step_arrays(arrays)
         else:
@@ -201,17 +210,24 @@ class EpisodeWriter(CloseOrAbort):
 
     def write_arrays(self, arrays: Mapping[tuple, np.ndarray], n: int) -> None:
         """Appends ``n`` steps given as numpy arrays ``[n, ...]`` keyed like
-        :meth:`StepLayout.arrays` (the fast path of :class:`CollectorRecorder`)."""
+        :meth:`StepLayout.arrays` (the fast path of :class:`CollectorRecorder`). Refused
+        steps (see the class) leave the episode as it was."""
         self._check_open()
-        self._write_buffered()
+        check_arrays(self._layout.specs, arrays, self.path, self._steps + self._buffered(), n)
         self._check_layout(arrays, n, self._layout.observations)
+        self._write_buffered()
         self._encode(arrays, n)
+        if n:  # written: the next steps continue from these
+            for stream in self._layout.observations:
+                key = stream.keys[0]
+                self._last_obs[key] = arrays[("next", *key)][n - 1].copy()
 
     def write_step_arrays(self, arrays: Mapping[tuple, np.ndarray]) -> None:
         """Appends one step given as numpy arrays without the step dimension, keyed like
         :meth:`StepLayout.arrays` (the per-step path of :class:`RecordSteps`). The step is
         checked and copied now, and encoded with the others at the next flush."""
         self._check_open()
+        check_arrays(self._layout.specs, arrays, self.path, self._steps + self._buffered())
         for stream in self._layout.observations:
             key = stream.keys[0]
             previous = self._last_obs.get(key)
@@ -219,8 +235,8 @@ class EpisodeWriter(CloseOrAbort):
                 raise ValueError(_layout_error(self.path, key))
         if self._buffer is None:
             capacity = min(self.config.flush_every, _BUFFERED_STEPS)
-            self._buffer = StepBuffer(arrays, capacity)
-        self._buffer.add(arrays, self.path, self._steps)
+            self._buffer = StepBuffer(self._layout.specs, capacity)
+        self._buffer.add(arrays)
         for stream in self._layout.observations:
             key = stream.keys[0]
             self._last_obs[key] = np.array(arrays[("next", *key)])
@@ -276,7 +292,8 @@ class EpisodeWriter(CloseOrAbort):
         self, arrays: Mapping[tuple, np.ndarray], n: int, observations: list[Stream]
     ) -> None:
         """Only the ``"next"`` observations are logged after step 0: check that they are
-        the root observations of the following steps (TorchRL's layout), so nothing is lost."""
+        the root observations of the following steps (TorchRL's layout), so nothing is lost.
+        Changes nothing: the steps are remembered only once written."""
         for stream in observations:
             key = stream.keys[0]
             root, after = arrays[key][:n], arrays[("next", *key)][:n]
@@ -285,8 +302,6 @@ class EpisodeWriter(CloseOrAbort):
                 previous is not None and n and not equal_arrays(root[0], previous)
             ):
                 raise ValueError(_layout_error(self.path, key))
-            if n:
-                self._last_obs[key] = after[n - 1].copy()
 
     def _register(self, arrays: Mapping[tuple, np.ndarray]) -> None:
         """Registers schemas and channels, then writes the first observations (step 0)."""
@@ -308,7 +323,7 @@ class EpisodeWriter(CloseOrAbort):
     def _track(self, arrays: Mapping[tuple, np.ndarray], n: int) -> None:
         if n == 0:
             return
-        self._return += float(np.asarray(arrays[self._reward_key][:n], np.float64).sum())
+        self._return += float(as_float64(arrays[self._reward_key][:n]).sum())
         for name, key in self._flag_keys.items():
             if key in arrays:
                 self._last_done[name] = bool(arrays[key][n - 1].any())
@@ -357,7 +372,7 @@ class EpisodeWriter(CloseOrAbort):
 
 def _layout_error(path: Path, key: tuple) -> str:
     return (
-        f"{path}: {key} at the root of a step differs from ('next', {key}) of the step "
+        f"{path}: {key} at the root of a step differs from {('next', *key)} of the step "
         "before; episode logs expect TorchRL's layout (consecutive steps of one episode, as "
         "collectors return them)"
     )

@@ -1,0 +1,397 @@
+"""Episode logs stay right when their inputs change: seed and planned episodes in one buffer,
+episodes of other entries side by side, refused steps, resets without ``done``, dtypes."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from test_mcap_logging import DIAGNOSTICS, RUN, assert_bit_equal, make_steps, write_episode
+from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs.utils import step_mdp
+
+from gradcem_torchrl.envs import PointMassEnv
+from gradcem_torchrl.logging import (
+    CollectorRecorder,
+    EpisodeFormatError,
+    EpisodeWriter,
+    LeftOutEntriesWarning,
+    RecorderConfig,
+    RecordSteps,
+    TruncatedEpisodeWarning,
+    convert_to_buffer,
+    episodes_to_replay_buffer,
+    load_replay_buffer,
+    plot_episode,
+    read_episode,
+    read_episode_log,
+    summarize,
+)
+from gradcem_torchrl.logging.reader import data_entries
+
+LENGTHS = [4, 6, 5, 7, 3]
+
+
+def _run_folder(folder: Path, seed_first: bool) -> list[TensorDict]:
+    """A run's episodes as the training records them: 2 seed episodes (random actions, no
+    planner diagnostics) and 3 planned ones, seed ones first or last."""
+    planned = [False, False, True, True, True] if seed_first else [True, True, True, False, False]
+    episodes = []
+    with CollectorRecorder(RecorderConfig(folder=str(folder)), RUN) as recorder:
+        for index, (length, plans) in enumerate(zip(LENGTHS, planned, strict=True)):
+            steps = make_steps(length, seed=index, episode=float(index))
+            episodes.append(steps if plans else steps.exclude("planner"))
+            assert len(recorder.record(episodes[-1])) == 1
+    return episodes
+
+
+@pytest.mark.parametrize("seed_first", [True, False], ids=["seed_first", "planned_first"])
+def test_replay_convert_keeps_what_seed_and_planned_episodes_share(tmp_path, capsys, seed_first):
+    from pipelines import replay
+
+    episodes = _run_folder(tmp_path / "episodes", seed_first)
+    out = tmp_path / "buffer"
+    assert replay.main(["convert", str(tmp_path / "episodes"), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    for name in DIAGNOSTICS:
+        assert f"('planner', '{name}') (in 3 of 5)" in printed
+    data = load_replay_buffer(out)[:]
+    assert len(data) == sum(LENGTHS) and "planner" not in data
+    expected = torch.cat([e.exclude("planner") for e in episodes])
+    assert_bit_equal(data.exclude("collector", "index"), expected)
+    assert set(data.exclude("collector", "index").keys(True, True)) == set(
+        expected.keys(True, True)
+    )
+    traj = data["collector", "traj_ids"]
+    assert torch.equal(traj, torch.repeat_interleave(torch.arange(5), torch.tensor(LENGTHS)))
+    manifest = json.loads((out / "episodes.json").read_text())
+    assert manifest["left_out"] == [{"entry": ["planner", k], "episodes": 3} for k in DIAGNOSTICS]
+    assert ["action"] in manifest["entries"] and ["planner", "return"] not in manifest["entries"]
+
+
+def test_the_library_warns_of_the_entries_it_leaves_out(tmp_path):
+    for index, plans in enumerate([False, True]):
+        steps = make_steps(3, seed=index)
+        write_episode(
+            tmp_path / "logs" / f"e{index}.mcap", steps if plans else steps.exclude("planner")
+        )
+    with pytest.warns(LeftOutEntriesWarning, match=r"\('planner', 'return'\) \(in 1 of 2\)"):
+        buffer = episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "buffer")
+    assert len(buffer) == 6 and "planner" not in buffer[:]
+    with warnings.catch_warnings():  # episodes that share every entry: nothing to say
+        warnings.simplefilter("error")
+        convert_to_buffer(tmp_path / "logs" / "e1.mcap", tmp_path / "one")
+    assert "planner" in load_replay_buffer(tmp_path / "one")[:]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [("dtype", "float32 of shape [2], but float64"), ("shape", "float64 of shape [3], but")],
+)
+def test_a_shared_entry_of_another_shape_or_dtype_is_named_with_its_file(tmp_path, change, message):
+    steps = make_steps(3)
+    first = write_episode(tmp_path / "logs" / "e0.mcap", steps)
+    other = steps.clone()
+    if change == "dtype":
+        other["action"] = other["action"].float()
+    else:
+        other["action"] = torch.rand(3, 3, dtype=torch.float64)
+    odd = write_episode(tmp_path / "logs" / "e1.mcap", other)
+    with pytest.raises(
+        EpisodeFormatError, match=re.escape(f"entry ('action',) is {message}")
+    ) as error:
+        convert_to_buffer(tmp_path / "logs", tmp_path / "buffer")
+    assert error.value.path == odd and str(first) in str(error.value)
+    assert not (tmp_path / "buffer" / "episodes.json").exists()
+
+
+def _truncated(path: Path, keep: float) -> Path:
+    """A copy of ``path`` without footer (its writer crashed), as ``.mcap.part``."""
+    part = path.with_name(path.name.replace(".mcap", "_crashed.mcap.part"))
+    raw = path.read_bytes()
+    part.write_bytes(raw[: int(len(raw) * keep)])
+    return part
+
+
+def test_entries_from_the_summary_are_those_the_reader_gives(tmp_path):
+    steps = make_steps(12)
+    steps["planner", "return"] = steps["planner", "return"].bfloat16()
+    files = [
+        write_episode(tmp_path / "a.mcap", steps, config=RecorderConfig(flush_every=3)),
+        write_episode(tmp_path / "b.mcap", steps.exclude(("next", "done"))),  # done is made
+    ]
+    chw = steps.clone()
+    chw["pixels"], chw["next", "pixels"] = (
+        p.permute(0, 3, 1, 2) for p in (chw["pixels"], chw["next", "pixels"])
+    )
+    files.append(write_episode(tmp_path / "c.mcap", chw))
+    for file in files:
+        [fast], [full] = summarize(file), summarize(file, check=True)
+        assert fast.entries == full.entries == data_entries(read_episode(file)), file
+    assert fast.entries[("pixels",)] == ((3, 8, 8), "uint8")
+    [crashed] = summarize(_truncated(files[0], 0.6))  # read fully: no footer
+    assert crashed.status == "truncated" and 0 < crashed.steps < 12
+    assert crashed.entries == summarize(files[0])[0].entries
+    shutil.move(files[1], tmp_path / "elsewhere.mcap.bak")
+    shutil.move(files[2], tmp_path / "elsewhere2.mcap.bak")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TruncatedEpisodeWarning)
+        warnings.simplefilter("error", LeftOutEntriesWarning)
+        data = load_replay_buffer(
+            convert_to_buffer(tmp_path, tmp_path / "rb", include_partial=True)
+        )[:]
+    assert len(data) == 12 + crashed.steps and data["planner", "return"].dtype == torch.bfloat16
+
+
+def _rows_step(obs: float, done: list[bool], planner: bool, mask: list[bool] | None = None):
+    """One step of two environments, batch ``[2, 1]`` (what RecordSteps hands over)."""
+    root = torch.tensor([[[obs]], [[obs + 10]]])
+    data = {
+        "obs": root,
+        "action": root * 2,
+        "next": {"obs": root + 1, "reward": root * 3, "done": torch.tensor(done).view(2, 1, 1)},
+    }
+    if planner:
+        data["planner"] = {"return": root[..., 0] * 5}
+    if mask is not None:
+        data["collector"] = {"mask": torch.tensor(mask).view(2, 1)}
+    return TensorDict(data, [2, 1])
+
+
+def test_an_episode_starting_beside_an_open_one_records_its_own_entries(tmp_path):
+    with CollectorRecorder(RecorderConfig(folder=str(tmp_path)), RUN) as recorder:
+        recorder.record(_rows_step(0.0, [True, False], planner=False))  # the seed steps
+        # Planned from here on: row 0 starts an episode, row 1 continues its own.
+        recorder.record(_rows_step(1.0, [False, False], planner=True))
+        recorder.record(_rows_step(2.0, [True, True], planner=True))
+    seed, planned, continued = (read_episode_log(p) for p in recorder.closed)
+    assert [seed.steps, continued.steps, planned.steps] == [1, 3, 2]
+    assert "/planner" not in seed.topics and "/planner" not in continued.topics
+    assert planned.data["planner", "return"].tolist() == [5.0, 10.0]  # every planned step
+    assert continued.data["obs"].flatten().tolist() == [10.0, 11.0, 12.0]
+    assert planned.start["traj_id"] == 0 and continued.start["traj_id"] == 1
+
+
+def test_a_new_episode_without_the_entries_of_an_open_one_records_without_them(tmp_path):
+    with CollectorRecorder(RecorderConfig(folder=str(tmp_path)), RUN) as recorder:
+        recorder.record(_rows_step(0.0, [True, False], planner=True, mask=[True, True]))
+        # Row 1 has no step in this batch (padding); row 0 starts an episode without planner.
+        step = _rows_step(1.0, [True, False], planner=False, mask=[True, False])
+        (closed,) = recorder.record(step)
+    new = read_episode_log(closed)
+    assert new.steps == 1 and "/planner" not in new.topics
+    (open_one,) = recorder.closed[2:]  # row 1's, closed by the recorder
+    assert "/planner" in read_episode_log(open_one).topics
+
+
+def test_an_open_episode_that_loses_an_entry_is_refused_before_anything_is_written(tmp_path):
+    recorder = CollectorRecorder(RecorderConfig(folder=str(tmp_path)), RUN)
+    recorder.record(_rows_step(0.0, [True, False], planner=True))
+    (open_one,) = recorder.open_episodes.values()
+    step = _rows_step(1.0, [False, False], planner=False)  # row 1's episode had diagnostics
+    with pytest.raises(KeyError, match=rf"{open_one.path}.*no \('planner', 'return'\)"):
+        recorder.record(step)
+    assert open_one.steps == 1 and len(list(tmp_path.rglob("*.mcap*"))) == 2  # no new file
+    recorder.end_rows([1])  # the row's episode ends there; the batch then fits
+    assert len(recorder.record(step)) == 0 and len(recorder.open_episodes) == 2
+    recorder.close()
+    assert [read_episode_log(p).steps for p in recorder.closed] == [1, 1, 1, 1]
+
+
+def _steps(a: int, b: int, action: int = 1) -> TensorDict:
+    """Steps ``a..b-1`` of an episode whose observation is the step index."""
+    obs = torch.arange(12.0).reshape(12, 1)
+    return TensorDict(
+        {
+            "obs": obs[a:b],
+            "action": torch.zeros(b - a, action),
+            "next": {"obs": obs[a + 1 : b + 1], "reward": torch.ones(b - a, 1)},
+        },
+        [b - a],
+    )
+
+
+def test_a_refused_batch_leaves_the_episode_where_it_was(tmp_path):
+    writer = EpisodeWriter(tmp_path / "e.mcap", run=RUN)
+    writer.write(_steps(0, 3))
+    with pytest.raises(
+        ValueError, match=r"steps 3\.\.4: \('action',\) has shape \(2,\); .* \(1,\)"
+    ):
+        writer.write(_steps(3, 5, action=2))
+    with pytest.raises(ValueError, match="TorchRL's layout"):
+        writer.write(_steps(5, 8))  # steps 3 and 4 never reached the file
+    writer.write(_steps(3, 5))
+    for step in _steps(5, 7).unbind(0):
+        writer.write(step)
+    bad = _steps(7, 8)[0]
+    bad["action"] = bad["action"].double()
+    with pytest.raises(ValueError, match=r"step 7: \('action',\) has dtype float64; .* float32"):
+        writer.write(bad)
+    with pytest.raises(ValueError, match="TorchRL's layout"):
+        writer.write(_steps(8, 9)[0])
+    writer.write(_steps(7, 8)[0])
+    writer.close()
+    data = read_episode(writer.path)
+    assert data["obs"].flatten().tolist() == list(range(8))
+    assert data["next", "obs"].flatten().tolist() == list(range(1, 9))
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["step", "batch"])
+def test_another_dtype_is_refused_not_cast_and_the_steps_before_are_kept(tmp_path, batched):
+    steps = _steps(0, 3)
+    steps["action"] = torch.tensor([[1], [2], [3]], dtype=torch.uint8)
+    changed = steps[1:].clone() if batched else steps[1].clone()
+    changed["action"] = torch.full_like(changed["action"], 300, dtype=torch.int64)
+    writer = EpisodeWriter(tmp_path / "e.mcap", run=RUN)
+    writer.write(steps[:1] if batched else steps[0])
+    message = rf"{writer.path}, steps? 1.*\('action',\) has dtype int64; .* uint8"
+    with pytest.raises(ValueError, match=message):
+        writer.write(changed)
+    for part in [steps[1:]] if batched else steps[1:].unbind(0):
+        writer.write(part)
+    writer.close()
+    assert read_episode(writer.path)["action"].flatten().tolist() == [1, 2, 3]
+
+
+def test_a_step_missing_an_entry_is_named(tmp_path):
+    steps = make_steps(3)
+    with CollectorRecorder(RecorderConfig(folder=str(tmp_path)), RUN) as recorder:
+        recorder.record_step(steps[0])
+        (writer,) = recorder.open_episodes.values()
+        with pytest.raises(KeyError, match=rf"{writer.path}: the step has no \('next', 'done'\)"):
+            recorder.record_step(steps[1].exclude(("next", "done")))
+        with pytest.raises(KeyError, match=r"no \('planner', 'return'\)"):
+            writer.write(steps[1].exclude(("planner", "return")))
+        for step in steps[1:].unbind(0):
+            recorder.record_step(step)
+    logged = read_episode(recorder.closed[0])
+    assert_bit_equal(logged, steps.select(*logged.keys(True, True)))
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["step", "batch"])
+def test_bfloat16_entries_round_trip_bit_exactly(tmp_path, batched):
+    steps = make_steps(6)
+    steps["next", "reward"][0] = 0.5  # finite: the return is compared below
+    for key in (
+        "action",
+        ("planner", "return"),
+        ("next", "reward"),
+        "position",
+        ("next", "position"),
+    ):
+        steps[key] = steps[key].bfloat16()
+    with EpisodeWriter(tmp_path / "e.mcap", run=RUN) as writer:
+        for part in [steps] if batched else steps.unbind(0):
+            writer.write(part)
+        expected_return = steps["next", "reward"].double().sum().item()
+        assert writer.episode_return == expected_return
+    logged = read_episode(writer.path)
+    assert logged["action"].dtype == torch.bfloat16
+    for key in steps.keys(True, True):
+        expected = (
+            steps[key] if steps[key].dtype != torch.bfloat16 else steps[key].view(torch.int16)
+        )
+        value = (
+            logged[key] if logged[key].dtype != torch.bfloat16 else logged[key].view(torch.int16)
+        )
+        assert torch.equal(value, expected), key
+    assert read_episode_log(writer.path).end["return"] == expected_return
+
+
+def test_unsupported_dtypes_and_shape_changes_name_the_entry(tmp_path):
+    steps = _steps(0, 3)
+    steps["action"] = steps["action"].to(torch.complex64)
+    with pytest.raises(
+        TypeError, match=r"cannot log \('action',\) of dtype torch.complex64: .*bfloat16"
+    ):
+        EpisodeWriter(tmp_path / "a.mcap", run=RUN).write(steps)
+    with pytest.raises(
+        ValueError, match=r"\('obs',\) has shape \(2,\); the episode's steps have \(1,\)"
+    ):
+        writer = EpisodeWriter(tmp_path / "b.mcap", run=RUN)
+        writer.write(_steps(0, 2))
+        wide = _steps(2, 4)
+        wide["obs"], wide["next", "obs"] = (
+            wide["obs"].repeat(1, 2),
+            wide["next", "obs"].repeat(1, 2),
+        )
+        writer.write(wide)
+
+
+def test_a_reset_ends_the_episode_and_the_next_step_opens_another(tmp_path):
+    config = RecorderConfig(folder=str(tmp_path), observation_keys=("position",))
+    with CollectorRecorder(config, RUN) as recorder:
+        env = TransformedEnv(PointMassEnv.single_obstacle(dims=2, horizon=5), RecordSteps(recorder))
+        torch.manual_seed(0)
+        rollouts = [env.rollout(3), env.rollout(3), env.rollout(7, break_when_any_done=False)]
+    logs = [read_episode_log(p) for p in recorder.closed]
+    assert [log.steps for log in logs] == [3, 3, 5, 2]
+    assert [log.end["done"] for log in logs] == [False, False, True, False]
+    assert all(log.end["clean_close"] for log in logs)
+    parts = [rollouts[0], rollouts[1], rollouts[2][:5], rollouts[2][5:]]
+    for log, part in zip(logs, parts, strict=True):
+        assert_bit_equal(log.data, part.select(*log.data.keys(True, True)))
+
+
+def test_a_partial_reset_ends_only_the_episodes_of_the_rows_it_resets(tmp_path):
+    config = RecorderConfig(folder=str(tmp_path), observation_keys=("position",))
+    with CollectorRecorder(config, RUN) as recorder:
+        base = SerialEnv(2, lambda: PointMassEnv.single_obstacle(dims=2, horizon=9))
+        env = TransformedEnv(base, RecordSteps(recorder))
+        torch.manual_seed(0)
+        first = env.rollout(2)
+        state = step_mdp(first[:, -1])  # where both rows are; reset row 0 only
+        state["_reset"] = torch.tensor([[True], [False]])
+        state = env.reset(state)
+        assert [p.name for p in recorder.closed] == ["episode_000000.mcap"]  # row 0's
+        second = env.rollout(3, auto_reset=False, tensordict=state)
+    env.close()
+    by_row = {read_episode_log(p).start["traj_id"]: [] for p in recorder.closed}
+    for path in recorder.closed:
+        by_row[read_episode_log(path).start["traj_id"]].append(read_episode(path))
+    assert [len(e) for e in by_row[0]] == [2, 3] and [len(e) for e in by_row[1]] == [5]
+    expected = {0: [first[0], second[0]], 1: [torch.cat([first[1], second[1]])]}
+    for row, episodes in by_row.items():
+        for logged, part in zip(episodes, expected[row], strict=True):
+            assert_bit_equal(logged, part.select(*logged.keys(True, True)))
+
+
+def _crashed_before_a_flush(tmp_path: Path) -> Path:
+    """A ``.part`` file as a writer killed before its first flush leaves it: no step."""
+    writer = EpisodeWriter(tmp_path / "run" / "episode_000000.mcap", run=RUN)
+    for step in make_steps(4).unbind(0):
+        writer.write(step)  # buffered until the flush at step 50
+    crashed = tmp_path / "crashed" / "episode_000000.mcap.part"
+    crashed.parent.mkdir()
+    shutil.copy(writer.part_path, crashed)
+    writer.close()
+    return crashed
+
+
+def test_viewing_an_episode_without_steps_names_the_file(tmp_path, capsys):
+    from pipelines import replay
+
+    crashed = _crashed_before_a_flush(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TruncatedEpisodeWarning)
+        for command in ("plot", "view"):
+            out = tmp_path / f"{command}.png"
+            assert replay.main([command, str(crashed.parent), "--out", str(out)]) == 1
+            err = capsys.readouterr().err
+            assert err.startswith(f"error: {crashed}: no complete step") and not out.exists()
+        with pytest.raises(ValueError, match="no complete step"):
+            plot_episode(crashed)
+    good = tmp_path / "run" / "episode_000000.mcap"
+    with pytest.raises(KeyError) as error:
+        plot_episode(good, action_key="steer")
+    assert error.value.args[0].startswith(
+        f"{good}: no actions under 'steer'; entries: ('action',),"
+    )
+    assert replay.main(["view", str(good), "--out", str(tmp_path / "v.png"), "--key", "x"]) == 1
+    assert capsys.readouterr().err.startswith(f"error: {good}: no frames under 'x'")
