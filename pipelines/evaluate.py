@@ -41,13 +41,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
     args = parse_args(argv)
-    source = find_checkpoint(args.checkpoint)
-    config = load_config(source)
-    planner = planner_from_args(config.planner, args)
-    config, agent = load_agent(source, planner=planner, device=args.device, config=config)
-    pixels = config.env.from_pixels or args.frames is not None  # frames need rendering
-    env_config = dataclasses.replace(config.env, from_pixels=pixels)
-    env = build_env(env_config, agent.policy, seed=args.seed)
+    try:  # what the flags or the checkpoint make impossible: a message, not a traceback
+        source = find_checkpoint(args.checkpoint)
+        config = load_config(source)
+        planner = planner_from_args(config.planner, args)
+        config, agent = load_agent(source, planner=planner, device=args.device, config=config)
+        pixels = config.env.from_pixels or args.frames is not None  # frames need rendering
+        env_config = dataclasses.replace(config.env, from_pixels=pixels)
+        env = build_env(env_config, agent.policy, seed=args.seed)
+    except (ValueError, FileNotFoundError) as error:
+        raise SystemExit(f"evaluate: error: {error}") from None
     torch.manual_seed(args.seed)
     metrics, rollouts = evaluate(
         agent.policy, env, episodes=args.episodes, max_steps=episode_steps(config.env)

@@ -24,16 +24,28 @@ from gradcem_torchrl.envs import KNOWN_TASKS
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 from gradcem_torchrl.precision import PRECISIONS
 from gradcem_torchrl.training import PRESETS, TrainConfig, train
+from gradcem_torchrl.training.checkpointing import RESUME_SECTIONS
 from gradcem_torchrl.training.config import COLLECTORS
+from gradcem_torchrl.training.inference import load_config
+from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.offline import train_offline
-from pipelines.cli_types import positive_int
+from pipelines.cli_types import non_negative_int, positive_int
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    parser.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="default: cpu; with --resume, the run's own configuration (a preset given must "
+        "agree with it)",
+    )
     parser.add_argument("--run-dir", type=Path, required=True)
-    parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the last checkpoint, with its configuration and the flags given",
+    )
     parser.add_argument("--task", choices=KNOWN_TASKS, help="override the preset's task")
     parser.add_argument("--pixels", action=argparse.BooleanOptionalAction, help="observe pixels")
     parser.add_argument("--episodes", type=int, help="total episodes, seed episodes included")
@@ -60,10 +72,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     add_collection_arguments(parser)
     parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
-    parser.add_argument("--updates", type=int, default=1000, help="offline: total updates")
-    parser.add_argument("--checkpoint-every", type=int, default=250, help="offline: updates")
+    parser.add_argument(
+        "--updates", type=positive_int, help=f"offline: total updates (default {OFFLINE_UPDATES})"
+    )
+    parser.add_argument(
+        "--checkpoint-every",
+        type=non_negative_int,
+        help=f"offline: updates between checkpoints (default {OFFLINE_CHECKPOINT_EVERY}; 0: at "
+        "the end only)",
+    )
     add_planner_arguments(parser)
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.offline is None and (args.updates is not None or args.checkpoint_every is not None):
+        parser.error("--updates and --checkpoint-every apply to --offline training only")
+    return args
+
+
+OFFLINE_UPDATES = 1000
+OFFLINE_CHECKPOINT_EVERY = 250
 
 
 def add_collection_arguments(parser: argparse.ArgumentParser) -> None:
@@ -114,10 +140,36 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     )
 
 
+def resolve_config(args: argparse.Namespace) -> TrainConfig:
+    """The run's configuration: the preset's with the flags given, or, resuming a run that
+    has a checkpoint, that checkpoint's with the flags given (a flag not given again keeps
+    the run's value, not the preset's).
+
+    Raises:
+        ValueError: a ``--preset`` given on resume whose configuration (with the flags) a
+            resumed run could not continue (:data:`RESUME_SECTIONS` differ).
+    """
+    preset = PRESETS[args.preset or "cpu"]
+    if not (args.resume and args.offline is None and RunFolder(args.run_dir).has_checkpoint()):
+        return build_config(preset, args)
+    config = build_config(load_config(args.run_dir), args)
+    if args.preset is not None:
+        asked = build_config(preset, args).to_dict()
+        saved = config.to_dict()
+        differing = [k for k in RESUME_SECTIONS if asked[k] != saved[k]]
+        if differing:
+            raise ValueError(
+                f"--preset {args.preset} differs from the run in {args.run_dir} in: "
+                f"{', '.join(differing)} (with the flags given); resume without --preset to "
+                "continue the run with its own configuration."
+            )
+    return config
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     try:
-        config, run_dir = build_config(PRESETS[args.preset], args), args.run_dir
+        config, run_dir = resolve_config(args), args.run_dir
     except ValueError as error:  # a field the dataclasses refuse, e.g. --seed out of range
         raise SystemExit(f"train: error: {error}") from None
     if args.offline is not None:
@@ -125,8 +177,10 @@ def main(argv: list[str] | None = None) -> None:
             config,
             args.offline,
             run_dir,
-            updates=args.updates,
-            checkpoint_every=args.checkpoint_every,
+            updates=OFFLINE_UPDATES if args.updates is None else args.updates,
+            checkpoint_every=(
+                OFFLINE_CHECKPOINT_EVERY if args.checkpoint_every is None else args.checkpoint_every
+            ),
             resume=args.resume,
         )
     else:

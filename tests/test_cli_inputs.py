@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import pytest
+import torch
 
 from pipelines import bench_control, bench_planners, evaluate, replay, toy
+from pipelines import train as train_cli
 
 
 @pytest.mark.parametrize(
@@ -18,6 +20,9 @@ from pipelines import bench_control, bench_planners, evaluate, replay, toy
         (bench_control.parse_args, ["ckpt", "--out", "o", "--specs", "cem:colour=red"], "colour"),
         (toy.parse_args, ["--out", "o", "--planners", "torchrl_cem"], "--planners"),
         (toy.parse_args, ["--out", "o", "--seeds", "0"], "--seeds"),
+        (train_cli.parse_args, ["--run-dir", "r", "--offline", "l", "--updates", "0"], "--updates"),
+        (train_cli.parse_args, ["--run-dir", "r", "--updates", "5"], "--offline training only"),
+        (train_cli.parse_args, ["--run-dir", "r", "--checkpoint-every", "5"], "--offline"),
     ],
 )
 def test_bad_numbers_and_names_are_named(main, argv, flag, capsys):
@@ -30,3 +35,18 @@ def test_replay_view_count_zero_is_named(tmp_path, capsys):
     with pytest.raises(SystemExit):
         replay.main(["view", str(tmp_path), "--count", "0", "--out", str(tmp_path / "a.png")])
     assert "--count" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--seed", "-1"], "seed must be an int >= 0, got -1"),
+        (["--top-k", "500"], "top_k (500) must be smaller than num_candidates (200)"),
+        (["--device", "cuda"], "this machine has no CUDA device"),
+    ],
+)
+def test_evaluate_refuses_impossible_flags_with_a_message(flags, message, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # on any machine
+    with pytest.raises(SystemExit) as error:
+        evaluate.main(["checkpoints/cartpole-swingup", "--episodes", "1", *flags])
+    assert str(error.value).startswith("evaluate: error: ") and message in str(error.value)

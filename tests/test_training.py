@@ -395,9 +395,9 @@ def test_evaluate_a_trained_run_with_another_planner(tmp_path):
 def test_evaluate_rejects_a_folder_without_checkpoints(tmp_path):
     from pipelines import evaluate as evaluate_cli
 
-    with pytest.raises(ValueError, match="neither a checkpoint nor a folder"):
+    with pytest.raises(SystemExit, match=r"evaluate: error: .* neither a checkpoint nor a folder"):
         evaluate_cli.main([str(tmp_path)])
-    with pytest.raises(FileNotFoundError, match="No such checkpoint"):
+    with pytest.raises(SystemExit, match="evaluate: error: No such checkpoint"):
         evaluate_cli.main([str(tmp_path / "missing")])
 
 

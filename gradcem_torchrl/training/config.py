@@ -151,7 +151,8 @@ class CheckpointConfig:
     keep_last: int = 2
     """Checkpoints kept by rotation."""
     include_buffer: bool = True
-    """Save the replay buffer too (needed to resume exactly; large for pixel runs)."""
+    """Save the replay buffer too (large for pixel runs); without it a run cannot be
+    resumed (:func:`~gradcem_torchrl.training.train` refuses), only continued offline."""
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from torchrl.checkpoint import Checkpoint
+
 __all__ = ["RunFolder"]
 
 
@@ -61,8 +63,26 @@ class RunFolder:
                 rows.append((int(float(step)), float(value)))
         return rows
 
+    def has_checkpoint(self) -> bool:
+        """The checkpoint rotation holds something (a complete checkpoint or not)."""
+        return self.checkpoints.is_dir() and any(self.checkpoints.iterdir())
+
     def holds_a_run(self) -> bool:
         """Checkpoints or logs of a run are here (a fresh run would mix with them). A folder
         whose run died before writing either does not count: training there is safe."""
-        checkpoints = self.checkpoints.is_dir() and any(self.checkpoints.iterdir())
-        return checkpoints or (self.logs.is_dir() and any(self.logs.rglob("*.csv")))
+        return self.has_checkpoint() or (self.logs.is_dir() and any(self.logs.rglob("*.csv")))
+
+    def refuse_unless_free(self, resume: bool) -> None:
+        """Raises :class:`FileExistsError` when a run cannot go here: the folder is a
+        checkpoint, or (a fresh run, no ``resume``) it holds a run already."""
+        if Checkpoint.is_checkpoint(self.root):
+            raise FileExistsError(
+                f"{self.root} is a checkpoint, not a run folder: train in another folder (to "
+                "evaluate the checkpoint, pass it to pipelines.evaluate)."
+            )
+        if not resume and self.holds_a_run():
+            raise FileExistsError(
+                f"{self.root} already holds a training run (checkpoints or logs): pass "
+                "resume=True (--resume) to continue it, or choose another run folder (or "
+                "delete this one)."
+            )

@@ -6,6 +6,7 @@ import contextlib
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
@@ -51,6 +52,9 @@ class LoopSettings:
     update_dtype: torch.dtype = torch.float32
     """What the loss's forward pass computes in: another dtype than float32 runs it under
     ``torch.autocast`` (mixed precision; parameters and gradients stay float32)."""
+    step_by: Literal["frames", "updates"] = "frames"
+    """The counter scalars are logged at: env ``frames`` online, ``updates`` offline (where
+    no frames are collected)."""
 
 
 class Trainer:
@@ -167,7 +171,7 @@ class Trainer:
         """Every update's losses, in order (what the resume test compares)."""
 
     def log(self, metrics: dict[str, float], step: int | None = None) -> None:
-        step = self.state.frames if step is None else step
+        step = getattr(self.state, self.settings.step_by) if step is None else step
         for logger in self.loggers:
             for name, value in metrics.items():
                 logger.log_scalar(name, value, step=step)
@@ -192,7 +196,7 @@ class Trainer:
             self.state.updates += 1
             self.state.pending_updates = max(self.state.pending_updates - 1, 0)
             if self.state.updates % self.settings.log_every_updates == 0:
-                self.log({f"train/{k}": v for k, v in values.items()}, step=self.state.frames)
+                self.log({f"train/{k}": v for k, v in values.items()})
         if count > 0 and self.sync_weights is not None:
             self.sync_weights()
 

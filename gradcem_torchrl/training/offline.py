@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
+import warnings
 from pathlib import Path
 
 import torch
-from torchrl.data import SliceSampler
+from torchrl.data import ReplayBuffer, SliceSampler
 
-from gradcem_torchrl.logging import episodes_to_replay_buffer
+from gradcem_torchrl.logging import LeftOutEntriesWarning, episodes_to_replay_buffer
 from gradcem_torchrl.training import builders
-from gradcem_torchrl.training.agent import build_agent, loop_settings
+from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
 from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
+from gradcem_torchrl.training.rewind import rewind_logs
 from gradcem_torchrl.world_model import PlaNetLoss
 
 __all__ = ["train_offline"]
@@ -44,23 +47,34 @@ def train_offline(
     """
     if updates < 1:
         raise ValueError(f"updates must be positive, got {updates}.")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    RunFolder(run_dir).config_file.write_text(config.to_json())
+    folder = RunFolder(run_dir)
+    folder.refuse_unless_free(resume)
     torch.manual_seed(config.seed)
     agent = build_agent(config)
-    sampler = SliceSampler(
-        slice_len=config.replay.sequence_length, traj_key=builders.TRAJ_KEY, strict_length=True
-    )
-    batch = config.replay.batch_sequences * config.replay.sequence_length
-    buffer = episodes_to_replay_buffer(
-        episodes, RunFolder(run_dir).buffers, sampler=sampler, batch_size=batch
-    )
-    optimizer = builders.build_optimizer(config.optim, agent.model)
     # No buffer in the checkpoints: the buffer is the logs, converted again at will.
     checkpointer = builders.build_checkpointer(
         config, run_dir, agent=agent.spec.to_dict(), include_buffer=False, step_by="updates"
     )
+    if resume and checkpointer.read_state().frames > 0:
+        raise ValueError(
+            f"{run_dir} holds an online run (its checkpoints have collected frames): offline "
+            "training goes in a folder of its own."
+        )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    folder.config_file.write_text(config.to_json())
+    sampler = SliceSampler(
+        slice_len=config.replay.sequence_length, traj_key=builders.TRAJ_KEY, strict_length=True
+    )
+    batch = config.replay.batch_sequences * config.replay.sequence_length
+    with warnings.catch_warnings():  # the planner diagnostics only some episodes hold:
+        warnings.simplefilter("ignore", LeftOutEntriesWarning)  # training never reads them
+        buffer = episodes_to_replay_buffer(
+            episodes, folder.buffers, sampler=sampler, batch_size=batch
+        )
+    _check_logs_fit(buffer, agent, config, episodes)
+    optimizer = builders.build_optimizer(config.optim, agent.model)
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
+    rewind_logs(folder.logs, state.log_sizes)  # the rows a killed run logged after it
     trainer = Trainer(
         collector=[],
         buffer=buffer,
@@ -68,7 +82,7 @@ def train_offline(
         loss=PlaNetLoss(agent.model),
         optimizer=optimizer,
         loggers=builders.build_loggers(config.log, run_dir),
-        settings=loop_settings(config),
+        settings=dataclasses.replace(loop_settings(config), step_by="updates"),
         state=state,
         store_keys=[],
         checkpointer=checkpointer,
@@ -78,3 +92,29 @@ def train_offline(
         trainer.update(min(step, updates - trainer.state.updates))
         checkpointer.save(trainer.state, agent.model, optimizer, None)
     return trainer
+
+
+def _check_logs_fit(buffer: ReplayBuffer, agent: Agent, config: TrainConfig, logs: Path) -> None:
+    """Refuses logs whose entries the model cannot train on (another task or observation):
+    each entry it reads must be there, with the shape of the configuration's env."""
+    model = agent.spec.model
+    size = config.env.resolved().image_size
+    observation = (3, size, size) if model.observation == "pixels" else (model.observation_dim,)
+    wanted = {
+        "action": (model.action_dim,),
+        ("next", model.observation_key): observation,
+        ("next", "reward"): (1,),
+        ("next", "done"): (1,),
+    }
+    step = buffer.storage[0]
+    for key, shape in wanted.items():
+        if key not in step.keys(True, True):
+            raise KeyError(
+                f"The episode logs in {logs} have no {key!r} entry, which the model trains "
+                f"on ({config.env.task}, observation {model.observation!r})."
+            )
+        if tuple(step[key].shape) != shape:
+            raise ValueError(
+                f"The episode logs in {logs} hold {key!r} of shape {tuple(step[key].shape)}; "
+                f"the model of {config.env.task} ({model.observation}) trains on {shape}."
+            )

@@ -10,10 +10,17 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["AFTER_CHECKPOINT", "Rewound", "rewind_episode_files", "rewind_logs"]
+__all__ = [
+    "AFTER_CHECKPOINT",
+    "Rewound",
+    "rewind_episode_files",
+    "rewind_logs",
+    "rewind_run_episodes",
+]
 
 AFTER_CHECKPOINT = ".after-checkpoint"
 
@@ -49,6 +56,42 @@ def rewind_episode_files(folder: Path, prefix: str, keep: int) -> Rewound:
             os.replace(path, target)
             moved.append(target)
     return Rewound(tuple(moved))
+
+
+def rewind_run_episodes(root: Path, keep: Mapping[str, int]) -> Rewound:
+    """Every run subfolder of the episode folder ``root``: moves ``{prefix}_{index}.mcap[.part]``
+    with ``index >= keep.get(prefix, 0)`` aside (:func:`rewind_episode_files`).
+
+    All subfolders, not only the one named after the run: a run folder that was renamed
+    or moved since its last session kept its files under the old name.
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     for name in ("old/episode_000000.mcap", "old/episode_000001.mcap.part",
+        ...                  "new/eval_000000.mcap"):
+        ...         path = Path(tmp) / name
+        ...         path.parent.mkdir(exist_ok=True)
+        ...         _ = path.write_bytes(b"")
+        ...     moved = rewind_run_episodes(Path(tmp), {"episode": 1})
+        ...     sorted(p.name for p in moved.files)
+        ['episode_000001.mcap.part.after-checkpoint', 'eval_000000.mcap.after-checkpoint']
+    """
+    if not root.is_dir():
+        return Rewound(())
+    prefixes = {
+        match.group(1)
+        for path in root.glob("*/*.mcap*")
+        if (match := _EPISODE_FILE.match(path.name)) is not None
+    }
+    moved: list[Path] = []
+    for folder in sorted(path for path in root.iterdir() if path.is_dir()):
+        for prefix in sorted(prefixes):
+            moved.extend(rewind_episode_files(folder, prefix, keep.get(prefix, 0)).files)
+    return Rewound(tuple(moved))
+
+
+_EPISODE_FILE = re.compile(r"(.+)_\d+\.mcap(\.part)?$")
 
 
 def rewind_logs(folder: Path, sizes: dict[str, int]) -> Rewound:

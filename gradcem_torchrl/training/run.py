@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from uuid import uuid4
@@ -16,7 +17,7 @@ import torch
 from torchrl.collectors import BaseCollector
 from tqdm import tqdm
 
-from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo, episode_path
+from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
 from gradcem_torchrl.training.checkpointing import TrainState
@@ -30,7 +31,7 @@ from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
-from gradcem_torchrl.training.rewind import rewind_episode_files, rewind_logs
+from gradcem_torchrl.training.rewind import rewind_logs, rewind_run_episodes
 from gradcem_torchrl.world_model import PlaNetLoss
 
 __all__ = ["train"]
@@ -39,18 +40,22 @@ __all__ = ["train"]
 def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Trainer:
     """Trains (or, with ``resume``, continues) the run in ``run_dir``; returns the loop.
 
+    A run killed before its first checkpoint (its ``config.json`` written, no checkpoint)
+    has nothing to continue: ``resume`` then starts it afresh, with the logs and episode
+    files of the killed session moved aside (``*.after-checkpoint``, nothing is deleted). A
+    fresh run moves aside the episode files a run that died at start-up left behind, so
+    that its own are numbered from 0.
+
     Raises:
-        FileExistsError: a fresh run (no ``resume``) in a folder that holds a run already:
-            the two runs' checkpoints, logs and episodes would mix.
+        FileExistsError: a fresh run (no ``resume``) in a folder that holds a run already
+            (the two runs' checkpoints, logs and episodes would mix), or a folder that is a
+            checkpoint.
         ValueError: ``resume`` with a total of episodes the run has already collected (and
-            no updates or evaluation owed by its last checkpoint).
+            no updates or evaluation owed by its last checkpoint), or with episodes left
+            that are not a whole number of collected batches.
     """
     folder = RunFolder(run_dir)
-    if not resume and folder.holds_a_run():
-        raise FileExistsError(
-            f"{run_dir} already holds a training run (checkpoints or logs): pass resume=True "
-            "(--resume) to continue it, or choose another run folder (or delete this one)."
-        )
+    resume = _check_folder(folder, resume)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     agent = build_agent(config)
@@ -59,12 +64,13 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     optimizer = builders.build_optimizer(config.optim, agent.model)
     checkpointer = builders.build_checkpointer(config, run_dir, agent=agent.spec.to_dict())
     state = checkpointer.read_state() if resume else TrainState()
+    if resume:
+        _check_resumable(state, config, run_dir)
     _check_budget(state, config, run_dir)
     folder.config_file.write_text(config.to_json())
     record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
-    if resume:
-        _rewind(run_dir, record, info, state, config)
-    starts = _recorder_starts(state, config) if resume else (None, None)
+    _rewind(run_dir, record, state, config)
+    starts = _recorder_starts(state, config)
     with contextlib.ExitStack() as stack:
         # Steps are recorded by the env as they are made (a crash keeps the flushed ones).
         episodes = stack.enter_context(CollectorRecorder(record, info, start_index=starts[0]))
@@ -111,15 +117,53 @@ def _session_dir(buffers: Path) -> Path:
     return buffers / f"session-{stamp}-{os.getpid()}-{uuid4().hex[:8]}"
 
 
+def _check_folder(folder: RunFolder, resume: bool) -> bool:
+    """Refuses a folder a run cannot go in; returns whether there is a checkpoint to resume."""
+    folder.refuse_unless_free(resume)
+    if resume and not folder.has_checkpoint() and folder.config_file.exists():
+        warnings.warn(
+            f"{folder.root} has no checkpoint yet (its run was stopped before the first "
+            "one): starting it afresh; the earlier session's logs and episodes are moved aside.",
+            stacklevel=3,
+        )
+        return False
+    return resume
+
+
+def _check_resumable(state: TrainState, config: TrainConfig, run_dir: Path) -> None:
+    """The last checkpoint must be an online run's, with its replay buffer."""
+    if state.episodes == 0 and state.updates > 0:  # offline checkpoints only
+        raise ValueError(
+            f"{run_dir} holds an offline training run (updates, no episodes): online "
+            "training goes in a folder of its own."
+        )
+    if not config.checkpoint.include_buffer:
+        raise ValueError(
+            f"The checkpoints of {run_dir} hold no replay buffer (checkpoint.include_buffer "
+            "is False), so the run cannot go on with the episodes it trained on: continue "
+            "the model offline from its episode logs (--offline RUN/episodes), or start anew."
+        )
+
+
 def _check_budget(state: TrainState, config: TrainConfig, run_dir: Path) -> None:
     """A resumed run must have episodes left to collect, or updates and an evaluation owed
-    by its last checkpoint (a run killed right after its final checkpoint)."""
+    by its last checkpoint (a run killed right after its final checkpoint), and the
+    episodes left must fill whole batches."""
     total = config.collect.total_episodes
     owed = state.pending_updates > 0 or state.pending_eval
     if state.episodes > total or (state.episodes == total and not owed):
         raise ValueError(
             f"The run in {run_dir} has collected {state.episodes} episodes already; ask for "
             f"more than that in total (collect.total_episodes / --episodes, got {total})."
+        )
+    # total is a multiple of a batch (TrainConfig checks), so the episodes left are if these are.
+    per_batch = config.collect.episodes_per_iteration
+    if state.episodes % per_batch:
+        raise ValueError(
+            f"The run in {run_dir} has collected {state.episodes} episodes, not a multiple of "
+            f"the {per_batch} episodes a batch collects (collect.episodes_per_iteration / "
+            "--episodes-per-iteration): the collector would round the episodes left up. "
+            f"Resume with a batch size that divides {state.episodes}."
         )
 
 
@@ -162,17 +206,14 @@ def _recorder_starts(state: TrainState, config: TrainConfig) -> tuple[int, int]:
     return state.episodes, state.evaluations * config.eval.episodes
 
 
-def _rewind(
-    run_dir: Path, record: RecorderConfig, info: RunInfo, state: TrainState, config: TrainConfig
-) -> None:
-    """Moves aside the files the killed run wrote after its checkpoint (see ``rewind``)."""
-    folder = episode_path(record.folder, info.run_id, 0).parent
+def _rewind(run_dir: Path, record: RecorderConfig, state: TrainState, config: TrainConfig) -> None:
+    """Moves aside the files written after the checkpoint ``state`` (see ``rewind``): by a
+    killed run, by workers this session may not have, or, for a fresh ``state``, by a run
+    that stopped before its first checkpoint."""
     first_episode, first_eval = _recorder_starts(state, config)
-    rewind_episode_files(folder, "episode", first_episode)
-    rewind_episode_files(folder, "eval", first_eval)
-    for worker in range(config.collect.workers if config.collect.collector != "single" else 0):
-        kept = state.worker_episodes.get(str(worker), 0)
-        rewind_episode_files(folder, worker_prefix(worker), kept)
+    keep = {"episode": first_episode, "eval": first_eval}
+    keep.update({worker_prefix(int(w)): n for w, n in state.worker_episodes.items()})
+    rewind_run_episodes(Path(record.folder), keep)
     rewind_logs(RunFolder(run_dir).logs, state.log_sizes)
 
 

@@ -1,0 +1,188 @@
+"""Run folders a user leaves behind: killed before a checkpoint, renamed, resumed with other
+flags, or not a run folder at all."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import pytest
+from killing import run_until_killed_after_checkpoint
+
+from gradcem_torchrl.training import PRESETS, train
+from gradcem_torchrl.training.layout import RunFolder
+from pipelines import train as train_cli
+
+DEBUG = PRESETS["debug"]
+
+
+def _episodes(root, suffix=".mcap"):
+    """Episode file names under every run subfolder of ``root/episodes``."""
+    return sorted(p.name for p in (root / "episodes").glob(f"*/*{suffix}"))
+
+
+def test_a_run_killed_before_its_first_checkpoint_resumes_afresh_and_keeps_its_files(tmp_path):
+    run = tmp_path / "run"
+    train(DEBUG, run)
+    shutil.rmtree(run / "checkpoints")  # as if killed before the first checkpoint
+    old_losses = (run / "logs" / "scalars" / "train" / "loss.csv").read_text()
+    with pytest.raises(FileExistsError, match="already holds a training run"):
+        train(DEBUG, run)
+    with pytest.warns(UserWarning, match="no checkpoint yet .* starting it afresh"):
+        resumed = train(DEBUG, run, resume=True)
+    assert resumed.state.episodes == 4 and resumed.state.updates == 9
+    # The new session's episodes are numbered from 0; the old ones are kept aside.
+    assert _episodes(run) == [f"episode_{i:06d}.mcap" for i in range(4)] + [
+        "eval_000000.mcap",
+        "eval_000001.mcap",
+    ]
+    assert len(_episodes(run, ".after-checkpoint")) == 6
+    losses = run / "logs" / "scalars" / "train" / "loss.csv"
+    assert len(losses.read_text().splitlines()) == 9  # this session's rows only
+    aside = losses.with_name("loss.csv.after-checkpoint").read_text()
+    assert aside == old_losses
+
+
+def test_resume_without_a_run_is_still_an_error(tmp_path):
+    (tmp_path / "typo").mkdir()
+    with pytest.raises(FileNotFoundError, match="No checkpoint to resume from"):
+        train(DEBUG, tmp_path / "typo", resume=True)
+
+
+def test_a_fresh_run_numbers_its_episodes_from_zero_after_a_dead_runs_leftovers(tmp_path):
+    leftover = tmp_path / "run" / "episodes" / "died" / "episode_000000.mcap.part"
+    leftover.parent.mkdir(parents=True)
+    leftover.write_bytes(b"partial")
+    train(DEBUG, tmp_path / "run")
+    assert _episodes(tmp_path / "run")[:4] == [f"episode_{i:06d}.mcap" for i in range(4)]
+    moved = leftover.with_name(leftover.name + ".after-checkpoint")
+    assert moved.read_bytes() == b"partial"
+
+
+def test_a_renamed_run_rewinds_the_files_under_its_old_name(tmp_path, monkeypatch):
+    run_until_killed_after_checkpoint(
+        monkeypatch, lambda: train(DEBUG, tmp_path / "old"), episodes=2
+    )
+    # Episode 2's checkpoint was written; the kill came before episode 3 and the rest.
+    run = tmp_path / "new"
+    (tmp_path / "old").rename(run)
+    (run / "episodes" / "old" / "episode_000002.mcap").write_bytes(b"written after it")
+    assert sorted((run / "checkpoints").iterdir())[-1].name == "checkpoint-000000000040"
+    train(DEBUG, run, resume=True)
+    kept = sorted(p.relative_to(run / "episodes").as_posix() for p in run.glob("episodes/*/ep*"))
+    assert [name for name in kept if name.endswith(".mcap")] == [
+        "new/episode_000002.mcap",
+        "new/episode_000003.mcap",
+        "old/episode_000000.mcap",
+        "old/episode_000001.mcap",
+    ]
+    assert "old/episode_000002.mcap.after-checkpoint" in kept
+
+
+def test_resuming_with_episodes_left_that_fill_no_whole_batch_is_refused(tmp_path):
+    run = tmp_path / "run"
+    three = dataclasses.replace(DEBUG, collect=dataclasses.replace(DEBUG.collect, total_episodes=3))
+    train(three, run)
+    collect = dataclasses.replace(DEBUG.collect, total_episodes=6, episodes_per_iteration=2)
+    with pytest.raises(ValueError, match="collected 3 episodes, not a multiple of the 2"):
+        train(dataclasses.replace(DEBUG, collect=collect), run, resume=True)
+    collect = dataclasses.replace(collect, episodes_per_iteration=3)
+    assert train(dataclasses.replace(DEBUG, collect=collect), run, resume=True).state.episodes == 6
+
+
+def test_training_into_a_checkpoint_is_refused(tmp_path):
+    run = tmp_path / "run"
+    train(DEBUG, run)
+    checkpoint = sorted(RunFolder(run).checkpoints.iterdir())[-1]
+    with pytest.raises(FileExistsError, match="is a checkpoint, not a run folder"):
+        train(DEBUG, checkpoint)
+
+
+def test_the_cli_resumes_with_the_runs_own_flags_not_the_presets(tmp_path, capsys):
+    run = str(tmp_path / "run")
+    train_cli.main(["--preset", "debug", "--run-dir", run, "--planner", "cem", "--episodes", "3"])
+    train_cli.main(["--run-dir", run, "--resume", "--episodes", "4"])
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["planner"]["name"] == "cem" and config["collect"]["total_episodes"] == 4
+    with pytest.raises(SystemExit, match=r"--preset cpu differs from the run .* in: env, model"):
+        train_cli.main(["--preset", "cpu", "--run-dir", run, "--resume", "--episodes", "5"])
+    train_cli.main(["--preset", "debug", "--run-dir", run, "--resume", "--episodes", "5"])
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["planner"]["name"] == "cem" and config["collect"]["total_episodes"] == 5
+
+
+def test_offline_training_keeps_to_a_folder_of_its_own_and_logs_by_updates(tmp_path):
+    from gradcem_torchrl.training.offline import train_offline
+
+    online = tmp_path / "online"
+    three = dataclasses.replace(DEBUG, collect=dataclasses.replace(DEBUG.collect, total_episodes=3))
+    train(three, online)
+    logs, before = online / "episodes", sorted(p.name for p in online.rglob("*"))
+    with pytest.raises(FileExistsError, match="already holds a training run"):
+        train_offline(DEBUG, logs, online, updates=4)
+    with pytest.raises(ValueError, match="holds an online run"):
+        train_offline(DEBUG, logs, online, updates=4, resume=True)
+    assert sorted(p.name for p in online.rglob("*")) == before  # nothing written there
+    offline = tmp_path / "offline"
+    train_offline(DEBUG, logs, offline, updates=4, checkpoint_every=2)
+    steps = [
+        line.split(",")[0]
+        for line in (offline / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()
+    ]
+    assert steps == ["1", "2", "3", "4"]  # DEBUG logs every update, at its update count
+    # Killed after the checkpoint at 2 (the one at 4 never written): no row twice.
+    shutil.rmtree(offline / "checkpoints" / "checkpoint-000000000004")
+    train_offline(DEBUG, logs, offline, updates=4, checkpoint_every=2, resume=True)
+    loss = (offline / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()
+    assert [line.split(",")[0] for line in loss] == steps
+    with pytest.raises(FileExistsError, match="already holds a training run"):
+        train_offline(DEBUG, logs, offline, updates=6)
+    with pytest.raises(ValueError, match="holds an offline training run"):
+        train(DEBUG, offline, resume=True)
+
+
+def test_offline_logs_of_another_observation_or_task_are_named(tmp_path):
+    from gradcem_torchrl.training.offline import train_offline
+
+    three = dataclasses.replace(DEBUG, collect=dataclasses.replace(DEBUG.collect, total_episodes=3))
+    train(three, tmp_path / "online")
+    logs = tmp_path / "online" / "episodes"
+    pixels = dataclasses.replace(DEBUG, env=dataclasses.replace(DEBUG.env, from_pixels=True))
+    with pytest.raises(KeyError, match=r"no \('next', 'pixels'\) entry"):
+        train_offline(pixels, logs, tmp_path / "pixels", updates=2)
+    reacher = dataclasses.replace(DEBUG, env=dataclasses.replace(DEBUG.env, task="reacher-easy"))
+    with pytest.raises(ValueError, match=r"'action' of shape \(1,\); the model of reacher-easy"):
+        train_offline(reacher, logs, tmp_path / "reacher", updates=2)
+
+
+def test_a_run_whose_checkpoints_hold_no_buffer_is_refused_on_resume(tmp_path):
+    run = tmp_path / "run"
+    checkpoint = dataclasses.replace(DEBUG.checkpoint, include_buffer=False)
+    three = dataclasses.replace(
+        DEBUG,
+        collect=dataclasses.replace(DEBUG.collect, total_episodes=3),
+        checkpoint=checkpoint,
+    )
+    train(three, run)
+    before = sorted(str(p) for p in run.rglob("*"))
+    more = dataclasses.replace(three, collect=DEBUG.collect)
+    with pytest.raises(ValueError, match="hold no replay buffer"):
+        train(more, run, resume=True)
+    assert sorted(str(p) for p in run.rglob("*") if "session-" not in str(p)) == [
+        p for p in before if "session-" not in p
+    ]
+
+
+def test_offline_resume_refuses_other_logs_than_those_it_converted(tmp_path):
+    from gradcem_torchrl.training.offline import train_offline
+
+    three = dataclasses.replace(DEBUG, collect=dataclasses.replace(DEBUG.collect, total_episodes=3))
+    for name in ("a", "b"):
+        train(dataclasses.replace(three, seed=len(name) + ord(name)), tmp_path / name)
+    offline = tmp_path / "offline"
+    train_offline(DEBUG, tmp_path / "a" / "episodes", offline, updates=2)
+    with pytest.raises(ValueError, match="holds a conversion of other episode files"):
+        train_offline(DEBUG, tmp_path / "b" / "episodes", offline, updates=4, resume=True)
+    more = train_offline(DEBUG, tmp_path / "a" / "episodes", offline, updates=4, resume=True)
+    assert more.state.updates == 4
