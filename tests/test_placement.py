@@ -113,6 +113,23 @@ def test_a_policy_on_an_accelerator_plans_from_its_inputs_on_it(planner):
             policy(_policy_input(model))
 
 
+@pytest.mark.parametrize("name", ["torchrl_cem", "gradcem"])
+def test_torchrl_planners_plan_on_the_device_of_a_model_moved_after_its_env(name):
+    from gradcem_torchrl.planners import PlannerConfig, make_planner
+
+    with MetaAccelerator() as device:
+        model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=3, action_dim=2))
+        env = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (2,)))  # built on the CPU
+        config = PlannerConfig(
+            name=name, planning_horizon=4, optim_steps=2, num_candidates=8, top_k=2
+        )
+        policy = PlaNetPolicy(model, make_planner(config, env))
+        policy.to(device)  # moves the model, and with it the planning env
+        assert env.device == device and env.action_spec.device == device
+        out = policy(_policy_input(model).to(device))
+        assert out["action"].device == device and out["action"].shape == (5, 2)
+
+
 def _policy_input(model: PlaNetWorldModel):
     from tensordict import TensorDict
 

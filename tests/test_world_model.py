@@ -306,3 +306,43 @@ def test_the_state_dict_holds_each_tensor_once_and_old_ones_with_aliases_load():
         # The sequence model (what observe runs) reads the loaded weights.
         torch.testing.assert_close(reconstruct(loaded), expected)
         assert not torch.equal(reconstruct(PlaNetWorldModel(model.config)), expected)
+
+
+@pytest.mark.parametrize("planner", ["gradcem", "torchrl_cem"])
+def test_a_float64_action_spec_plans_with_a_float32_model(planner):
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+
+    from gradcem_torchrl.planners import PlannerConfig, make_planner
+    from gradcem_torchrl.world_model import LatentImaginationEnv, PlaNetPolicy
+
+    torch.manual_seed(0)
+    model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=3, action_dim=2))
+    spec = Bounded(-1.0, 1.0, (2,), dtype=torch.float64)  # a DMC env without DoubleToFloat
+    config = PlannerConfig(
+        name=planner, planning_horizon=4, optim_steps=2, num_candidates=8, top_k=2
+    )
+    policy = PlaNetPolicy(model, make_planner(config, LatentImaginationEnv(model, spec)))
+    td = TensorDict(
+        {
+            "observation": torch.zeros(5, 3),
+            "belief": torch.zeros(5, model.config.belief_size),
+            "is_init": torch.ones(5, 1, dtype=torch.bool),
+        },
+        [5],
+    )
+    out = policy(td)
+    assert out["action"].dtype == torch.float64 and out["action"].abs().max() <= 1
+    assert out["next", "belief"].dtype == torch.float32
+
+
+def test_a_pixel_model_refuses_frames_it_cannot_take():
+    from gradcem_torchrl.envs import EnvConfig
+    from gradcem_torchrl.training.builders import model_config_for
+
+    class Actions:  # model_config_for reads only the env's action spec for pixels
+        action_spec = torch.zeros(1)
+
+    env = EnvConfig("cartpole-swingup", from_pixels=True, image_size=32)
+    with pytest.raises(ValueError, match="take 64×64 frames; got image_size=32"):
+        model_config_for(WorldModelConfig(), env, Actions())

@@ -329,6 +329,7 @@ def observed_latents(
             "belief": observed["next", "belief"][index],
         },
         batch_size=[count],
+        device=model_device(model),
     )
 
 

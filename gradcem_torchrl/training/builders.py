@@ -109,12 +109,22 @@ def episode_steps(config: EnvConfig) -> int:
     return config.resolved().max_episode_steps
 
 
+PIXEL_SIZE = 64
+"""The frame size TorchRL's ``ObsEncoder`` / ``ObsDecoder`` (PlaNet's networks) take."""
+
+
 def model_config_for(
     config: WorldModelConfig, env_config: EnvConfig, env: EnvBase
 ) -> WorldModelConfig:
     """The world-model config with the observation kind and sizes of ``env`` filled in."""
     action_dim = env.action_spec.shape[-1]
     if env_config.from_pixels:
+        size = env_config.resolved().image_size
+        if size != PIXEL_SIZE:
+            raise ValueError(
+                f"The PlaNet pixel encoder and decoder take {PIXEL_SIZE}×{PIXEL_SIZE} frames; "
+                f"got image_size={size} (env.image_size)."
+            )
         return dataclasses.replace(config, observation="pixels", action_dim=action_dim)
     obs_dim = env.observation_spec["observation"].shape[-1]
     return dataclasses.replace(

@@ -110,13 +110,29 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         """Returns ``[*batch, G]`` of ``actions [*batch, G, H, A]`` from ``tensordict``'s latent."""
         state, belief = tensordict.get("state"), tensordict.get("belief")
         dtype = self.planning_dtype
-        if dtype == actions.dtype:
+        if dtype == state.dtype == actions.dtype:
             return self.model.imagine_returns(state, belief, actions, sample=self.sample)
-        model = self._model_in(dtype)
+        # Another planning precision, or actions of another dtype than the model's (a
+        # float64 action spec): computed in the planning dtype, returned in the actions'.
+        model = self.model if dtype == state.dtype else self._model_in(dtype)
         returns = model.imagine_returns(
             state.to(dtype), belief.to(dtype), actions.to(dtype), sample=self.sample
         )
         return returns.to(actions.dtype)
+
+    def _apply(self, fn, *args, **kwargs):
+        """Moving the model (``model.to``, ``policy.to``) moves the env's specs and device
+        too, as :meth:`~torchrl.envs.EnvBase.to` does, and re-picks ``"auto"`` precision."""
+        module = super()._apply(fn, *args, **kwargs)
+        device = next(self.model.parameters()).device
+        if device != self.device:
+            self.__dict__["_input_spec"] = self.input_spec.to(device)
+            self.__dict__["_output_spec"] = self.output_spec.to(device)
+            self._device = device
+            width = min(self.model.config.belief_size, self.model.config.hidden_size)
+            self.planning_dtype = planning_dtype(self.precision, device, width=width)
+            self._copies.clear()
+        return module
 
     @torch.compiler.disable
     def _model_in(self, dtype: torch.dtype) -> PlaNetWorldModel:

@@ -137,8 +137,9 @@ class PlaNetWorldModel(nn.Module):
         return mean, std
 
     def transition(self, state: Tensor, belief: Tensor, action: Tensor) -> tuple[Tensor, ...]:
-        """``p(s' | s, a, b)``: the prior's mean and std and the next belief."""
-        return self.prior.step(state, belief, action)
+        """``p(s' | s, a, b)``: the prior's mean and std and the next belief. The action is
+        taken in the state's dtype (a float64 action spec meets a float32 model)."""
+        return self.prior.step(state, belief, action.to(state.dtype))
 
     def reward(self, state: Tensor, belief: Tensor) -> Tensor:
         """The reward head's mean ``[*, 1]`` (never a sample)."""

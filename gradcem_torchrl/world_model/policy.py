@@ -111,7 +111,10 @@ class PlaNetPolicy(TensorDictModuleBase):
             belief = torch.where(started, model.initial_belief(batch), belief)
         observation = model.preprocess(tensordict.get(model.config.observation_key))
         state, _ = model.posterior(belief, model.encode(observation))
-        latent = TensorDict({"state": state, "belief": belief}, batch_size=batch)
+        # On the model's device: TorchRL's planners build their statistics on the input's.
+        latent = TensorDict(
+            {"state": state, "belief": belief}, batch_size=batch, device=state.device
+        )
         if started is not None:
             latent.set("is_init", started)  # lets a warm-starting planner restart
         begin = time.perf_counter()
