@@ -26,7 +26,13 @@ from tqdm import tqdm
 from gradcem_torchrl import __version__
 from gradcem_torchrl.envs.point_mass_config import LAYOUTS
 from gradcem_torchrl.experiments.plots import plot_sweep, plot_trajectories
-from gradcem_torchrl.experiments.toy import CellResult, ToyConfig, make_env, run_experiment
+from gradcem_torchrl.experiments.toy import (
+    CellResult,
+    ToyConfig,
+    check_cells,
+    make_env,
+    run_experiment,
+)
 from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 from pipelines.cli_types import positive_int
@@ -78,14 +84,18 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
         "seed": args.seed,
         "layout": args.layout,
     }
-    config = replace(
-        preset,
-        experiment=args.experiment,
-        variant=args.variant,
-        mode=args.mode,
-        planner=planner_from_args(preset.planner, args),
-        **{k: v for k, v in overrides.items() if v is not None},
-    )
+    try:  # a value the configs, an env or a planner refuse: named before anything runs
+        config = replace(
+            preset,
+            experiment=args.experiment,
+            variant=args.variant,
+            mode=args.mode,
+            planner=planner_from_args(preset.planner, args),
+            **{k: v for k, v in overrides.items() if v is not None},
+        )
+        check_cells(config)
+    except ValueError as error:
+        parser.error(str(error))
     return config, args.out
 
 

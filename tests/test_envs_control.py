@@ -359,3 +359,14 @@ def test_mixed_renderers_exit_cleanly_after_close():
     )
     assert out.returncode == 0, out.stderr
     assert "Exception ignored" not in out.stderr and "EGLError" not in out.stderr
+
+
+def test_frames_larger_than_the_default_framebuffer_render():
+    from gradcem_torchrl.envs import EnvConfig, make_env
+
+    env = make_env(EnvConfig("cartpole-swingup", image_size=500, max_episode_steps=1))
+    try:
+        frames = env.rollout(1)["pixels"]
+    finally:
+        env.close()
+    assert frames.shape == (1, 3, 500, 500) and frames.float().std() > 0

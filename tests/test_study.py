@@ -172,6 +172,15 @@ def synthetic(rows: list[float], steps=(100, 200, 300), random_return=-1.0) -> C
     return Curve({}, {}, random_return, points)
 
 
+def cell_curve(cell, rows: list[float]) -> Curve:
+    """A :func:`synthetic` curve with ``cell``'s header and configuration, as it finished."""
+    from gradcem_torchrl.study.cells import cell_header
+
+    curve = synthetic(rows)
+    config = json.loads(json.dumps(cell.summary()))
+    return Curve(cell_header(cell), config, curve.random_return, curve.points)
+
+
 def summaries() -> tuple[PlannerSummary, PlannerSummary]:
     marks = (100.0, 200.0, 300.0)
     cem = summarize({s: synthetic(r) for s, r in CEM_ROWS.items()}, marks)
@@ -237,10 +246,10 @@ def test_a_verdict_on_fewer_seeds_than_the_grid_is_marked_preliminary(tmp_path):
             if planner == "gradcem" and seed == 2:
                 continue  # a cell still to run
             shifted = [value + (20.0 if planner == "gradcem" else 0.0) for value in rows]
-            cell = grid.cell(f"pendulum/{planner}/seed-{seed}")
-            write_curve(synthetic(shifted), CellPaths(cell, tmp_path, tmp_path).curve)
+            cell = grid.cell(f"reacher-easy/{planner}/seed-{seed}")  # 3 evaluations
+            write_curve(cell_curve(cell, shifted), CellPaths(cell, tmp_path, tmp_path).curve)
     table = study_table(load_results(grid, tmp_path))
-    row = next(line for line in table.splitlines() if line.startswith("| pendulum "))
+    row = next(line for line in table.splitlines() if line.startswith("| reacher-easy "))
     assert row.endswith("(preliminary: 2 of 3 seeds) |")
     assert "(n=2)" in row and "(n=3)" in row
 
@@ -248,17 +257,18 @@ def test_a_verdict_on_fewer_seeds_than_the_grid_is_marked_preliminary(tmp_path):
 def test_the_table_reports_cells_not_run_as_not_run(tmp_path):
     grid = GRIDS["paper-state"]
     for seed, rows in CEM_ROWS.items():
-        cell = grid.cell(f"pendulum/cem/seed-{seed}")
-        write_curve(synthetic(rows), CellPaths(cell, tmp_path, tmp_path).curve)
+        cell = grid.cell(f"reacher-easy/cem/seed-{seed}")
+        write_curve(cell_curve(cell, rows), CellPaths(cell, tmp_path, tmp_path).curve)
     results = load_results(grid, tmp_path)
-    assert isinstance(results, StudyResults) and set(results.curves) == {("pendulum", "cem")}
+    assert isinstance(results, StudyResults) and set(results.curves) == {("reacher-easy", "cem")}
     table = study_table(results)
     rows = {line.split(" | ")[0][2:]: line for line in table.splitlines()[2:8]}
     assert list(rows) == list(grid.tasks)
-    assert "2.0 ± 2.0 (n=3)" in rows["pendulum"] and rows["pendulum"].endswith("| not run |")
-    for task in (task for task in grid.tasks if task != "pendulum"):
+    done = rows["reacher-easy"]
+    assert "2.0 ± 2.0 (n=3)" in done and done.endswith("| not run |")
+    for task in (task for task in grid.tasks if task != "reacher-easy"):
         assert rows[task].count("not run") == 5  # 2 finals, 2 AUCs, the verdict
-    assert rows["pendulum"].count("not run") == 3  # Grad+CEM's final and AUC, the verdict
+    assert done.count("not run") == 3  # Grad+CEM's final and AUC, the verdict
     cross = table.split("\n\n")[1]
     assert all("not run" in line for line in cross.splitlines()[2:])
 
@@ -267,3 +277,65 @@ def test_unknown_tasks_are_refused_by_the_command_line(capsys):
     with pytest.raises(SystemExit):
         study_cli.parse_args(["--grid", "debug", "--only-tasks", "pendulum"])
     assert "has no tasks ['pendulum']" in capsys.readouterr().err
+
+
+def test_with_one_job_a_failing_cell_leaves_the_others_running(tmp_path, monkeypatch):
+    from gradcem_torchrl.study import runner
+
+    ran = []
+
+    def fake_run_cell(paths):
+        ran.append(paths.cell.name)
+        if len(ran) == 1:
+            raise RuntimeError("the first cell broke")
+        return "curve", True
+
+    monkeypatch.setattr(runner, "run_cell", fake_run_cell)
+    cells = list(DEBUG.cells())
+    with pytest.raises(runner.CellFailed, match=r"failed: RuntimeError: the first cell broke"):
+        runner.run_cells(cells, tmp_path / "out", tmp_path / "runs", jobs=1)
+    assert ran == [cell.name for cell in cells]
+
+
+def test_an_interrupt_starts_no_further_cell(tmp_path, monkeypatch):
+    import time
+
+    from gradcem_torchrl.study import runner
+
+    started = []
+
+    def fake_child(paths, running):
+        started.append(paths.cell.name)
+        if len(started) == 1:
+            raise KeyboardInterrupt
+        time.sleep(0.3)
+        return "killed"
+
+    monkeypatch.setattr(runner, "_run_child", fake_child)
+    cells = [*DEBUG.cells(), *DEBUG.cells()] * 2  # more cells than the two jobs
+    with pytest.raises(KeyboardInterrupt):
+        runner.run_cells(cells, tmp_path / "out", tmp_path / "runs", jobs=2)
+    assert len(started) <= 3 < len(cells)
+
+
+def test_child_processes_refuse_a_grid_they_cannot_look_up(tmp_path):
+    import dataclasses
+
+    from gradcem_torchrl.study import runner
+
+    changed = dataclasses.replace(DEBUG, seeds=(5,))  # same name, other cells
+    with pytest.raises(ValueError, match="not the registered grid of that name"):
+        runner.run_cells(list(changed.cells()), tmp_path / "out", tmp_path / "runs", jobs=2)
+
+
+def test_aggregation_checks_each_curve_against_its_cell(debug_study, tmp_path):
+    out, _, _ = debug_study
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    curves = sorted(copy.rglob("seed-*.csv"))
+    shutil.copy(curves[0], curves[1])  # one cell's curve under another's name
+    with pytest.raises(ResultFileError, match="the curve of another cell"):
+        load_results(DEBUG, copy)
+    curves[1].write_bytes(b"\xff\xfe not text")
+    with pytest.raises(ResultFileError, match="not a text file"):
+        load_results(DEBUG, copy)

@@ -91,6 +91,10 @@ class ActionRepeatRenderOnce:
         self.repeat = repeat
         self.from_pixels = from_pixels
         self.render_kwargs = {"height": image_size, "width": image_size, "camera_id": camera_id}
+        if from_pixels:  # the offscreen framebuffer (480 × 640 by default) must hold a frame
+            visual = env.physics.model.vis.global_
+            visual.offwidth = max(int(visual.offwidth), image_size)
+            visual.offheight = max(int(visual.offheight), image_size)
         inner = env.action_spec()
         self._low = np.asarray(inner.minimum, dtype=np.float64)
         self._high = np.asarray(inner.maximum, dtype=np.float64)

@@ -164,10 +164,19 @@ def sweep(config: ToyConfig) -> Iterator[tuple[str, int]]:
             yield name, x
 
 
+def check_cells(config: ToyConfig) -> None:
+    """Builds every cell's environment and planner (cheap), so that a value either refuses
+    (:class:`ValueError`) does so before any cell runs."""
+    for name, x in sweep(config):
+        make_planner(replace(config.planner, name=name), make_env(config, x))
+
+
 def run_experiment(
     config: ToyConfig, on_cell: Callable[[CellResult], None] | None = None
 ) -> list[CellResult]:
-    """Runs every cell of the experiment; ``on_cell`` sees each result as it arrives."""
+    """Runs every cell of the experiment (all checked first: :func:`check_cells`);
+    ``on_cell`` sees each result as it arrives."""
+    check_cells(config)
     results = []
     for name, x in sweep(config):
         result = run_cell(config, name, x)

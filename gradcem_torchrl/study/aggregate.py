@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from gradcem_torchrl.study.cells import CellPaths
-from gradcem_torchrl.study.curves import Curve, read_cross, read_curve
+from gradcem_torchrl.study.cells import CellPaths, finished_curve
+from gradcem_torchrl.study.curves import Curve, read_cross
 from gradcem_torchrl.study.grid import StudyGrid
 
 __all__ = [
@@ -133,14 +133,16 @@ class StudyResults:
 
 
 def load_results(grid: StudyGrid, results: Path) -> StudyResults:
-    """Reads every finished cell of ``grid`` under ``results`` (corrupt files raise)."""
+    """Reads every finished cell of ``grid`` under ``results``: a curve file that is corrupt,
+    of another cell or configuration, or short of the budget's evaluations raises
+    (:func:`~gradcem_torchrl.study.cells.finished_curve`)."""
     curves: dict[tuple[str, str], dict[int, Curve]] = {}
     cross: dict[tuple[str, str], dict[int, dict[str, dict[str, Any]]]] = {}
     for cell in grid.cells():
         paths = CellPaths(cell, results, Path("unused"))
         key = (cell.task, cell.planner)
         if paths.curve.exists():
-            curves.setdefault(key, {})[cell.seed] = read_curve(paths.curve)
+            curves.setdefault(key, {})[cell.seed] = finished_curve(paths)
             if paths.cross.exists():
                 cross.setdefault(key, {})[cell.seed] = read_cross(paths.cross)
     return StudyResults(grid, curves, cross)

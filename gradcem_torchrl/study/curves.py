@@ -146,6 +146,15 @@ def write_curve(curve: Curve, path: Path) -> Path:
     return write_atomic(path, _text(curve))
 
 
+def _read_text(path: Path) -> str:
+    """The file's text; a file that is not UTF-8 text is a :class:`ResultFileError`."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as error:
+        reason = f"not a text file ({error.reason} at byte {error.start})"
+        raise ResultFileError(path, reason) from None
+
+
 def read_curve(path: Path) -> Curve:
     """Reads a curve file.
 
@@ -154,7 +163,7 @@ def read_curve(path: Path) -> Curve:
             column line, a row with missing or non-numeric fields, or a row count that
             disagrees with its marker.
     """
-    lines = path.read_text().splitlines()
+    lines = _read_text(path).splitlines()
     if len(lines) < 6 or lines[0] != VERSION:
         raise ResultFileError(path, f"not a curve file (its first line is not {VERSION!r})")
     cell = _json_line(path, lines[1], "# cell: ")
@@ -225,7 +234,7 @@ def read_cross(path: Path) -> dict[str, dict[str, Any]]:
             ``return_mean`` / ``returns``.
     """
     try:
-        document = json.loads(path.read_text())
+        document = json.loads(_read_text(path))
     except json.JSONDecodeError as error:
         raise ResultFileError(path, f"unparsable JSON ({error})") from None
     if not isinstance(document, dict) or document.get("version") != CROSS_VERSION:

@@ -86,23 +86,50 @@ def run_cells(
             pending.append(path)
     if jobs == 1:
         for path in pending:
-            report(path, run_cell(path)[0], "done")
-    else:
-        with ThreadPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(_run_child, path): path for path in pending}
-            for future in as_completed(futures):
-                error = future.result()
-                path = futures[future]
-                if error is None:
-                    report(path, finished_curve(path), "done")
-                else:
-                    report(path, None, f"failed: {error}")
+            try:
+                curve = run_cell(path)[0]
+            except Exception as error:  # the other cells still run; KeyboardInterrupt stops
+                report(path, None, f"failed: {type(error).__name__}: {error}")
+            else:
+                report(path, curve, "done")
+    elif pending:
+        _run_children(pending, jobs, report)
     if failures:
         raise CellFailed("Cells failed:\n" + "\n".join(failures))
     return curves
 
 
-def _run_child(paths: CellPaths) -> str | None:
+def _run_children(pending: list[CellPaths], jobs: int, report) -> None:
+    """Runs the cells in ``jobs`` child processes at once. An interrupt (Ctrl-C) or an
+    error here starts no further cell and stops the running ones before it is raised."""
+    grid = pending[0].cell.grid
+    if GRIDS.get(grid.name) != grid:
+        raise ValueError(
+            f"jobs > 1 runs cells in child processes, which look the grid up by name in "
+            f"GRIDS: {grid.name!r} is not the registered grid of that name. Register it, or "
+            "run with jobs=1."
+        )
+    running: set[subprocess.Popen] = set()
+    pool = ThreadPoolExecutor(max_workers=jobs)
+    try:
+        futures = {pool.submit(_run_child, path, running): path for path in pending}
+        for future in as_completed(futures):
+            error = future.result()
+            path = futures[future]
+            if error is None:
+                report(path, finished_curve(path), "done")
+            else:
+                report(path, None, f"failed: {error}")
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        for child in list(running):
+            child.terminate()
+        raise
+    finally:
+        pool.shutdown(wait=True)
+
+
+def _run_child(paths: CellPaths, running: set[subprocess.Popen]) -> str | None:
     """Runs one cell in a one-thread child process; ``None`` or the tail of its output."""
     log = paths.run_dir.with_name(paths.run_dir.name + ".log")
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -110,10 +137,15 @@ def _run_child(paths: CellPaths) -> str | None:
     command += [paths.cell.name, str(paths.results), str(paths.runs)]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     with open(log, "w") as out:
-        done = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, env=env, check=False)
-    if done.returncode == 0:
+        child = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
+        running.add(child)
+        try:
+            returncode = child.wait()
+        finally:
+            running.discard(child)
+    if returncode == 0:
         return None
-    return f"exit status {done.returncode}, {log}:\n{log.read_text()[-2000:]}"
+    return f"exit status {returncode}, {log}:\n{log.read_text()[-2000:]}"
 
 
 def _child(argv: Sequence[str]) -> None:
