@@ -51,8 +51,9 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             (the two runs' checkpoints, logs and episodes would mix), or a folder that is a
             checkpoint.
         ValueError: ``resume`` with a total of episodes the run has already collected (and
-            no updates or evaluation owed by its last checkpoint), or with episodes left
-            that are not a whole number of collected batches.
+            no updates or evaluation owed by its last checkpoint), with episodes left that
+            are not a whole number of collected batches, of an offline run, or of a run
+            whose checkpoints hold no replay buffer.
     """
     folder = RunFolder(run_dir)
     resume = _check_folder(folder, resume)
