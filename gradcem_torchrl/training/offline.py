@@ -62,15 +62,7 @@ def train_offline(
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     folder.config_file.write_text(config.to_json())
-    sampler = SliceSampler(
-        slice_len=config.replay.sequence_length, traj_key=builders.TRAJ_KEY, strict_length=True
-    )
-    batch = config.replay.batch_sequences * config.replay.sequence_length
-    with warnings.catch_warnings():  # the planner diagnostics only some episodes hold:
-        warnings.simplefilter("ignore", LeftOutEntriesWarning)  # training never reads them
-        buffer = episodes_to_replay_buffer(
-            episodes, folder.buffers, sampler=sampler, batch_size=batch
-        )
+    buffer = _logged_buffer(config, episodes, folder)
     _check_logs_fit(buffer, agent, config, episodes)
     optimizer = builders.build_optimizer(config.optim, agent.model)
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
@@ -92,6 +84,19 @@ def train_offline(
         trainer.update(min(step, updates - trainer.state.updates))
         checkpointer.save(trainer.state, agent.model, optimizer, None)
     return trainer
+
+
+def _logged_buffer(config: TrainConfig, episodes: Path, folder: RunFolder) -> ReplayBuffer:
+    """The episode logs as a trajectory buffer (converted once into ``folder.buffers``)."""
+    sampler = SliceSampler(
+        slice_len=config.replay.sequence_length, traj_key=builders.TRAJ_KEY, strict_length=True
+    )
+    batch = config.replay.batch_sequences * config.replay.sequence_length
+    with warnings.catch_warnings():  # the planner diagnostics only some episodes hold:
+        warnings.simplefilter("ignore", LeftOutEntriesWarning)  # training never reads them
+        return episodes_to_replay_buffer(
+            episodes, folder.buffers, sampler=sampler, batch_size=batch
+        )
 
 
 def _check_logs_fit(buffer: ReplayBuffer, agent: Agent, config: TrainConfig, logs: Path) -> None:
