@@ -112,13 +112,27 @@ def kill_after_checkpoint(monkeypatch, run, *, episodes: int) -> None:
     run_until_killed_after_checkpoint(monkeypatch, lambda: train(DEBUG, run), episodes=episodes)
 
 
-def test_resumed_run_makes_the_same_next_updates(tmp_path, monkeypatch):
+def test_a_resumed_run_is_the_uninterrupted_run(tmp_path, monkeypatch):
+    from gradcem_torchrl.logging import read_episode
+
     reference = train(DEBUG, tmp_path / "uninterrupted")
     kill_after_checkpoint(monkeypatch, tmp_path / "killed", episodes=3)
     resumed = train(DEBUG, tmp_path / "killed", resume=True)
-    # Episode 3's checkpoint owed 3 updates: updates 4-6 of the uninterrupted run.
-    assert resumed.history[:3] == reference.history[3:6]
     assert resumed.state.episodes == 4 and resumed.state.updates == 9
+    # Episode 3's checkpoint owed 3 updates (updates 4-6), then come episode 4 and its
+    # updates 7-9: the same losses, so the same samples of the same collected steps.
+    assert resumed.history == reference.history[3:]
+    # The same episodes (the envs go on through their seeds' episodes) and evaluations
+    # (the second one's env starts its second episode, as the run's own did).
+    logs = [tmp_path / name / "episodes" / name for name in ("uninterrupted", "killed")]
+    for name in ("episode_000003.mcap", "eval_000001.mcap"):
+        first, again = (read_episode(folder / name) for folder in logs)
+        torch.testing.assert_close(again, first, rtol=0, atol=0)
+    first, again = (
+        tmp_path / name / "logs" / "scalars" / "eval" / "return_mean.csv"
+        for name in ("uninterrupted", "killed")
+    )
+    assert _values(again) == _values(first)
 
 
 def test_checkpoint_round_trip_restores_parameters(tmp_path, monkeypatch):

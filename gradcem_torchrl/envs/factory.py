@@ -150,7 +150,11 @@ class EnvConfig:
 
 
 def make_env(
-    config: EnvConfig, device: torch.device | str = "cpu", *, render: bool = False
+    config: EnvConfig,
+    device: torch.device | str = "cpu",
+    *,
+    render: bool = False,
+    first_episode: int = 0,
 ) -> EnvBase:
     """Builds the TorchRL env (batch size ``[]``) described by ``config``.
 
@@ -172,13 +176,26 @@ def make_env(
         device (torch.device, optional): device of the output tensors. Defaults to CPU.
         render (bool): add ``"pixels"`` even when ``config`` observes states (to watch the
             episodes); the observation the agent reads is unchanged. Defaults to ``False``.
+        first_episode (int): the episode of the seed's sequence the first reset starts: the
+            env is reset ``first_episode`` times before it is returned, so that an env
+            built to continue a run (a resume) starts where the run's own env would have.
+            Defaults to 0.
 
     Examples:
         >>> env = make_env(EnvConfig("cartpole-swingup", from_pixels=False, max_episode_steps=3))
         >>> td = env.rollout(10)
         >>> td["observation"].shape, td["next", "reward"].dtype, td["next", "truncated"][-1]
         (torch.Size([3, 5]), torch.float32, tensor([True]))
+
+        The third episode of a seed, whether the env made two before or was built to skip them:
+
+        >>> cfg = EnvConfig("cartpole-swingup", from_pixels=False, seed=3)
+        >>> env = make_env(cfg)
+        >>> starts = [env.reset()["observation"] for _ in range(3)]
+        >>> torch.equal(make_env(cfg, first_episode=2).reset()["observation"], starts[2])
+        True
     """
+    _check_int("first_episode", first_episode, 0)
     cfg = config.resolved()
     if cfg.backend == "dmc":
         from gradcem_torchrl.envs.dmc import make_dmc_env
@@ -205,6 +222,8 @@ def make_env(
             seed=cfg.seed,
             device=device,
         )
+    for _ in range(first_episode):  # the base env: nothing downstream sees these resets
+        base.reset()
     transforms = Compose(
         StepCounter(max_steps=cfg.max_episode_steps, step_count_key=STEP_COUNT_KEY),
         InitTracker(init_key=IS_INIT_KEY),

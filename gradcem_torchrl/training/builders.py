@@ -78,13 +78,16 @@ def build_env(
     recorder: CollectorRecorder | None = None,
     render: bool = False,
     envs: int = 1,
+    first_episode: int = 0,
 ) -> TransformedEnv:
     """The real environment, with the policy's belief carried from step to step, and every
     step written to ``recorder``'s episode files as it is made (when given). ``render``
     adds camera frames to a state-based env (for the episode logs); ``envs`` > 1 steps that
     many (seeded ``seed``, ``seed + 1``, ...) together in a batched env, planned for in one
-    call."""
-    env = batched_env(config, seed, render, envs)
+    call. Each env's first reset starts episode ``first_episode`` of its seed's sequence
+    (:func:`~gradcem_torchrl.envs.make_env`): a resumed run's envs go on where its own left
+    off."""
+    env = batched_env(config, seed, render, envs, first_episode)
     if not isinstance(env, TransformedEnv):
         env = TransformedEnv(env)
     env.append_transform(policy.make_tensordict_primer())
@@ -93,12 +96,22 @@ def build_env(
     return env
 
 
-def batched_env(config: EnvConfig, seed: int, render: bool, envs: int) -> EnvBase:
-    """One env, or a :class:`~torchrl.envs.SerialEnv` of ``envs`` differently seeded ones."""
+def batched_env(
+    config: EnvConfig, seed: int, render: bool, envs: int, first_episode: int = 0
+) -> EnvBase:
+    """One env, or a :class:`~torchrl.envs.SerialEnv` of ``envs`` differently seeded ones,
+    each starting at episode ``first_episode`` of its seed's sequence."""
     if envs == 1:
-        return make_env(dataclasses.replace(config, seed=seed), render=render)
+        return make_env(
+            dataclasses.replace(config, seed=seed), render=render, first_episode=first_episode
+        )
     makers = [
-        functools.partial(make_env, dataclasses.replace(config, seed=seed + i), render=render)
+        functools.partial(
+            make_env,
+            dataclasses.replace(config, seed=seed + i),
+            render=render,
+            first_episode=first_episode,
+        )
         for i in range(envs)
     ]
     return SerialEnv(envs, makers)

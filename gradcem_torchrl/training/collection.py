@@ -117,7 +117,9 @@ class WorkerEnvs:
         envs (int): environments stepped together.
         record (RecorderConfig): the episode logs (``enabled=False``: none).
         run (RunInfo): the run's metadata for the episode files.
-        start_index (int): the index of the worker's first episode file.
+        start_index (int): the index of the worker's first episode file: the episodes the
+            worker has made, ``envs`` at a time (each env starts at episode
+            ``start_index // envs`` of its seed's sequence).
         render (bool): add camera frames to state observations (for the logs).
     """
 
@@ -132,7 +134,8 @@ class WorkerEnvs:
     render: bool = False
 
     def __call__(self) -> TransformedEnv:
-        env = TransformedEnv(batched_env(self.env, self.seed, self.render, self.envs))
+        first = self.start_index // self.envs
+        env = TransformedEnv(batched_env(self.env, self.seed, self.render, self.envs, first))
         env.append_transform(self.primer.clone())
         env.append_transform(WorkerStamp(self.worker))
         if self.record.enabled:
@@ -152,12 +155,14 @@ def env_makers(
     run: RunInfo,
     recorder: CollectorRecorder | None = None,
     start_indices: dict[str, int] | None = None,
+    episodes: int = 0,
     render: bool = False,
 ) -> list[Callable[[], EnvBase]]:
     """What :func:`build_collector` collects from: for ``single``, one maker of the learner's
-    env (``config.collect.envs_per_worker`` envs, recording through ``recorder``); else one
-    :class:`WorkerEnvs` recipe per worker, seeded ``seed + worker * WORKER_SEED_STRIDE``,
-    each continuing its episode files at ``start_indices[str(worker)]`` (default 0)."""
+    env (``config.collect.envs_per_worker`` envs, recording through ``recorder``), going on
+    after the ``episodes`` it has made; else one :class:`WorkerEnvs` recipe per worker,
+    seeded ``seed + worker * WORKER_SEED_STRIDE``, each continuing its episodes and files
+    at ``start_indices[str(worker)]`` (default 0)."""
     collect = config.collect
     if collect.collector == "single":
         env = build_env(
@@ -167,6 +172,7 @@ def env_makers(
             recorder=recorder,
             render=render,
             envs=collect.envs_per_worker,
+            first_episode=episodes // collect.envs_per_worker,
         )
         return [lambda: env]
     primer = policy.make_tensordict_primer()

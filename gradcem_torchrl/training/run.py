@@ -34,7 +34,11 @@ from gradcem_torchrl.training.loop import Trainer
 from gradcem_torchrl.training.rewind import rewind_logs, rewind_run_episodes
 from gradcem_torchrl.world_model import PlaNetLoss
 
-__all__ = ["train"]
+__all__ = ["EVAL_SEED_OFFSET", "train"]
+
+EVAL_SEED_OFFSET = 10_000
+"""The evaluation env is seeded ``config.seed + EVAL_SEED_OFFSET`` (the collection env
+``config.seed``); both go on through their seeds' episode sequences across resumes."""
 
 
 def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Trainer:
@@ -80,7 +84,12 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         )
         render = config.record.enabled and config.record.render_frames
         eval_env = builders.build_env(
-            config.env, agent.policy, seed=config.seed + 10_000, recorder=evaluations, render=render
+            config.env,
+            agent.policy,
+            seed=config.seed + EVAL_SEED_OFFSET,
+            recorder=evaluations,
+            render=render,
+            first_episode=starts[1],
         )
         collector = _collector(
             dataclasses.replace(config, record=record), agent, state, episodes, info
@@ -180,10 +189,11 @@ def _collector(
     envs = env_makers(
         config,
         agent.policy,
-        seed=config.seed + state.episodes,
+        seed=config.seed,
         run=info,
         recorder=recorder,
         start_indices=state.worker_episodes,
+        episodes=state.episodes,
         render=config.record.enabled and config.record.render_frames,
     )
     plan = CollectionPlan(
