@@ -622,6 +622,20 @@ def test_a_kill_between_checkpoints_leaves_no_duplicate_and_no_skipped_work(tmp_
     reference_rows = _csv_rows(tmp_path / "uninterrupted")
     assert _csv_rows(run) == reference_rows  # the same rows at the same steps, none twice
     assert list((run / "logs").rglob("*.csv.after-checkpoint"))  # the cut rows, kept
+    # TensorBoard shows what the CSVs hold: the killed session's events are set aside.
+    assert _tensorboard_steps(run) == _tensorboard_steps(tmp_path / "uninterrupted")
+    assert list((run / "tensorboard.after-checkpoint").glob("events.out.tfevents.*"))
+
+
+def _tensorboard_steps(run) -> dict[str, list[int]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run / "tensorboard"))
+    events.Reload()
+    return {
+        tag: [event.step for event in events.Scalars(tag)]
+        for tag in sorted(events.Tags()["scalars"])
+    }
 
 
 def test_an_evaluation_due_after_a_checkpoint_runs_after_a_kill_there(tmp_path, monkeypatch):

@@ -190,7 +190,7 @@ def build_loggers(config: LogConfig, run_dir: Path) -> list[Logger]:
     loggers: list[Logger] = [CSVLogger(RunFolder.LOGS, log_dir=str(run_dir))]
     if config.tensorboard:
         try:
-            loggers.append(TensorboardLogger("tensorboard", log_dir=str(run_dir)))
+            loggers.append(TensorboardLogger(RunFolder.TENSORBOARD, log_dir=str(run_dir)))
         except ImportError as error:
             raise ImportError(
                 "log.tensorboard=True needs the 'tensorboard' package: pip install tensorboard"

@@ -24,6 +24,8 @@ class RunFolder:
 
     LOGS = "logs"
     """The CSV scalar logs' folder name (TorchRL's ``CSVLogger`` experiment name)."""
+    TENSORBOARD = "tensorboard"
+    """The TensorBoard event files' folder name (TorchRL's ``TensorboardLogger``'s)."""
 
     @property
     def checkpoints(self) -> Path:
@@ -34,6 +36,16 @@ class RunFolder:
     def logs(self) -> Path:
         """CSV scalars (``logs/scalars/...``)."""
         return self.root / self.LOGS
+
+    @property
+    def scalar_logs(self) -> Path:
+        """The CSV files, one per scalar: ``train/loss`` in ``train/loss.csv``."""
+        return self.logs / "scalars"
+
+    @property
+    def tensorboard(self) -> Path:
+        """TensorBoard event files (``log.tensorboard``)."""
+        return self.root / self.TENSORBOARD
 
     @property
     def buffers(self) -> Path:
@@ -53,7 +65,7 @@ class RunFolder:
     def scalars(self, name: str) -> list[tuple[int, float]]:
         """``(env step, value)`` rows of the CSV log ``name`` (e.g. ``eval/return_mean``),
         empty when the run never logged it."""
-        path = self.logs / "scalars" / f"{name}.csv"
+        path = self.scalar_logs / f"{name}.csv"
         if not path.exists():
             return []
         rows = []

@@ -16,7 +16,7 @@ from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
-from gradcem_torchrl.training.rewind import rewind_logs
+from gradcem_torchrl.training.rewind import rewind_scalars
 from gradcem_torchrl.world_model import PlaNetLoss
 
 __all__ = ["train_offline"]
@@ -66,7 +66,7 @@ def train_offline(
     _check_logs_fit(buffer, agent, config, episodes)
     optimizer = builders.build_optimizer(config.optim, agent.model)
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
-    rewind_logs(folder.logs, state.log_sizes)  # the rows a killed run logged after it
+    rewind_scalars(folder, state.log_sizes)  # the rows a killed run logged after it
     trainer = Trainer(
         collector=[],
         buffer=buffer,

@@ -2,8 +2,10 @@
 
 A run killed some time after its last checkpoint has written episode files, evaluation
 files and log rows that the resumed run will write again. Nothing is deleted: episode
-files are renamed ``<name>.after-checkpoint`` (no longer listed as episodes) and the cut
-tail of each log file is appended to ``<name>.after-checkpoint``.
+files are renamed ``<name>.after-checkpoint`` (no longer listed as episodes), the cut
+tail of each log file is appended to ``<name>.after-checkpoint``, and TensorBoard's event
+files go to the folder ``tensorboard.after-checkpoint``, replaced by one holding the rows
+the CSV logs kept.
 """
 
 from __future__ import annotations
@@ -14,12 +16,16 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from gradcem_torchrl.training.layout import RunFolder
+
 __all__ = [
     "AFTER_CHECKPOINT",
     "Rewound",
     "rewind_episode_files",
     "rewind_logs",
     "rewind_run_episodes",
+    "rewind_scalars",
+    "rewind_tensorboard",
 ]
 
 AFTER_CHECKPOINT = ".after-checkpoint"
@@ -116,3 +122,50 @@ def rewind_logs(folder: Path, sizes: dict[str, int]) -> Rewound:
             stream.truncate(size)
         cut.append(path)
     return Rewound(tuple(cut))
+
+
+def rewind_tensorboard(folder: Path, scalars: Path) -> Rewound:
+    """Gives TensorBoard the rows of the CSV logs under ``scalars`` (cut by
+    :func:`rewind_logs`) and nothing else.
+
+    TensorBoard keeps every event an earlier session wrote, so after a resume the steps
+    logged between the checkpoint and the kill would show twice. The event files in
+    ``folder`` are moved to ``<folder>.after-checkpoint/`` and one new event file is
+    written with every CSV row, at its step (``train/loss.csv`` → ``train/loss``); the
+    resumed session's logger adds its own file after it. A ``folder`` without event files
+    is left alone.
+
+    Returns:
+        the event files moved aside.
+    """
+    events = sorted(folder.glob("*tfevents*")) if folder.is_dir() else []
+    if not events:
+        return Rewound(())
+    aside = folder.with_name(folder.name + AFTER_CHECKPOINT)
+    aside.mkdir(exist_ok=True)
+    moved = []
+    for path in events:
+        target = aside / path.name
+        os.replace(path, target)
+        moved.append(target)
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(log_dir=str(folder))
+    try:
+        for path in sorted(scalars.rglob("*.csv")) if scalars.is_dir() else []:
+            name = path.relative_to(scalars).with_suffix("").as_posix()
+            for line in path.read_text().splitlines():
+                if line.strip():
+                    step, value = line.split(",")
+                    writer.add_scalar(name, float(value), int(float(step)))
+    finally:
+        writer.close()
+    return Rewound(tuple(moved))
+
+
+def rewind_scalars(run: RunFolder, sizes: dict[str, int]) -> Rewound:
+    """The run's CSV logs cut back to ``sizes`` (:func:`rewind_logs`) and its TensorBoard
+    events rebuilt from what they kept (:func:`rewind_tensorboard`); returns the cut files."""
+    cut = rewind_logs(run.logs, sizes)
+    rewind_tensorboard(run.tensorboard, run.scalar_logs)
+    return cut

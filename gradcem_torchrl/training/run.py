@@ -31,7 +31,7 @@ from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
-from gradcem_torchrl.training.rewind import rewind_logs, rewind_run_episodes
+from gradcem_torchrl.training.rewind import rewind_run_episodes, rewind_scalars
 from gradcem_torchrl.world_model import PlaNetLoss
 
 __all__ = ["EVAL_SEED_OFFSET", "train"]
@@ -225,7 +225,7 @@ def _rewind(run_dir: Path, record: RecorderConfig, state: TrainState, config: Tr
     keep = {"episode": first_episode, "eval": first_eval}
     keep.update({worker_prefix(int(w)): n for w, n in state.worker_episodes.items()})
     rewind_run_episodes(Path(record.folder), keep)
-    rewind_logs(RunFolder(run_dir).logs, state.log_sizes)
+    rewind_scalars(RunFolder(run_dir), state.log_sizes)
 
 
 def _run_info(config: TrainConfig, run_dir: Path) -> RunInfo:
