@@ -24,6 +24,7 @@ from tqdm import tqdm
 from gradcem_torchrl.logging import (
     EpisodeLogError,
     LeftOutEntriesWarning,
+    SkippedEpisodesWarning,
     TruncatedEpisodeWarning,
     convert_to_buffer,
     format_summary,
@@ -53,15 +54,17 @@ def cmd_summary(args: argparse.Namespace) -> None:
 def cmd_convert(args: argparse.Namespace) -> None:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", LeftOutEntriesWarning)
+        warnings.simplefilter("always", SkippedEpisodesWarning)
         out = convert_to_buffer(
             args.path,
             args.out,
             include_partial=args.include_partial,
             overwrite=args.overwrite,
             progress=True,
+            skip_damaged=args.skip_damaged,
         )
     for warning in caught:
-        if issubclass(warning.category, LeftOutEntriesWarning):
+        if issubclass(warning.category, LeftOutEntriesWarning | SkippedEpisodesWarning):
             print(f"note: {warning.message}")
         else:  # not ours to handle: shown as it would have been
             warnings.showwarning(
@@ -135,6 +138,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, required=True, help="buffer folder")
     p.add_argument("--include-partial", action="store_true", help="also .mcap.part files")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument(
+        "--skip-damaged",
+        action="store_true",
+        help="convert the readable episodes, leaving out damaged or invalid files",
+    )
     p.set_defaults(func=cmd_convert)
     p = sub.add_parser("view", help="frame strip (.png) or animation (.gif) of the pixels")
     p.add_argument("path", type=Path)

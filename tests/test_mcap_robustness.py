@@ -395,3 +395,54 @@ def test_viewing_an_episode_without_steps_names_the_file(tmp_path, capsys):
     )
     assert replay.main(["view", str(good), "--out", str(tmp_path / "v.png"), "--key", "x"]) == 1
     assert capsys.readouterr().err.startswith(f"error: {good}: no frames under 'x'")
+
+
+def _folder_with_bad_files(folder: Path) -> tuple[list[TensorDict], list[Path]]:
+    """Three good episodes, an empty one (opened and closed without a step), a damaged
+    copy of a good one (a byte of its data changed) and a file that is not MCAP."""
+    good = [make_steps(length, seed=i) for i, length in enumerate(LENGTHS[:3])]
+    paths = [write_episode(folder / f"episode_{i:06d}.mcap", s) for i, s in enumerate(good)]
+    with EpisodeWriter(folder / "episode_000003.mcap", run=RUN):
+        pass
+    raw = bytearray(paths[1].read_bytes())
+    raw[len(raw) // 3] ^= 0xFF
+    damaged = folder / "episode_000004.mcap"
+    damaged.write_bytes(bytes(raw))
+    invalid = folder / "episode_000005.mcap"
+    invalid.write_bytes(b"not an episode")
+    return good, [damaged, invalid]
+
+
+def test_a_conversion_names_every_unreadable_file_or_skips_them_when_asked(tmp_path, capsys):
+    from pipelines import replay
+
+    good, bad = _folder_with_bad_files(tmp_path / "logs")
+    out = tmp_path / "buffer"
+    with pytest.raises(EpisodeFormatError) as error:
+        convert_to_buffer(tmp_path / "logs", out)
+    assert "2 of its 6 episode files cannot be read" in str(error.value)
+    assert all(str(path) in str(error.value) for path in bad)
+    assert not (out / "episodes.json").exists()
+    assert replay.main(["convert", str(tmp_path / "logs"), "--out", str(out)]) == 1
+    assert "--skip-damaged" in capsys.readouterr().err
+    assert (
+        replay.main(["convert", str(tmp_path / "logs"), "--out", str(out), "--skip-damaged"]) == 0
+    )
+    assert "note: left out 2 of its 6 episode files" in capsys.readouterr().out
+    manifest = json.loads((out / "episodes.json").read_text())
+    assert [Path(s["file"]) for s in manifest["skipped"]] == bad
+    assert len(manifest["sources"]) == 6 and len(manifest["episodes"]) == 3
+    stored = load_replay_buffer(out)[:]
+    assert len(stored) == sum(len(steps) for steps in good)
+    for index, steps in enumerate(good):
+        rows = stored[stored["collector", "traj_ids"] == index]
+        assert_bit_equal(rows.select(*steps.keys(True, True)), steps)
+
+
+def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):
+    good, bad = _folder_with_bad_files(tmp_path / "logs")
+    for path in bad:
+        path.unlink()
+    first = episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "buffer")
+    again = episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "buffer")  # no refusal
+    assert len(first) == len(again) == sum(len(steps) for steps in good)

@@ -30,6 +30,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "EpisodeFormatError": "gradcem_torchrl.logging.errors",
         "EpisodeLogError": "gradcem_torchrl.logging.errors",
         "LeftOutEntriesWarning": "gradcem_torchrl.logging.errors",
+        "SkippedEpisodesWarning": "gradcem_torchrl.logging.errors",
         "NotAnMcapFileError": "gradcem_torchrl.logging.errors",
         "TruncatedEpisodeWarning": "gradcem_torchrl.logging.errors",
         "TruncatedLogError": "gradcem_torchrl.logging.errors",

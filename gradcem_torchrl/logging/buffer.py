@@ -16,7 +16,7 @@ import json
 import shutil
 import warnings
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -24,11 +24,16 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
+from tqdm import tqdm
 
-from gradcem_torchrl.logging.errors import EpisodeFormatError, LeftOutEntriesWarning
-from gradcem_torchrl.logging.folder import iter_episode_logs, list_episode_files
+from gradcem_torchrl.logging.errors import (
+    EpisodeFormatError,
+    LeftOutEntriesWarning,
+    SkippedEpisodesWarning,
+)
+from gradcem_torchrl.logging.folder import list_episode_files
 from gradcem_torchrl.logging.layout import as_tuple
-from gradcem_torchrl.logging.reader import Entry, EpisodeLog, Key, data_entries
+from gradcem_torchrl.logging.reader import Entry, EpisodeLog, Key, data_entries, read_episode_log
 from gradcem_torchrl.logging.summary import EpisodeSummary, summarize
 
 __all__ = ["MANIFEST", "convert_to_buffer", "episodes_to_replay_buffer", "load_replay_buffer"]
@@ -45,6 +50,7 @@ def convert_to_buffer(
     include_partial: bool = False,
     overwrite: bool = False,
     progress: bool = False,
+    skip_damaged: bool = False,
 ) -> Path:
     """Decodes every episode of ``path`` into a memory-mapped storage folder ``out``.
 
@@ -53,8 +59,11 @@ def convert_to_buffer(
     The buffer holds the entries every episode (with steps) holds; the others are left out
     with a :class:`LeftOutEntriesWarning`. ``out/episodes.json`` lists the episodes (file,
     first row, steps, return), the entries kept (``"entries"``) and those left out
-    (``"left_out"``: each with the number of episodes that hold it); it is written last, so
-    a folder without it is an interrupted conversion.
+    (``"left_out"``: each with the number of episodes that hold it), every source file
+    (``"sources"``) and those skipped (``"skipped"``); it is written last, so a folder
+    without it is an interrupted conversion. Every file is read and CRC-checked before
+    anything is written: damaged or invalid files are all named in one error, or, with
+    ``skip_damaged``, left out with a :class:`SkippedEpisodesWarning`.
 
     Args:
         path (str or Path): an episode file or folder.
@@ -63,13 +72,16 @@ def convert_to_buffer(
         include_partial (bool): also convert ``.mcap.part`` files.
         overwrite (bool): replace an existing conversion in ``out``.
         progress (bool): show a progress bar.
+        skip_damaged (bool): convert the readable episodes of a folder that also holds
+            damaged or invalid files (else an error names them all).
 
     Returns:
         ``out``.
 
     Raises:
         EpisodeFormatError: an entry every episode holds has another shape or dtype in one
-            of them (named, with the entry).
+            of them (named, with the entry); or files that cannot be read (all named), without
+            ``skip_damaged``.
 
     Examples:
         >>> import tempfile, torch
@@ -91,12 +103,21 @@ def convert_to_buffer(
     files = list_episode_files(path, include_partial=include_partial)
     if not files:
         raise FileNotFoundError(f"{path}: no episode files")
-    summaries = summarize(path, include_partial=include_partial)
+    # A full, CRC-checked read of every file first: a damaged one is found before anything
+    # is written (the summary section alone would not show a changed byte of the data).
+    summaries = summarize(path, include_partial=include_partial, check=True, progress=progress)
+    skipped = [(s.path, s.status, s.error) for s in summaries if s.status in UNREADABLE]
+    if skipped:
+        note = _unreadable_note(skipped, len(files), skipping=skip_damaged)
+        if not skip_damaged:
+            raise EpisodeFormatError(Path(path), note)
+        warnings.warn(note, SkippedEpisodesWarning, 2)
+    summaries = [s for s in summaries if s.status not in UNREADABLE]
     total = sum(s.steps for s in summaries)
     stored, left_out = _common_entries(summaries)
     storage = LazyMemmapStorage(max(total, 1), scratch_dir=out / "storage")
-    logs = iter_episode_logs(path, include_partial=include_partial, progress=progress)
     buffer = TensorDictReplayBuffer(storage=storage)
+    logs = _read_logs([s.path for s in summaries], progress)
     episodes = _extend(buffer, logs, stored, traj_key=traj_key, total=total)
     steps = sum(e["steps"] for e in episodes)
     if not steps:
@@ -112,9 +133,36 @@ def convert_to_buffer(
         "traj_key": list(as_tuple(traj_key)),
         **_entries_manifest(stored, left_out),
         "episodes": episodes,
+        "sources": [str(file) for file in files],
+        "skipped": [{"file": str(f), "status": status, "error": e} for f, status, e in skipped],
     }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
     return out
+
+
+UNREADABLE = ("damaged", "invalid")
+"""The summary statuses of files a conversion cannot read (:class:`EpisodeSummary`)."""
+
+
+Skipped = list[tuple[Path, str, str]]
+"""Files a conversion could not read: (file, summary status, error)."""
+
+
+def _unreadable_note(bad: Skipped, files: int, *, skipping: bool) -> str:
+    named = "; ".join(f"{error} ({status})" for _, status, error in bad)
+    if skipping:
+        return f"left out {len(bad)} of its {files} episode files, which cannot be read: {named}"
+    return (
+        f"{len(bad)} of its {files} episode files cannot be read: {named}. Repair them "
+        "(python -m pipelines.replay recover FILE), move them away, or convert without them "
+        "(convert_to_buffer(..., skip_damaged=True); python -m pipelines.replay convert PATH "
+        "--out BUFFER --skip-damaged, where offline training finds BUFFER = RUN/buffer)"
+    )
+
+
+def _read_logs(files: list[Path], progress: bool) -> Iterator[EpisodeLog]:
+    for file in tqdm(files, desc="episodes", unit="file", disable=not progress):
+        yield read_episode_log(file)
 
 
 def _entries_manifest(stored: dict[Key, Entry], left_out: dict[Key, int]) -> dict[str, list]:
@@ -308,7 +356,9 @@ def episodes_to_replay_buffer(
 def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
     """Refuses to reuse a conversion of other episode files than those under ``path``."""
     manifest = json.loads((buffer_dir / MANIFEST).read_text())
-    converted = {Path(episode["file"]).resolve() for episode in manifest["episodes"]}
+    # Conversions before "sources" was written list only the episodes with steps.
+    sources = manifest.get("sources", [episode["file"] for episode in manifest["episodes"]])
+    converted = {Path(file).resolve() for file in sources}
     listed = {Path(file).resolve() for file in list_episode_files(path)}
     if converted != listed:
         raise ValueError(

@@ -77,3 +77,7 @@ class TruncatedEpisodeWarning(UserWarning):
 class LeftOutEntriesWarning(UserWarning):
     """Warned when converting episodes into a replay buffer leaves out the entries that only
     some of them hold (e.g. the planner diagnostics, which the random seed episodes lack)."""
+
+
+class SkippedEpisodesWarning(UserWarning):
+    """Warned when a conversion skips episode files it cannot read (``skip_damaged``)."""
