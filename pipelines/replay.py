@@ -22,6 +22,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from gradcem_torchrl.logging import (
+    EpisodeInUseError,
     EpisodeLogError,
     LeftOutEntriesWarning,
     SkippedEpisodesWarning,
@@ -110,6 +111,9 @@ def cmd_recover(args: argparse.Namespace) -> None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", TruncatedEpisodeWarning)
                 report = recover_episode(file, args.out, overwrite=args.overwrite)
+        except EpisodeInUseError as err:  # a live run's episode: not damaged, not touched
+            print(f"{file}: skipped: {err}", file=sys.stderr)
+            continue
         except (EpisodeLogError, FileExistsError) as err:  # the other files still get theirs
             failed.append(file)
             print(f"{file}: not recovered: {err}", file=sys.stderr)

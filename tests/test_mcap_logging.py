@@ -492,6 +492,33 @@ def test_recover_a_folder_twice_and_past_a_bad_file(episode_file, tmp_path, caps
     assert summary.status == "recovered" and 0 < summary.steps < 23
 
 
+def test_recover_leaves_the_file_a_live_writer_has_open(episode_file, tmp_path, capsys):
+    from gradcem_torchrl.logging import EpisodeInUseError
+    from pipelines import replay
+
+    path, _ = episode_file
+    folder = tmp_path / "live"
+    crashed = folder / "episode_000000.mcap.part"
+    folder.mkdir()
+    crashed.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
+    writer = EpisodeWriter(
+        folder / "episode_000001.mcap", run=RUN, config=RecorderConfig(flush_every=5)
+    )
+    for step in make_steps(12).unbind(0):
+        writer.write(step)  # two chunks flushed: a file a live run is writing
+    live = writer.part_path
+    before = live.read_bytes()
+    with pytest.raises(EpisodeInUseError, match="is being written"):
+        recover_episode(live)
+    assert replay.main(["recover", str(folder)]) == 0
+    err = capsys.readouterr().err
+    assert f"{live}: skipped: " in err and "not recovered" not in err
+    assert live.read_bytes() == before and not (folder / "episode_000001.mcap").exists()
+    assert (folder / "episode_000000.mcap").exists()  # the crashed one was recovered
+    assert writer.close() == folder / "episode_000001.mcap"  # the live run goes on
+    assert read_episode(folder / "episode_000001.mcap").batch_size == (12,)
+
+
 def test_bench_script_runs_in_a_tiny_configuration(tmp_path, capsys):
     from pipelines import bench_mcap
 

@@ -28,6 +28,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "package_versions": "gradcem_torchrl.logging.config",
         "CorruptLogError": "gradcem_torchrl.logging.errors",
         "EpisodeFormatError": "gradcem_torchrl.logging.errors",
+        "EpisodeInUseError": "gradcem_torchrl.logging.errors",
         "EpisodeLogError": "gradcem_torchrl.logging.errors",
         "LeftOutEntriesWarning": "gradcem_torchrl.logging.errors",
         "SkippedEpisodesWarning": "gradcem_torchrl.logging.errors",

@@ -66,6 +66,11 @@ class TruncatedLogError(EpisodeLogError):
     """The file has no footer (its writer crashed) and the reader was asked to be strict."""
 
 
+class EpisodeInUseError(EpisodeLogError):
+    """The file is still being written (its writer holds it open): recovering it now would
+    take it from under a live run."""
+
+
 class EpisodeFormatError(EpisodeLogError):
     """The file is valid MCAP but not an episode log of this package (or an inconsistent one)."""
 

@@ -10,7 +10,9 @@ from mcap.writer import Writer
 
 from gradcem_torchrl import __version__
 from gradcem_torchrl.logging.config import RecorderConfig, json_float, to_json
+from gradcem_torchrl.logging.errors import EpisodeInUseError
 from gradcem_torchrl.logging.layout import OBSERVATION, as_tuple
+from gradcem_torchrl.logging.lock import is_being_written
 from gradcem_torchrl.logging.reader import log_from_scan
 from gradcem_torchrl.logging.scan import ScanResult, scan_file
 from gradcem_torchrl.logging.writer import PART_SUFFIX
@@ -78,6 +80,11 @@ def recover_episode(
         retire_source (bool): rename the source to ``<name>.orig`` once the recovered file
             is in place; ``False`` leaves it as it is.
 
+    Raises:
+        EpisodeInUseError: an :class:`~gradcem_torchrl.logging.EpisodeWriter` (of this or
+            another process) still has ``source`` open: a live run's episode in progress.
+        FileExistsError: ``out`` exists and ``overwrite`` is false.
+
     Examples:
         >>> import tempfile, torch
         >>> from tensordict import TensorDict
@@ -101,6 +108,12 @@ def recover_episode(
         raise ValueError(f"{source}: the recovered file must not replace its source")
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists (pass overwrite=True to replace it)")
+    if source.exists() and is_being_written(source):
+        raise EpisodeInUseError(
+            source,
+            "is being written (its writer, maybe a live run, holds it open): recover it "
+            "once that run has stopped",
+        )
     scan = scan_file(source, on_corrupt="stop")
     log, dropped = log_from_scan(scan)
     end = _recovered_end(log, scan, dropped, source)

@@ -17,6 +17,7 @@ from gradcem_torchrl import __version__
 from gradcem_torchrl.logging.config import RecorderConfig, RunInfo, json_float, to_json
 from gradcem_torchrl.logging.dtypes import as_float64
 from gradcem_torchrl.logging.layout import OBSERVATION, StepLayout, Stream, as_tuple, take
+from gradcem_torchrl.logging.lock import hold_write_lock
 from gradcem_torchrl.logging.schemas import ENCODING, schema_data
 from gradcem_torchrl.logging.step_buffer import StepBuffer, check_arrays, equal_arrays
 
@@ -144,6 +145,7 @@ class EpisodeWriter(CloseOrAbort):
         self._wall = time.perf_counter()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.part_path, "xb")  # noqa: SIM115 (closed by close/abort)
+        hold_write_lock(self._file)  # recover refuses the file while this writer has it
         self._writer = Writer(
             self._file,
             chunk_size=_CHUNK_LIMIT,
