@@ -112,16 +112,19 @@ def kill_after_checkpoint(monkeypatch, run, *, episodes: int) -> None:
     run_until_killed_after_checkpoint(monkeypatch, lambda: train(DEBUG, run), episodes=episodes)
 
 
-def test_a_resumed_run_is_the_uninterrupted_run(tmp_path, monkeypatch):
+@pytest.mark.parametrize("killed_at", [1, 3], ids=["seed_episodes", "planned_episodes"])
+def test_a_resumed_run_is_the_uninterrupted_run(tmp_path, monkeypatch, killed_at):
     from gradcem_torchrl.logging import read_episode
 
     reference = train(DEBUG, tmp_path / "uninterrupted")
-    kill_after_checkpoint(monkeypatch, tmp_path / "killed", episodes=3)
+    kill_after_checkpoint(monkeypatch, tmp_path / "killed", episodes=killed_at)
     resumed = train(DEBUG, tmp_path / "killed", resume=True)
     assert resumed.state.episodes == 4 and resumed.state.updates == 9
-    # Episode 3's checkpoint owed 3 updates (updates 4-6), then come episode 4 and its
-    # updates 7-9: the same losses, so the same samples of the same collected steps.
-    assert resumed.history == reference.history[3:]
+    # After episode 3's checkpoint: its 3 owed updates (4-6), then episode 4 and updates
+    # 7-9; after episode 1's (a seed episode, no updates), episodes 2-4 and all 9 updates.
+    # The same losses, so the same samples of the same collected steps.
+    done = 3 * max(killed_at - DEBUG.collect.seed_episodes, 0)
+    assert resumed.history == reference.history[done:]
     # The same episodes (the envs go on through their seeds' episodes) and evaluations
     # (the second one's env starts its second episode, as the run's own did).
     logs = [tmp_path / name / "episodes" / name for name in ("uninterrupted", "killed")]
