@@ -251,11 +251,19 @@ def test_grad_top_keeps_per_candidate_optimiser_state():
         (dict(grad_top=0), "grad_top must be between 1"),
         (dict(grad_top=21), "grad_top must be between 1"),
         (dict(act_on="mean"), "Unknown act_on 'mean'"),
+        (dict(init_std=float("nan")), "init_std must be a finite number, got nan"),
+        (dict(lr=float("nan")), "lr must be a finite number, got nan"),
+        (dict(min_std=float("inf")), "min_std must be a finite number, got inf"),
+        (dict(max_grad_norm=float("nan")), "max_grad_norm must be a finite number"),
+        (dict(grad_steps=1.5), "grad_steps must be an integer, got 1.5"),
+        (dict(grad_top=True), "grad_top must be an integer, got True"),
     ],
 )
 def test_bad_new_search_options_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
         SearchConfig(20, 4, 3, **kwargs)
+    with pytest.raises(ValueError, match=r"num_candidates must be an integer, got 20\.0"):
+        SearchConfig(20.0, 4, 3)
 
 
 def redrawn_first_steps(reset_redrawn: bool) -> torch.Tensor:
@@ -321,6 +329,10 @@ def test_cli_rejects_bad_values_with_the_flag_name(capsys):
     with pytest.raises(SystemExit):
         parse(["--lr", "fast"])
     assert "--lr: invalid float value: 'fast'" in capsys.readouterr().err
+    for flag, value in (("--lr", "nan"), ("--init-std", "inf"), ("--max-grad-norm", "inf")):
+        with pytest.raises(SystemExit):
+            parse([flag, value])
+        assert f"{flag}: expected a finite number, got '{value}'" in capsys.readouterr().err
     # Without --planner (pipelines that compare planners), the base's name is kept.
     assert parse([], PlannerConfig(name="cem"), name=False).name == "cem"
     assert parse(["--no-warm-start", "--keep-elites"]).warm_start is False

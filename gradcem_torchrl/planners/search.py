@@ -10,6 +10,8 @@ and Gradient-Based Optimization", L4DC 2020, Algorithm 1.
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
 from typing import Literal
 
@@ -104,6 +106,9 @@ class SearchConfig:
 
     def __post_init__(self) -> None:
         _check_positive(num_candidates=self.num_candidates, optim_steps=self.optim_steps)
+        _check_integers(top_k=self.top_k, grad_steps=self.grad_steps, grad_top=self.grad_top)
+        _check_finite(lr=self.lr, max_grad_norm=self.max_grad_norm, init_std=self.init_std)
+        _check_finite(min_std=self.min_std)
         if self.top_k is not None and self.top_k < 1:
             raise ValueError(f"top_k must be at least 1, got {self.top_k}.")
         if self.grad_steps < 0:
@@ -157,9 +162,25 @@ METHOD_FIELDS: dict[str, tuple[str, ...]] = {
 
 
 def _check_positive(**values: int) -> None:
+    _check_integers(**values)
     for name, value in values.items():
         if value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value}.")
+
+
+def _check_integers(**values: int | None) -> None:
+    """Each value is an int (not a bool) or ``None``."""
+    for name, value in values.items():
+        integral = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+        if value is not None and not integral:
+            raise ValueError(f"{name} must be an integer, got {value!r}.")
+
+
+def _check_finite(**values: float | None) -> None:
+    """Each value is a finite real number or ``None`` (NaN passes every comparison)."""
+    for name, value in values.items():
+        if value is not None and not math.isfinite(value):
+            raise ValueError(f"{name} must be a finite number, got {value}.")
 
 
 def _check_choice(what: str, value: str, choices: tuple[str, ...]) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import typing
 from typing import Any
 
@@ -144,7 +145,7 @@ def add_planner_arguments(parser: argparse.ArgumentParser, *, name: bool = True)
         elif choices:
             group.add_argument(flag, dest=field.name, choices=choices)
         elif kind in (int, float):
-            group.add_argument(flag, dest=field.name, type=kind)
+            group.add_argument(flag, dest=field.name, type=_finite if kind is float else int)
         else:  # int | None, float | None
             (inner,) = (arg for arg in typing.get_args(kind) if arg is not type(None))
             group.add_argument(
@@ -178,11 +179,24 @@ def _optional(kind: type) -> typing.Callable[[str], Any]:
         if text.lower() == _NONE:
             return _NONE
         try:
-            return kind(text)
+            value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(
                 f"expected {kind.__name__} or 'none', got {text!r}"
             ) from None
+        return _finite(text) if kind is float else value
 
     parse.__name__ = kind.__name__
     return parse
+
+
+def _finite(text: str) -> float:
+    """An argparse type: a finite float (``nan`` and ``inf`` parse as floats, and NaN
+    passes every range check after)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+_finite.__name__ = "float"  # argparse's "invalid float value" for text that is no number
