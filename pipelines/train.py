@@ -17,17 +17,20 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
 from gradcem_torchrl.envs import KNOWN_TASKS
+from gradcem_torchrl.logging.errors import EpisodeLogError
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 from gradcem_torchrl.precision import PRECISIONS
 from gradcem_torchrl.training import PRESETS, TrainConfig, train
 from gradcem_torchrl.training.checkpointing import RESUME_SECTIONS
-from gradcem_torchrl.training.config import COLLECTORS
+from gradcem_torchrl.training.config import COLLECTORS, config_from_dict
 from gradcem_torchrl.training.inference import load_config
 from gradcem_torchrl.training.layout import RunFolder
+from gradcem_torchrl.training.loop import Trainer
 from gradcem_torchrl.training.offline import train_offline
 from pipelines.cli_types import non_negative_int, positive_int
 
@@ -141,18 +144,21 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
 
 
 def resolve_config(args: argparse.Namespace) -> TrainConfig:
-    """The run's configuration: the preset's with the flags given, or, resuming a run that
-    has a checkpoint, that checkpoint's with the flags given (a flag not given again keeps
-    the run's value, not the preset's).
+    """The run's configuration: the preset's with the flags given, or, resuming a run (online
+    or offline), the run's own with the flags given (a flag not given again keeps the run's
+    value, not the preset's): its last checkpoint's, or, for a run stopped before its first
+    checkpoint, its ``config.json``.
 
     Raises:
         ValueError: a ``--preset`` given on resume whose configuration (with the flags) a
-            resumed run could not continue (:data:`RESUME_SECTIONS` differ).
+            resumed run could not continue (:data:`RESUME_SECTIONS` differ), or a run's
+            ``config.json`` that cannot be read.
     """
     preset = PRESETS[args.preset or "cpu"]
-    if not (args.resume and args.offline is None and RunFolder(args.run_dir).has_checkpoint()):
+    saved = _saved_config(RunFolder(args.run_dir)) if args.resume else None
+    if saved is None:
         return build_config(preset, args)
-    config = build_config(load_config(args.run_dir), args)
+    config = build_config(saved, args)
     if args.preset is not None:
         asked = build_config(preset, args).to_dict()
         saved = config.to_dict()
@@ -166,25 +172,64 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
     return config
 
 
+def _saved_config(folder: RunFolder) -> TrainConfig | None:
+    """The configuration a run in ``folder`` goes on with: its last checkpoint's, else its
+    ``config.json`` (a run stopped before its first checkpoint), else ``None`` (no run)."""
+    if folder.has_checkpoint():
+        return load_config(folder.root)
+    if not folder.config_file.is_file():
+        return None
+    try:
+        return config_from_dict(json.loads(folder.config_file.read_text()))
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, ValueError) as error:
+        raise ValueError(
+            f"{folder.config_file} cannot be read as a run's configuration ({error}): resume "
+            "with --preset and the run's flags, or start the run in another folder."
+        ) from None
+
+
+REFUSALS = (ValueError, KeyError, OSError, EpisodeLogError)
+"""What the pipelines raise for a run that cannot start as asked (a folder, a checkpoint,
+logs or flags that do not fit): reported as ``train: error: ...`` when raised before the
+training loop starts; the same errors from inside the loop keep their traceback."""
+
+
+def _raised_before_the_loop(error: BaseException) -> bool:
+    """No frame of the error's traceback is the training loop's (:meth:`Trainer.run`)."""
+    frame = error.__traceback__
+    while frame is not None:
+        if frame.tb_frame.f_code is Trainer.run.__code__:
+            return False
+        frame = frame.tb_next
+    return True
+
+
+def run(config: TrainConfig, args: argparse.Namespace) -> Trainer:
+    """Online training, or offline from ``--offline`` logs."""
+    if args.offline is None:
+        return train(config, args.run_dir, resume=args.resume)
+    return train_offline(
+        config,
+        args.offline,
+        args.run_dir,
+        updates=OFFLINE_UPDATES if args.updates is None else args.updates,
+        checkpoint_every=(
+            OFFLINE_CHECKPOINT_EVERY if args.checkpoint_every is None else args.checkpoint_every
+        ),
+        resume=args.resume,
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    try:
-        config, run_dir = resolve_config(args), args.run_dir
-    except ValueError as error:  # a field the dataclasses refuse, e.g. --seed out of range
-        raise SystemExit(f"train: error: {error}") from None
-    if args.offline is not None:
-        trainer = train_offline(
-            config,
-            args.offline,
-            run_dir,
-            updates=OFFLINE_UPDATES if args.updates is None else args.updates,
-            checkpoint_every=(
-                OFFLINE_CHECKPOINT_EVERY if args.checkpoint_every is None else args.checkpoint_every
-            ),
-            resume=args.resume,
-        )
-    else:
-        trainer = train(config, run_dir, resume=args.resume)
+    run_dir = args.run_dir
+    try:  # refusals before the loop starts: a message, not a traceback
+        trainer = run(resolve_config(args), args)
+    except REFUSALS as error:
+        if not _raised_before_the_loop(error):
+            raise
+        said = error.args[0] if isinstance(error, KeyError) and error.args else error
+        raise SystemExit(f"train: error: {said}") from None
     state = trainer.state
     print(f"done: {state.episodes} episodes, {state.frames} frames, {state.updates} updates")
     print(f"run folder: {run_dir}")

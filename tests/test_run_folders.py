@@ -140,6 +140,52 @@ def test_offline_training_keeps_to_a_folder_of_its_own_and_logs_by_updates(tmp_p
         train_offline(DEBUG, logs, offline, updates=6)
     with pytest.raises(ValueError, match="holds an offline training run"):
         train(DEBUG, offline, resume=True)
+    # The CLI resumes it with its own configuration: no --preset needed (the default, cpu,
+    # is another model).
+    train_cli.main(
+        ["--run-dir", str(offline), "--offline", str(logs), "--updates", "6", "--resume"]
+    )
+    assert len((offline / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()) == 6
+
+
+def test_the_cli_resumes_a_run_stopped_before_its_first_checkpoint_with_its_config(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    own = dataclasses.replace(DEBUG, env=dataclasses.replace(DEBUG.env, task="pendulum"), seed=5)
+    (run / "config.json").write_text(own.to_json())
+    args = train_cli.parse_args(["--run-dir", str(run), "--resume"])
+    assert train_cli.resolve_config(args) == own  # not the cpu preset
+    args = train_cli.parse_args(["--run-dir", str(run), "--resume", "--seed", "6"])
+    assert train_cli.resolve_config(args) == dataclasses.replace(own, seed=6)
+    (run / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="cannot be read as a run's configuration"):
+        train_cli.resolve_config(args)
+
+
+def test_the_cli_says_in_one_line_why_a_run_cannot_start(tmp_path, monkeypatch):
+    a_file = tmp_path / "a-file"
+    a_file.write_text("notes")
+    debug = ["--preset", "debug", "--run-dir"]
+    cases = [
+        ([*debug, str(a_file)], "is a file, not a run folder"),
+        ([*debug, str(tmp_path / "new"), "--device", "banana"], "device 'banana' is not a device"),
+        ([*debug, str(tmp_path / "missing"), "--resume"], "missing does not exist"),
+    ]
+    for argv, message in cases:
+        with pytest.raises(SystemExit, match=message) as stopped:
+            train_cli.main(argv)
+        assert str(stopped.value).startswith("train: error: ")
+    assert a_file.read_text() == "notes"
+    assert not (tmp_path / "new").exists() and not (tmp_path / "missing").exists()
+    # An error from inside the training loop is no refusal: its traceback is kept.
+    from gradcem_torchrl.training.loop import Trainer
+
+    def update(self, count):
+        raise ValueError("diverged")
+
+    monkeypatch.setattr(Trainer, "update", update)
+    with pytest.raises(ValueError, match="diverged"):
+        train_cli.main([*debug, str(tmp_path / "run")])
 
 
 def test_offline_logs_of_another_observation_or_task_are_named(tmp_path):

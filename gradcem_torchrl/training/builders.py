@@ -57,11 +57,15 @@ def resolve_device(name: str | None) -> torch.device:
     """``name``, or CUDA when available and ``name`` is ``None``.
 
     Raises:
-        ValueError: CUDA asked for (e.g. by a checkpoint trained on a GPU) where there is none.
+        ValueError: a name torch does not read as a device, or CUDA asked for (e.g. by a
+            checkpoint trained on a GPU) where there is none.
     """
     if name is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
+    try:
+        device = torch.device(name)
+    except RuntimeError as error:  # torch's own words on what a device string is
+        raise ValueError(f"device {name!r} is not a device: {error}") from None
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(
             f"device {name!r} was asked for, but this machine has no CUDA device: pass "

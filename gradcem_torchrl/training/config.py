@@ -7,6 +7,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
+
 from gradcem_torchrl.envs import EnvConfig
 from gradcem_torchrl.logging import RecorderConfig
 from gradcem_torchrl.planners import PlannerConfig
@@ -224,6 +226,11 @@ class TrainConfig:
             )
         if self.replay.sequence_length < 2:
             raise ValueError("replay.sequence_length must be at least 2.")
+        if self.device is not None:
+            try:
+                torch.device(self.device)
+            except (RuntimeError, TypeError) as error:
+                raise ValueError(f"device {self.device!r} is not a device: {error}") from None
         if not 0 <= self.seed < MAX_SEED:
             raise ValueError(
                 f"seed must be in [0, 2**31) (the environments' NumPy seeds are offset from "

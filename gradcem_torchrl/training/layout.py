@@ -86,7 +86,12 @@ class RunFolder:
 
     def refuse_unless_free(self, resume: bool) -> None:
         """Raises :class:`FileExistsError` when a run cannot go here: the folder is a
-        checkpoint, or (a fresh run, no ``resume``) it holds a run already."""
+        checkpoint, or (a fresh run, no ``resume``) it holds a run already, and
+        :class:`NotADirectoryError` when it is a file."""
+        if self.root.exists() and not self.root.is_dir():
+            raise NotADirectoryError(
+                f"{self.root} is a file, not a run folder: give a folder (it is created)."
+            )
         if Checkpoint.is_checkpoint(self.root):
             raise FileExistsError(
                 f"{self.root} is a checkpoint, not a run folder: train in another folder (to "

@@ -54,6 +54,8 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         FileExistsError: a fresh run (no ``resume``) in a folder that holds a run already
             (the two runs' checkpoints, logs and episodes would mix), or a folder that is a
             checkpoint.
+        FileNotFoundError: ``resume`` in a folder that does not exist or holds no run.
+        NotADirectoryError: ``run_dir`` is a file.
         ValueError: ``resume`` with a total of episodes the run has already collected (and
             no updates or evaluation owed by its last checkpoint), with episodes left that
             are not a whole number of collected batches, of an offline run, or of a run
@@ -130,6 +132,11 @@ def _session_dir(buffers: Path) -> Path:
 def _check_folder(folder: RunFolder, resume: bool) -> bool:
     """Refuses a folder a run cannot go in; returns whether there is a checkpoint to resume."""
     folder.refuse_unless_free(resume)
+    if resume and not folder.root.exists():  # refused before anything is created
+        raise FileNotFoundError(
+            f"No checkpoint to resume from: {folder.root} does not exist (a typo? without "
+            "--resume / resume=True a fresh run starts there)."
+        )
     if resume and not folder.has_checkpoint() and folder.config_file.exists():
         warnings.warn(
             f"{folder.root} has no checkpoint yet (its run was stopped before the first "
