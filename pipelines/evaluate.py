@@ -36,7 +36,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--frames", type=Path, help="save frames of episode 1 (.png or .gif)")
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
     parser.add_argument("--device")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.frames is not None and args.frames.suffix.lower() not in FRAME_SUFFIXES:
+        parser.error(f"--frames {args.frames}: choose a .png (frame strip) or .gif (animation)")
+    return args
+
+
+FRAME_SUFFIXES = (".png", ".gif")
+"""What ``--frames`` writes (:func:`~gradcem_torchrl.logging.views.save_frames`)."""
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
@@ -78,14 +85,14 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         )
         result["prediction"] = prediction
         result["prediction_per_episode"] = [report.to_dict() for report in reports]
+    if args.json is not None:  # first: the figures are what the episodes cost
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
     if args.frames is not None:
         from gradcem_torchrl.logging.views import save_frames
 
         save_frames(rollouts[0], args.frames)
         print(f"wrote {args.frames}")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
     return result
 
 

@@ -86,6 +86,13 @@ def cmd_plot(args: argparse.Namespace) -> None:
     print(f"{file} -> {args.out}")
 
 
+def _said(error: Exception) -> str:
+    """An error's message in this command line's words: a KeyError's own message (its
+    str() is quoted), and the flag where the library names its argument."""
+    message = error.args[0] if isinstance(error, KeyError) and error.args else error
+    return str(message).replace("pass overwrite=True", "pass --overwrite")
+
+
 def _damaged(files: list[Path]) -> list[Path]:
     """The files without footer, or failing validation."""
     out = []
@@ -103,6 +110,9 @@ def cmd_recover(args: argparse.Namespace) -> None:
         if args.out is not None:
             raise ValueError("--out names one file: give it with a file, not a folder")
         files = _damaged(list_episode_files(args.path, include_partial=True))
+    elif args.path.exists() and not _damaged([args.path]):  # a healthy file is left alone
+        print(f"{args.path}: nothing to recover (complete, and its CRCs check)")
+        return
     else:
         files = [args.path]
     failed = []
@@ -116,7 +126,7 @@ def cmd_recover(args: argparse.Namespace) -> None:
             continue
         except (EpisodeLogError, FileExistsError) as err:  # the other files still get theirs
             failed.append(file)
-            print(f"{file}: not recovered: {err}", file=sys.stderr)
+            print(f"{file}: not recovered: {_said(err)}", file=sys.stderr)
             continue
         damage = f"; damage: {report.damage}" if report.damage else ""
         print(
@@ -175,9 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args.func(args)
     except (EpisodeLogError, OSError, IndexError, KeyError, ValueError) as err:
-        # A KeyError's str() is its message quoted: print the message itself.
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"error: {message}", file=sys.stderr)
+        print(f"error: {_said(err)}", file=sys.stderr)
         return 1
     return 0
 

@@ -13,6 +13,7 @@ from pipelines import train as train_cli
     ("main", "argv", "flag"),
     [
         (evaluate.parse_args, ["ckpt", "--episodes", "0"], "--episodes"),
+        (evaluate.parse_args, ["ckpt", "--frames", "f.jpg"], "--frames f.jpg: choose a .png"),
         (bench_planners.parse_args, ["--out", "o", "--repeats", "0"], "--repeats"),
         (bench_planners.parse_args, ["--out", "o", "--batches", "0"], "--batches"),
         (bench_control.parse_args, ["ckpt", "--out", "o", "--episodes", "0"], "--episodes"),
@@ -51,6 +52,7 @@ def test_replay_view_count_zero_is_named(tmp_path, capsys):
         (["--seed", "-1"], "seed must be an int >= 0, got -1"),
         (["--top-k", "500"], "top_k (500) must be smaller than num_candidates (200)"),
         (["--device", "cuda"], "this machine has no CUDA device"),
+        (["--device", "banana"], "device 'banana' is not a device"),
     ],
 )
 def test_evaluate_refuses_impossible_flags_with_a_message(flags, message, monkeypatch):

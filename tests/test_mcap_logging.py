@@ -517,6 +517,16 @@ def test_recover_leaves_the_file_a_live_writer_has_open(episode_file, tmp_path, 
     assert (folder / "episode_000000.mcap").exists()  # the crashed one was recovered
     assert writer.close() == folder / "episode_000001.mcap"  # the live run goes on
     assert read_episode(folder / "episode_000001.mcap").batch_size == (12,)
+    # A healthy file given by name is left as it is, not renamed .orig.
+    healthy = (folder / "episode_000001.mcap").read_bytes()
+    assert replay.main(["recover", str(folder / "episode_000001.mcap")]) == 0
+    assert "nothing to recover" in capsys.readouterr().out
+    assert (folder / "episode_000001.mcap").read_bytes() == healthy
+    assert sorted(p.name for p in folder.glob("episode_000001*")) == ["episode_000001.mcap"]
+    # The library's argument, in the command line's words.
+    (folder / "taken.mcap").write_bytes(b"")
+    assert replay.main(["recover", f"{crashed}.orig", "--out", str(folder / "taken.mcap")]) == 1
+    assert "(pass --overwrite to replace it)" in capsys.readouterr().err
 
 
 def test_bench_script_runs_in_a_tiny_configuration(tmp_path, capsys):
