@@ -882,3 +882,16 @@ def test_a_run_killed_after_its_final_checkpoint_finishes_what_it_owed(tmp_path,
     )
     with pytest.raises(ValueError, match="collected 4 episodes already"):
         train(DEBUG, run, resume=True)  # now nothing is owed
+
+
+def test_seed_episodes_that_fill_no_whole_batch_say_how_many_will_be_random(tmp_path):
+    from gradcem_torchrl.logging import read_episode
+
+    collect = dataclasses.replace(
+        DEBUG.collect, seed_episodes=3, total_episodes=4, episodes_per_iteration=2
+    )
+    with pytest.warns(UserWarning, match="3 seed episodes .* so 4 episodes will be random"):
+        train(dataclasses.replace(DEBUG, collect=collect), tmp_path / "run")
+    logged = sorted((tmp_path / "run" / "episodes" / "run").glob("episode_*.mcap"))
+    assert len(logged) == 4  # what the warning said: all four random, none planned
+    assert all(("planner", "action_sequence") not in read_episode(p).keys(True) for p in logged)

@@ -14,6 +14,7 @@ updates (:meth:`~torchrl.collectors.BaseCollector.update_policy_weights_`).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -224,6 +225,15 @@ def build_collector(
     buffer and the episode logs read): the collectors move each step between the two.
     """
     collect = config.collect
+    if plan.random % collect.episodes_per_iteration:
+        random = -(-plan.random // collect.episodes_per_iteration) * collect.episodes_per_iteration
+        warnings.warn(
+            f"{plan.random} seed episodes (collect.seed_episodes) are not a whole number of "
+            f"batches of {collect.episodes_per_iteration} (collect.episodes_per_iteration): "
+            f"the collector acts at random for whole batches, so {random} episodes will be "
+            "random. Make the seed episodes a multiple of the batch to plan sooner.",
+            stacklevel=2,
+        )
     common: dict[str, Any] = {
         "frames_per_batch": plan.steps * collect.episodes_per_iteration,
         "total_frames": plan.steps * plan.episodes,
