@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -333,9 +334,20 @@ def test_cli_rejects_bad_values_with_the_flag_name(capsys):
         with pytest.raises(SystemExit):
             parse([flag, value])
         assert f"{flag}: expected a finite number, got '{value}'" in capsys.readouterr().err
+    # An option the chosen planner does not read is named, not ignored without a word.
+    with pytest.warns(UserWarning, match="--keep-elites, --min-std: not read by the grad plan"):
+        parse(["--planner", "grad", "--lr", "0.5", "--keep-elites", "--min-std", "0.1"])
+    with pytest.warns(UserWarning, match="--lr: not read by the cem planner"):
+        parse(["--planner", "cem", "--lr", "0.5"])
+    with pytest.warns(UserWarning, match="--init-std: not read by the torchrl_cem planner"):
+        parse(["--planner", "torchrl_cem", "--init-std", "0.5"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parse(["--planner", "cem", "--keep-elites", "--settings", "authors"])
+        parse(["--keep-elites"], name=False)  # several planners: each reads its own
     # Without --planner (pipelines that compare planners), the base's name is kept.
     assert parse([], PlannerConfig(name="cem"), name=False).name == "cem"
-    assert parse(["--no-warm-start", "--keep-elites"]).warm_start is False
+    assert parse(["--planner", "cem", "--no-warm-start", "--keep-elites"]).warm_start is False
     with pytest.raises(SystemExit):
         parse(["--planner", "cem"], name=False)
 

@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import math
 import typing
+import warnings
 from typing import Any
 
 from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig
@@ -166,7 +167,25 @@ def planner_from_args(base: PlannerConfig, args: argparse.Namespace) -> PlannerC
         value = getattr(args, field.name, None)
         if field.name not in _SKIPPED and value is not None:
             changes[field.name] = None if value == _NONE else value
-    return dataclasses.replace(config, **changes)
+    config = dataclasses.replace(config, **changes)
+    if hasattr(args, "planner"):  # one planner (without --planner, pipelines compare several)
+        _warn_unread(config.name, changes)
+    return config
+
+
+_SEARCH_OPTIONS = frozenset(name for fields in METHOD_FIELDS.values() for name in fields)
+"""The search options some planner reads; each planner reads those of its method, and
+TorchRL's planners none (only the budget)."""
+
+
+def _warn_unread(planner: str, given: dict[str, Any]) -> None:
+    """Warns of the search options given that ``planner`` does not read (e.g. ``--lr`` for
+    CEM): they would be ignored without a word."""
+    read = METHOD_FIELDS.get(planner, ())
+    unread = sorted(name for name in given if name in _SEARCH_OPTIONS and name not in read)
+    if unread:
+        flags = ", ".join("--" + name.replace("_", "-") for name in unread)
+        warnings.warn(f"{flags}: not read by the {planner} planner, ignored.", stacklevel=3)
 
 
 _NONE = "none"
