@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
 import sys
 from pathlib import Path
@@ -195,10 +196,12 @@ training loop starts; the same errors from inside the loop keep their traceback.
 
 
 def _raised_before_the_loop(error: BaseException) -> bool:
-    """No frame of the error's traceback is the training loop's (:meth:`Trainer.run`)."""
+    """No frame of the error's traceback is the training loop's: a method of
+    :class:`Trainer` (online, :meth:`Trainer.run`; offline, :meth:`Trainer.update`)."""
+    loop_file = inspect.getsourcefile(Trainer)
     frame = error.__traceback__
     while frame is not None:
-        if frame.tb_frame.f_code is Trainer.run.__code__:
+        if frame.tb_frame.f_code.co_filename == loop_file:
             return False
         frame = frame.tb_next
     return True

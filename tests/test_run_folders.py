@@ -181,11 +181,26 @@ def test_the_cli_says_in_one_line_why_a_run_cannot_start(tmp_path, monkeypatch):
     from gradcem_torchrl.training.loop import Trainer
 
     def update(self, count):
-        raise ValueError("diverged")
+        if count:  # after the seed episodes, logged for the offline run below
+            raise ValueError("diverged")
 
     monkeypatch.setattr(Trainer, "update", update)
     with pytest.raises(ValueError, match="diverged"):
         train_cli.main([*debug, str(tmp_path / "run")])
+    monkeypatch.undo()
+    # Offline, the loop is the updates themselves.
+    from gradcem_torchrl.world_model import PlaNetLoss
+
+    def loss(self, batch):
+        raise ValueError("bad batch")
+
+    monkeypatch.setattr(PlaNetLoss, "forward", loss)
+    offline = [*debug, str(tmp_path / "offline"), "--offline"]
+    with pytest.raises(SystemExit, match="no such file or folder"):
+        train_cli.main([*offline, str(tmp_path / "no-logs"), "--updates", "2"])
+    assert not (tmp_path / "offline").exists()
+    with pytest.raises(ValueError, match="bad batch"):
+        train_cli.main([*offline, str(tmp_path / "run" / "episodes"), "--updates", "2"])
 
 
 def test_offline_logs_of_another_observation_or_task_are_named(tmp_path):

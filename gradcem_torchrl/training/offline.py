@@ -9,7 +9,11 @@ from pathlib import Path
 import torch
 from torchrl.data import ReplayBuffer, SliceSampler
 
-from gradcem_torchrl.logging import LeftOutEntriesWarning, episodes_to_replay_buffer
+from gradcem_torchrl.logging import (
+    LeftOutEntriesWarning,
+    episodes_to_replay_buffer,
+    list_episode_files,
+)
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
 from gradcem_torchrl.training.checkpointing import TrainState
@@ -49,6 +53,8 @@ def train_offline(
         raise ValueError(f"updates must be positive, got {updates}.")
     folder = RunFolder(run_dir)
     folder.refuse_unless_free(resume)
+    if not list_episode_files(episodes):  # before the run folder is made
+        raise FileNotFoundError(f"{episodes}: no episode files (.mcap) to train on")
     torch.manual_seed(config.seed)
     agent = build_agent(config)
     # No buffer in the checkpoints: the buffer is the logs, converted again at will.
