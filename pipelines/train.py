@@ -191,11 +191,12 @@ def _saved_config(folder: RunFolder) -> TrainConfig | None:
 
 REFUSALS = (ValueError, KeyError, OSError, EpisodeLogError)
 """What the pipelines raise for a run that cannot start as asked (a folder, a checkpoint,
-logs or flags that do not fit): reported as ``train: error: ...`` when raised before the
-training loop starts; the same errors from inside the loop keep their traceback."""
+logs or flags that do not fit): reported as ``train: error: ...`` when raised outside the
+training loop (before it starts, or in the last writes after it ends, such as
+``state.json``); the same errors from inside the loop keep their traceback."""
 
 
-def _raised_before_the_loop(error: BaseException) -> bool:
+def _raised_outside_the_loop(error: BaseException) -> bool:
     """No frame of the error's traceback is the training loop's: a method of
     :class:`Trainer` (online, :meth:`Trainer.run`; offline, :meth:`Trainer.update`)."""
     loop_file = inspect.getsourcefile(Trainer)
@@ -226,10 +227,10 @@ def run(config: TrainConfig, args: argparse.Namespace) -> Trainer:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     run_dir = args.run_dir
-    try:  # refusals before the loop starts: a message, not a traceback
+    try:  # refusals outside the loop: a message, not a traceback
         trainer = run(resolve_config(args), args)
     except REFUSALS as error:
-        if not _raised_before_the_loop(error):
+        if not _raised_outside_the_loop(error):
             raise
         said = error.args[0] if isinstance(error, KeyError) and error.args else error
         raise SystemExit(f"train: error: {said}") from None

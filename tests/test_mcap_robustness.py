@@ -439,6 +439,19 @@ def test_a_conversion_names_every_unreadable_file_or_skips_them_when_asked(tmp_p
         assert_bit_equal(rows.select(*steps.keys(True, True)), steps)
 
 
+def test_a_refused_overwrite_keeps_the_earlier_conversion(tmp_path):
+    good, bad = _folder_with_bad_files(tmp_path / "logs")
+    out = convert_to_buffer(tmp_path / "logs", tmp_path / "buffer", skip_damaged=True)
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    with pytest.raises(EpisodeFormatError, match="cannot be read"):
+        convert_to_buffer(tmp_path / "logs", out, overwrite=True)  # without skip_damaged
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert len(load_replay_buffer(out)) == sum(len(steps) for steps in good)
+    # Nothing left to convert once the unreadable files are skipped: said so.
+    with pytest.raises(EpisodeFormatError, match="1 of its 1 episode files cannot be read"):
+        convert_to_buffer(bad[0], tmp_path / "other", skip_damaged=True)
+
+
 def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):
     good, bad = _folder_with_bad_files(tmp_path / "logs")
     for path in bad:

@@ -148,6 +148,25 @@ def test_offline_training_keeps_to_a_folder_of_its_own_and_logs_by_updates(tmp_p
     assert len((offline / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()) == 6
 
 
+def test_an_offline_run_stopped_before_its_first_checkpoint_resumes_afresh(tmp_path):
+    from gradcem_torchrl.training.offline import train_offline
+
+    three = dataclasses.replace(DEBUG, collect=dataclasses.replace(DEBUG.collect, total_episodes=3))
+    train(three, tmp_path / "online")
+    offline = tmp_path / "offline"
+    offline.mkdir()
+    (offline / "config.json").write_text(DEBUG.to_json())  # as a run killed at start-up
+    with pytest.warns(UserWarning, match="no checkpoint yet .* starting it afresh"):
+        trainer = train_offline(
+            DEBUG, tmp_path / "online" / "episodes", offline, updates=2, resume=True
+        )
+    assert trainer.state.updates == 2
+    with pytest.raises(FileNotFoundError, match="No checkpoint to resume from"):
+        train_offline(
+            DEBUG, tmp_path / "online" / "episodes", tmp_path / "nothing", updates=2, resume=True
+        )
+
+
 def test_the_cli_resumes_a_run_stopped_before_its_first_checkpoint_with_its_config(tmp_path):
     run = tmp_path / "run"
     run.mkdir()

@@ -630,6 +630,17 @@ def test_a_kill_between_checkpoints_leaves_no_duplicate_and_no_skipped_work(tmp_
     assert list((run / "tensorboard.after-checkpoint").glob("events.out.tfevents.*"))
 
 
+def test_tensorboard_switched_on_at_a_resume_shows_the_earlier_steps_too(tmp_path, monkeypatch):
+    reference = tmp_path / "uninterrupted"
+    train(DEBUG, reference)
+    quiet = dataclasses.replace(DEBUG, log=dataclasses.replace(DEBUG.log, tensorboard=False))
+    run = tmp_path / "killed"
+    run_until_killed_after_checkpoint(monkeypatch, lambda: train(quiet, run), episodes=3)
+    assert not (run / "tensorboard").exists()
+    train(DEBUG, run, resume=True)  # log.tensorboard is not a section a resume checks
+    assert _tensorboard_steps(run) == _tensorboard_steps(reference)
+
+
 def _tensorboard_steps(run) -> dict[str, list[int]]:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -890,7 +901,8 @@ def test_seed_episodes_that_fill_no_whole_batch_say_how_many_will_be_random(tmp_
     collect = dataclasses.replace(
         DEBUG.collect, seed_episodes=3, total_episodes=4, episodes_per_iteration=2
     )
-    with pytest.warns(UserWarning, match="3 seed episodes .* so 4 episodes will be random"):
+    match = "3 seed episodes to collect .* so 4 episodes will be random"
+    with pytest.warns(UserWarning, match=match):
         train(dataclasses.replace(DEBUG, collect=collect), tmp_path / "run")
     logged = sorted((tmp_path / "run" / "episodes" / "run").glob("episode_*.mcap"))
     assert len(logged) == 4  # what the warning said: all four random, none planned

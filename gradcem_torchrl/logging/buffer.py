@@ -99,7 +99,8 @@ def convert_to_buffer(
         (12, [0, 1])
     """
     out = Path(out)
-    _clear(out, overwrite=overwrite)
+    if (out / MANIFEST).exists() and not overwrite:
+        raise FileExistsError(f"{out} holds a converted buffer (pass overwrite=True)")
     files = list_episode_files(path, include_partial=include_partial)
     if not files:
         raise FileNotFoundError(f"{path}: no episode files")
@@ -108,11 +109,13 @@ def convert_to_buffer(
     summaries = summarize(path, include_partial=include_partial, check=True, progress=progress)
     skipped = [(s.path, s.status, s.error) for s in summaries if s.status in UNREADABLE]
     if skipped:
-        note = _unreadable_note(skipped, len(files), skipping=skip_damaged)
-        if not skip_damaged:
+        skipping = skip_damaged and len(skipped) < len(files)  # something left to convert
+        note = _unreadable_note(skipped, len(files), skipping=skipping)
+        if not skipping:
             raise EpisodeFormatError(Path(path), note)
         warnings.warn(note, SkippedEpisodesWarning, 2)
     summaries = [s for s in summaries if s.status not in UNREADABLE]
+    _clear(out, overwrite=overwrite)  # an earlier conversion goes only once these can replace it
     total = sum(s.steps for s in summaries)
     stored, left_out = _common_entries(summaries)
     storage = LazyMemmapStorage(max(total, 1), scratch_dir=out / "storage")

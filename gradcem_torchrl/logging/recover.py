@@ -82,7 +82,8 @@ def recover_episode(
 
     Raises:
         EpisodeInUseError: an :class:`~gradcem_torchrl.logging.EpisodeWriter` (of this or
-            another process) still has ``source`` open: a live run's episode in progress.
+            another process; see :mod:`~gradcem_torchrl.logging.lock` for the file systems
+            where it cannot be seen) still has ``source`` open: a live run's episode.
         FileExistsError: ``out`` exists and ``overwrite`` is false.
 
     Examples:
@@ -106,14 +107,14 @@ def recover_episode(
     out = default_recovery_path(source) if out is None else Path(out)
     if out.resolve() == source.resolve():
         raise ValueError(f"{source}: the recovered file must not replace its source")
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out} exists (pass overwrite=True to replace it)")
     if source.exists() and is_being_written(source):
         raise EpisodeInUseError(
             source,
             "is being written (its writer, maybe a live run, holds it open): recover it "
             "once that run has stopped",
         )
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists (pass overwrite=True to replace it)")
     scan = scan_file(source, on_corrupt="stop")
     log, dropped = log_from_scan(scan)
     end = _recovered_end(log, scan, dropped, source)

@@ -228,10 +228,11 @@ def build_collector(
     if plan.random % collect.episodes_per_iteration:
         random = -(-plan.random // collect.episodes_per_iteration) * collect.episodes_per_iteration
         warnings.warn(
-            f"{plan.random} seed episodes (collect.seed_episodes) are not a whole number of "
-            f"batches of {collect.episodes_per_iteration} (collect.episodes_per_iteration): "
-            f"the collector acts at random for whole batches, so {random} episodes will be "
-            "random. Make the seed episodes a multiple of the batch to plan sooner.",
+            f"{plan.random} seed episodes to collect (of collect.seed_episodes="
+            f"{collect.seed_episodes}) are not a whole number of batches of "
+            f"{collect.episodes_per_iteration} (collect.episodes_per_iteration): the collector "
+            f"acts at random for whole batches, so {random} episodes will be random. Make the "
+            "seed episodes a multiple of the batch to plan sooner.",
             stacklevel=2,
         )
     common: dict[str, Any] = {

@@ -47,12 +47,20 @@ def train_offline(
         run_dir (Path): where logs and checkpoints go.
         updates (int): the total number of updates (a resumed run does the rest).
         checkpoint_every (int): checkpoint every this many updates (0: only at the end).
-        resume (bool): continue from the last checkpoint in ``run_dir``.
+        resume (bool): continue from the last checkpoint in ``run_dir`` (a run stopped
+            before its first checkpoint starts afresh, with a warning).
     """
     if updates < 1:
         raise ValueError(f"updates must be positive, got {updates}.")
     folder = RunFolder(run_dir)
     folder.refuse_unless_free(resume)
+    if resume and not folder.has_checkpoint() and folder.config_file.exists():
+        warnings.warn(
+            f"{run_dir} has no checkpoint yet (its offline run was stopped before the first "
+            "one): starting it afresh; the earlier session's logs are moved aside.",
+            stacklevel=2,
+        )
+        resume = False
     if not list_episode_files(episodes):  # before the run folder is made
         raise FileNotFoundError(f"{episodes}: no episode files (.mcap) to train on")
     torch.manual_seed(config.seed)
@@ -72,7 +80,8 @@ def train_offline(
     _check_logs_fit(buffer, agent, config, episodes)
     optimizer = builders.build_optimizer(config.optim, agent.model)
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
-    rewind_scalars(folder, state.log_sizes)  # the rows a killed run logged after it
+    # The rows a killed run logged after its checkpoint.
+    rewind_scalars(folder, state.log_sizes, tensorboard=config.log.tensorboard)
     trainer = Trainer(
         collector=[],
         buffer=buffer,

@@ -124,7 +124,7 @@ def rewind_logs(folder: Path, sizes: dict[str, int]) -> Rewound:
     return Rewound(tuple(cut))
 
 
-def rewind_tensorboard(folder: Path, scalars: Path) -> Rewound:
+def rewind_tensorboard(folder: Path, scalars: Path, *, enabled: bool = True) -> Rewound:
     """Gives TensorBoard the rows of the CSV logs under ``scalars`` (cut by
     :func:`rewind_logs`) and nothing else.
 
@@ -132,19 +132,21 @@ def rewind_tensorboard(folder: Path, scalars: Path) -> Rewound:
     logged between the checkpoint and the kill would show twice. The event files in
     ``folder`` are moved to ``<folder>.after-checkpoint/`` and one new event file is
     written with every CSV row, at its step (``train/loss.csv`` → ``train/loss``); the
-    resumed session's logger adds its own file after it. A ``folder`` without event files
-    is left alone.
+    resumed session's logger adds its own file after it. Without event files the file is
+    written only when TensorBoard is ``enabled`` (a run that logs to it from this session
+    on still shows its earlier steps), and only if the CSVs hold rows.
 
     Returns:
         the event files moved aside.
     """
     events = sorted(folder.glob("*tfevents*")) if folder.is_dir() else []
-    if not events:
+    csvs = sorted(scalars.rglob("*.csv")) if scalars.is_dir() else []
+    if not events and not (enabled and any(path.stat().st_size for path in csvs)):
         return Rewound(())
     aside = folder.with_name(folder.name + AFTER_CHECKPOINT)
-    aside.mkdir(exist_ok=True)
     moved = []
     for path in events:
+        aside.mkdir(exist_ok=True)
         target = aside / path.name
         os.replace(path, target)
         moved.append(target)
@@ -152,7 +154,7 @@ def rewind_tensorboard(folder: Path, scalars: Path) -> Rewound:
 
     writer = SummaryWriter(log_dir=str(folder))
     try:
-        for path in sorted(scalars.rglob("*.csv")) if scalars.is_dir() else []:
+        for path in csvs:
             name = path.relative_to(scalars).with_suffix("").as_posix()
             for line in path.read_text().splitlines():
                 if line.strip():
@@ -163,9 +165,10 @@ def rewind_tensorboard(folder: Path, scalars: Path) -> Rewound:
     return Rewound(tuple(moved))
 
 
-def rewind_scalars(run: RunFolder, sizes: dict[str, int]) -> Rewound:
+def rewind_scalars(run: RunFolder, sizes: dict[str, int], *, tensorboard: bool) -> Rewound:
     """The run's CSV logs cut back to ``sizes`` (:func:`rewind_logs`) and its TensorBoard
-    events rebuilt from what they kept (:func:`rewind_tensorboard`); returns the cut files."""
+    events rebuilt from what they kept (:func:`rewind_tensorboard`; ``tensorboard``: this
+    session logs to TensorBoard); returns the cut files."""
     cut = rewind_logs(run.logs, sizes)
-    rewind_tensorboard(run.tensorboard, run.scalar_logs)
+    rewind_tensorboard(run.tensorboard, run.scalar_logs, enabled=tensorboard)
     return cut

@@ -232,7 +232,7 @@ def _rewind(run_dir: Path, record: RecorderConfig, state: TrainState, config: Tr
     keep = {"episode": first_episode, "eval": first_eval}
     keep.update({worker_prefix(int(w)): n for w, n in state.worker_episodes.items()})
     rewind_run_episodes(Path(record.folder), keep)
-    rewind_scalars(RunFolder(run_dir), state.log_sizes)
+    rewind_scalars(RunFolder(run_dir), state.log_sizes, tensorboard=config.log.tensorboard)
 
 
 def _run_info(config: TrainConfig, run_dir: Path) -> RunInfo:
