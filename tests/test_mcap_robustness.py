@@ -459,3 +459,8 @@ def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):
     first = episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "buffer")
     again = episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "buffer")  # no refusal
     assert len(first) == len(again) == sum(len(steps) for steps in good)
+    # A conversion that took the .part files too is reused with them.
+    part = write_episode(tmp_path / "logs" / "episode_000009.mcap", make_steps(2))
+    part.rename(part.with_name(part.name + ".part"))
+    convert_to_buffer(tmp_path / "logs", tmp_path / "all", include_partial=True)
+    assert len(episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "all")) == len(first) + 2

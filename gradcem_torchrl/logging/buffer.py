@@ -137,6 +137,7 @@ def convert_to_buffer(
         **_entries_manifest(stored, left_out),
         "episodes": episodes,
         "sources": [str(file) for file in files],
+        "include_partial": include_partial,
         "skipped": [{"file": str(f), "status": status, "error": e} for f, status, e in skipped],
     }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
@@ -362,7 +363,8 @@ def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
     # Conversions before "sources" was written list only the episodes with steps.
     sources = manifest.get("sources", [episode["file"] for episode in manifest["episodes"]])
     converted = {Path(file).resolve() for file in sources}
-    listed = {Path(file).resolve() for file in list_episode_files(path)}
+    partial = manifest.get("include_partial", False)
+    listed = {Path(file).resolve() for file in list_episode_files(path, include_partial=partial)}
     if converted != listed:
         raise ValueError(
             f"{buffer_dir} holds a conversion of other episode files than those under {path} "
