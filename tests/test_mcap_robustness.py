@@ -24,6 +24,7 @@ from gradcem_torchrl.logging import (
     LeftOutEntriesWarning,
     RecorderConfig,
     RecordSteps,
+    SkippedEpisodesWarning,
     TruncatedEpisodeWarning,
     convert_to_buffer,
     episodes_to_replay_buffer,
@@ -441,7 +442,8 @@ def test_a_conversion_names_every_unreadable_file_or_skips_them_when_asked(tmp_p
 
 def test_a_refused_overwrite_keeps_the_earlier_conversion(tmp_path):
     good, bad = _folder_with_bad_files(tmp_path / "logs")
-    out = convert_to_buffer(tmp_path / "logs", tmp_path / "buffer", skip_damaged=True)
+    with pytest.warns(SkippedEpisodesWarning, match="left out 2 of its 6 episode files"):
+        out = convert_to_buffer(tmp_path / "logs", tmp_path / "buffer", skip_damaged=True)
     before = sorted(p.relative_to(out) for p in out.rglob("*"))
     with pytest.raises(EpisodeFormatError, match="cannot be read"):
         convert_to_buffer(tmp_path / "logs", out, overwrite=True)  # without skip_damaged
