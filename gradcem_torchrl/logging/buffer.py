@@ -104,18 +104,8 @@ def convert_to_buffer(
     files = list_episode_files(path, include_partial=include_partial)
     if not files:
         raise FileNotFoundError(f"{path}: no episode files")
-    # A full, CRC-checked read of every file first: a damaged one is found before anything
-    # is written (the summary section alone would not show a changed byte of the data).
-    summaries = summarize(path, include_partial=include_partial, check=True, progress=progress)
-    skipped = [(s.path, s.status, s.error) for s in summaries if s.status in UNREADABLE]
-    if skipped:
-        skipping = skip_damaged and len(skipped) < len(files)  # something left to convert
-        note = _unreadable_note(skipped, len(files), skipping=skipping)
-        if not skipping:
-            raise EpisodeFormatError(Path(path), note)
-        warnings.warn(note, SkippedEpisodesWarning, 2)
-    summaries = [s for s in summaries if s.status not in UNREADABLE]
-    _clear(out, overwrite=overwrite)  # an earlier conversion goes only once these can replace it
+    summaries, skipped = _readable(path, files, include_partial, skip_damaged, progress)
+    _clear(out)  # an earlier conversion goes only once these can replace it
     total = sum(s.steps for s in summaries)
     stored, left_out = _common_entries(summaries)
     storage = LazyMemmapStorage(max(total, 1), scratch_dir=out / "storage")
@@ -150,6 +140,24 @@ UNREADABLE = ("damaged", "invalid")
 
 Skipped = list[tuple[Path, str, str]]
 """Files a conversion could not read: (file, summary status, error)."""
+
+
+def _readable(
+    path: str | Path, files: list[Path], include_partial: bool, skip_damaged: bool, progress: bool
+) -> tuple[list[EpisodeSummary], Skipped]:
+    """The summaries of the files a conversion can read, from a full, CRC-checked read of
+    every file (the summary section alone would not show a changed byte of the data), and
+    those it cannot: refused in one error naming them all, unless ``skip_damaged`` leaves
+    something to convert (then a :class:`SkippedEpisodesWarning`)."""
+    summaries = summarize(path, include_partial=include_partial, check=True, progress=progress)
+    skipped = [(s.path, s.status, s.error) for s in summaries if s.status in UNREADABLE]
+    if skipped:
+        skipping = skip_damaged and len(skipped) < len(files)
+        note = _unreadable_note(skipped, len(files), skipping=skipping)
+        if not skipping:
+            raise EpisodeFormatError(Path(path), note)
+        warnings.warn(note, SkippedEpisodesWarning, 3)
+    return [s for s in summaries if s.status not in UNREADABLE], skipped
 
 
 def _unreadable_note(bad: Skipped, files: int, *, skipping: bool) -> str:
@@ -216,10 +224,8 @@ def _left_out_note(path: str | Path, left_out: dict[Key, int], episodes: int) ->
     )
 
 
-def _clear(out: Path, *, overwrite: bool) -> None:
-    """Refuses a finished conversion in ``out`` unless ``overwrite``; drops a partial one."""
-    if (out / MANIFEST).exists() and not overwrite:
-        raise FileExistsError(f"{out} holds a converted buffer (pass overwrite=True)")
+def _clear(out: Path) -> None:
+    """Drops an earlier conversion in ``out``: finished (overwritten) or interrupted."""
     (out / MANIFEST).unlink(missing_ok=True)
     if (out / "storage").exists():  # an earlier (overwritten or interrupted) conversion
         shutil.rmtree(out / "storage")
