@@ -7,7 +7,7 @@ from pathlib import Path
 
 from torchrl.checkpoint import Checkpoint
 
-__all__ = ["RunFolder"]
+__all__ = ["RunFolder", "scalar_rows"]
 
 
 @dataclass(frozen=True)
@@ -66,14 +66,7 @@ class RunFolder:
         """``(env step, value)`` rows of the CSV log ``name`` (e.g. ``eval/return_mean``),
         empty when the run never logged it."""
         path = self.scalar_logs / f"{name}.csv"
-        if not path.exists():
-            return []
-        rows = []
-        for line in path.read_text().splitlines():
-            if line.strip():
-                step, value = line.split(",")
-                rows.append((int(float(step)), float(value)))
-        return rows
+        return scalar_rows(path) if path.exists() else []
 
     def has_checkpoint(self) -> bool:
         """The checkpoint rotation holds something (a complete checkpoint or not)."""
@@ -103,3 +96,13 @@ class RunFolder:
                 "resume=True (--resume) to continue it, or choose another run folder (or "
                 "delete this one)."
             )
+
+
+def scalar_rows(path: Path) -> list[tuple[int, float]]:
+    """The ``(step, value)`` rows of one of TorchRL's ``CSVLogger`` files."""
+    rows = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            step, value = line.split(",")
+            rows.append((int(float(step)), float(value)))
+    return rows

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from gradcem_torchrl.training.layout import RunFolder
+from gradcem_torchrl.training.layout import RunFolder, scalar_rows
 
 __all__ = [
     "AFTER_CHECKPOINT",
@@ -156,10 +156,8 @@ def rewind_tensorboard(folder: Path, scalars: Path, *, enabled: bool = True) -> 
     try:
         for path in csvs:
             name = path.relative_to(scalars).with_suffix("").as_posix()
-            for line in path.read_text().splitlines():
-                if line.strip():
-                    step, value = line.split(",")
-                    writer.add_scalar(name, float(value), int(float(step)))
+            for step, value in scalar_rows(path):
+                writer.add_scalar(name, value, step)
     finally:
         writer.close()
     return Rewound(tuple(moved))
