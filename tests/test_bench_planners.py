@@ -200,6 +200,10 @@ def test_compiled_rollout_and_planner_match_eager(one_thread):
         plans.append(planner.last_plan)
     for key in ("return", "action_sequence", "iteration_best_return"):
         torch.testing.assert_close(plans[1][key], plans[0][key], rtol=1e-4, atol=1e-5)
+    # The compiled calls leave the model's Parameters in place (functional_call's tied
+    # weights once came back as plain detached tensors: no gradients in training).
+    assert all(isinstance(p, torch.nn.Parameter) for p in env.model.parameters())
+    assert all(p.requires_grad for p in env.model.parameters())
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")

@@ -603,3 +603,109 @@ def test_a_planner_plans_under_nested_keys_as_under_flat_ones():
     assert planner.action_spec.shape == (3,)
     torch.manual_seed(0)
     torch.testing.assert_close(planner(env.reset())["agent", "push"], expected)
+
+
+def test_moving_a_planner_after_a_call_moves_its_warm_start():
+    from stand_in_device import MetaAccelerator
+    from torchrl.data import Bounded
+
+    from gradcem_torchrl.world_model import (
+        LatentImaginationEnv,
+        PlaNetWorldModel,
+        WorldModelConfig,
+    )
+
+    model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=3, action_dim=2))
+    planner = GradCEMPlanner(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (2,))), 4, 2, 8, 2)
+    size = model.config
+    latent = TensorDict(
+        {"state": torch.zeros(5, size.state_size), "belief": torch.zeros(5, size.belief_size)},
+        batch_size=[5],
+    )
+    planner(latent.clone())  # leaves a warm start on the CPU
+    with MetaAccelerator() as device:
+        planner.to(device)
+        assert planner._previous_mean.device == device
+        assert planner(latent.to(device))["action"].device == device
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_planners_plan_under_inference_mode_as_under_no_grad(name, direct_env):
+    """Inference mode cannot be undone by enable_grad: the gradient planners leave it for
+    their search, and act as they do under no_grad."""
+    actions = []
+    for mode in (torch.no_grad, torch.inference_mode):
+        torch.manual_seed(0)
+        with mode():
+            actions.append(PLANNERS[name](direct_env)(direct_env.reset())["action"])
+    torch.testing.assert_close(actions[1], actions[0], rtol=0, atol=0)
+
+
+def test_the_budget_can_be_set_after_construction_and_is_checked(direct_env):
+    planner = GradCEMPlanner(direct_env, 5, 2, 10, 2)
+    planner.num_candidates, planner.top_k, planner.optim_steps = 16, 4, 3
+    planner.planning_horizon = 6
+    planner(direct_env.reset())
+    assert planner.last_plan["action_sequence"].shape == (6, 3)
+    assert planner.last_plan["iteration_best_return"].shape == (3,)
+    assert (planner.search.num_candidates, planner.search.top_k) == (16, 4)
+    with pytest.raises(ValueError, match=r"top_k \(16\) must be smaller than num_candidates"):
+        planner.top_k = 16
+    for horizon in (0, 2.5, True):
+        with pytest.raises(ValueError, match="planning_horizon must be a positive integer"):
+            planner.planning_horizon = horizon
+    assert (planner.top_k, planner.planning_horizon) == (4, 6)  # unchanged by the refusals
+
+
+def test_a_discrete_action_spec_is_refused_by_name():
+    from torchrl.data import Categorical
+
+    class DiscreteDrift(DirectDriftEnv):
+        def __init__(self):
+            super().__init__()
+            self.action_spec = Categorical(4, shape=(1,))
+
+    with pytest.raises(ValueError, match="continuous actions; the action spec Categorical"):
+        CEMPlanner(DiscreteDrift(), 5, 2, 10, 2)
+
+
+def test_a_copy_of_a_compiled_planner_compiles_its_own_envs_rollout(direct_env, monkeypatch):
+    """The compiled rollout closes over an env: a deep copy (TorchRL's collectors copy a
+    policy for another device) or a pickled planner must score with its own env's model."""
+    import copy
+    import pickle
+
+    from gradcem_torchrl.planners import base
+
+    compiled_for = []
+
+    def fake_compiled_rollout(env, mode):
+        compiled_for.append(env)
+        return lambda tensordict, actions: env.rollout_returns(tensordict, actions)
+
+    monkeypatch.setattr(base, "compiled_rollout", fake_compiled_rollout)
+    planner = GradCEMPlanner(direct_env, 5, 2, 10, 2, compile=True)
+    for clone in (copy.deepcopy(planner), pickle.loads(pickle.dumps(planner))):
+        clone(clone.env.reset())
+        assert compiled_for[-1] is clone.env and clone.env is not direct_env
+    assert len(compiled_for) == 3
+
+
+def test_a_low_precision_copy_built_under_inference_mode_serves_gradient_planners():
+    from torchrl.data import Bounded
+
+    from gradcem_torchrl.world_model import (
+        LatentImaginationEnv,
+        PlaNetWorldModel,
+        WorldModelConfig,
+    )
+
+    model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=3, action_dim=1))
+    env = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (1,)), precision="bfloat16")
+    start = env.reset(TensorDict(batch_size=[]))
+    with torch.inference_mode():  # builds the bf16 copy
+        CEMPlanner(env, 3, 1, 4, 1)(start.clone())
+    planner = GradCEMPlanner(env, 3, 1, 4, 1)
+    assert planner(start.clone())["action"].shape == (1,)  # refreshes and uses it outside
+    with torch.inference_mode():
+        assert planner(start.clone())["action"].shape == (1,)

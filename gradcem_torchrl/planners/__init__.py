@@ -15,9 +15,9 @@ from gradcem_torchrl.planners.planners import CEMPlanner, GradCEMPlanner, GradPl
 from gradcem_torchrl.planners.search import (
     NonDifferentiableObjectiveError,
     Objective,
-    SearchConfig,
     optimize_sequences,
 )
+from gradcem_torchrl.planners.search_config import SearchConfig
 
 __all__ = [
     "PLANNER_NAMES",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import numbers
 from typing import Any, ClassVar, Literal
 
 import torch
@@ -12,12 +14,8 @@ from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
 from gradcem_torchrl.planners.objective import RolloutReturns, compiled_rollout, env_objective
-from gradcem_torchrl.planners.search import (
-    METHOD_FIELDS,
-    Method,
-    SearchConfig,
-    optimize_sequences,
-)
+from gradcem_torchrl.planners.search import optimize_sequences
+from gradcem_torchrl.planners.search_config import METHOD_FIELDS, Method, SearchConfig
 
 __all__ = ["SequencePlanner"]
 
@@ -30,8 +28,8 @@ class SequencePlanner(MPCPlannerBase):
     Subclasses name their :attr:`search_method` (``"gradcem"``, ``"cem"`` or ``"grad"``); the
     constructor is TorchRL's (``env, planning_horizon, optim_steps, num_candidates, top_k,
     reward_key, action_key``) plus the method's :class:`SearchConfig` fields as keywords
-    (:data:`~gradcem_torchrl.planners.search.METHOD_FIELDS`). :meth:`from_config` builds one
-    from a :class:`SearchConfig`. See :class:`GradCEMPlanner` for the arguments.
+    (:data:`~gradcem_torchrl.planners.search_config.METHOD_FIELDS`). :meth:`from_config`
+    builds one from a :class:`SearchConfig`. See :class:`GradCEMPlanner` for the arguments.
     """
 
     search_method: ClassVar[Method]
@@ -54,10 +52,7 @@ class SequencePlanner(MPCPlannerBase):
         **options: Any,
     ) -> None:
         search = self._search_config(optim_steps, num_candidates, top_k, options)
-        if planning_horizon < 1:
-            raise ValueError(
-                f"planning_horizon must be a positive integer, got {planning_horizon}."
-            )
+        _check_horizon(planning_horizon)
         if bounds not in ("clamp", "none"):
             raise ValueError(f"Unknown bounds mode {bounds!r}: use 'clamp' or 'none'.")
         super().__init__(env=env, action_key=action_key)
@@ -71,6 +66,12 @@ class SequencePlanner(MPCPlannerBase):
                 f"Planners expect a flat action vector, got an action spec of shape "
                 f"{tuple(self.action_spec.shape)} for env batch size {tuple(env.batch_size)}."
             )
+        if not self.action_spec.dtype.is_floating_point:
+            raise ValueError(
+                f"Planners search continuous actions; the action spec "
+                f"{type(self.action_spec).__name__} has dtype {self.action_spec.dtype} "
+                "(a discrete action space)."
+            )
         self.planning_horizon = planning_horizon
         self.search = search
         self.reward_key = reward_key
@@ -81,10 +82,14 @@ class SequencePlanner(MPCPlannerBase):
         self.register_buffer("_high", high, persistent=False)
         self.register_buffer("_centre", centre, persistent=False)
         # A compiled direct rollout, or None (eager). Not ``self.compile``: nn.Module has one.
+        # It closes over this planner's env, so a copy (deepcopy, pickle) compiles its own.
+        self._compile_mode: str | None = compile_mode
+        self._compiled = compile
         self._rollout: RolloutReturns | None = (
             compiled_rollout(env, mode=compile_mode) if compile else None
         )
-        self._previous_mean: Tensor | None = None
+        # A buffer, so that ``planner.to(device)`` moves the warm start with the planner.
+        self.register_buffer("_previous_mean", None, persistent=False)
         self.last_plan: TensorDict | None = None
         """The last call's plan: ``action_sequence``, ``return``, ``mean``, ``std``, and the
         per-iteration ``iteration_best_return`` / ``iteration_mean_return``."""
@@ -141,13 +146,47 @@ class SequencePlanner(MPCPlannerBase):
     def num_candidates(self) -> int:
         return self.search.num_candidates
 
+    @num_candidates.setter
+    def num_candidates(self, value: int) -> None:
+        self._set_search(num_candidates=value)
+
     @property
     def top_k(self) -> int:
         return self.search.top_k
 
+    @top_k.setter
+    def top_k(self, value: int | None) -> None:
+        self._set_search(top_k=value)
+
     @property
     def optim_steps(self) -> int:
         return self.search.optim_steps
+
+    @optim_steps.setter
+    def optim_steps(self, value: int) -> None:
+        self._set_search(optim_steps=value)
+
+    @property
+    def planning_horizon(self) -> int:
+        """H: planned steps (may be set between calls, as on TorchRL's planners)."""
+        return self._planning_horizon
+
+    @planning_horizon.setter
+    def planning_horizon(self, value: int) -> None:
+        _check_horizon(value)
+        self._planning_horizon = value
+
+    def _set_search(self, **changes: Any) -> None:
+        """The budget set after construction (as TorchRL's planners allow), checked anew."""
+        search = dataclasses.replace(self.search, **changes)
+        search.check(self.search_method)
+        self.search = search
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = super().__getstate__()
+        if self._compiled:  # its graphs hold the original env: the copy compiles its own
+            state["_rollout"] = None
+        return state
 
     def plan_spec(self) -> Composite:
         """The spec of the diagnostics in :attr:`last_plan` that a policy passes on, per
@@ -175,7 +214,17 @@ class SequencePlanner(MPCPlannerBase):
         self.last_plan = None
 
     def planning(self, tensordict: TensorDictBase) -> Tensor:
+        if self.search_method != "cem" and torch.is_inference_mode_enabled():
+            # Inference mode turns autograd off for good (enable_grad cannot undo it): the
+            # gradient steps run outside it, on a clone of the input (normal tensors).
+            with torch.inference_mode(False):
+                return self._plan(tensordict.clone())
+        return self._plan(tensordict)
+
+    def _plan(self, tensordict: TensorDictBase) -> Tensor:
         mean, std = self._initial_distribution(tensordict)
+        if self._compiled and self._rollout is None:  # a copy's first call
+            self._rollout = compiled_rollout(self.env, mode=self._compile_mode)
         objective = env_objective(
             self.env,
             tensordict,
@@ -231,3 +280,9 @@ class SequencePlanner(MPCPlannerBase):
         if mode == "none":
             return None, None, centre
         return low, high, centre
+
+
+def _check_horizon(planning_horizon: int) -> None:
+    integral = isinstance(planning_horizon, numbers.Integral)
+    if not integral or isinstance(planning_horizon, bool) or planning_horizon < 1:
+        raise ValueError(f"planning_horizon must be a positive integer, got {planning_horizon!r}.")

@@ -14,7 +14,7 @@ from torchrl.objectives.value import TDLambdaEstimator
 
 from gradcem_torchrl.planners.base import SequencePlanner
 from gradcem_torchrl.planners.planners import CEMPlanner, GradCEMPlanner, GradPlanner
-from gradcem_torchrl.planners.search import SearchConfig
+from gradcem_torchrl.planners.search_config import SearchConfig
 from gradcem_torchrl.precision import Precision
 
 __all__ = ["PLANNERS", "PLANNER_NAMES", "PlannerConfig", "make_planner"]

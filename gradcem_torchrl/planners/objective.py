@@ -112,7 +112,12 @@ def compiled_rollout(env: EnvBase, *, mode: str | None = None) -> RolloutReturns
     module = _DirectRolloutModule(env)
 
     def functional(params: dict[str, Tensor], tensordict: TensorDictBase, actions: Tensor):
-        return torch.func.functional_call(module, params, (tensordict, actions))
+        # The env holds its model twice (``env.model`` and inside its step module). With
+        # the default tie_weights=True, torch 2.13 restores tied parameters as the plain
+        # detached tensors, so the model would have lost its Parameters after one call
+        # (no gradients in training). The names are deduplicated, and a shared module is
+        # one object: replacing a parameter under one name replaces it under all.
+        return torch.func.functional_call(module, params, (tensordict, actions), tie_weights=False)
 
     compiled = torch.compile(functional, dynamic=False, mode=mode)
 

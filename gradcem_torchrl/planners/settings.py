@@ -18,7 +18,7 @@ import warnings
 from typing import Any
 
 from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig
-from gradcem_torchrl.planners.search import METHOD_FIELDS, Method, SearchConfig
+from gradcem_torchrl.planners.search_config import METHOD_FIELDS, Method, SearchConfig
 
 __all__ = [
     "SETTINGS",

@@ -143,7 +143,10 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         compiled rollout then reads the copy's weights."""
         device = self.model.device
         if not self._copies or self._copies[0].device != device:
-            copy = PlaNetWorldModel(self.model.config).to(device, dtype)
+            # Normal tensors even when first built under inference mode, so that a later
+            # call outside it (a gradient planner's search) can refresh and use them.
+            with torch.inference_mode(False):
+                copy = PlaNetWorldModel(self.model.config).to(device, dtype)
             self._copies[:] = [copy.requires_grad_(False).eval()]
         copy = self._copies[0]
         with torch.no_grad():
