@@ -302,6 +302,15 @@ def test_planner_config_checks_its_own_fields():
         PlannerConfig(planning_horizon=0)
     with pytest.raises(ValueError, match="Unknown planner 'mppi'"):
         PlannerConfig(name="mppi")
+    for bad, message in [
+        (dict(planning_horizon=2.5), "planning_horizon must be a positive integer, got 2.5"),
+        (dict(precision="fp16"), "Unknown precision 'fp16'"),
+        (dict(mppi_temperature=0.0), "mppi_temperature must be a positive number, got 0.0"),
+        (dict(mppi_temperature=float("nan")), "mppi_temperature must be a positive number"),
+        (dict(lr="0.1"), "lr must be a number, got '0.1'"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            PlannerConfig(**bad)
     # K is checked against G for the planners that have elites, not for Grad.
     assert PlannerConfig(name="grad", num_candidates=20).top_k == 100
     for name in ("gradcem", "cem", "torchrl_cem"):
@@ -709,3 +718,24 @@ def test_a_low_precision_copy_built_under_inference_mode_serves_gradient_planner
     assert planner(start.clone())["action"].shape == (1,)  # refreshes and uses it outside
     with torch.inference_mode():
         assert planner(start.clone())["action"].shape == (1,)
+
+
+def test_make_planner_refuses_a_precision_the_planning_env_does_not_compute_in(direct_env):
+    from torchrl.data import Bounded
+
+    from gradcem_torchrl.planners import PlannerConfig, make_planner
+    from gradcem_torchrl.world_model import (
+        LatentImaginationEnv,
+        PlaNetWorldModel,
+        WorldModelConfig,
+    )
+
+    config = PlannerConfig(planning_horizon=4, num_candidates=8, top_k=2, precision="bfloat16")
+    with pytest.raises(ValueError, match=r"precision is 'bfloat16' but DirectDriftEnv computes"):
+        make_planner(config, direct_env)
+    model = PlaNetWorldModel(WorldModelConfig("vector", observation_dim=3, action_dim=1))
+    float32 = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (1,)))
+    with pytest.raises(ValueError, match="build a LatentImaginationEnv with precision='bfloat16'"):
+        make_planner(config, float32)
+    bf16 = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (1,)), precision="bfloat16")
+    assert make_planner(config, bf16).env is bf16

@@ -215,6 +215,13 @@ def test_gradient_planning_through_the_world_model_leaves_its_parameters_untouch
         (dict(observation_dim=-1), "observation_dim"),
         (dict(embedding_size=0), "embedding_size"),
         (dict(bit_depth=9), "bit_depth"),
+        (dict(belief_size=2.5), "belief_size must be an integer, got 2.5"),
+        (dict(action_dim=True), "action_dim must be an integer, got True"),
+        (dict(min_std=float("nan")), "min_std must be a finite number, got nan"),
+        (dict(free_nats=float("inf")), "free_nats must be a finite number"),
+        (dict(reward_weight="1"), "reward_weight must be a finite number, got '1'"),
+        (dict(kl_weight=-1.0), "kl_weight must be non-negative, got -1.0"),
+        (dict(min_std=0.0), "min_std must be positive, got 0.0"),
     ],
 )
 def test_bad_world_model_configs(kwargs, message):
@@ -346,3 +353,34 @@ def test_a_pixel_model_refuses_frames_it_cannot_take():
     env = EnvConfig("cartpole-swingup", from_pixels=True, image_size=32)
     with pytest.raises(ValueError, match="take 64×64 frames; got image_size=32"):
         model_config_for(WorldModelConfig(), env, Actions())
+
+
+def test_float_pixels_outside_the_preprocessed_range_are_refused():
+    preprocessed = preprocess_pixels(torch.randint(0, 256, (2, 3, 4, 4), dtype=torch.uint8))
+    assert preprocess_pixels(preprocessed) is preprocessed  # taken as they are
+    with pytest.raises(ValueError, match=r"these span \[0, 1\] \(ToTensorImage gives"):
+        preprocess_pixels(torch.tensor([0.0, 0.25, 1.0]))
+
+
+def test_a_reward_without_its_trailing_dimension_is_refused_not_broadcast():
+    model = vector_model(obs_dim=3, action_dim=3)
+    batch = sequences(4, 4)  # B == T: [4, 4] against [4, 4, 1] would broadcast silently
+    batch["next", "reward"] = batch["next", "reward"].squeeze(-1)
+    with pytest.raises(ValueError, match=r"\('next', 'reward'\) has shape \(4, 4\); the model"):
+        PlaNetLoss(model)(batch)
+
+
+def test_the_policy_names_a_missing_belief_and_the_primer():
+    model = vector_model(obs_dim=3, action_dim=3)
+    planner = CEMPlanner(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,))), 4, 2, 8, 2)
+    policy = PlaNetPolicy(model, planner)
+    with pytest.raises(KeyError, match="make_tensordict_primer"):
+        policy(TensorDict({"observation": torch.zeros(3)}))
+    with pytest.raises(ValueError, match="exploration_noise must be a non-negative number"):
+        PlaNetPolicy(model, planner, exploration_noise=float("nan"))
+
+
+def test_an_action_spec_of_another_size_than_the_models_is_refused():
+    model = vector_model(obs_dim=3, action_dim=2)
+    with pytest.raises(ValueError, match=r"shape \(3,\); the model takes actions of 2"):
+        LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,)))

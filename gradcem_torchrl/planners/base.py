@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import numbers
 from typing import Any, ClassVar, Literal
 
 import torch
@@ -15,7 +14,12 @@ from torchrl.modules.planners import MPCPlannerBase
 
 from gradcem_torchrl.planners.objective import RolloutReturns, compiled_rollout, env_objective
 from gradcem_torchrl.planners.search import optimize_sequences
-from gradcem_torchrl.planners.search_config import METHOD_FIELDS, Method, SearchConfig
+from gradcem_torchrl.planners.search_config import (
+    METHOD_FIELDS,
+    Method,
+    SearchConfig,
+    check_planning_horizon,
+)
 
 __all__ = ["SequencePlanner"]
 
@@ -52,7 +56,7 @@ class SequencePlanner(MPCPlannerBase):
         **options: Any,
     ) -> None:
         search = self._search_config(optim_steps, num_candidates, top_k, options)
-        _check_horizon(planning_horizon)
+        check_planning_horizon(planning_horizon)
         if bounds not in ("clamp", "none"):
             raise ValueError(f"Unknown bounds mode {bounds!r}: use 'clamp' or 'none'.")
         super().__init__(env=env, action_key=action_key)
@@ -173,7 +177,7 @@ class SequencePlanner(MPCPlannerBase):
 
     @planning_horizon.setter
     def planning_horizon(self, value: int) -> None:
-        _check_horizon(value)
+        check_planning_horizon(value)
         self._planning_horizon = value
 
     def _set_search(self, **changes: Any) -> None:
@@ -280,9 +284,3 @@ class SequencePlanner(MPCPlannerBase):
         if mode == "none":
             return None, None, centre
         return low, high, centre
-
-
-def _check_horizon(planning_horizon: int) -> None:
-    integral = isinstance(planning_horizon, numbers.Integral)
-    if not integral or isinstance(planning_horizon, bool) or planning_horizon < 1:
-        raise ValueError(f"planning_horizon must be a positive integer, got {planning_horizon!r}.")

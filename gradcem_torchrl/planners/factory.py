@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Literal
 
@@ -14,8 +15,8 @@ from torchrl.objectives.value import TDLambdaEstimator
 
 from gradcem_torchrl.planners.base import SequencePlanner
 from gradcem_torchrl.planners.planners import CEMPlanner, GradCEMPlanner, GradPlanner
-from gradcem_torchrl.planners.search_config import SearchConfig
-from gradcem_torchrl.precision import Precision
+from gradcem_torchrl.planners.search_config import SearchConfig, check_planning_horizon
+from gradcem_torchrl.precision import PRECISIONS, Precision
 
 __all__ = ["PLANNERS", "PLANNER_NAMES", "PlannerConfig", "make_planner"]
 
@@ -64,10 +65,12 @@ class PlannerConfig(SearchConfig):
         super().__post_init__()
         if self.name not in PLANNER_NAMES:
             raise ValueError(f"Unknown planner {self.name!r}: choose one of {PLANNER_NAMES}.")
-        if self.planning_horizon < 1:
-            raise ValueError(
-                f"planning_horizon must be a positive integer, got {self.planning_horizon}."
-            )
+        check_planning_horizon(self.planning_horizon)
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"Unknown precision {self.precision!r}: choose one of {PRECISIONS}.")
+        temperature = self.mppi_temperature
+        if not math.isfinite(temperature) or temperature <= 0:
+            raise ValueError(f"mppi_temperature must be a positive number, got {temperature}.")
         # TorchRL's CEM and MPPI need K < G as CEM does.
         self.check(self.name if self.name in PLANNERS else "cem")
 
@@ -88,6 +91,13 @@ def make_planner(config: PlannerConfig, env: EnvBase) -> MPCPlannerBase:
         'CEMPlanner'
     """
     horizon, steps, candidates = config.planning_horizon, config.optim_steps, config.num_candidates
+    imagines_in = getattr(env, "precision", "float32")  # a LatentImaginationEnv's setting
+    if config.precision != imagines_in:
+        raise ValueError(
+            f"The planner's precision is {config.precision!r} but {type(env).__name__} "
+            f"computes in {imagines_in!r}: the precision is the planning env's (build a "
+            f"LatentImaginationEnv with precision={config.precision!r})."
+        )
     if config.name in PLANNERS:
         return PLANNERS[config.name].from_config(
             env, horizon, config.search, compile=config.compile, compile_mode=config.compile_mode

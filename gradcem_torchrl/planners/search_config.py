@@ -10,7 +10,15 @@ from typing import Literal
 
 from gradcem_torchrl.planners.ascent import GradientOptimizer
 
-__all__ = ["METHODS", "METHOD_FIELDS", "ActOn", "Method", "Rank", "SearchConfig"]
+__all__ = [
+    "METHODS",
+    "METHOD_FIELDS",
+    "ActOn",
+    "Method",
+    "Rank",
+    "SearchConfig",
+    "check_planning_horizon",
+]
 
 
 Method = Literal["gradcem", "cem", "grad"]
@@ -127,6 +135,13 @@ METHOD_FIELDS: dict[str, tuple[str, ...]] = {
 """The :class:`SearchConfig` fields each method reads, besides its budget (G, K, T)."""
 
 
+def check_planning_horizon(planning_horizon: int) -> None:
+    """Raises the ``ValueError`` of a horizon H that is not a positive integer."""
+    integral = isinstance(planning_horizon, numbers.Integral)
+    if not integral or isinstance(planning_horizon, bool) or planning_horizon < 1:
+        raise ValueError(f"planning_horizon must be a positive integer, got {planning_horizon!r}.")
+
+
 def _check_positive(**values: int) -> None:
     _check_integers(**values)
     for name, value in values.items():
@@ -145,7 +160,11 @@ def _check_integers(**values: int | None) -> None:
 def _check_finite(**values: float | None) -> None:
     """Each value is a finite real number or ``None`` (NaN passes every comparison)."""
     for name, value in values.items():
-        if value is not None and not math.isfinite(value):
+        if value is None:
+            continue
+        if not isinstance(value, numbers.Real) or isinstance(value, bool):
+            raise ValueError(f"{name} must be a number, got {value!r}.")
+        if not math.isfinite(value):
             raise ValueError(f"{name} must be a finite number, got {value}.")
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
 from typing import Literal
 
@@ -48,13 +50,24 @@ class WorldModelConfig:
         if self.observation_dim < 0:
             raise ValueError(f"observation_dim must be non-negative, got {self.observation_dim}.")
         names = ("action_dim", "belief_size", "state_size", "hidden_size", "embedding_size")
+        for name in ("observation_dim", *names, "cnn_channels", "bit_depth"):
+            value = getattr(self, name)
+            if not isinstance(value, numbers.Integral) or isinstance(value, bool):
+                raise ValueError(f"{name} must be an integer, got {value!r}.")
         for name in (*names, "cnn_channels"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
         if not 1 <= self.bit_depth <= 8:
             raise ValueError(f"bit_depth must be in 1..8, got {self.bit_depth}.")
-        if self.min_std <= 0 or self.free_nats < 0:
-            raise ValueError("min_std must be positive and free_nats non-negative.")
+        for name in ("min_std", "free_nats", "kl_weight", "reward_weight"):
+            value = getattr(self, name)
+            if not isinstance(value, numbers.Real) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}.")
+        if self.min_std <= 0:
+            raise ValueError(f"min_std must be positive, got {self.min_std}.")
+        for name in ("free_nats", "kl_weight", "reward_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}.")
 
     @property
     def embedding_dim(self) -> int:

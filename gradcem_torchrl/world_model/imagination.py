@@ -74,6 +74,11 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         sample: bool = False,
         precision: Precision = "float32",
     ) -> None:
+        if tuple(action_spec.shape[-1:]) != (model.config.action_dim,):
+            raise ValueError(
+                f"The action spec has shape {tuple(action_spec.shape)}; the model takes "
+                f"actions of {model.config.action_dim} (WorldModelConfig.action_dim)."
+            )
         step = TensorDictModule(
             _ImaginedStep(model, sample),
             in_keys=["state", "belief", "action"],

@@ -54,7 +54,14 @@ class PlaNetLoss(nn.Module):
         # Summed over the event, averaged over the rest: one fused pass each way.
         steps = prediction.shape[:-event_dims].numel()
         reconstruction = F.mse_loss(prediction, target, reduction="sum") / steps
-        reward = (td["next", "reward_prediction"] - td["next", "reward"]).pow(2).mean()
+        predicted, observed = td["next", "reward_prediction"], td["next", "reward"]
+        if predicted.shape != observed.shape:  # [B, T] against [B, T, 1] would broadcast
+            raise ValueError(
+                f"The batch's ('next', 'reward') has shape {tuple(observed.shape)}; the model "
+                f"predicts {tuple(predicted.shape)} (one reward per step, a trailing 1 as "
+                "TorchRL's reward specs have)."
+            )
+        reward = (predicted - observed).pow(2).mean()
         total = config.kl_weight * kl + reconstruction + config.reward_weight * reward
         losses = {"loss": total, "loss_kl": kl, "loss_reconstruction": reconstruction}
         return TensorDict({**losses, "loss_reward": reward}, batch_size=[])

@@ -24,9 +24,18 @@ def preprocess_pixels(pixels: Tensor, bit_depth: int = 5, *, noise: bool = False
     """PlaNet's observation preprocessing: ``uint8`` → ``bit_depth`` bits in ``[-0.5, 0.5)``.
 
     With ``noise`` (training), uniform dequantisation noise of one quantisation step is
-    added. Float inputs are taken as already preprocessed and returned as they are.
+    added. Float inputs are taken as already preprocessed and returned as they are; float
+    pixels outside ``[-0.5, 0.5)`` (such as ``ToTensorImage``'s ``[0, 1]``) are refused.
     """
     if pixels.is_floating_point():
+        if pixels.numel():
+            low, high = torch.aminmax(pixels)
+            if bool(low < -0.5) or bool(high >= 0.5):
+                raise ValueError(
+                    f"Float pixels are taken as preprocessed, in [-0.5, 0.5); these span "
+                    f"[{float(low):.3g}, {float(high):.3g}] (ToTensorImage gives [0, 1]): "
+                    "pass the uint8 frames, which the model quantises itself."
+                )
         return pixels
     levels = 2**bit_depth
     # floor(p / 2^(8-b)) / 2^b - 0.5 as an integer shift and in-place float passes: exact

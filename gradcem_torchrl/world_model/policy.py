@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import torch
@@ -66,8 +67,10 @@ class PlaNetPolicy(TensorDictModuleBase):
         diagnostics_key: NestedKey | None = "planner",
     ) -> None:
         super().__init__()
-        if exploration_noise < 0:
-            raise ValueError(f"exploration_noise must be non-negative, got {exploration_noise}.")
+        if not math.isfinite(exploration_noise) or exploration_noise < 0:
+            raise ValueError(
+                f"exploration_noise must be a non-negative number, got {exploration_noise}."
+            )
         self.model = model
         self.planner = planner
         self.exploration_noise = exploration_noise
@@ -105,7 +108,13 @@ class PlaNetPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         model = self.model
         batch = tensordict.batch_size
-        belief = tensordict.get("belief")
+        belief = tensordict.get("belief", None)
+        if belief is None:
+            raise KeyError(
+                "PlaNetPolicy reads the carried 'belief', which the input lacks: append "
+                "policy.make_tensordict_primer() to the real env's transforms (with an "
+                "InitTracker for 'is_init')."
+            )
         started = tensordict.get("is_init", None)
         if started is not None:
             belief = torch.where(started, model.initial_belief(batch), belief)
