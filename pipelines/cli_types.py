@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["non_negative_int", "positive_int"]
+__all__ = ["non_negative_int", "positive_int", "task_name"]
 
 
 def positive_int(text: str) -> int:
@@ -26,6 +26,17 @@ def non_negative_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text}")
     return value
+
+
+def task_name(text: str) -> str:
+    """A task :func:`~gradcem_torchrl.envs.check_task` accepts (PlaNet's, any DMC task, a
+    Gymnasium id)."""
+    from gradcem_torchrl.envs import check_task
+
+    try:
+        return check_task(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def _int(text: str) -> int:

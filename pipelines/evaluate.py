@@ -12,8 +12,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -62,10 +64,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     metrics, rollouts = evaluate(
         agent.policy, env, episodes=args.episodes, max_steps=episode_steps(config.env)
     )
+    elites = "" if planner.name == "grad" else f", K={planner.top_k}"  # Grad has none
     print(
         f"{planner.name} (H={planner.planning_horizon}, T={planner.optim_steps}, "
-        f"G={planner.num_candidates}, "
-        f"K={planner.top_k}) on {config.env.task}, {args.episodes} episodes: "
+        f"G={planner.num_candidates}{elites}) on {config.env.task}, {args.episodes} episodes: "
         f"return {metrics['return_mean']:.1f} ± {metrics['return_std']:.1f}, "
         f"planning {metrics['planning_ms']:.1f} ms per action"
     )
@@ -78,22 +80,39 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if ("planner", "return") in rollouts[0].keys(True):
         reports = [prediction_report(rollout, planner.planning_horizon) for rollout in rollouts]
         prediction = PredictionReport.merge(reports).summary()
-        print(
-            f"predicted {planner.planning_horizon}-step return {prediction['predicted_mean']:.1f}, "
-            f"real {prediction['realized_mean']:.1f} (gap {prediction['gap_mean']:+.1f}) "
-            f"over {prediction['steps']} steps"
-        )
+        if prediction["steps"]:
+            print(
+                f"predicted {planner.planning_horizon}-step return "
+                f"{prediction['predicted_mean']:.1f}, real {prediction['realized_mean']:.1f} "
+                f"(gap {prediction['gap_mean']:+.1f}) over {prediction['steps']} steps"
+            )
+        else:
+            print(
+                f"no predicted return compared: the episodes ({rollouts[0].numel()} steps) are "
+                f"shorter than the {planner.planning_horizon}-step horizon"
+            )
         result["prediction"] = prediction
         result["prediction_per_episode"] = [report.to_dict() for report in reports]
     if args.json is not None:  # first: the figures are what the episodes cost
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        args.json.write_text(json.dumps(_strict(result), indent=2, allow_nan=False))
     if args.frames is not None:
         from gradcem_torchrl.logging.views import save_frames
 
         save_frames(rollouts[0], args.frames)
         print(f"wrote {args.frames}")
     return result
+
+
+def _strict(value: Any) -> Any:
+    """``value`` for strict JSON: non-finite floats (nothing measured) as ``null``."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: _strict(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_strict(item) for item in value]
+    return value
 
 
 if __name__ == "__main__":

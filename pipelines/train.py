@@ -33,7 +33,7 @@ from gradcem_torchrl.training.inference import load_config
 from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
 from gradcem_torchrl.training.offline import train_offline
-from pipelines.cli_types import non_negative_int, positive_int
+from pipelines.cli_types import non_negative_int, positive_int, task_name
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -50,7 +50,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         action="store_true",
         help="continue from the last checkpoint, with its configuration and the flags given",
     )
-    parser.add_argument("--task", choices=KNOWN_TASKS, help="override the preset's task")
+    parser.add_argument(
+        "--task",
+        type=task_name,
+        metavar="TASK",
+        help=f"override the preset's task: {', '.join(KNOWN_TASKS)}, any other DMC task "
+        "(domain-task) or a Gymnasium id with continuous actions (e.g. "
+        "MountainCarContinuous-v0)",
+    )
     parser.add_argument("--pixels", action=argparse.BooleanOptionalAction, help="observe pixels")
     parser.add_argument("--episodes", type=int, help="total episodes, seed episodes included")
     parser.add_argument("--seed", type=int)
@@ -89,6 +96,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.offline is None and (args.updates is not None or args.checkpoint_every is not None):
         parser.error("--updates and --checkpoint-every apply to --offline training only")
+    if args.offline is not None and args.episodes is not None:
+        parser.error("--episodes applies to online training; an --offline run counts --updates")
     return args
 
 

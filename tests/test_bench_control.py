@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -95,6 +96,20 @@ def test_rows_pair_episodes_with_the_baseline():
     assert rows[1]["diff_sem"] == pytest.approx((7.0 / 3) ** 0.5)
     assert rows[0]["diff_mean"] == 0.0 and "ms_ratio" not in rows[0]
     assert "+3.0 ± 1.5" in control_table(rows)
+    # Standard errors use the sample standard deviation: cem's returns 10, 20, 30 give 10 / √3.
+    assert rows[0]["return_sem"] == pytest.approx(10.0 / 3**0.5)
+
+
+def test_one_episode_has_a_paired_difference_but_no_standard_error():
+    specs = [parse_control_spec("cem"), parse_control_spec("gradcem")]
+    results = {
+        name: {"returns": [value], "return_mean": value, "return_std": 0.0, "planning_ms": 1.0}
+        for name, value in (("cem", 10.0), ("gradcem", 12.5))
+    }
+    results["gradcem"]["prediction"] = {"predicted_mean": None, "gap_mean": None}  # null
+    rows = control_rows(specs, results)
+    assert rows[1]["diff_mean"] == 2.5 and math.isnan(rows[1]["diff_sem"])
+    assert "| 12.5 ± – | +2.5 ± – | 1.0 | – | – | – |" in control_table(rows)
 
 
 def test_an_unreadable_cached_result_is_an_error_naming_it(tmp_path):

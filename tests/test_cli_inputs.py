@@ -32,6 +32,16 @@ from pipelines import train as train_cli
         (train_cli.parse_args, ["--run-dir", "r", "--offline", "l", "--updates", "0"], "--updates"),
         (train_cli.parse_args, ["--run-dir", "r", "--updates", "5"], "--offline training only"),
         (train_cli.parse_args, ["--run-dir", "r", "--checkpoint-every", "5"], "--offline"),
+        (
+            train_cli.parse_args,
+            ["--run-dir", "r", "--offline", "l", "--episodes", "9"],
+            "--episodes applies to online training",
+        ),
+        (
+            train_cli.parse_args,
+            ["--run-dir", "r", "--task", "Foo-v0"],
+            "not a registered Gymnasium id",
+        ),
     ],
 )
 def test_bad_numbers_and_names_are_named(main, argv, flag, capsys):

@@ -19,7 +19,14 @@ from dm_control import suite
 from dm_env import StepType, TimeStep, specs
 from torchrl.envs.utils import check_env_specs
 
-from gradcem_torchrl.envs import DMC_TASKS, GYMNASIUM_TASKS, KNOWN_TASKS, EnvConfig, make_env
+from gradcem_torchrl.envs import (
+    DMC_TASKS,
+    GYMNASIUM_TASKS,
+    KNOWN_TASKS,
+    EnvConfig,
+    check_task,
+    make_env,
+)
 from gradcem_torchrl.envs.dmc import ActionRepeatRenderOnce
 from gradcem_torchrl.envs.gymnasium_envs import ActionRepeatPixels, frame_to_chw
 
@@ -74,6 +81,41 @@ def test_unknown_task_lists_known_tasks():
         EnvConfig("cartpole-spin")
     for task in ("cartpole-swingup", "walker-walk", "pendulum", "halfcheetah"):
         assert task in str(info.value)
+
+
+def test_every_dmc_task_and_gymnasium_id_is_a_task():
+    assert check_task("acrobot-swingup") == "acrobot-swingup"  # outside PlaNet's domains
+    assert check_task("MountainCarContinuous-v0") == "MountainCarContinuous-v0"
+    with pytest.raises(ValueError, match="'Foo-v0': not a registered Gymnasium id"):
+        check_task("Foo-v0")
+    # Outside PlaNet's table: Dreamer's repeat of 2 for DMC, none for a Gymnasium id, whose
+    # limit is Gymnasium's; an alias's id keeps the alias's repeat.
+    acrobot = EnvConfig("acrobot-swingup").resolved()
+    assert (acrobot.backend, acrobot.action_repeat, acrobot.max_episode_steps) == ("dmc", 2, 500)
+    car = EnvConfig("MountainCarContinuous-v0").resolved()
+    assert (car.backend, car.action_repeat, car.max_episode_steps) == ("gymnasium", 1, 999)
+    assert EnvConfig("Pendulum-v1").resolved().action_repeat == 2
+    name = "GradCEMTestNoLimit-v0"
+    if name not in gymnasium.registry:
+        entry = "gymnasium.envs.classic_control:Continuous_MountainCarEnv"
+        gymnasium.register(name, entry_point=entry)
+    with pytest.raises(ValueError, match=f"Gymnasium's {name} has no step limit"):
+        EnvConfig(name).resolved()
+    assert EnvConfig(name, max_episode_steps=7).resolved().max_episode_steps == 7
+
+
+def test_other_tasks_build_and_step_and_discrete_actions_are_refused():
+    for task, (observation, action) in {
+        "acrobot-swingup": (6, 1),
+        "MountainCarContinuous-v0": (2, 1),
+    }.items():
+        env = make_env(EnvConfig(task, from_pixels=False, max_episode_steps=4))
+        check_env_specs(env)
+        td = env.rollout(10)
+        assert td["observation"].shape == (4, observation) and td["action"].shape == (4, action)
+        env.close()
+    with pytest.raises(ValueError, match="CartPole-v1 has Discrete actions; the planners"):
+        make_env(EnvConfig("CartPole-v1", from_pixels=False))
 
 
 @pytest.mark.parametrize(

@@ -232,7 +232,7 @@ def test_offline_logs_of_another_observation_or_task_are_named(tmp_path):
     with pytest.raises(KeyError, match=r"no \('next', 'pixels'\) entry"):
         train_offline(pixels, logs, tmp_path / "pixels", updates=2)
     reacher = dataclasses.replace(DEBUG, env=dataclasses.replace(DEBUG.env, task="reacher-easy"))
-    with pytest.raises(ValueError, match=r"'action' of shape \(1,\); the model of reacher-easy"):
+    with pytest.raises(ValueError, match=r"recorded on cartpole-swingup \(dmc\); this run trains"):
         train_offline(reacher, logs, tmp_path / "reacher", updates=2)
 
 

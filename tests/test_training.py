@@ -54,6 +54,9 @@ def test_debug_preset_end_to_end(tmp_path):
     assert all(torch.isfinite(torch.tensor(float(line.split(",")[1]))) for line in losses)
     assert len((scalars / "eval" / "return_mean.csv").read_text().splitlines()) == 2
     assert (scalars / "eval" / "planning_ms.csv").exists()
+    # Planned steps only: the 2 seed episodes (frames 20, 40) act at random and have none.
+    planned = (scalars / "collect" / "planning_ms.csv").read_text().splitlines()
+    assert [line.split(",")[0] for line in planned] == ["60", "80"]
     checkpoints = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert checkpoints == ["checkpoint-000000000060", "checkpoint-000000000080"]  # keep_last=2
     logged = sorted(p.name for p in (run / "episodes" / "run").iterdir())
@@ -407,6 +410,14 @@ def test_evaluate_a_trained_run_with_another_planner(tmp_path):
     assert saved["planner"]["name"] == "cem" and saved["planner"]["num_candidates"] == 20
     assert saved["return_mean"] == pytest.approx(result["return_mean"])
     assert saved["planning_ms"] > 0 and saved["return_std"] >= 0
+    # A horizon longer than the 20-step episodes: nothing to compare, null in strict JSON.
+    evaluate_cli.main([str(run), "--planning-horizon", "25", "--json", str(out)])
+
+    def refuse(constant):
+        raise AssertionError(f"{constant} is not JSON")
+
+    saved = json.loads(out.read_text(), parse_constant=refuse)
+    assert saved["prediction"]["steps"] == 0 and saved["prediction"]["gap_mean"] is None
 
 
 def test_evaluate_rejects_a_folder_without_checkpoints(tmp_path):
@@ -442,6 +453,39 @@ def test_a_batch_without_the_model_keys_is_a_clear_error(tmp_path):
     with pytest.raises(KeyError, match=r"lacks \[\('next', 'pixels'\)\]"):
         trainer.store(batch, seconds=1.0)
     assert len(trainer.buffer) == 0
+
+
+def test_a_batch_with_nan_rewards_is_refused_before_it_is_stored(tmp_path):
+    keys = ["action", ("next", "observation"), ("next", "reward"), ("next", "done"), TRAJ_KEY]
+    trainer = _small_trainer(tmp_path, keys)
+    batch = _fake_episodes(1, 10)
+    batch["next", "reward"][3] = float("nan")
+    with pytest.raises(FloatingPointError, match=r"NaN or infinite values in \[\('next', 'rew"):
+        trainer.store(batch, seconds=1.0)
+    assert len(trainer.buffer) == 0 and trainer.state.episodes == 0
+
+
+def test_a_non_finite_loss_stops_training_before_the_optimizer_steps(tmp_path):
+    from tensordict import TensorDict
+
+    keys = ["action", ("next", "observation"), ("next", "reward"), ("next", "done"), TRAJ_KEY]
+    trainer = _small_trainer(tmp_path, keys)
+    trainer.buffer.extend(_fake_episodes(2, 10))
+    weight = next(trainer.model.parameters())
+
+    class Diverging(torch.nn.Module):  # finite once, then NaN
+        def forward(self, batch):
+            loss = weight.sum() * (float("nan") if trainer.state.updates else 1.0)
+            return TensorDict({"loss": loss}, [])
+
+    trainer.loss = Diverging()
+    trainer.update(1)  # finite: taken
+    before = [p.detach().clone() for p in trainer.model.parameters()]
+    with pytest.raises(FloatingPointError, match=r"Update 2 was not taken: .*loss=nan"):
+        trainer.update(1)
+    assert trainer.state.updates == 1 and len(trainer.history) == 1
+    after = list(trainer.model.parameters())
+    assert all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
 
 
 @pytest.mark.parametrize("left_out", [("next", "done"), TRAJ_KEY])
@@ -502,6 +546,15 @@ def test_offline_training_from_logged_episodes(tmp_path):
     assert after < before
     more = train_offline(DEBUG, logs, tmp_path / "offline", updates=8, resume=True)
     assert more.state.updates == 8 and len(more.history) == 2
+    with pytest.raises(ValueError, match="has made 8 updates already: --updates is the run's"):
+        train_offline(DEBUG, logs, tmp_path / "offline", updates=8, resume=True)
+    # Logs of another task with the same shapes (cartpole-balance's are swingup's) are refused
+    # by the task their files record, before a folder is made.
+    other_task = dataclasses.replace(DEBUG.env, task="cartpole-balance")
+    balance = dataclasses.replace(DEBUG, env=other_task)
+    with pytest.raises(ValueError, match=r"recorded on cartpole-swingup \(dmc\); this run trains"):
+        train_offline(balance, logs, tmp_path / "balance", updates=2)
+    assert not (tmp_path / "balance").exists()
     # The command line of the README: --offline LOGS --updates N.
     cli = tmp_path / "offline-cli"
     train_cli.main(

@@ -233,17 +233,15 @@ def control_rows(
             rows.append({"spec": spec.text, "missing": True})
             continue
         returns = result.get("returns") or []
-        sem = result["return_std"] / math.sqrt(max(len(returns), 1))
         prediction = result.get("prediction", {})
         row = {
             "spec": spec.text,
             "episodes": len(returns),
             "return_mean": result["return_mean"],
-            "return_sem": sem,
+            "return_sem": _mean_and_sem(returns)[1],
             "episode_ms": result["planning_ms"],
-            "predicted": prediction.get("predicted_mean", float("nan")),
-            "realized": prediction.get("realized_mean", float("nan")),
-            "gap": prediction.get("gap_mean", float("nan")),
+            # evaluate's JSON holds null for what was not measured
+            **{key: _number(prediction.get(f"{key}_mean")) for key in _PREDICTED},
             **_paired(returns, base_returns),
         }
         if timing is not None:
@@ -253,15 +251,37 @@ def control_rows(
     return rows
 
 
+_PREDICTED = ("predicted", "realized", "gap")
+"""Row fields from the ``prediction`` summary's ``<field>_mean`` entries."""
+
+
+def _number(value: float | None) -> float:
+    return float("nan") if value is None else float(value)
+
+
+def _mean_and_sem(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error (sample standard deviation, n - 1); NaN where undefined."""
+    count = len(values)
+    if count == 0:
+        return float("nan"), float("nan")
+    mean = sum(values) / count
+    if count < 2:
+        return mean, float("nan")
+    variance = sum((v - mean) ** 2 for v in values) / (count - 1)
+    return mean, math.sqrt(variance / count)
+
+
 def _paired(returns: Sequence[float], base: Sequence[float]) -> dict[str, float]:
     """Mean and standard error of the per-episode difference to the baseline's returns."""
     count = min(len(returns), len(base))
-    if count < 2:
-        return {"diff_mean": float("nan"), "diff_sem": float("nan")}
     diffs = [a - b for a, b in zip(returns[:count], base[:count], strict=True)]
-    mean = sum(diffs) / count
-    variance = sum((d - mean) ** 2 for d in diffs) / (count - 1)
-    return {"diff_mean": mean, "diff_sem": math.sqrt(variance / count)}
+    mean, sem = _mean_and_sem(diffs)
+    return {"diff_mean": mean, "diff_sem": sem}
+
+
+def _cell(value: float, spec: str) -> str:
+    """A table figure; ``–`` for one not measured (NaN)."""
+    return format(value, spec) if math.isfinite(value) else "–"
 
 
 def control_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -277,12 +297,16 @@ def control_table(rows: Sequence[dict[str, Any]]) -> str:
             lines.append(f"| `{row['spec']}` |{cells}")
             continue
         line = (
-            f"| `{row['spec']}` | {row['return_mean']:.1f} ± {row['return_sem']:.1f} "
-            f"| {row['diff_mean']:+.1f} ± {row['diff_sem']:.1f} | {row['episode_ms']:.1f} |"
+            f"| `{row['spec']}` | {_cell(row['return_mean'], '.1f')} ± "
+            f"{_cell(row['return_sem'], '.1f')} | {_cell(row['diff_mean'], '+.1f')} ± "
+            f"{_cell(row['diff_sem'], '.1f')} | {_cell(row['episode_ms'], '.1f')} |"
         )
         if timed:
             line += f" {row['call_ms']:.1f} | {row['ms_ratio']:.2f} |"
-        line += f" {row['predicted']:.1f} | {row['realized']:.1f} | {row['gap']:+.1f} |"
+        line += (
+            f" {_cell(row['predicted'], '.1f')} | {_cell(row['realized'], '.1f')} "
+            f"| {_cell(row['gap'], '+.1f')} |"
+        )
         lines.append(line)
     return "\n".join(lines)
 
@@ -330,7 +354,10 @@ def plot_prediction(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    shown = [spec for spec in specs if results.get(spec.text, {}).get("prediction_per_episode")]
+    def compared(spec: ControlSpec) -> int:  # steps with a predicted and a real return
+        return (results.get(spec.text, {}).get("prediction") or {}).get("steps", 0)
+
+    shown = [spec for spec in specs if compared(spec)]
     if not shown:
         return
     columns = min(len(shown), 4)

@@ -29,7 +29,13 @@ from dm_control import _render, suite  # noqa: E402
 from dm_env import TimeStep, specs  # noqa: E402
 from torchrl.envs import DMControlWrapper  # noqa: E402
 
-__all__ = ["ActionRepeatRenderOnce", "DMControlRepeatEnv", "make_dmc_env", "planet_camera_id"]
+__all__ = [
+    "ActionRepeatRenderOnce",
+    "DMControlRepeatEnv",
+    "dmc_tasks",
+    "make_dmc_env",
+    "planet_camera_id",
+]
 
 if _GL_CHOSEN_BEFORE and _render.BACKEND == "glfw" and not os.environ.get("DISPLAY"):
     warnings.warn(
@@ -39,6 +45,11 @@ if _GL_CHOSEN_BEFORE and _render.BACKEND == "glfw" and not os.environ.get("DISPL
         RuntimeWarning,
         stacklevel=2,
     )
+
+
+def dmc_tasks() -> tuple[str, ...]:
+    """Every task of the DMC suite, as ``"domain-task"`` (``suite.ALL_TASKS``)."""
+    return tuple(f"{domain}-{task}" for domain, task in suite.ALL_TASKS)
 
 
 def planet_camera_id(domain: str) -> int:

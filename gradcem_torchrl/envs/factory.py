@@ -1,14 +1,18 @@
 """One entry point for the control tasks: :class:`EnvConfig` and :func:`make_env`.
 
-DeepMind Control Suite tasks (``"domain-task"``, through :mod:`gradcem_torchrl.envs.dmc`)
-and Gymnasium Pendulum / HalfCheetah (through :mod:`gradcem_torchrl.envs.gymnasium_envs`),
-from pixels or from states, with PlaNet's action repeat rendering only the last sub-step.
-``dm_control`` and ``gymnasium`` are imported only when an env of that kind is built.
+Every DeepMind Control Suite task (``"domain-task"``, through
+:mod:`gradcem_torchrl.envs.dmc`) and every Gymnasium env with continuous actions (its id,
+e.g. ``"MountainCarContinuous-v0"``, through :mod:`gradcem_torchrl.envs.gymnasium_envs`;
+``"pendulum"`` and ``"halfcheetah"`` name PlaNet's two), from pixels or from states, with an
+action repeat that renders only the last sub-step. ``dm_control`` and ``gymnasium`` are
+imported only when an env of that kind is built, or a task outside :data:`KNOWN_TASKS` is
+looked up.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass
 
 import torch
@@ -24,6 +28,7 @@ __all__ = [
     "PIXELS_KEY",
     "STEP_COUNT_KEY",
     "EnvConfig",
+    "check_task",
     "make_env",
 ]
 
@@ -45,6 +50,15 @@ DMC_ACTION_REPEAT = {
     "walker": 2,
 }
 """PlaNet's action repeat per DMC domain (Hafner et al. 2019, Table 1)."""
+
+DMC_DEFAULT_ACTION_REPEAT = 2
+"""The action repeat of the DMC domains outside PlaNet's table (Dreamer's for all DMC)."""
+
+GYMNASIUM_DEFAULT_ACTION_REPEAT = 1
+"""The action repeat of a Gymnasium id outside :data:`GYMNASIUM_TASKS` (no repeat)."""
+
+_GYMNASIUM_ID = re.compile(r"^(?:[\w.-]+/)?[\w.:-]+-v\d+$")
+"""A Gymnasium id: ``[namespace/]Name-vN``. DMC task names have no ``-vN`` suffix."""
 
 DMC_TASKS = (
     "cartpole-balance",
@@ -73,6 +87,49 @@ GYMNASIUM_TASKS = {
 """Gymnasium tasks: name -> (Gymnasium id, default action repeat, Gymnasium's step limit)."""
 
 KNOWN_TASKS = (*DMC_TASKS, *GYMNASIUM_TASKS)
+"""The tasks of PlaNet's paper, checked without importing a simulator. Any other DMC task
+(``"acrobot-swingup"``) or Gymnasium id is accepted too (:func:`check_task`)."""
+
+
+def is_gymnasium_id(task: str) -> bool:
+    """Whether ``task`` is a Gymnasium id (``Name-vN``) rather than a DMC ``domain-task``."""
+    return bool(_GYMNASIUM_ID.match(task))
+
+
+def check_task(task: str) -> str:
+    """Returns ``task`` if it names a task :func:`make_env` can build, else raises a
+    ``ValueError`` that says what is known.
+
+    :data:`KNOWN_TASKS` are checked by name; a Gymnasium id against Gymnasium's registry;
+    any other ``domain-task`` against the DMC suite (both imported for that lookup only).
+    Whether a Gymnasium env has continuous actions is checked when it is built.
+
+    Examples:
+        >>> check_task("cartpole-swingup"), check_task("pendulum")
+        ('cartpole-swingup', 'pendulum')
+        >>> check_task("acrobot-swingup")
+        'acrobot-swingup'
+    """
+    if not isinstance(task, str):
+        raise ValueError(f"task must be a str, got {task!r}")
+    if task in KNOWN_TASKS:
+        return task
+    if is_gymnasium_id(task):
+        import gymnasium
+
+        if task not in gymnasium.registry:
+            raise ValueError(
+                f"unknown task {task!r}: not a registered Gymnasium id (gymnasium.registry)"
+            )
+        return task
+    from gradcem_torchrl.envs.dmc import dmc_tasks
+
+    if task not in dmc_tasks():
+        raise ValueError(
+            f"unknown task {task!r}: give a DMC task ({', '.join(dmc_tasks())}), a "
+            f"Gymnasium id (Name-vN), or one of {', '.join(GYMNASIUM_TASKS)}"
+        )
+    return task
 
 
 def _check_int(name: str, value: object, minimum: int, optional: bool = False) -> None:
@@ -88,17 +145,21 @@ class EnvConfig:
     """Frozen description of a control environment (see :func:`make_env`).
 
     Args:
-        task (str): ``"domain-task"`` for DMC (e.g. ``"cartpole-swingup"``, see
-            :data:`DMC_TASKS`) or ``"pendulum"`` / ``"halfcheetah"`` (Gymnasium).
+        task (str): ``"domain-task"`` for DMC (e.g. ``"cartpole-swingup"``; PlaNet's are
+            :data:`DMC_TASKS`, any task of the suite works), a Gymnasium id with continuous
+            actions (``"MountainCarContinuous-v0"``), or ``"pendulum"`` / ``"halfcheetah"``
+            (PlaNet's Gymnasium tasks, with their action repeats). See :func:`check_task`.
         from_pixels (bool): observe ``"pixels"`` (uint8 ``[3, S, S]``) as well as the state.
         image_size (int): ``S``, the side of the square frames (``>= 1``).
         action_repeat (int, optional): sub-steps per env step. ``None``: PlaNet's value for
-            DMC (cartpole 8, reacher 4, cheetah 4, finger 2, ball_in_cup 4, walker 2);
-            for the Gymnasium tasks, not in PlaNet's table, pendulum 2 and halfcheetah 4.
+            DMC (cartpole 8, reacher 4, cheetah 4, finger 2, ball_in_cup 4, walker 2; 2 for
+            the other domains); for the Gymnasium tasks, not in PlaNet's table, pendulum 2
+            and halfcheetah 4, and 1 for other Gymnasium ids.
         max_episode_steps (int, optional): episode length in env steps (after repeat).
             ``None``: ``1000 // action_repeat`` for DMC, Gymnasium's limit (Pendulum 200,
-            HalfCheetah 1000) ``// action_repeat`` otherwise. Longer episodes are allowed
-            (the underlying limits are set to match).
+            HalfCheetah 1000) ``// action_repeat`` otherwise (an env registered without a
+            limit needs one given). Longer episodes are allowed (the underlying limits are
+            set to match).
         seed (int): seed of the task's randomness (DMC task RNG / first Gymnasium reset).
 
     Examples:
@@ -107,10 +168,14 @@ class EnvConfig:
         (8, 125, 'dmc')
         >>> EnvConfig("pendulum", action_repeat=4).resolved().max_episode_steps
         50
+        >>> cfg = EnvConfig("MountainCarContinuous-v0").resolved()
+        >>> cfg.backend, cfg.action_repeat, cfg.max_episode_steps
+        ('gymnasium', 1, 999)
     """
 
     task: str = "cartpole-swingup"
-    """Task name: ``"domain-task"`` (DMC) or ``"pendulum"`` / ``"halfcheetah"``."""
+    """Task name: ``"domain-task"`` (DMC), a Gymnasium id, or ``"pendulum"`` /
+    ``"halfcheetah"``."""
     from_pixels: bool = True
     """Observe ``"pixels"`` (uint8 ``[3, S, S]``); the state ``"observation"`` is always there."""
     image_size: int = 64
@@ -123,8 +188,7 @@ class EnvConfig:
     """Seed of the task's randomness."""
 
     def __post_init__(self) -> None:
-        if self.task not in KNOWN_TASKS:
-            raise ValueError(f"unknown task {self.task!r}; known tasks: {', '.join(KNOWN_TASKS)}")
+        check_task(self.task)
         if not isinstance(self.from_pixels, bool):
             raise ValueError(f"from_pixels must be a bool, got {self.from_pixels!r}")
         _check_int("image_size", self.image_size, 1)
@@ -135,18 +199,39 @@ class EnvConfig:
     @property
     def backend(self) -> str:
         """``"dmc"`` or ``"gymnasium"``."""
-        return "gymnasium" if self.task in GYMNASIUM_TASKS else "dmc"
+        gymnasium = self.task in GYMNASIUM_TASKS or is_gymnasium_id(self.task)
+        return "gymnasium" if gymnasium else "dmc"
+
+    @property
+    def gymnasium_id(self) -> str:
+        """The Gymnasium id of a Gymnasium task (``"pendulum"``: ``"Pendulum-v1"``)."""
+        return GYMNASIUM_TASKS[self.task][0] if self.task in GYMNASIUM_TASKS else self.task
 
     def resolved(self) -> EnvConfig:
         """A copy with ``action_repeat`` and ``max_episode_steps`` filled in."""
         if self.backend == "dmc":
-            repeat = self.action_repeat or DMC_ACTION_REPEAT[self.task.split("-")[0]]
-            limit = DMC_EPISODE_SUBSTEPS
+            domain = self.task.split("-")[0]
+            default = DMC_ACTION_REPEAT.get(domain, DMC_DEFAULT_ACTION_REPEAT)
+            repeat, limit = self.action_repeat or default, DMC_EPISODE_SUBSTEPS
         else:
-            _, default_repeat, limit = GYMNASIUM_TASKS[self.task]
-            repeat = self.action_repeat or default_repeat
+            default, limit = _gymnasium_defaults(self.gymnasium_id)
+            repeat = self.action_repeat or default
+            if limit is None and self.max_episode_steps is None:
+                raise ValueError(
+                    f"Gymnasium's {self.task} has no step limit: give max_episode_steps."
+                )
         steps = self.max_episode_steps or max(1, limit // repeat)
         return dataclasses.replace(self, action_repeat=repeat, max_episode_steps=steps)
+
+
+def _gymnasium_defaults(env_id: str) -> tuple[int, int | None]:
+    """The default action repeat and Gymnasium's step limit (``None``: none) of an id."""
+    for known_id, repeat, limit in GYMNASIUM_TASKS.values():
+        if env_id == known_id:
+            return repeat, limit
+    import gymnasium
+
+    return GYMNASIUM_DEFAULT_ACTION_REPEAT, gymnasium.spec(env_id).max_episode_steps
 
 
 def make_env(
@@ -214,7 +299,7 @@ def make_env(
         from gradcem_torchrl.envs.gymnasium_envs import make_gymnasium_env
 
         base = make_gymnasium_env(
-            GYMNASIUM_TASKS[cfg.task][0],
+            cfg.gymnasium_id,
             action_repeat=cfg.action_repeat,
             max_episode_steps=cfg.max_episode_steps,
             from_pixels=cfg.from_pixels or render,

@@ -1,4 +1,5 @@
-"""Gymnasium Pendulum and HalfCheetah from pixels (PlaNet, Hafner et al. 2019, Figure 5).
+"""Gymnasium envs with continuous actions from pixels: Pendulum and HalfCheetah (PlaNet,
+Hafner et al. 2019, Figure 5) and any other id with Box actions and observations.
 
 :class:`ActionRepeatPixels` is a Gymnasium wrapper that repeats each action, sums the
 rewards, stops early at the end of an episode and renders *once*, after the last sub-step
@@ -209,6 +210,18 @@ def make_gymnasium_env(
         quality = env.unwrapped.model.vis.quality
         quality.shadowsize = min(int(quality.shadowsize), MAX_SHADOW_SIZE)
     box = env.action_space
+    if not isinstance(box, spaces.Box) or not np.issubdtype(box.dtype, np.floating):
+        env.close()
+        raise ValueError(
+            f"{env_id} has {type(box).__name__} actions; the planners search continuous "
+            "(Box) action spaces."
+        )
+    if not isinstance(env.observation_space, spaces.Box):
+        env.close()
+        raise ValueError(
+            f"{env_id} observes a {type(env.observation_space).__name__}; the world model "
+            "reads a state vector (a Box observation space)."
+        )
     if not (np.all(box.low == -1.0) and np.all(box.high == 1.0)):
         ones = np.ones(box.shape, dtype=box.dtype)
         env = RescaleAction(env, -ones, ones)

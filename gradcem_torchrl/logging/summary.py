@@ -33,6 +33,9 @@ class EpisodeSummary:
     episode_return: float | None = None
     run_id: str = ""
     episode: int | None = None
+    env: str = ""
+    """The ``episode_start`` metadata's env backend and task (empty where not recorded)."""
+    task: str = ""
     topics: dict[str, tuple[str, int]] = field(default_factory=dict)
     """Topic → (schema name, message count)."""
     error: str = ""
@@ -71,6 +74,8 @@ def _fast(path: Path) -> EpisodeSummary | None:
         episode_return=None if end.get("return") is None else float(end["return"]),
         run_id=str(start.get("run_id", "")),
         episode=start.get("episode"),
+        env=str(start.get("env") or ""),
+        task=str(start.get("task") or ""),
         topics=topics,
         entries=entries,
     )
@@ -100,6 +105,8 @@ def _scanned(path: Path) -> EpisodeSummary:
         episode_return=float(rewards.double().sum()) if rewards is not None else None,
         run_id=str(log.start.get("run_id", "")),
         episode=log.start.get("episode"),
+        env=str(log.start.get("env") or ""),
+        task=str(log.start.get("task") or ""),
         topics={t: (i.schema, i.messages) for t, i in log.topics.items()},
         error=" ".join(str(w.message) for w in caught),
         entries=data_entries(log.data),

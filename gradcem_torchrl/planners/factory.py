@@ -73,6 +73,11 @@ class PlannerConfig(SearchConfig):
             raise ValueError(f"mppi_temperature must be a positive number, got {temperature}.")
         # TorchRL's CEM and MPPI need K < G as CEM does.
         self.check(self.name if self.name in PLANNERS else "cem")
+        if self.name == "torchrl_cem" and self.top_k < 2:
+            raise ValueError(
+                f"torchrl_cem needs top_k >= 2, got {self.top_k}: TorchRL's CEMPlanner takes "
+                "the elites' unbiased standard deviation, NaN for one elite (our cem takes 1)."
+            )
 
     @property
     def search(self) -> SearchConfig:

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from gradcem_torchrl.envs import KNOWN_TASKS
+from gradcem_torchrl.envs import check_task
 from gradcem_torchrl.planners import PLANNER_NAMES
 from gradcem_torchrl.training.config import (
     PRESETS,
@@ -29,7 +29,7 @@ class TaskBudget:
     """The data and evaluation budget of one task (the same for every planner and seed).
 
     Args:
-        task: a task of :data:`~gradcem_torchrl.envs.KNOWN_TASKS`.
+        task: a task :func:`~gradcem_torchrl.envs.check_task` accepts.
         episodes: episodes collected in total, the preset's seed episodes included.
         eval_every: evaluate (and checkpoint) after every this many episodes; ``episodes``
             must be a multiple of it, so that the last evaluation is the final model's.
@@ -56,8 +56,7 @@ class TaskBudget:
     """Episode length in env steps after action repeat; ``None``: the preset's."""
 
     def __post_init__(self) -> None:
-        if self.task not in KNOWN_TASKS:
-            raise ValueError(f"unknown task {self.task!r}; known tasks: {', '.join(KNOWN_TASKS)}")
+        check_task(self.task)
         if self.eval_every < 1 or self.eval_episodes < 1:
             raise ValueError(f"{self.task}: eval_every and eval_episodes must be at least 1.")
         if self.episodes < self.eval_every or self.episodes % self.eval_every:

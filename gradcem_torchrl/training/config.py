@@ -209,7 +209,10 @@ class TrainConfig:
         if self.collect.seed_episodes < 1:
             raise ValueError("collect.seed_episodes must be at least 1 (the buffer starts empty).")
         if self.collect.total_episodes < self.collect.seed_episodes:
-            raise ValueError("collect.total_episodes must include the seed episodes.")
+            raise ValueError(
+                f"collect.total_episodes ({self.collect.total_episodes}) must include the "
+                f"{self.collect.seed_episodes} seed episodes."
+            )
         if self.collect.total_episodes % self.collect.episodes_per_iteration:
             raise ValueError(
                 f"collect.total_episodes ({self.collect.total_episodes}) must be a multiple of "

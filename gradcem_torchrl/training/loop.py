@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -188,10 +189,17 @@ class Trainer:
             losses["loss"].backward()
             params = [p for group in self.optimizer.param_groups for p in group["params"]]
             grad_norm = nn.utils.clip_grad_norm_(params, self.settings.grad_clip)
-            self.optimizer.step()
             names = [*losses.keys(), "grad_norm"]
             read = torch.stack([*losses.values(), grad_norm]).detach().tolist()  # one sync
             values = dict(zip(names, read, strict=True))
+            if not all(math.isfinite(value) for value in read):
+                raise FloatingPointError(
+                    f"Update {self.state.updates + 1} was not taken: its loss or gradient is "
+                    f"not finite ({', '.join(f'{k}={v:.4g}' for k, v in values.items())}); "
+                    "the weights are those after the last finite update. Check the replay "
+                    "data (non-finite rewards or observations) and the learning rate."
+                )
+            self.optimizer.step()
             self.history.append(values)
             self.state.updates += 1
             self.state.pending_updates = max(self.state.pending_updates - 1, 0)
@@ -220,6 +228,7 @@ class Trainer:
                 f"The collected batch lacks {missing}: the environment does not give what "
                 "the world model trains on (pixels vs state observations?)."
             )
+        _refuse_non_finite(flat.select(*self.store_keys))
         if ("next", WORKER_KEY) in batch.keys(include_nested=True):
             for worker, count in worker_episode_counts(batch).items():
                 key = str(worker)
@@ -235,9 +244,9 @@ class Trainer:
             "collect/fps": flat.numel() / max(seconds, 1e-9),
             "collect/episodes": float(self.state.episodes),
         }
-        if self.collect_metrics is not None:
-            metrics.update(self.collect_metrics())
-        self.log({k: v for k, v in metrics.items() if v == v})  # NaN: nothing measured
+        if self.collect_metrics is not None:  # NaN: nothing measured (no planned step)
+            metrics.update({k: v for k, v in self.collect_metrics().items() if v == v})
+        self.log(metrics)
 
     def run(self) -> TrainState:
         """Finishes the updates and evaluation owed by a checkpoint, then collects and trains
@@ -280,3 +289,18 @@ class Trainer:
         self.log({f"eval/{k}": v for k, v in metrics.items()})
         self.state.evaluations += 1
         self.state.pending_eval = False
+
+
+def _refuse_non_finite(batch: TensorDictBase) -> None:
+    """Raises :class:`FloatingPointError` naming the float entries of a collected batch that
+    hold NaN or infinite values (a diverging planner or env), before they are stored."""
+    bad = [
+        key
+        for key, value in batch.items(include_nested=True, leaves_only=True)
+        if value.is_floating_point() and bool(value.isfinite().logical_not_().any())
+    ]
+    if bad:
+        raise FloatingPointError(
+            f"The collected batch holds NaN or infinite values in {bad}; it is not stored "
+            "(the planner's actions or the environment diverged)."
+        )

@@ -13,6 +13,7 @@ from gradcem_torchrl.logging import (
     LeftOutEntriesWarning,
     episodes_to_replay_buffer,
     list_episode_files,
+    summarize,
 )
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
@@ -63,16 +64,23 @@ def train_offline(
         resume = False
     if not list_episode_files(episodes):  # before the run folder is made
         raise FileNotFoundError(f"{episodes}: no episode files (.mcap) to train on")
+    _check_logs_task(config, episodes)
     torch.manual_seed(config.seed)
     agent = build_agent(config)
     # No buffer in the checkpoints: the buffer is the logs, converted again at will.
     checkpointer = builders.build_checkpointer(
         config, run_dir, agent=agent.spec.to_dict(), include_buffer=False, step_by="updates"
     )
-    if resume and checkpointer.read_state().frames > 0:
+    done = checkpointer.read_state() if resume else TrainState()
+    if done.frames > 0:
         raise ValueError(
             f"{run_dir} holds an online run (its checkpoints have collected frames): offline "
             "training goes in a folder of its own."
+        )
+    if done.updates >= updates:
+        raise ValueError(
+            f"{run_dir} has made {done.updates} updates already: --updates is the run's "
+            f"total, so give more than {done.updates} to go on."
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     folder.config_file.write_text(config.to_json())
@@ -111,6 +119,20 @@ def _logged_buffer(config: TrainConfig, episodes: Path, folder: RunFolder) -> Re
         warnings.simplefilter("ignore", LeftOutEntriesWarning)  # training never reads them
         return episodes_to_replay_buffer(
             episodes, folder.buffers, sampler=sampler, batch_size=batch
+        )
+
+
+def _check_logs_task(config: TrainConfig, logs: Path) -> None:
+    """Refuses logs recorded on another env or task than the run's (their ``episode_start``
+    metadata; files that do not record one are left to :func:`_check_logs_fit`)."""
+    wanted = (config.env.backend, config.env.task)
+    recorded = {(s.env, s.task) for s in summarize(logs) if s.task}
+    others = sorted(recorded - {wanted})
+    if others:
+        named = ", ".join(f"{task} ({env})" for env, task in others)
+        raise ValueError(
+            f"The episode logs in {logs} were recorded on {named}; this run trains "
+            f"{wanted[1]} ({wanted[0]}): give that --task, or logs of {wanted[1]}."
         )
 
 

@@ -63,9 +63,9 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     """
     folder = RunFolder(run_dir)
     resume = _check_folder(folder, resume)
-    run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
-    agent = build_agent(config)
+    agent = build_agent(config)  # first: an env that cannot be built leaves no folder
+    run_dir.mkdir(parents=True, exist_ok=True)
     buffers, session = folder.buffers, _session_dir(folder.buffers)
     buffer = builders.build_replay_buffer(config.replay, session, agent.model.device)
     optimizer = builders.build_optimizer(config.optim, agent.model)
@@ -98,6 +98,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         )
         if isinstance(collector, BaseCollector):
             stack.callback(collector.shutdown)
+        agent.policy.pop_planning_ms()  # a call made to build the collector, not a step
         if resume:  # last: it restores the global RNG too
             state = checkpointer.load_latest(agent.model, optimizer, buffer)
             _remove_stale_buffers(buffers, keep=session)
