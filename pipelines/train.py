@@ -198,7 +198,7 @@ def _saved_config(folder: RunFolder) -> TrainConfig | None:
         ) from None
 
 
-REFUSALS = (ValueError, KeyError, OSError, EpisodeLogError)
+REFUSALS = (ValueError, KeyError, OSError, ImportError, EpisodeLogError)
 """What the pipelines raise for a run that cannot start as asked (a folder, a checkpoint,
 logs or flags that do not fit): reported as ``train: error: ...`` when raised outside the
 training loop (before it starts, or in the last writes after it ends, such as

@@ -118,6 +118,50 @@ def test_other_tasks_build_and_step_and_discrete_actions_are_refused():
         make_env(EnvConfig("CartPole-v1", from_pixels=False))
 
 
+class _StandIn(gymnasium.Env):
+    """A Gymnasium env of the given observation and action spaces (never ends)."""
+
+    def __init__(self, observation_space, action_space):
+        self.observation_space, self.action_space = observation_space, action_space
+
+    def reset(self, *, seed=None, options=None):
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+@pytest.mark.parametrize(
+    ("observation", "action", "message"),
+    [
+        (
+            gymnasium.spaces.Box(0, 255, (8, 8, 3), np.uint8),
+            gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32),
+            r"observes images \(8, 8, 3\); the world model reads a float state vector",
+        ),
+        (
+            gymnasium.spaces.Box(-1.0, 1.0, (3,), np.float32),
+            gymnasium.spaces.Box(-np.inf, np.inf, (2,), np.float32),
+            "has unbounded actions",
+        ),
+    ],
+    ids=["image-observations", "unbounded-actions"],
+)
+def test_gymnasium_envs_the_world_model_cannot_use_are_refused(observation, action, message):
+    from gradcem_torchrl.envs.gymnasium_envs import make_gymnasium_env
+
+    name = f"GradCEMStandIn{abs(hash(message)) % 10_000}-v0"
+    if name not in gymnasium.registry:
+        gymnasium.register(name, entry_point=lambda: _StandIn(observation, action))
+    with pytest.raises(ValueError, match=message):
+        make_gymnasium_env(name, action_repeat=1, max_episode_steps=5, from_pixels=False)
+
+
+def test_a_dmc_task_without_actuator_limits_is_refused():
+    with pytest.raises(ValueError, match="lqr-lqr_2_1 has actuators without control limits"):
+        make_env(EnvConfig("lqr-lqr_2_1", from_pixels=False))
+
+
 @pytest.mark.parametrize(
     ("field", "value"),
     [

@@ -465,6 +465,21 @@ def test_a_batch_with_nan_rewards_is_refused_before_it_is_stored(tmp_path):
     assert len(trainer.buffer) == 0 and trainer.state.episodes == 0
 
 
+def test_a_batch_in_which_an_episode_terminated_is_refused(tmp_path):
+    keys = ["action", ("next", "observation"), ("next", "reward"), ("next", "done"), TRAJ_KEY]
+    trainer = _small_trainer(tmp_path, keys)
+    batch = _fake_episodes(1, 10)
+    terminated = torch.zeros(10, 1, dtype=torch.bool)
+    terminated[4] = True  # an env that ends an episode early (InvertedPendulum's fall)
+    batch["next", "terminated"] = terminated
+    with pytest.raises(ValueError, match="terminated 1 episode"):
+        trainer.store(batch, seconds=1.0)
+    assert len(trainer.buffer) == 0
+    batch["next", "terminated"] = torch.zeros(10, 1, dtype=torch.bool)  # truncated only
+    trainer.store(batch, seconds=1.0)
+    assert len(trainer.buffer) == 10
+
+
 def test_a_non_finite_loss_stops_training_before_the_optimizer_steps(tmp_path):
     from tensordict import TensorDict
 

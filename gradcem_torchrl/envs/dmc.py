@@ -47,6 +47,10 @@ if _GL_CHOSEN_BEFORE and _render.BACKEND == "glfw" and not os.environ.get("DISPL
     )
 
 
+MAX_ACTION_BOUND = 1e6
+"""Action bounds beyond this are taken as no limit (dm_control's lqr: ±1e10)."""
+
+
 def dmc_tasks() -> tuple[str, ...]:
     """Every task of the DMC suite, as ``"domain-task"`` (``suite.ALL_TASKS``)."""
     return tuple(f"{domain}-{task}" for domain, task in suite.ALL_TASKS)
@@ -261,6 +265,15 @@ def make_dmc_env(
         (torch.Size([6]), torch.Size([2]))
     """
     inner = suite.load(domain, task, task_kwargs={"random": seed, "time_limit": float("inf")})
+    bounds = inner.action_spec()
+    widest = float(np.max(np.abs([bounds.minimum, bounds.maximum])))
+    if not np.isfinite(widest) or widest > MAX_ACTION_BOUND:
+        inner.close()
+        raise ValueError(
+            f"{domain}-{task} has actuators without control limits (action bounds up to "
+            f"{widest:.3g}): the planners' actions in [-1, 1] are mapped onto the bounds, so "
+            "this task is not supported."
+        )
     wrapped = ActionRepeatRenderOnce(
         inner,
         repeat=action_repeat,

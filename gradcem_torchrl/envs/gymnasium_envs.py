@@ -203,7 +203,10 @@ def make_gymnasium_env(
         kwargs["render_mode"] = "rgb_array"
         if is_mujoco:
             kwargs.update(width=image_size, height=image_size)
-    env = gymnasium.make(env_id, **kwargs)
+    try:
+        env = gymnasium.make(env_id, **kwargs)
+    except gymnasium.error.DependencyNotInstalled as error:
+        raise ImportError(f"{env_id} needs a package this install lacks: {error}") from None
     if is_mujoco:
         # HalfCheetah asks for a 4096² shadow map, slow under Mesa's software rendering;
         # dm_control's 2048 looks the same at 64×64.
@@ -216,11 +219,22 @@ def make_gymnasium_env(
             f"{env_id} has {type(box).__name__} actions; the planners search continuous "
             "(Box) action spaces."
         )
-    if not isinstance(env.observation_space, spaces.Box):
+    observed = env.observation_space
+    image = isinstance(observed, spaces.Box) and (
+        len(observed.shape) >= 3 or not np.issubdtype(observed.dtype, np.floating)
+    )
+    if not isinstance(observed, spaces.Box) or image:
+        env.close()
+        kind = f"images {observed.shape}" if image else f"a {type(observed).__name__}"
+        raise ValueError(
+            f"{env_id} observes {kind}; the world model reads a float state vector (a Box "
+            "observation space), and renders its own frames with from_pixels."
+        )
+    if not (np.isfinite(box.low).all() and np.isfinite(box.high).all()):
         env.close()
         raise ValueError(
-            f"{env_id} observes a {type(env.observation_space).__name__}; the world model "
-            "reads a state vector (a Box observation space)."
+            f"{env_id} has unbounded actions ({box}): the planners' actions in [-1, 1] are "
+            "rescaled onto the bounds, so they must be finite."
         )
     if not (np.all(box.low == -1.0) and np.all(box.high == 1.0)):
         ones = np.ones(box.shape, dtype=box.dtype)

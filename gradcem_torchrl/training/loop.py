@@ -228,6 +228,7 @@ class Trainer:
                 f"The collected batch lacks {missing}: the environment does not give what "
                 "the world model trains on (pixels vs state observations?)."
             )
+        _refuse_early_termination(flat)
         _refuse_non_finite(flat.select(*self.store_keys))
         if ("next", WORKER_KEY) in batch.keys(include_nested=True):
             for worker, count in worker_episode_counts(batch).items():
@@ -289,6 +290,20 @@ class Trainer:
         self.log({f"eval/{k}": v for k, v in metrics.items()})
         self.state.evaluations += 1
         self.state.pending_eval = False
+
+
+def _refuse_early_termination(batch: TensorDictBase) -> None:
+    """Raises a ``ValueError`` for a batch in which an episode terminated, before it is
+    stored: the schedule, the episode logs' numbering and the returns count fixed-length
+    episodes (PlaNet's tasks end by time limit only, a truncation)."""
+    terminated = batch.get(("next", "terminated"), None)
+    if terminated is not None and bool(terminated.any()):
+        raise ValueError(
+            f"The environment terminated {int(terminated.sum())} episode(s) in this batch "
+            "before the step limit: training counts fixed-length episodes (PlaNet's tasks end "
+            "by time limit only), so tasks that end early (Gymnasium's InvertedPendulum, or "
+            "Hopper when it falls) are not supported for training; evaluate runs on them."
+        )
 
 
 def _refuse_non_finite(batch: TensorDictBase) -> None:
