@@ -30,6 +30,7 @@ from gradcem_torchrl.benchmarks.collection import (
 from gradcem_torchrl.benchmarks.timing import machine_info
 from gradcem_torchrl.training import PRESETS
 from gradcem_torchrl.training.config import COLLECTORS
+from pipelines.cli_types import out_folder
 from pipelines.outputs import write_results
 
 DEFAULT_CASES = [
@@ -61,7 +62,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--cases", nargs="+", type=parse_case, default=None)
     parser.add_argument("--episodes", type=int, default=4, help="measured episodes per case")
     parser.add_argument("--updates", type=int, default=10, help="timed updates per model")
-    parser.add_argument("--out", type=Path, help="write results.json and table.md here")
+    parser.add_argument("--out", type=out_folder, help="write results.json and table.md here")
     args = parser.parse_args(argv)
     args.cases = args.cases or [parse_case(text) for text in DEFAULT_CASES]
     return args
@@ -107,7 +108,11 @@ def table(result: dict[str, Any]) -> str:
         "| case | start-up s | env steps/s | s per episode | × single |",
         "|---|---|---|---|---|",
     ]
-    single = {row["case"].split()[0]: row for row in result["rows"] if " single " in row["case"]}
+    single = {  # the measured single-process case of each kind (a refused one has no figures)
+        row["case"].split()[0]: row
+        for row in result["rows"]
+        if " single " in row["case"] and "not_run" not in row
+    }
     for row in result["rows"]:
         if "not_run" in row:
             lines.append(f"| {row['case']} | not run: refused by the pipeline | | | |")

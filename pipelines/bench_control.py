@@ -31,7 +31,7 @@ from gradcem_torchrl.benchmarks.control import (
     time_specs,
 )
 from gradcem_torchrl.benchmarks.timing import machine_info
-from pipelines.cli_types import non_negative_int, positive_int
+from pipelines.cli_types import non_negative_int, out_folder, positive_int
 
 DEFAULT_SPECS = ("cem", "gradcem", "gradcem@authors", "gradcem@paper", "cem:warm_start=true")
 
@@ -39,7 +39,7 @@ DEFAULT_SPECS = ("cem", "gradcem", "gradcem@authors", "gradcem@paper", "cem:warm
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoint", type=Path)
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=out_folder, required=True)
     parser.add_argument(
         "--specs",
         nargs="+",

@@ -32,23 +32,28 @@ from gradcem_torchrl.benchmarks.mcap import (
     bench_write,
     make_episode,
 )
+from pipelines.cli_types import non_negative_int, out_folder, positive_int
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=1000, help="steps per episode")
-    parser.add_argument("--episodes", type=int, default=3, help="episodes written and read")
-    parser.add_argument("--batch", type=int, default=100, help="collector frames per batch")
+    parser.add_argument("--steps", type=positive_int, default=1000, help="steps per episode")
+    parser.add_argument(
+        "--episodes", type=positive_int, default=3, help="episodes written and read"
+    )
+    parser.add_argument(
+        "--batch", type=positive_int, default=100, help="collector frames per batch"
+    )
     parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
-    parser.add_argument("--overhead-steps", type=int, default=1000, help="0: skip")
-    parser.add_argument("--repeats", type=int, default=3, help="overhead runs, each way")
+    parser.add_argument("--overhead-steps", type=non_negative_int, default=1000, help="0: skip")
+    parser.add_argument("--repeats", type=positive_int, default=3, help="overhead runs, each way")
     parser.add_argument(
         "--compression",
         choices=("zstd", "lz4", "none"),
         default="zstd",
         help="chunk compression (RecorderConfig.compression; the recorder's default: zstd)",
     )
-    parser.add_argument("--out", type=Path, help="keep the files here (default: a temp dir)")
+    parser.add_argument("--out", type=out_folder, help="keep the files here (default: a temp dir)")
     return parser.parse_args(argv)
 
 

@@ -52,7 +52,7 @@ from gradcem_torchrl.benchmarks import (
     time_to_target,
 )
 from gradcem_torchrl.envs import PointMassEnv
-from pipelines.cli_types import positive_int
+from pipelines.cli_types import out_folder, positive_int
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     parser.add_argument("--what", nargs="+", choices=("latency", "quality"))
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--out", type=out_folder, required=True, help="output folder")
     parser.add_argument("--device", default="cpu")
     parser.add_argument(
         "--threads", type=positive_int, help="torch threads (default: 1 on CPU, torch's on CUDA)"

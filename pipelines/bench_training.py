@@ -25,6 +25,7 @@ import torch
 from gradcem_torchrl.benchmarks.timing import machine_info
 from gradcem_torchrl.benchmarks.training import PHASES, bench_config, measure_training
 from gradcem_torchrl.training import PRESETS
+from pipelines.cli_types import non_negative_int, out_folder, positive_int
 from pipelines.outputs import write_results
 
 _UNIT = {"env": "step", "plan": "call", "update": "update", "record": "step"}
@@ -33,12 +34,14 @@ _UNIT = {"env": "step", "plan": "call", "update": "update", "record": "step"}
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--presets", nargs="+", choices=sorted(PRESETS), default=["debug"])
-    parser.add_argument("--episodes", type=int, default=4, help="episodes per preset")
+    parser.add_argument("--episodes", type=positive_int, default=4, help="episodes per preset")
     parser.add_argument("--seed-episodes", type=int, default=1, help="random episodes first")
-    parser.add_argument("--updates", type=int, help="updates per episode (default: preset's)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument(
+        "--updates", type=non_negative_int, help="updates per episode (default: preset's)"
+    )
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     parser.add_argument("--device", help="cpu, cuda, ... (default: the preset's)")
-    parser.add_argument("--out", type=Path, help="write results.json and table.md here")
+    parser.add_argument("--out", type=out_folder, help="write results.json and table.md here")
     args = parser.parse_args(argv)
     if not 1 <= args.seed_episodes < args.episodes:
         parser.error("need 1 <= --seed-episodes < --episodes (some episodes must plan)")

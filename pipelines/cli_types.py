@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-__all__ = ["non_negative_int", "positive_int", "task_name"]
+__all__ = ["non_negative_int", "out_folder", "positive_int", "task_name"]
 
 
 def positive_int(text: str) -> int:
@@ -26,6 +27,23 @@ def non_negative_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text}")
     return value
+
+
+def out_folder(text: str) -> Path:
+    """A folder to write into: missing (it is made) or a folder, never a file or a path under
+    one; checked before a long job runs, so that its results are not lost at the end.
+
+    Examples:
+        >>> out_folder("results/bench")
+        PosixPath('results/bench')
+    """
+    path = Path(text)
+    for candidate in (path, *path.parents):
+        if candidate.exists():
+            if not candidate.is_dir():
+                raise argparse.ArgumentTypeError(f"{candidate} is a file, not a folder")
+            break
+    return path
 
 
 def task_name(text: str) -> str:

@@ -19,7 +19,10 @@ def main(argv: list[str] | None = None) -> Path:
     args = parser.parse_args(argv)
     if args.out.exists():
         raise SystemExit(f"{args.out} exists: choose a new folder (nothing was written).")
-    out = export_checkpoint(args.source, args.out)
+    try:  # a source that is no run or checkpoint, a damaged one, an out under a file
+        out = export_checkpoint(args.source, args.out)
+    except (ValueError, OSError) as error:  # CheckpointCorruptError is a ValueError
+        raise SystemExit(f"export: error: {error}") from None
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     print(f"wrote {out} ({size / 1e6:.2f} MB)")
     return out

@@ -42,6 +42,12 @@ def main(argv: list[str] | None = None) -> str:
         raise SystemExit(
             f"plot_runs: error: {len(labels)} labels for {len(args.runs)} runs: give one each."
         )
+    repeated = sorted({label for label in labels if labels.count(label) > 1})
+    if repeated:  # one curve per label: the second run would be dropped
+        raise SystemExit(
+            f"plot_runs: error: the label(s) {', '.join(repeated)} name more than one run "
+            "(folders of the same name): give --labels, one each."
+        )
     try:
         runs = {label: read_run_curves(run) for label, run in zip(labels, args.runs, strict=True)}
     except FileNotFoundError as error:

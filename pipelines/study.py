@@ -23,7 +23,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from gradcem_torchrl.study.grid import GRIDS, Cell
-from pipelines.cli_types import positive_int
+from pipelines.cli_types import out_folder, positive_int
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -34,7 +34,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--aggregate-only", action="store_true", help="train nothing: table and figures"
     )
-    parser.add_argument("--out", type=Path, help="results folder (default results/study/GRID)")
+    parser.add_argument(
+        "--out", type=out_folder, help="results folder (default results/study/GRID)"
+    )
     parser.add_argument("--runs", type=Path, help="run folders (default runs/study/GRID)")
     args = parser.parse_args(argv)
     grid = GRIDS[args.grid]

@@ -35,7 +35,7 @@ from gradcem_torchrl.experiments.toy import (
 )
 from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
-from pipelines.cli_types import positive_int
+from pipelines.cli_types import out_folder, positive_int
 
 TOY_PLANNERS = ("cem", "grad", "gradcem")
 PAPER = ToyConfig()
@@ -72,7 +72,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     )
     parser.add_argument("--layout", choices=LAYOUTS, help="obstacle-grid jitter (Fig. 3b)")
     parser.add_argument("--seed", type=int)
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--out", type=out_folder, required=True, help="output folder")
     add_planner_arguments(parser, name=False)
     args = parser.parse_args(argv)
     preset = PRESETS[args.preset]

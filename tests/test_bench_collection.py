@@ -47,6 +47,7 @@ def test_table_compares_with_single_and_marks_what_did_not_run():
             {"case": "state ray x2", "startup_s": 9, "steps_per_s": 18.0, "s_per_episode": 6.9},
             {"case": "pixels ray x2", "startup_s": 9, "steps_per_s": 5.0, "s_per_episode": 25.0},
             {"case": "pixels ray x3", "not_run": "collect.collector='ray' cannot render"},
+            {"case": "state single x0", "not_run": "collect.workers must be at least 1"},
         ],
         "update_ms": {"state": 50.0, "pixels": 1000.0},
         "update_ms_threads": {"state": {"1": 50.0, "2": 40.0}},
@@ -57,6 +58,7 @@ def test_table_compares_with_single_and_marks_what_did_not_run():
     assert "| state | 50 | 2.5 |" in text  # 12.5 s / (100 updates x 0.05 s)
     assert "| pixels | 1000 | not run |" in text
     assert "| pixels ray x3 | not run: refused by the pipeline |" in text
+    assert "| state single x0 | not run: refused by the pipeline |" in text  # not the base
     assert "| state | 50 | 40 | 1.25 |" in text
     assert text.startswith("CPU: CPU X, 2 cores")
 

@@ -56,3 +56,17 @@ def test_a_folder_without_logs_and_mismatched_labels_are_named(debug_run, tmp_pa
         plot_runs.main([str(tmp_path), "--out", str(tmp_path / "x.png")])
     with pytest.raises(SystemExit, match="1 labels for 2 runs"):
         plot_runs.main([str(debug_run), str(debug_run), "--labels", "a", "--out", "x.png"])
+    with pytest.raises(SystemExit, match=r"the label\(s\) run name more than one run"):
+        plot_runs.main([str(debug_run), str(debug_run), "--out", "x.png"])  # both "run"
+    with pytest.raises(SystemExit, match=r"the label\(s\) a name more than one run"):
+        plot_runs.main([str(debug_run), str(debug_run), "--labels", "a", "a", "--out", "x.png"])
+
+
+def test_export_refuses_what_is_not_a_run_in_one_line(tmp_path):
+    from pipelines import export
+
+    with pytest.raises(SystemExit, match=r"export: error: .* neither a checkpoint nor a folder"):
+        export.main([str(tmp_path), str(tmp_path / "out")])
+    with pytest.raises(SystemExit, match="export: error: No such checkpoint or run folder"):
+        export.main([str(tmp_path / "missing"), str(tmp_path / "out")])
+    assert not (tmp_path / "out").exists()

@@ -25,7 +25,9 @@ from gradcem_torchrl.study.curves import (
     Curve,
     CurvePoint,
     ResultFileError,
+    read_cross,
     read_curve,
+    write_cross,
     write_curve,
 )
 from gradcem_torchrl.study.grid import GRIDS
@@ -135,6 +137,7 @@ CORRUPTIONS = {
     "header": (lambda text: text.replace("wall_s", "wall"), r"wrong column line"),
     "field": (lambda text: text.replace("\n40,2,", "\n40,"), r"has 5 fields, expected 6"),
     "number": (lambda text: re.sub(r"\n40,2,[^,]+", "\n40,2,abc", text), r"not a number"),
+    "infinite": (lambda text: re.sub(r"\n40,2,[^,]+", "\n40,2,inf", text), r"not a finite"),
     "marker": (lambda text: text.rsplit("# complete", 1)[0], r"no completion marker"),
     "config": (lambda text: text.replace('"episodes": 4', '"episodes": 6'), r"episodes differ"),
 }
@@ -339,3 +342,19 @@ def test_aggregation_checks_each_curve_against_its_cell(debug_study, tmp_path):
     curves[1].write_bytes(b"\xff\xfe not text")
     with pytest.raises(ResultFileError, match="not a text file"):
         load_results(DEBUG, copy)
+
+
+def test_a_cross_evaluation_of_another_cell_or_with_bad_returns_is_an_error(tmp_path):
+    from gradcem_torchrl.study.cells import cell_header
+
+    path, header = tmp_path / "seed-0.cross.json", cell_header(CELL)
+    good = {"cem": {"return_mean": 2.0, "returns": [1.0, 3.0]}}
+    write_cross(path, header, good)
+    assert read_cross(path, header) == good
+    other = cell_header(DEBUG.cell("cartpole-swingup/gradcem/seed-0"))
+    with pytest.raises(ResultFileError, match="of another cell"):
+        read_cross(path, other)
+    for bad in (float("nan"), "11.6", True):
+        write_cross(path, header, {"cem": {"return_mean": bad, "returns": [1.0]}})
+        with pytest.raises(ResultFileError, match="not a finite number"):
+            read_cross(path, header)

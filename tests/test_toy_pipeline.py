@@ -85,3 +85,24 @@ def test_factory_builds_each_planner_and_rejects_unknown_names():
     assert names == {"cem": "CEMPlanner", "grad": "GradPlanner"}
     with pytest.raises(ValueError, match="Unknown planner"):
         make_planner(PlannerConfig(name="mppi"), env)
+
+
+def test_mpc_warm_starts_unless_the_planner_says_not_to(monkeypatch):
+    from dataclasses import replace
+
+    from gradcem_torchrl.experiments import toy as experiment
+
+    built = []
+
+    def recording(config, env):
+        built.append(config.warm_start)
+        return make_planner(config, env)
+
+    monkeypatch.setattr(experiment, "make_planner", recording)
+    budget = PlannerConfig(planning_horizon=5, num_candidates=6, top_k=2, optim_steps=1)
+    for mode, warm_start in [("mpc", True), ("mpc", False), ("open_loop", True)]:
+        config = ToyConfig(
+            dims=(2,), runs=2, mode=mode, planner=replace(budget, warm_start=warm_start)
+        )
+        run_cell(config, "cem", 2)
+    assert built == [True, False, False]  # open loop plans once per run: nothing to carry

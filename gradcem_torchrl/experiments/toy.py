@@ -6,8 +6,9 @@ planning runs, batched: the planners plan for all runs at once (batch ``[runs]``
 is exactly ``runs`` separate runs with other random draws.
 
 Two ways to act (``mode``): ``open_loop`` plans once from the start and executes the
-whole plan (what the authors did); ``mpc`` replans at every step with a warm start and
-executes only the first action (receding horizon).
+whole plan (what the authors did); ``mpc`` replans at every step, warm started unless the
+planner's ``warm_start`` is off (``--no-warm-start``, the ``authors`` and ``paper``
+settings), and executes only the first action (receding horizon).
 """
 
 from __future__ import annotations
@@ -147,7 +148,9 @@ def execute(planner: torch.nn.Module, env: PointMassEnv, mode: Mode, runs: int) 
 def run_cell(config: ToyConfig, name: str, x: int) -> CellResult:
     """All runs of planner ``name`` at point ``x``."""
     env = make_env(config, x)
-    planner = make_planner(replace(config.planner, name=name, warm_start=config.mode == "mpc"), env)
+    # One call per run in open loop: a warm start would carry nothing. In mpc, the planner's.
+    warm_start = config.mode == "mpc" and config.planner.warm_start
+    planner = make_planner(replace(config.planner, name=name, warm_start=warm_start), env)
     torch.manual_seed(config.seed)
     begin = time.perf_counter()
     rollout = execute(planner, env, config.mode, config.runs)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from gradcem_torchrl.study.cells import CellPaths, finished_curve
+from gradcem_torchrl.study.cells import CellPaths, cell_header, finished_curve
 from gradcem_torchrl.study.curves import Curve, read_cross
 from gradcem_torchrl.study.grid import StudyGrid
 
@@ -144,7 +144,8 @@ def load_results(grid: StudyGrid, results: Path) -> StudyResults:
         if paths.curve.exists():
             curves.setdefault(key, {})[cell.seed] = finished_curve(paths)
             if paths.cross.exists():
-                cross.setdefault(key, {})[cell.seed] = read_cross(paths.cross)
+                header = cell_header(cell)
+                cross.setdefault(key, {})[cell.seed] = read_cross(paths.cross, header)
     return StudyResults(grid, curves, cross)
 
 

@@ -141,7 +141,7 @@ def run_cell(paths: CellPaths) -> tuple[Curve, bool]:
     if episodes and not paths.cross.exists():
         write_cross(paths.cross, cell_header(paths.cell), cross_evaluate(paths, episodes))
     elif episodes:
-        read_cross(paths.cross)  # a corrupt one is an error here, not in the table
+        read_cross(paths.cross, cell_header(paths.cell))  # corrupt: an error here, not later
     write_curve(build_curve(paths.cell, config, run_dir), paths.curve)
     return read_curve(paths.curve), False
 

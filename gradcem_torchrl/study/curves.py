@@ -215,8 +215,8 @@ def _point(path: Path, number: int, row: str) -> CurvePoint:
     if not (steps.is_integer() and episodes.is_integer()):
         raise ResultFileError(path, f"{where}: env_steps and episodes must be integers")
     rest = [_float(path, values[i], f"{where}, {COLUMNS[i]}") for i in range(2, len(COLUMNS))]
-    if math.isnan(rest[0]):
-        raise ResultFileError(path, f"{where}: eval_return is not a number")
+    if not math.isfinite(rest[0]):
+        raise ResultFileError(path, f"{where}: eval_return is not a finite number")
     return CurvePoint(int(steps), int(episodes), *rest)
 
 
@@ -226,12 +226,13 @@ def write_cross(path: Path, cell: dict[str, Any], results: dict[str, dict[str, A
     return write_atomic(path, json.dumps(document, indent=1, sort_keys=True) + "\n")
 
 
-def read_cross(path: Path) -> dict[str, dict[str, Any]]:
-    """The ``planner -> result`` mapping of a cross-evaluation file.
+def read_cross(path: Path, cell: dict[str, Any] | None = None) -> dict[str, dict[str, Any]]:
+    """The ``planner -> result`` mapping of a cross-evaluation file (of ``cell``, when given:
+    the header :func:`write_cross` recorded).
 
     Raises:
-        ResultFileError: unparsable, of another version, or a result without
-            ``return_mean`` / ``returns``.
+        ResultFileError: unparsable, of another version or cell, or a result without a
+            finite ``return_mean`` and a list of finite ``returns``.
     """
     try:
         document = json.loads(_read_text(path))
@@ -239,10 +240,23 @@ def read_cross(path: Path) -> dict[str, dict[str, Any]]:
         raise ResultFileError(path, f"unparsable JSON ({error})") from None
     if not isinstance(document, dict) or document.get("version") != CROSS_VERSION:
         raise ResultFileError(path, f"not a cross-evaluation file ({CROSS_VERSION!r})")
+    if cell is not None and document.get("cell") != cell:
+        raise ResultFileError(path, f"of another cell ({document.get('cell')}, not {cell})")
     results = document.get("results")
     if not isinstance(results, dict) or not results:
         raise ResultFileError(path, "no results")
     for planner, result in results.items():
         if not isinstance(result, dict) or not {"return_mean", "returns"} <= set(result):
             raise ResultFileError(path, f"the result of {planner!r} lacks return_mean/returns")
+        returns = result["returns"]
+        numbers = [result["return_mean"], *returns] if isinstance(returns, list) else []
+        if not returns or not all(_finite_number(value) for value in numbers):
+            raise ResultFileError(
+                path, f"the result of {planner!r} holds a return that is not a finite number"
+            )
     return results
+
+
+def _finite_number(value: Any) -> bool:
+    real = isinstance(value, int | float) and not isinstance(value, bool)
+    return real and math.isfinite(value)
