@@ -295,6 +295,19 @@ def test_a_record_ending_exactly_at_the_end_of_a_crashed_file_is_read(chunked, t
     check_corrupt(error.value, zeros, "invalid record opcode 0x00", offset=third)
 
 
+def test_a_file_cut_inside_its_summary_keeps_every_step(chunked, tmp_path):
+    """A crash while the summary was being written: the data section is whole."""
+    raw = chunked.read_bytes()
+    pos, _, _ = _first_summary_record(raw)
+    for cut in (pos + 5, len(raw) - 20):  # in the first summary record, in the footer
+        path = damaged(tmp_path, raw[:cut], f"cut-{cut}.mcap")
+        scan = scan_file(path)
+        assert (scan.complete, scan.chunks, scan.stopped_at) == (False, 4, pos)
+        with pytest.warns(TruncatedEpisodeWarning, match="no MCAP footer"):
+            log = read_episode_log(path)
+        assert not log.complete and log.steps == 20
+
+
 def test_the_strict_reader_names_the_crashed_file(chunked, tmp_path):
     cut, _ = _crashed(chunked.read_bytes())
     crashed = damaged(tmp_path, cut, "episode_000000.mcap.part")

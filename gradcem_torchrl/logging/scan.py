@@ -132,7 +132,10 @@ def _scan(data: bytes, result: ScanResult, *, validate_crcs: bool, footer: bool)
         body = view[pos + _RECORD.size : body_end]
         if opcode == Opcode.DATA_END:
             _check_data_crc(data, pos, body, result, validate_crcs)
-            _check_summary(data, body_end, result)
+            if footer:
+                _check_summary(data, body_end, result)
+            else:  # cut inside its summary section: the data is whole, the summary lost
+                result.stopped_at, result.ignored_bytes = body_end, end - body_end
             result.complete = footer
             return
         if opcode == Opcode.FOOTER or (opcode == Opcode.HEADER and pos != len(MAGIC)):
