@@ -5,7 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-__all__ = ["non_negative_int", "out_folder", "positive_int", "task_name"]
+__all__ = ["figure_file", "non_negative_int", "out_folder", "positive_int", "task_name"]
+
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+"""What a figure may be saved as (matplotlib picks the format from the suffix)."""
 
 
 def positive_int(text: str) -> int:
@@ -43,6 +46,25 @@ def out_folder(text: str) -> Path:
             if not candidate.is_dir():
                 raise argparse.ArgumentTypeError(f"{candidate} is a file, not a folder")
             break
+    return path
+
+
+def figure_file(text: str) -> Path:
+    """A figure's file: an image suffix (else matplotlib would add ``.png`` to the name it
+    was given), not an existing folder, under no file.
+
+    Examples:
+        >>> figure_file("plots/curve.png")
+        PosixPath('plots/curve.png')
+    """
+    path = Path(text)
+    if path.suffix.lower() not in FIGURE_SUFFIXES:
+        raise argparse.ArgumentTypeError(
+            f"{text}: give a figure file ending in {', '.join(FIGURE_SUFFIXES)}"
+        )
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder, not a figure file")
+    out_folder(str(path.parent))
     return path
 
 

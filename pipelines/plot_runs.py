@@ -23,15 +23,16 @@ from gradcem_torchrl.training.run_plots import (
     read_run_curves,
     write_curve_csvs,
 )
+from pipelines.cli_types import figure_file, out_folder
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", type=Path, nargs="+", help="run folders of pipelines.train")
     parser.add_argument("--labels", nargs="+", help="one per run (default: the folder names)")
-    parser.add_argument("--out", type=Path, required=True, help="the figure (.png)")
+    parser.add_argument("--out", type=figure_file, required=True, help="the figure (.png)")
     parser.add_argument("--title", default="")
-    parser.add_argument("--csv", type=Path, help="also write each run's curves here")
+    parser.add_argument("--csv", type=out_folder, help="also write each run's curves here")
     return parser.parse_args(argv)
 
 

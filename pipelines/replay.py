@@ -36,7 +36,7 @@ from gradcem_torchrl.logging import (
     summarize,
 )
 from gradcem_torchrl.logging.scan import scan_file
-from pipelines.cli_types import positive_int
+from pipelines.cli_types import figure_file, positive_int
 
 
 def _episode_file(path: Path, index: int) -> Path:
@@ -49,7 +49,13 @@ def _episode_file(path: Path, index: int) -> Path:
 
 
 def cmd_summary(args: argparse.Namespace) -> None:
-    print(format_summary(summarize(args.path, check=args.check, progress=True)))
+    if not list_episode_files(args.path, include_partial=True):
+        raise FileNotFoundError(f"{args.path}: no episode files")
+    summaries = summarize(args.path, check=args.check, progress=True)
+    print(format_summary(summaries))
+    bad = [s for s in summaries if s.status in ("damaged", "invalid")]
+    if bad:  # a failing status, so that scripts can use --check as an integrity check
+        raise ValueError(f"{len(bad)} of {len(summaries)} files are damaged or not episodes")
 
 
 def cmd_convert(args: argparse.Namespace) -> None:
@@ -115,6 +121,10 @@ def cmd_recover(args: argparse.Namespace) -> None:
         return
     else:
         files = [args.path]
+    if args.out is not None:
+        if args.out.is_dir():
+            raise ValueError(f"--out {args.out} is a folder: give the recovered file's name")
+        args.out.parent.mkdir(parents=True, exist_ok=True)  # as view and plot do
     failed = []
     for file in tqdm(files, desc="recover", unit="file", disable=len(files) < 2):
         try:
@@ -168,7 +178,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.set_defaults(func=cmd_view)
     p = sub.add_parser("plot", help="reward and actions over time")
     p.add_argument("path", type=Path)
-    p.add_argument("--out", type=Path, required=True, help="image file, e.g. plot.png")
+    p.add_argument("--out", type=figure_file, required=True, help="image file, e.g. plot.png")
     p.add_argument("--episode", type=int, default=0, help="which file of a folder")
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("recover", help="rewrite a crashed or damaged file as a valid one")

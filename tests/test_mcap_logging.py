@@ -580,3 +580,26 @@ def test_channels_first_pixels_round_trip_and_show_as_images(tmp_path):
         _, _, message = next(reader.iter_messages(topics=["/observation/pixels"]))
     assert decode_image(message.data).tobytes() == chw[0].permute(1, 2, 0).numpy().tobytes()
     assert save_frames(back, tmp_path / "strip.png", count=3).stat().st_size > 0
+
+
+def test_cli_exit_statuses_and_output_paths(episode_file, tmp_path, capsys):
+    from pipelines import replay
+
+    path, _ = episode_file
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    (folder / "episode_000000.mcap").write_bytes(path.read_bytes())
+    (folder / "episode_000001.mcap").write_bytes(b"not an mcap file")
+    assert replay.main(["summary", str(folder)]) == 1  # an invalid file: a failing status
+    assert "1 of 2 files are damaged or not episodes" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert replay.main(["summary", str(tmp_path / "empty")]) == 1
+    assert "no episode files" in capsys.readouterr().err
+    for out in ("plot", str(tmp_path)):  # no suffix (matplotlib would add one), a folder
+        with pytest.raises(SystemExit):
+            replay.main(["plot", str(path), "--out", out])
+        assert "--out" in capsys.readouterr().err
+    cut = tmp_path / "cut.mcap.part"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
+    out = tmp_path / "new" / "folder" / "recovered.mcap"  # its folders are made
+    assert replay.main(["recover", str(cut), "--out", str(out)]) == 0 and out.exists()
