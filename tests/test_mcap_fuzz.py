@@ -134,6 +134,26 @@ def test_converting_episodes_without_steps_is_a_clear_error(tmp_path):
         convert_to_buffer(tmp_path / "logs", tmp_path / "buffer")
 
 
+def test_converting_into_a_folder_of_other_files_touches_none_of_them(tmp_path):
+    from gradcem_torchrl.logging import convert_to_buffer, load_replay_buffer
+
+    path = tmp_path / "logs" / "episode_000000.mcap"
+    with EpisodeWriter(path, run=RunInfo("run"), episode=0) as writer:
+        writer.write(
+            TensorDict({"action": torch.zeros(3, 1), ("next", "reward"): torch.ones(3, 1)}, [3])
+        )
+    mine = tmp_path / "mine"
+    (mine / "storage").mkdir(parents=True)  # a folder of the user's, named as ours would be
+    (mine / "storage" / "notes.txt").write_text("keep")
+    for overwrite in (False, True):
+        with pytest.raises(FileExistsError, match="holds other files than a converted buffer"):
+            convert_to_buffer(path.parent, mine, overwrite=overwrite)
+    assert (mine / "storage" / "notes.txt").read_text() == "keep"
+    out = convert_to_buffer(path.parent, tmp_path / "buffer")
+    assert len(load_replay_buffer(out)) == 3
+    assert len(load_replay_buffer(convert_to_buffer(path.parent, out, overwrite=True))) == 3
+
+
 def test_the_default_writer_flushes_a_chunk_every_50_steps(tmp_path):
     from gradcem_torchrl.logging.scan import scan_file
 

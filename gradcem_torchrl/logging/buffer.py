@@ -39,6 +39,9 @@ from gradcem_torchrl.logging.summary import EpisodeSummary, summarize
 __all__ = ["MANIFEST", "convert_to_buffer", "episodes_to_replay_buffer", "load_replay_buffer"]
 
 MANIFEST = "episodes.json"
+CONVERTING = ".converting"
+"""Written into ``out`` while a conversion runs: a folder holding it and no manifest is an
+interrupted conversion, which the next one may clear."""
 _FORMAT = "gradcem_torchrl.buffer/1"
 
 
@@ -101,11 +104,19 @@ def convert_to_buffer(
     out = Path(out)
     if (out / MANIFEST).exists() and not overwrite:
         raise FileExistsError(f"{out} holds a converted buffer (pass overwrite=True)")
+    ours = (out / MANIFEST).exists() or (out / CONVERTING).exists()
+    if out.is_dir() and any(out.iterdir()) and not ours:
+        raise FileExistsError(
+            f"{out} holds other files than a converted buffer: convert into a new or empty "
+            "folder (nothing there is touched)."
+        )
     files = list_episode_files(path, include_partial=include_partial)
     if not files:
         raise FileNotFoundError(f"{path}: no episode files")
     summaries, skipped = _readable(path, files, include_partial, skip_damaged, progress)
     _clear(out)  # an earlier conversion goes only once these can replace it
+    out.mkdir(parents=True, exist_ok=True)
+    (out / CONVERTING).touch()
     total = sum(s.steps for s in summaries)
     stored, left_out = _common_entries(summaries)
     storage = LazyMemmapStorage(max(total, 1), scratch_dir=out / "storage")
@@ -131,6 +142,7 @@ def convert_to_buffer(
         "skipped": [{"file": str(f), "status": status, "error": e} for f, status, e in skipped],
     }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
+    (out / CONVERTING).unlink()
     return out
 
 
