@@ -94,6 +94,13 @@ def main(argv: list[str] | None = None) -> str:
         table = aggregate(args)
     except (ResultFileError, CellError, CellFailed) as error:
         raise SystemExit(f"study: error: {error}") from None
+    except KeyboardInterrupt:  # the runner has stopped the running cells by now
+        print(
+            "study: interrupted: finished cells are kept, interrupted ones resume from their "
+            "last checkpoint; run the same command to go on",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
     print(table)
     print(f"results: {args.out}")
     return table

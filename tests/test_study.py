@@ -321,6 +321,18 @@ def test_an_interrupt_starts_no_further_cell(tmp_path, monkeypatch):
     assert len(started) <= 3 < len(cells)
 
 
+def test_an_interrupted_study_says_how_to_go_on(tmp_path, monkeypatch, capsys):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(study_cli, "run", interrupted)
+    argv = ["--grid", "debug", "--out", str(tmp_path / "out"), "--runs", str(tmp_path / "runs")]
+    with pytest.raises(SystemExit) as exit_:
+        study_cli.main(argv)
+    assert exit_.value.code == 130
+    assert "run the same command to go on" in capsys.readouterr().err
+
+
 def test_child_processes_refuse_a_grid_they_cannot_look_up(tmp_path):
     import dataclasses
 
