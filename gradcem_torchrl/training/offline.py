@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 from torchrl.data import ReplayBuffer, SliceSampler
 
+from gradcem_torchrl.envs import GYMNASIUM_TASKS
 from gradcem_torchrl.logging import (
     LeftOutEntriesWarning,
     episodes_to_replay_buffer,
@@ -125,9 +126,13 @@ def _logged_buffer(config: TrainConfig, episodes: Path, folder: RunFolder) -> Re
 def _check_logs_task(config: TrainConfig, logs: Path) -> None:
     """Refuses logs recorded on another env or task than the run's (their ``episode_start``
     metadata; files that do not record one are left to :func:`_check_logs_fit`)."""
+
+    def same_env(env: str, task: str) -> tuple[str, str]:  # "pendulum" is "Pendulum-v1"
+        return env, GYMNASIUM_TASKS[task][0] if task in GYMNASIUM_TASKS else task
+
     wanted = (config.env.backend, config.env.task)
     recorded = {(s.env, s.task) for s in summarize(logs) if s.task}
-    others = sorted(recorded - {wanted})
+    others = sorted(run for run in recorded if same_env(*run) != same_env(*wanted))
     if others:
         named = ", ".join(f"{task} ({env})" for env, task in others)
         raise ValueError(
