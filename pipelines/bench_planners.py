@@ -45,6 +45,7 @@ from gradcem_torchrl.benchmarks import (
     matched_budgets,
     measure_case,
     observed_latents,
+    planner_config,
     precision_pairs,
     random_start,
     report,
@@ -294,6 +295,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     args.argv = list(argv if argv is not None else sys.argv[1:])
     config = resolve(args)
+    try:  # a planner name or a budget its planner refuses: said before anything is measured
+        for case in config.cases:
+            for spec in config.planners:
+                planner_config(spec, case)
+    except ValueError as error:
+        raise SystemExit(f"bench_planners: error: {error}") from None
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device is available.")

@@ -70,3 +70,18 @@ def test_evaluate_refuses_impossible_flags_with_a_message(flags, message, monkey
     with pytest.raises(SystemExit) as error:
         evaluate.main(["checkpoints/cartpole-swingup", "--episodes", "1", *flags])
     assert str(error.value).startswith("evaluate: error: ") and message in str(error.value)
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--planners", "foo"], "Unknown planner 'foo'"),
+        (["--num-candidates", "1"], "top_k (2) must be smaller than num_candidates (1)"),
+    ],
+)
+def test_bench_planners_refuses_a_planner_or_budget_before_measuring(tmp_path, flags, message):
+    out = tmp_path / "bench"
+    with pytest.raises(SystemExit) as error:
+        bench_planners.main(["--preset", "quick", "--out", str(out), *flags])
+    assert str(error.value).startswith("bench_planners: error: ") and message in str(error.value)
+    assert not out.exists()  # nothing measured, nothing written
