@@ -24,6 +24,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
                 "PIXELS_KEY",
                 "STEP_COUNT_KEY",
                 "EnvConfig",
+                "canonical_task",
                 "check_task",
                 "make_env",
             )

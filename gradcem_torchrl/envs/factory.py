@@ -28,6 +28,7 @@ __all__ = [
     "PIXELS_KEY",
     "STEP_COUNT_KEY",
     "EnvConfig",
+    "canonical_task",
     "check_task",
     "make_env",
 ]
@@ -94,6 +95,17 @@ KNOWN_TASKS = (*DMC_TASKS, *GYMNASIUM_TASKS)
 def is_gymnasium_id(task: str) -> bool:
     """Whether ``task`` is a Gymnasium id (``Name-vN``) rather than a DMC ``domain-task``."""
     return bool(_GYMNASIUM_ID.match(task))
+
+
+def canonical_task(task: str) -> str:
+    """One name per env: a Gymnasium alias's id (``"pendulum"``: ``"Pendulum-v1"``), any
+    other task as it is.
+
+    Examples:
+        >>> canonical_task("halfcheetah"), canonical_task("cartpole-swingup")
+        ('HalfCheetah-v5', 'cartpole-swingup')
+    """
+    return GYMNASIUM_TASKS[task][0] if task in GYMNASIUM_TASKS else task
 
 
 def check_task(task: str) -> str:
@@ -205,7 +217,7 @@ class EnvConfig:
     @property
     def gymnasium_id(self) -> str:
         """The Gymnasium id of a Gymnasium task (``"pendulum"``: ``"Pendulum-v1"``)."""
-        return GYMNASIUM_TASKS[self.task][0] if self.task in GYMNASIUM_TASKS else self.task
+        return canonical_task(self.task)
 
     def resolved(self) -> EnvConfig:
         """A copy with ``action_repeat`` and ``max_episode_steps`` filled in."""

@@ -162,6 +162,31 @@ class ActionRepeatPixels(gymnasium.Wrapper):
         return out
 
 
+def _check_spaces(env: gymnasium.Env, env_id: str) -> None:
+    """Raises the ``ValueError`` of spaces the planners and the world model cannot use:
+    discrete or unbounded actions, observations that are not a float state vector."""
+    box, observed = env.action_space, env.observation_space
+    if not isinstance(box, spaces.Box) or not np.issubdtype(box.dtype, np.floating):
+        raise ValueError(
+            f"{env_id} has {type(box).__name__} actions; the planners search continuous "
+            "(Box) action spaces."
+        )
+    image = isinstance(observed, spaces.Box) and (
+        len(observed.shape) >= 3 or not np.issubdtype(observed.dtype, np.floating)
+    )
+    if not isinstance(observed, spaces.Box) or image:
+        kind = f"images {observed.shape}" if image else f"a {type(observed).__name__}"
+        raise ValueError(
+            f"{env_id} observes {kind}; the world model reads a float state vector (a Box "
+            "observation space), and renders its own frames with from_pixels."
+        )
+    if not (np.isfinite(box.low).all() and np.isfinite(box.high).all()):
+        raise ValueError(
+            f"{env_id} has unbounded actions ({box}): the planners' actions in [-1, 1] are "
+            "rescaled onto the bounds, so they must be finite."
+        )
+
+
 def make_gymnasium_env(
     env_id: str,
     *,
@@ -212,30 +237,12 @@ def make_gymnasium_env(
         # dm_control's 2048 looks the same at 64×64.
         quality = env.unwrapped.model.vis.quality
         quality.shadowsize = min(int(quality.shadowsize), MAX_SHADOW_SIZE)
+    try:
+        _check_spaces(env, env_id)
+    except ValueError:
+        env.close()
+        raise
     box = env.action_space
-    if not isinstance(box, spaces.Box) or not np.issubdtype(box.dtype, np.floating):
-        env.close()
-        raise ValueError(
-            f"{env_id} has {type(box).__name__} actions; the planners search continuous "
-            "(Box) action spaces."
-        )
-    observed = env.observation_space
-    image = isinstance(observed, spaces.Box) and (
-        len(observed.shape) >= 3 or not np.issubdtype(observed.dtype, np.floating)
-    )
-    if not isinstance(observed, spaces.Box) or image:
-        env.close()
-        kind = f"images {observed.shape}" if image else f"a {type(observed).__name__}"
-        raise ValueError(
-            f"{env_id} observes {kind}; the world model reads a float state vector (a Box "
-            "observation space), and renders its own frames with from_pixels."
-        )
-    if not (np.isfinite(box.low).all() and np.isfinite(box.high).all()):
-        env.close()
-        raise ValueError(
-            f"{env_id} has unbounded actions ({box}): the planners' actions in [-1, 1] are "
-            "rescaled onto the bounds, so they must be finite."
-        )
     if not (np.all(box.low == -1.0) and np.all(box.high == 1.0)):
         ones = np.ones(box.shape, dtype=box.dtype)
         env = RescaleAction(env, -ones, ones)

@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 from torchrl.data import ReplayBuffer, SliceSampler
 
-from gradcem_torchrl.envs import GYMNASIUM_TASKS
+from gradcem_torchrl.envs import canonical_task
 from gradcem_torchrl.logging import (
     LeftOutEntriesWarning,
     episodes_to_replay_buffer,
@@ -72,17 +72,8 @@ def train_offline(
     checkpointer = builders.build_checkpointer(
         config, run_dir, agent=agent.spec.to_dict(), include_buffer=False, step_by="updates"
     )
-    done = checkpointer.read_state() if resume else TrainState()
-    if done.frames > 0:
-        raise ValueError(
-            f"{run_dir} holds an online run (its checkpoints have collected frames): offline "
-            "training goes in a folder of its own."
-        )
-    if done.updates >= updates:
-        raise ValueError(
-            f"{run_dir} has made {done.updates} updates already: --updates is the run's "
-            f"total, so give more than {done.updates} to go on."
-        )
+    if resume:
+        _check_resumable(checkpointer.read_state(), run_dir, updates)
     run_dir.mkdir(parents=True, exist_ok=True)
     folder.config_file.write_text(config.to_json())
     buffer = _logged_buffer(config, episodes, folder)
@@ -110,6 +101,20 @@ def train_offline(
     return trainer
 
 
+def _check_resumable(done: TrainState, run_dir: Path, updates: int) -> None:
+    """Refuses to resume an online run's folder, or one that made ``updates`` already."""
+    if done.frames > 0:
+        raise ValueError(
+            f"{run_dir} holds an online run (its checkpoints have collected frames): offline "
+            "training goes in a folder of its own."
+        )
+    if done.updates >= updates:
+        raise ValueError(
+            f"{run_dir} has made {done.updates} updates already: --updates is the run's "
+            f"total, so give more than {done.updates} to go on."
+        )
+
+
 def _logged_buffer(config: TrainConfig, episodes: Path, folder: RunFolder) -> ReplayBuffer:
     """The episode logs as a trajectory buffer (converted once into ``folder.buffers``)."""
     sampler = SliceSampler(
@@ -127,12 +132,10 @@ def _check_logs_task(config: TrainConfig, logs: Path) -> None:
     """Refuses logs recorded on another env or task than the run's (their ``episode_start``
     metadata; files that do not record one are left to :func:`_check_logs_fit`)."""
 
-    def same_env(env: str, task: str) -> tuple[str, str]:  # "pendulum" is "Pendulum-v1"
-        return env, GYMNASIUM_TASKS[task][0] if task in GYMNASIUM_TASKS else task
-
     wanted = (config.env.backend, config.env.task)
     recorded = {(s.env, s.task) for s in summarize(logs) if s.task}
-    others = sorted(run for run in recorded if same_env(*run) != same_env(*wanted))
+    same = (wanted[0], canonical_task(wanted[1]))  # "pendulum" logs fit "Pendulum-v1"
+    others = sorted(run for run in recorded if (run[0], canonical_task(run[1])) != same)
     if others:
         named = ", ".join(f"{task} ({env})" for env, task in others)
         raise ValueError(
