@@ -439,6 +439,26 @@ def test_replay_buffer_slices_never_cross_episodes(tmp_path):
     assert [e["steps"] for e in manifest["episodes"]] == lengths
 
 
+def test_the_summary_lists_the_topics_of_every_file():
+    from gradcem_torchrl.logging.summary import EpisodeSummary, format_summary
+
+    def summary(name: str, topics: dict[str, tuple[str, int]]) -> EpisodeSummary:
+        return EpisodeSummary(Path(name), "ok", 3, 1.0, topics=topics)
+
+    frames = {"/camera": ("foxglove.RawImage", 4)}
+    text = format_summary(
+        [
+            summary("a.mcap", {"/step": ("gradcem.Step", 3)}),  # a state-only episode
+            summary("b.mcap", {"/step": ("gradcem.Step", 3), **frames}),
+        ]
+    )
+    assert "/camera" in text.split("topics:")[1]  # the second file's topic is listed too
+    [step] = [line for line in text.splitlines() if line.strip().startswith("/step")]
+    [camera] = [line for line in text.splitlines() if line.strip().startswith("/camera")]
+    assert "gradcem.Step" in step and step.endswith("6 messages")  # both files' messages
+    assert camera.endswith("4 messages (in 1 of 2 files)")
+
+
 def test_cli_subcommands(episode_file, tmp_path, capsys):
     from PIL import Image
 

@@ -149,7 +149,10 @@ def summarize(
 
 
 def format_summary(summaries: list[EpisodeSummary]) -> str:
-    """A text table of the summaries, the topics of the first file and the totals.
+    """A text table of the summaries, the topics of all files and the totals.
+
+    Each topic is listed once with its schema, its messages summed over the files and, where
+    some files lack it, the number of files that hold it.
 
     Examples:
         >>> print(format_summary([EpisodeSummary(Path("run/episode_000000.mcap"), "ok", 3, 1.5)]))
@@ -163,15 +166,36 @@ def format_summary(summaries: list[EpisodeSummary]) -> str:
         lines.append(f"{_short(s.path):<40} {s.status:<9} {s.steps:>6} {ret:>10}")
         if s.error:
             lines.append(f"    {s.error}")
-    if summaries and summaries[0].topics:
-        lines.append("topics:")
-        for topic, (schema, count) in sorted(summaries[0].topics.items()):
-            lines.append(f"  {topic:<36} {schema:<32} {count:>6} messages")
+    lines.extend(_topic_lines(summaries))
     returns = [s.episode_return for s in summaries if s.episode_return is not None]
     mean = f"{sum(returns) / len(returns):.3f}" if returns else "n/a"
     steps = sum(s.steps for s in summaries)
     lines.append(f"{len(summaries)} episodes, {steps} steps, mean return {mean}")
     return "\n".join(lines)
+
+
+def _topic_lines(summaries: list[EpisodeSummary]) -> list[str]:
+    """``topics:`` and a line per topic of any file: schemas, messages in all files, and
+    ``(in k of n files)`` for a topic some files lack."""
+    schemas: dict[str, set[str]] = {}
+    messages: dict[str, int] = {}
+    files: dict[str, int] = {}
+    for summary in summaries:
+        for topic, (schema, count) in summary.topics.items():
+            schemas.setdefault(topic, set()).add(schema)
+            messages[topic] = messages.get(topic, 0) + count
+            files[topic] = files.get(topic, 0) + 1
+    if not schemas:
+        return []
+    lines = ["topics:"]
+    for topic in sorted(schemas):
+        line = (
+            f"  {topic:<36} {', '.join(sorted(schemas[topic])):<32} {messages[topic]:>6} messages"
+        )
+        if files[topic] < len(summaries):
+            line += f" (in {files[topic]} of {len(summaries)} files)"
+        lines.append(line)
+    return lines
 
 
 def _short(path: Path) -> str:
