@@ -82,6 +82,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="the world-model updates' compute dtype (optim.precision; bfloat16: autocast)",
     )
     add_collection_arguments(parser)
+    add_model_loss_arguments(parser)
     parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
     parser.add_argument(
         "--updates", type=positive_int, help=f"offline: total updates (default {OFFLINE_UPDATES})"
@@ -124,6 +125,26 @@ def add_collection_arguments(parser: argparse.ArgumentParser) -> None:
 _COLLECT_FLAGS = ("collector", "workers", "envs_per_worker", "episodes_per_iteration")
 
 
+def add_model_loss_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--kl-balance``, ``--free-nats``, ``--reward-weight``: the
+    :class:`~gradcem_torchrl.world_model.WorldModelConfig` loss fields of the same names
+    (checked there: a value out of range is a ``train: error``)."""
+    group = parser.add_argument_group("world-model loss")
+    group.add_argument(
+        "--kl-balance",
+        type=float,
+        help="DreamerV2's KL balancing with this weight on the prior's term, in (0, 1) "
+        "(default: off, PlaNet's KL)",
+    )
+    group.add_argument("--free-nats", type=float, help="KL per step not penalised (PlaNet: 3)")
+    group.add_argument(
+        "--reward-weight", type=float, help="weight of the reward-prediction term (PlaNet: 1)"
+    )
+
+
+_MODEL_LOSS_FLAGS = ("kl_balance", "free_nats", "reward_weight")
+
+
 def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     """The preset with the command line's overrides (a new frozen config)."""
     env_changes = {"task": args.task, "from_pixels": args.pixels}
@@ -140,6 +161,8 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     optim = dataclasses.replace(
         preset.optim, **{k: v for k, v in optim_changes.items() if v is not None}
     )
+    model_changes = {k: getattr(args, k) for k in _MODEL_LOSS_FLAGS if getattr(args, k) is not None}
+    model = dataclasses.replace(preset.model, **model_changes)
     log = preset.log
     if args.tensorboard is not None:
         log = dataclasses.replace(log, tensorboard=args.tensorboard)
@@ -149,7 +172,14 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
         changes = {k: v for k, v in record.items() if v is not None}
         overrides["record"] = dataclasses.replace(preset.record, **changes)
     return dataclasses.replace(
-        preset, env=env, planner=planner, collect=collect, optim=optim, log=log, **overrides
+        preset,
+        env=env,
+        model=model,
+        planner=planner,
+        collect=collect,
+        optim=optim,
+        log=log,
+        **overrides,
     )
 
 

@@ -289,6 +289,26 @@ def test_resume_refuses_a_checkpoint_that_differs_in_each_section(tmp_path, sect
     assert RunCheckpointer(tmp_path, free.to_dict()).read_state() == TrainState()
 
 
+def test_a_checkpoint_written_before_a_config_field_existed_resumes_with_its_default(tmp_path):
+    agent = build_agent(DEBUG)
+    older = DEBUG.to_dict()
+    del older["model"]["kl_balance"]  # added after such checkpoints were written
+    RunCheckpointer(tmp_path, older).save(
+        TrainState(), agent.model, torch.optim.Adam(agent.model.parameters()), None
+    )
+    assert RunCheckpointer(tmp_path, DEBUG.to_dict()).read_state() == TrainState()
+    balanced = dataclasses.replace(DEBUG, model=dataclasses.replace(DEBUG.model, kl_balance=0.8))
+    with pytest.raises(CheckpointMismatchError, match=r"differs in: model\)"):
+        RunCheckpointer(tmp_path, balanced.to_dict()).read_state()
+    newer = DEBUG.to_dict()
+    newer["model"]["from_the_future"] = 1
+    RunCheckpointer(tmp_path / "newer", newer).save(
+        TrainState(), agent.model, torch.optim.Adam(agent.model.parameters()), None
+    )
+    with pytest.raises(CheckpointMismatchError, match="configuration this version cannot read"):
+        RunCheckpointer(tmp_path / "newer", DEBUG.to_dict()).read_state()
+
+
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="No checkpoint to resume from"):
         train(DEBUG, tmp_path / "empty", resume=True)
@@ -376,6 +396,21 @@ def test_cli_env_overrides_keep_the_presets_other_env_fields():
         config.planner.rank == "stale"
         and config.planner.num_candidates == preset.planner.num_candidates
     )
+
+
+def test_cli_model_loss_flags_set_the_model_config_and_bad_values_are_refused(capsys):
+    flags = ["--preset", "debug", "--run-dir", "r", "--kl-balance", "0.8", "--free-nats", "1"]
+    args = train_cli.parse_args([*flags, "--reward-weight", "10"])
+    model = train_cli.build_config(PRESETS["debug"], args).model
+    assert (model.kl_balance, model.free_nats, model.reward_weight) == (0.8, 1.0, 10.0)
+    assert model.belief_size == PRESETS["debug"].model.belief_size  # the rest as the preset
+    unchanged = train_cli.parse_args(["--preset", "debug", "--run-dir", "r"])
+    assert train_cli.build_config(PRESETS["debug"], unchanged).model == PRESETS["debug"].model
+    with pytest.raises(SystemExit, match=r"train: error: kl_balance must be None or in \(0, 1\)"):
+        train_cli.main(["--preset", "debug", "--run-dir", "r", "--kl-balance", "1.5"])
+    with pytest.raises(SystemExit):
+        train_cli.parse_args(["--run-dir", "r", "--reward-weight", "heavy"])
+    assert "--reward-weight: invalid float value: 'heavy'" in capsys.readouterr().err
 
 
 def test_bad_training_inputs():

@@ -222,6 +222,9 @@ def test_gradient_planning_through_the_world_model_leaves_its_parameters_untouch
         (dict(reward_weight="1"), "reward_weight must be a finite number, got '1'"),
         (dict(kl_weight=-1.0), "kl_weight must be non-negative, got -1.0"),
         (dict(min_std=0.0), "min_std must be positive, got 0.0"),
+        (dict(kl_balance=1.0), r"kl_balance must be None or in \(0, 1\), got 1.0"),
+        (dict(kl_balance=0), r"kl_balance must be None or in \(0, 1\), got 0"),
+        (dict(kl_balance="0.8"), "kl_balance must be None or in"),
     ],
 )
 def test_bad_world_model_configs(kwargs, message):
@@ -274,6 +277,38 @@ def test_planet_loss_against_a_hand_computed_value(monkeypatch):
     expected = config.kl_weight * 6.25 + 7.5 + config.reward_weight * 1.0
     assert float(losses["loss"]) == pytest.approx(expected)
     assert losses.batch_size == torch.Size([])
+
+
+@pytest.mark.parametrize("kl_balance", [None, 0.8, 0.3])
+def test_kl_balancing_keeps_the_value_and_splits_the_gradient(monkeypatch, kl_balance):
+    model = vector_model(obs_dim=3, action_dim=1, kl_balance=kl_balance)
+    target = torch.zeros(1, 2, 3)
+    observed = _observed("observation", target, target)
+    step = observed["next"]
+    for key in ("posterior_mean", "prior_mean", "posterior_std", "prior_std"):
+        step[key] = step[key].clone().requires_grad_()
+    monkeypatch.setattr(model, "observe", lambda batch: observed)
+    kl = PlaNetLoss(model)(TensorDict({}, [1, 2]))["loss_kl"]
+    assert float(kl.detach()) == pytest.approx((4.5 + 8.0) / 2)  # balancing keeps the value
+    kl.backward()
+    # d/dμ_prior of the mean of (μ_q − μ_p)²/2 over 2 steps: (μ_p − μ_q)/2 = 1.5 and 2; for the
+    # posterior the opposite sign. Balancing scales the prior's by α, the posterior's by 1 − α.
+    full = torch.tensor([[[1.5], [2.0]]])
+    to_prior, to_posterior = (1.0, 1.0) if kl_balance is None else (kl_balance, 1 - kl_balance)
+    torch.testing.assert_close(step["prior_mean"].grad, to_prior * full)
+    torch.testing.assert_close(step["posterior_mean"].grad, -to_posterior * full)
+
+
+def test_balanced_kl_terms_each_keep_the_free_nats(monkeypatch):
+    model = vector_model(obs_dim=3, action_dim=1, kl_balance=0.8, free_nats=6.0)
+    target = torch.zeros(1, 2, 3)
+    step = _observed("observation", target, target)
+    step["next", "prior_mean"] = step["next", "prior_mean"].clone().requires_grad_()
+    monkeypatch.setattr(model, "observe", lambda batch: step)
+    kl = PlaNetLoss(model)(TensorDict({}, [1, 2]))["loss_kl"]
+    assert float(kl.detach()) == pytest.approx((6.0 + 8.0) / 2)  # 4.5 floored at 6 in both
+    kl.backward()  # only the second step's (8 nats) moves the prior: 0.8 × (4 − 0) / 2
+    torch.testing.assert_close(step["next", "prior_mean"].grad, torch.tensor([[[0.0], [1.6]]]))
 
 
 def test_planet_loss_sums_a_pixel_error_over_channels_height_and_width(monkeypatch):

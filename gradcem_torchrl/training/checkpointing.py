@@ -17,6 +17,8 @@ from torch import nn, optim
 from torchrl.checkpoint import Checkpoint, CheckpointRotation, GlobalRNGState
 from torchrl.data import ReplayBuffer
 
+from gradcem_torchrl.training.config import config_from_dict
+
 __all__ = [
     "CHECKSUMS",
     "CheckpointCorruptError",
@@ -308,7 +310,18 @@ as the planner, the episode budget or logging, may change between sessions)."""
 
 
 def check_config(saved: dict[str, Any], current: dict[str, Any], path: Path) -> None:
-    """Raises :class:`CheckpointMismatchError` naming the sections that differ."""
+    """Raises :class:`CheckpointMismatchError` naming the sections that differ.
+
+    The checkpoint's configuration is read as :func:`config_from_dict` reads it, so a field
+    added since it was written counts with its default (and a renamed one under its new name).
+    """
+    try:
+        saved = json.loads(config_from_dict(saved).to_json())  # as `current`: tuples → lists
+    except (TypeError, ValueError) as error:
+        raise CheckpointMismatchError(
+            f"The checkpoint {path} holds a configuration this version cannot read ({error}): "
+            "resume it with the version that wrote it, or start a new run directory."
+        ) from None
     differing = [k for k in RESUME_SECTIONS if saved.get(k) != current.get(k)]
     if not differing:
         return

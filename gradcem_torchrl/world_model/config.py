@@ -37,6 +37,12 @@ class WorldModelConfig:
     """KL below this many nats per step is not penalised."""
     kl_weight: float = 1.0
     """Weight of the KL term."""
+    kl_balance: float | None = None
+    """``None``: PlaNet's ``KL(q ‖ p)``, whose gradient moves posterior and prior alike. A
+    value ``α`` in (0, 1): DreamerV2's KL balancing (Hafner et al., 2021),
+    ``α·KL(sg(q) ‖ p) + (1 − α)·KL(q ‖ sg(p))`` with the free nats on each term, which trains
+    the prior (the dynamics the planner imagines with) ``α / (1 − α)`` times as fast as it
+    regularises the posterior (DreamerV2: 0.8)."""
     reward_weight: float = 1.0
     """Weight of the reward-prediction term."""
     bit_depth: int = 5
@@ -63,6 +69,10 @@ class WorldModelConfig:
             value = getattr(self, name)
             if not isinstance(value, numbers.Real) or not math.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}.")
+        if self.kl_balance is not None:
+            value = self.kl_balance
+            if not isinstance(value, numbers.Real) or isinstance(value, bool) or not 0 < value < 1:
+                raise ValueError(f"kl_balance must be None or in (0, 1), got {value!r}.")
         if self.min_std <= 0:
             raise ValueError(f"min_std must be positive, got {self.min_std}.")
         for name in ("free_nats", "kl_weight", "reward_weight"):

@@ -1,9 +1,10 @@
-"""PlaNet's world-model objective: KL with free nats, reconstruction and reward."""
+"""PlaNet's world-model objective: KL with free nats (optionally balanced), reconstruction and
+reward."""
 
 from __future__ import annotations
 
 from tensordict import TensorDict, TensorDictBase
-from torch import nn
+from torch import Tensor, nn
 from torch.distributions import Normal, kl_divergence
 from torch.nn import functional as F
 
@@ -14,6 +15,11 @@ __all__ = ["PlaNetLoss"]
 
 class PlaNetLoss(nn.Module):
     """``KL(q ‖ p)`` clamped below at ``free_nats``, plus reconstruction and reward errors.
+
+    With ``kl_balance=α`` in the model's config, the KL term is DreamerV2's balanced one,
+    ``α·KL(sg(q) ‖ p) + (1 − α)·KL(q ‖ sg(p))``, each term clamped at ``free_nats``: the same
+    value, with the prior pulled towards the posterior ``α / (1 − α)`` times as hard as the
+    other way round.
 
     Reconstruction is the squared error summed over the observation's own dimensions
     (pixels ``[3, 64, 64]`` or a vector ``[n]``) and averaged over batch and time; reward
@@ -45,9 +51,7 @@ class PlaNetLoss(nn.Module):
     def forward(self, batch: TensorDictBase) -> TensorDict:
         config = self.model.config
         td = self.model.observe(batch)
-        posterior = Normal(td["next", "posterior_mean"], td["next", "posterior_std"])
-        prior = Normal(td["next", "prior_mean"], td["next", "prior_std"])
-        kl = kl_divergence(posterior, prior).sum(-1).clamp_min(config.free_nats).mean()
+        kl = self._kl(td["next"])
         obs = config.observation_key
         event_dims = 3 if config.observation == "pixels" else 1
         prediction, target = td["next", f"reco_{obs}"], td["next", obs]
@@ -65,3 +69,29 @@ class PlaNetLoss(nn.Module):
         total = config.kl_weight * kl + reconstruction + config.reward_weight * reward
         losses = {"loss": total, "loss_kl": kl, "loss_reconstruction": reconstruction}
         return TensorDict({**losses, "loss_reward": reward}, batch_size=[])
+
+    def _kl(self, step: TensorDictBase) -> Tensor:
+        """Per-step KL summed over the state, clamped at the free nats, averaged: ``[]``."""
+        config = self.model.config
+        posterior = (step["posterior_mean"], step["posterior_std"])
+        prior = (step["prior_mean"], step["prior_std"])
+        if config.kl_balance is None:
+            return _clamped_kl(posterior, prior, config.free_nats)
+        alpha = config.kl_balance
+        to_prior = _clamped_kl(_detached(posterior), prior, config.free_nats)
+        to_posterior = _clamped_kl(posterior, _detached(prior), config.free_nats)
+        return alpha * to_prior + (1 - alpha) * to_posterior
+
+
+def _clamped_kl(
+    posterior: tuple[Tensor, Tensor], prior: tuple[Tensor, Tensor], free_nats: float
+) -> Tensor:
+    """``KL(N(posterior) ‖ N(prior))`` summed over the state, at least ``free_nats`` a step,
+    averaged over batch and time."""
+    kl = kl_divergence(Normal(*posterior), Normal(*prior)).sum(-1)
+    return kl.clamp_min(free_nats).mean()
+
+
+def _detached(parameters: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+    """A Gaussian's (mean, std) cut from the graph: the stop-gradient ``sg``."""
+    return parameters[0].detach(), parameters[1].detach()
