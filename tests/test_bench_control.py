@@ -118,3 +118,43 @@ def test_an_unreadable_cached_result_is_an_error_naming_it(tmp_path):
     (tmp_path / "runs" / f"{spec.slug}.json").write_text('{"episodes": 1')
     with pytest.raises(RuntimeError, match=r"cached result .*cem_optim_steps=1\.json"):
         run_episodes(SHIPPED, [spec], tmp_path, episodes=1, seed=0)
+
+
+def test_a_cached_result_of_another_checkpoint_at_the_same_path_is_evaluated_again(
+    tmp_path, monkeypatch
+):
+    import shutil
+
+    from gradcem_torchrl.training import checkpointing
+
+    checkpoint = tmp_path / "model"
+    shutil.copytree(SHIPPED, checkpoint)
+    spec = parse_control_spec("cem:optim_steps=1,num_candidates=10,top_k=2")
+    seen = []
+    for _ in range(2):
+        run_episodes(
+            checkpoint, [spec], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])
+        )
+    assert seen == [False, True]
+    monkeypatch.setattr(checkpointing, "checkpoint_digest", lambda folder: "retrained")
+    run_episodes(
+        checkpoint, [spec], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])
+    )
+    assert seen == [False, True, False]
+    saved = json.loads((tmp_path / "runs" / f"{spec.slug}.json").read_text())
+    assert saved["source_digest"] == "retrained"
+
+
+def test_the_checkpoint_digest_changes_with_any_file(tmp_path):
+    from gradcem_torchrl.training.checkpointing import checkpoint_digest, write_checksums
+
+    folder = tmp_path / "ckpt"
+    (folder / "model").mkdir(parents=True)
+    (folder / "model" / "weights.pt").write_bytes(b"one")
+    unverified = checkpoint_digest(folder)  # no checksums.json: the files' own digests
+    write_checksums(folder)
+    first = checkpoint_digest(folder)
+    (folder / "model" / "weights.pt").write_bytes(b"two")
+    assert checkpoint_digest(folder) == first  # checksums.json, as the loader verifies it
+    write_checksums(folder)
+    assert len({unverified, first, checkpoint_digest(folder)}) == 3

@@ -120,11 +120,17 @@ def run_episodes(
     on_result: Callable[[ControlSpec, dict[str, Any], bool], None] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Evaluates every spec (``jobs`` one-thread processes at once, the model on
-    ``device``); cached results of the same checkpoint, episodes and seed are kept.
+    ``device``); cached results of the same checkpoint (path and content: a run trained on
+    since, or another checkpoint copied to the same path, is evaluated again), episodes and
+    seed are kept.
 
     ``on_result(spec, result, cached)`` sees each result as it arrives. A failed evaluation
     raises :class:`RuntimeError` naming the spec and the tail of its output.
     """
+    from gradcem_torchrl.training.checkpointing import checkpoint_digest
+    from gradcem_torchrl.training.inference import find_checkpoint
+
+    digest = checkpoint_digest(find_checkpoint(checkpoint))
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
 
@@ -138,8 +144,8 @@ def run_episodes(
                     f"The cached result {path} of {spec.text!r} is unreadable ({err}); delete "
                     "it to evaluate the spec again."
                 ) from err
-            key = (cached.get("episodes"), cached.get("seed"), cached.get("source"))
-            if key == (episodes, seed, str(checkpoint)):
+            key = tuple(cached.get(k) for k in ("episodes", "seed", "source", "source_digest"))
+            if key == (episodes, seed, str(checkpoint), digest):
                 return spec, cached, True
         command = [sys.executable, "-m", "pipelines.evaluate", str(checkpoint), *spec.cli()]
         command += ["--episodes", str(episodes), "--seed", str(seed), "--json", str(path)]
@@ -150,6 +156,7 @@ def run_episodes(
             raise RuntimeError(f"Evaluating {spec.text!r} failed:\n{done.stderr[-2000:]}")
         result = json.loads(path.read_text())
         result.update(episodes=episodes, seed=seed, spec=spec.text, source=str(checkpoint))
+        result["source_digest"] = digest
         path.write_text(json.dumps(result, indent=2))
         return spec, result, False
 

@@ -26,6 +26,7 @@ __all__ = [
     "PortableRNGState",
     "RunCheckpointer",
     "TrainState",
+    "checkpoint_digest",
     "verify_checksums",
     "write_checksums",
 ]
@@ -56,6 +57,18 @@ def _digest(path: Path) -> str:
 
 def _files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.rglob("*") if p.is_file() and p.name != CHECKSUMS)
+
+
+def checkpoint_digest(folder: Path) -> str:
+    """A SHA-256 that changes whenever any file of the checkpoint ``folder`` does: that of its
+    ``checksums.json``, or, for a checkpoint written before checksums, of its files' own."""
+    path = folder / CHECKSUMS
+    if path.is_file():
+        return _digest(path)
+    digest = hashlib.sha256()
+    for file in _files(folder):
+        digest.update(f"{file.relative_to(folder)}:{_digest(file)}\n".encode())
+    return digest.hexdigest()
 
 
 def write_checksums(folder: Path) -> Path:
