@@ -7,7 +7,9 @@ One command per figure::
 
 Writes ``results.json`` (per planner and x: mean, std, standard error and wall time of
 the total reward, plus the configuration), ``reward.png`` (the figure) and
-``trajectories.png`` (executed paths at the first x, as in Figs. 2 and 4).
+``trajectories.png`` (executed paths at the first x, as in Figs. 2 and 4). Finished cells
+are kept in ``OUT/cells``: the same command run again after an interruption goes on from
+them (another configuration into the same ``--out`` is refused).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from gradcem_torchrl.experiments.plots import plot_sweep, plot_trajectories
 from gradcem_torchrl.experiments.toy import (
     CellResult,
     ToyConfig,
+    ToyFolderError,
     check_cells,
     make_env,
     run_experiment,
@@ -132,6 +135,9 @@ def report(config: ToyConfig, results: list[CellResult]) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     config, out = parse_args(argv)
     out.mkdir(parents=True, exist_ok=True)
+    finished = sorted((out / "cells").glob("*.pt"))
+    if finished:
+        print(f"going on from the {len(finished)} finished cells in {out / 'cells'}")
     cells = len(config.x_values) * len(config.planners)
     with tqdm(total=cells, desc=f"{config.experiment}/{config.mode}", unit="cell") as bar:
 
@@ -140,7 +146,10 @@ def main(argv: list[str] | None = None) -> dict:
             bar.set_postfix_str(f"{result.planner}@{result.x}: {summary['mean']:.3f}")
             bar.update()
 
-        results = run_experiment(config, on_cell)
+        try:
+            results = run_experiment(config, on_cell, folder=out)
+        except ToyFolderError as error:
+            raise SystemExit(f"toy: error: {error}") from None
     document = report(config, results)
     (out / "results.json").write_text(json.dumps(document, indent=2))
     title = plot_title(config)

@@ -36,6 +36,35 @@ def test_each_figure_pipeline_runs_end_to_end(tmp_path, experiment, mode):
         assert (out / image).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_an_interrupted_experiment_goes_on_from_its_finished_cells(tmp_path, monkeypatch):
+    from gradcem_torchrl.experiments import toy as experiments
+
+    out = tmp_path / "fig"
+    argv = ["--preset", "debug", "--experiment", "dims", "--out", str(out)]
+    first = toy.main(argv)
+    assert len(list((out / "cells").glob("*.pt"))) == 6  # 3 planners x 2 dims
+    (out / "cells" / "gradcem_3.pt").unlink()  # the cell running when it was stopped
+    ran = []
+    real = experiments.run_cell
+    monkeypatch.setattr(
+        experiments,
+        "run_cell",
+        lambda config, name, x: ran.append((name, x)) or real(config, name, x),
+    )
+    again = toy.main(argv)
+    assert ran == [("gradcem", 3)]
+    for name, points in first["results"].items():
+        returns = [point["returns"] for point in points]
+        assert [point["returns"] for point in again["results"][name]] == returns
+    before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    with pytest.raises(SystemExit, match=r"another experiment \(differs in: runs\)"):
+        toy.main([*argv, "--seeds", "4"])
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
+    (out / "cells" / "cem_2.pt").write_bytes(b"cut")
+    with pytest.raises(SystemExit, match=r"cells/cem_2\.pt cannot be read"):
+        toy.main(argv)
+
+
 def test_cli_overrides_the_preset_without_touching_it():
     config, out = toy.parse_args(
         ["--preset", "debug", "--dims", "4", "7", "--seeds", "2", "--lr", "0.3", "--out", "x"]

@@ -9,13 +9,22 @@ Two ways to act (``mode``): ``open_loop`` plans once from the start and executes
 whole plan (what the authors did); ``mpc`` replans at every step, warm started unless the
 planner's ``warm_start`` is off (``--no-warm-start``, the ``authors`` and ``paper``
 settings), and executes only the first action (receding horizon).
+
+Given a folder, :func:`run_experiment` keeps each finished cell there
+(``cells/<planner>_<x>.pt``, with the experiment's ``cells/config.json``), so that an
+interrupted experiment, run again into the same folder with the same configuration, runs
+only the cells it had not finished.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import pickle
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
 from typing import Literal
 
 import torch
@@ -27,6 +36,7 @@ from gradcem_torchrl.planners import PlannerConfig, make_planner
 __all__ = [
     "CellResult",
     "ToyConfig",
+    "ToyFolderError",
     "execute",
     "make_env",
     "run_cell",
@@ -174,16 +184,84 @@ def check_cells(config: ToyConfig) -> None:
         make_planner(replace(config.planner, name=name), make_env(config, x))
 
 
+class ToyFolderError(ValueError):
+    """A folder holding the cells of another experiment (or unreadable ones)."""
+
+
 def run_experiment(
-    config: ToyConfig, on_cell: Callable[[CellResult], None] | None = None
+    config: ToyConfig,
+    on_cell: Callable[[CellResult], None] | None = None,
+    folder: Path | None = None,
 ) -> list[CellResult]:
     """Runs every cell of the experiment (all checked first: :func:`check_cells`);
-    ``on_cell`` sees each result as it arrives."""
+    ``on_cell`` sees each result as it arrives, those kept from an earlier run first.
+
+    Args:
+        config (ToyConfig): the experiment.
+        on_cell (callable, optional): called with each cell's result.
+        folder (Path, optional): keeps each finished cell in ``folder/cells`` and reuses the
+            cells an earlier run of the same configuration finished there.
+
+    Raises:
+        ToyFolderError: ``folder`` holds the cells of another configuration, or a cell that
+            cannot be read (nothing in it is changed).
+    """
     check_cells(config)
+    cells = None if folder is None else _cell_folder(config, Path(folder))
     results = []
     for name, x in sweep(config):
-        result = run_cell(config, name, x)
+        path = None if cells is None else cells / f"{name}_{x}.pt"
+        if path is not None and path.is_file():
+            result = _load_cell(path)
+        else:
+            result = run_cell(config, name, x)
+            if path is not None:
+                _save_cell(result, path)
         results.append(result)
         if on_cell is not None:
             on_cell(result)
     return results
+
+
+def _cell_folder(config: ToyConfig, folder: Path) -> Path:
+    """``folder/cells``, made for ``config`` or checked to hold its cells."""
+    cells = folder / "cells"
+    written = cells / "config.json"
+    wanted = json.loads(json.dumps(asdict(config)))
+    if written.is_file():
+        try:
+            found = json.loads(written.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ToyFolderError(f"{written} is unreadable ({error}).") from None
+        if found != wanted:
+            differing = sorted(k for k in wanted if found.get(k) != wanted[k])
+            raise ToyFolderError(
+                f"{folder} holds the cells of another experiment (differs in: "
+                f"{', '.join(differing) or 'fields'}): use another --out, or the same settings "
+                "to go on with it."
+            )
+        return cells
+    cells.mkdir(parents=True, exist_ok=True)
+    _write_atomic(written, json.dumps(wanted, indent=2).encode())
+    return cells
+
+
+def _save_cell(result: CellResult, path: Path) -> None:
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save({f.name: getattr(result, f.name) for f in fields(CellResult)}, temporary)
+    os.replace(temporary, path)
+
+
+def _load_cell(path: Path) -> CellResult:
+    try:
+        return CellResult(**torch.load(path, weights_only=True))
+    except (OSError, RuntimeError, EOFError, TypeError, pickle.UnpicklingError) as error:
+        raise ToyFolderError(
+            f"The finished cell {path} cannot be read ({error}): delete it to run it again."
+        ) from None
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_bytes(data)
+    os.replace(temporary, path)
