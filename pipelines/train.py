@@ -83,16 +83,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     add_collection_arguments(parser)
     add_model_loss_arguments(parser)
-    parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
-    parser.add_argument(
-        "--updates", type=positive_int, help=f"offline: total updates (default {OFFLINE_UPDATES})"
-    )
-    parser.add_argument(
-        "--checkpoint-every",
-        type=non_negative_int,
-        help=f"offline: updates between checkpoints (default {OFFLINE_CHECKPOINT_EVERY}; 0: at "
-        "the end only)",
-    )
+    add_offline_arguments(parser)
     add_planner_arguments(parser)
     args = parser.parse_args(argv)
     if args.offline is None and (args.updates is not None or args.checkpoint_every is not None):
@@ -104,6 +95,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 OFFLINE_UPDATES = 1000
 OFFLINE_CHECKPOINT_EVERY = 250
+
+
+def add_offline_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--offline``, ``--updates``, ``--checkpoint-every``: training from logged episodes."""
+    parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
+    parser.add_argument(
+        "--updates", type=positive_int, help=f"offline: total updates (default {OFFLINE_UPDATES})"
+    )
+    parser.add_argument(
+        "--checkpoint-every",
+        type=non_negative_int,
+        help=f"offline: updates between checkpoints (default {OFFLINE_CHECKPOINT_EVERY}; 0: at "
+        "the end only)",
+    )
 
 
 def add_collection_arguments(parser: argparse.ArgumentParser) -> None:
