@@ -18,8 +18,8 @@ only the cells it had not finished.
 
 from __future__ import annotations
 
+import io
 import json
-import os
 import pickle
 import time
 from collections.abc import Callable, Iterator
@@ -31,6 +31,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from gradcem_torchrl.envs import PointMassEnv
+from gradcem_torchrl.files import write_atomic
 from gradcem_torchrl.planners import PlannerConfig, make_planner
 
 __all__ = [
@@ -242,14 +243,14 @@ def _cell_folder(config: ToyConfig, folder: Path) -> Path:
             )
         return cells
     cells.mkdir(parents=True, exist_ok=True)
-    _write_atomic(written, json.dumps(wanted, indent=2).encode())
+    write_atomic(written, json.dumps(wanted, indent=2))
     return cells
 
 
 def _save_cell(result: CellResult, path: Path) -> None:
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save({f.name: getattr(result, f.name) for f in fields(CellResult)}, temporary)
-    os.replace(temporary, path)
+    data = io.BytesIO()
+    torch.save({f.name: getattr(result, f.name) for f in fields(CellResult)}, data)
+    write_atomic(path, data.getvalue())
 
 
 def _load_cell(path: Path) -> CellResult:
@@ -259,9 +260,3 @@ def _load_cell(path: Path) -> CellResult:
         raise ToyFolderError(
             f"The finished cell {path} cannot be read ({error}): delete it to run it again."
         ) from None
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_bytes(data)
-    os.replace(temporary, path)

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from types import TracebackType
 
+from gradcem_torchrl.files import write_atomic
 from gradcem_torchrl.training.layout import RunFolder
 
 __all__ = ["EVAL_LOG", "EvalClock", "read_clock"]
@@ -109,9 +110,7 @@ class EvalClock:
                 self._mine.add(step)
         self.sessions[-1] = elapsed
         document = {"sessions": self.sessions, "rows": {str(k): v for k, v in self.rows.items()}}
-        temporary = self.path.with_name(f".{self.path.name}.tmp")
-        temporary.write_text(json.dumps(document))
-        temporary.replace(self.path)
+        write_atomic(self.path, json.dumps(document))
 
     def _complete_lines(self) -> list[str]:
         if not self.log.exists():

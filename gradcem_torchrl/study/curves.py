@@ -20,10 +20,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from gradcem_torchrl.files import write_atomic
 
 __all__ = [
     "COLUMNS",
@@ -112,15 +113,6 @@ class Curve:
         return isinstance(other, Curve) and _text(self) == _text(other)
 
     __hash__ = None  # type: ignore[assignment]
-
-
-def write_atomic(path: Path, text: str) -> Path:
-    """Writes ``text`` to a temporary file next to ``path`` and renames it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    temporary.write_text(text)
-    os.replace(temporary, path)
-    return path
 
 
 def _number(value: float) -> str:

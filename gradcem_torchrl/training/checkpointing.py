@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -17,6 +16,7 @@ from torch import nn, optim
 from torchrl.checkpoint import Checkpoint, CheckpointRotation, GlobalRNGState
 from torchrl.data import ReplayBuffer
 
+from gradcem_torchrl.files import write_atomic
 from gradcem_torchrl.training.config import config_from_dict
 
 __all__ = [
@@ -74,11 +74,7 @@ def checkpoint_digest(folder: Path) -> str:
 def write_checksums(folder: Path) -> Path:
     """Writes ``folder/checksums.json`` (atomically) for every other file of ``folder``."""
     sums = {str(p.relative_to(folder)): _digest(p) for p in _files(folder)}
-    target = folder / CHECKSUMS
-    temporary = target.with_name(f".{CHECKSUMS}.{os.getpid()}.tmp")
-    temporary.write_text(json.dumps(sums, indent=1, sort_keys=True))
-    os.replace(temporary, target)
-    return target
+    return write_atomic(folder / CHECKSUMS, json.dumps(sums, indent=1, sort_keys=True))
 
 
 def verify_checksums(folder: Path, *, required: bool = True) -> None:
