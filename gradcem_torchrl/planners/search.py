@@ -174,20 +174,31 @@ def _search(
             "Every evaluated action sequence had a return of -inf (or the objective's states "
             "diverged): there is no plan to act on."
         )
-    stats = torch.stack(history, -2)  # [*batch, T, 2]
+    # Act phase: the best sequence evaluated (or the final population's, act_on="final").
     acted, acted_return = best.actions, best.returns
     if config.act_on == "final":
         acted, acted_return = _final(scorer, actions, returns, mean, steps)
+    refitted = schedule.resample != "none"
+    return _plan(acted, acted_return, mean if refitted else acted, std, history)
+
+
+def _plan(
+    actions: Tensor, returns: Tensor, mean: Tensor, std: Tensor, history: list[Tensor]
+) -> TensorDict:
+    """The search's result over ``[*batch]``: the sequence to act on ``[*batch, H, A]``, its
+    return, the last Gaussian, and the best and mean return of each iteration
+    ``[*batch, T]`` (``history``: one ``[*batch, 2]`` per iteration)."""
+    stats = torch.stack(history, -2)  # [*batch, T, 2]
     return TensorDict(
         {
-            "action_sequence": acted,
-            "return": acted_return,
-            "mean": mean if schedule.resample != "none" else acted,
+            "action_sequence": actions,
+            "return": returns,
+            "mean": mean,
             "std": std,
             "iteration_best_return": stats[..., 0],
             "iteration_mean_return": stats[..., 1],
         },
-        batch_size=mean.shape[:batch_dims],
+        batch_size=returns.shape,
     )
 
 
