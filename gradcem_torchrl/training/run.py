@@ -15,6 +15,7 @@ from uuid import uuid4
 
 import torch
 from torchrl.collectors import BaseCollector
+from torchrl.envs import EnvBase
 from tqdm import tqdm
 
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
@@ -84,15 +85,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         evaluations = stack.enter_context(
             CollectorRecorder(record, info, prefix="eval", start_index=starts[1])
         )
-        render = config.record.enabled and config.record.render_frames
-        eval_env = builders.build_env(
-            config.env,
-            agent.policy,
-            seed=config.seed + EVAL_SEED_OFFSET,
-            recorder=evaluations,
-            render=render,
-            first_episode=starts[1],
-        )
+        eval_env = _eval_env(config, agent, evaluations, first_episode=starts[1])
         collector = _collector(
             dataclasses.replace(config, record=record), agent, state, episodes, info
         )
@@ -121,6 +114,21 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         trainer.run()
     folder.state_file.write_text(json.dumps(trainer.state.as_dict()))
     return trainer
+
+
+def _eval_env(
+    config: TrainConfig, agent: Agent, recorder: CollectorRecorder, *, first_episode: int
+) -> EnvBase:
+    """The evaluation env (seed ``config.seed + EVAL_SEED_OFFSET``), its episodes recorded
+    from ``first_episode`` on, with camera frames where a state-based run records them."""
+    return builders.build_env(
+        config.env,
+        agent.policy,
+        seed=config.seed + EVAL_SEED_OFFSET,
+        recorder=recorder,
+        render=config.record.enabled and config.record.render_frames,
+        first_episode=first_episode,
+    )
 
 
 def _session_dir(buffers: Path) -> Path:
