@@ -58,7 +58,10 @@ def main(argv: list[str] | None = None) -> str:
         for label, curves in runs.items():
             write_curve_csvs(curves, args.csv / label)
     table = curves_table(runs)
-    print(table)
+    if any(curves.eval_return for curves in runs.values()):
+        print(table)
+    else:  # offline runs: only the loss panel
+        print("no evaluations in these runs (offline runs: `python -m pipelines.evaluate RUN`)")
     print(f"figure: {args.out}")
     return table
 

@@ -42,7 +42,7 @@ def test_the_pipeline_plots_tables_and_writes_csvs(debug_run, tmp_path, capsys):
     assert len((tmp_path / "csv" / "a" / "collect_return.csv").read_text().splitlines()) == 5
 
 
-def test_a_folder_without_logs_and_mismatched_labels_are_named(debug_run, tmp_path):
+def test_a_folder_without_logs_and_mismatched_labels_are_named(debug_run, tmp_path, capsys):
     offline = tmp_path / "offline"
     episodes = str(debug_run / "episodes")
     flags = ["--no-tensorboard", "--offline", episodes, "--updates", "4"]
@@ -51,6 +51,8 @@ def test_a_folder_without_logs_and_mismatched_labels_are_named(debug_run, tmp_pa
     assert [u for u, _ in only_losses.loss] == [1, 2, 3, 4] and not only_losses.eval_return
     figure = tmp_path / "offline.png"
     assert plot_runs.main([str(offline), "--out", str(figure)]).count("\n") == 1  # no rows
+    printed = capsys.readouterr().out
+    assert "no evaluations in these runs" in printed and "| env steps |" not in printed
     assert figure.stat().st_size > 10_000  # the loss panel alone
     with pytest.raises(SystemExit, match="holds no training logs"):
         plot_runs.main([str(tmp_path), "--out", str(tmp_path / "x.png")])
