@@ -248,7 +248,8 @@ def test_checkpoint_of_another_config_is_refused_and_changes_nothing(tmp_path):
     checkpoint = RunCheckpointer(tmp_path, DEBUG.to_dict()).latest()
     assert str(error.value) == (
         f"The checkpoint {checkpoint} was written by a run with another configuration "
-        "(differs in: model). Resume with the same configuration, or start a new run directory."
+        "(differs in: model). The checkpoint has model.belief_size=16; this run "
+        "model.belief_size=32. Resume with the same configuration, or start a new run directory."
     )
     two = dataclasses.replace(bigger, seed=3)
     with pytest.raises(CheckpointMismatchError, match=r"\(differs in: model, seed\)\."):
@@ -290,6 +291,9 @@ def test_resume_refuses_a_checkpoint_that_differs_in_each_section(tmp_path, sect
 
 
 def test_a_checkpoint_written_before_a_config_field_existed_resumes_with_its_default(tmp_path):
+    from gradcem_torchrl.training.checkpointing import check_config
+    from gradcem_torchrl.training.inference import load_config
+
     agent = build_agent(DEBUG)
     older = DEBUG.to_dict()
     del older["model"]["kl_balance"]  # added after such checkpoints were written
@@ -298,7 +302,8 @@ def test_a_checkpoint_written_before_a_config_field_existed_resumes_with_its_def
     )
     assert RunCheckpointer(tmp_path, DEBUG.to_dict()).read_state() == TrainState()
     balanced = dataclasses.replace(DEBUG, model=dataclasses.replace(DEBUG.model, kl_balance=0.8))
-    with pytest.raises(CheckpointMismatchError, match=r"differs in: model\)"):
+    message = r"differs in: model\)\. The checkpoint has model\.kl_balance=None; this run "
+    with pytest.raises(CheckpointMismatchError, match=message + r"model\.kl_balance=0\.8\."):
         RunCheckpointer(tmp_path, balanced.to_dict()).read_state()
     newer = DEBUG.to_dict()
     newer["model"]["from_the_future"] = 1
@@ -307,6 +312,13 @@ def test_a_checkpoint_written_before_a_config_field_existed_resumes_with_its_def
     )
     with pytest.raises(CheckpointMismatchError, match="configuration this version cannot read"):
         RunCheckpointer(tmp_path / "newer", DEBUG.to_dict()).read_state()
+    with pytest.raises(ValueError, match=r"cannot read \(Unknown field\(s\) 'from_the_future'"):
+        load_config(tmp_path / "newer")
+    # Only the sections a resume must share are read: another version's planner field is
+    # not this check's business (load_config, above, names it).
+    newer_planner = DEBUG.to_dict()
+    newer_planner["planner"]["from_the_future"] = 1
+    assert check_config(newer_planner, DEBUG.to_dict(), tmp_path) is None
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
@@ -398,7 +410,7 @@ def test_cli_env_overrides_keep_the_presets_other_env_fields():
     )
 
 
-def test_cli_model_loss_flags_set_the_model_config_and_bad_values_are_refused(capsys):
+def test_cli_model_loss_flags_set_the_model_config_and_bad_values_are_refused(tmp_path, capsys):
     flags = ["--preset", "debug", "--run-dir", "r", "--kl-balance", "0.8", "--free-nats", "1"]
     args = train_cli.parse_args([*flags, "--reward-weight", "10"])
     model = train_cli.build_config(PRESETS["debug"], args).model
@@ -406,8 +418,10 @@ def test_cli_model_loss_flags_set_the_model_config_and_bad_values_are_refused(ca
     assert model.belief_size == PRESETS["debug"].model.belief_size  # the rest as the preset
     unchanged = train_cli.parse_args(["--preset", "debug", "--run-dir", "r"])
     assert train_cli.build_config(PRESETS["debug"], unchanged).model == PRESETS["debug"].model
+    run = tmp_path / "run"
     with pytest.raises(SystemExit, match=r"train: error: kl_balance must be None or in \(0, 1\)"):
-        train_cli.main(["--preset", "debug", "--run-dir", "r", "--kl-balance", "1.5"])
+        train_cli.main(["--preset", "debug", "--run-dir", str(run), "--kl-balance", "1.5"])
+    assert not run.exists()
     with pytest.raises(SystemExit):
         train_cli.parse_args(["--run-dir", "r", "--reward-weight", "heavy"])
     assert "--reward-weight: invalid float value: 'heavy'" in capsys.readouterr().err
@@ -817,8 +831,10 @@ def test_a_checkpoint_config_with_the_old_planner_names_loads_under_the_new_ones
     old = {"planner": {"name": "cem", "horizon": 7, "iterations": 3, "candidates": 30, "top_k": 5}}
     planner = config_from_dict(old).planner
     assert (planner.planning_horizon, planner.optim_steps, planner.num_candidates) == (7, 3, 30)
-    with pytest.raises(TypeError, match="unexpected keyword argument 'horizons'"):
+    with pytest.raises(ValueError, match=r"Unknown field\(s\) 'horizons' in .* 'planner'"):
         config_from_dict({"planner": {"horizons": 7}})
+    with pytest.raises(ValueError, match="section 'model' must be a mapping, got NoneType"):
+        config_from_dict({"model": None})
 
 
 def test_a_checkpoint_loads_without_building_an_env_and_an_older_one_probes(tmp_path, monkeypatch):

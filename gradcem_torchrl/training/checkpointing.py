@@ -17,7 +17,7 @@ from torchrl.checkpoint import Checkpoint, CheckpointRotation, GlobalRNGState
 from torchrl.data import ReplayBuffer
 
 from gradcem_torchrl.files import write_atomic
-from gradcem_torchrl.training.config import config_from_dict
+from gradcem_torchrl.training.config import section_from_dict
 
 __all__ = [
     "CHECKSUMS",
@@ -319,23 +319,53 @@ as the planner, the episode budget or logging, may change between sessions)."""
 
 
 def check_config(saved: dict[str, Any], current: dict[str, Any], path: Path) -> None:
-    """Raises :class:`CheckpointMismatchError` naming the sections that differ.
+    """Raises :class:`CheckpointMismatchError` naming the sections, and the fields in them,
+    that differ (:data:`RESUME_SECTIONS` only: the others may change between sessions).
 
-    The checkpoint's configuration is read as :func:`config_from_dict` reads it, so a field
+    Each of the checkpoint's sections is read as :func:`config_from_dict` reads it, so a field
     added since it was written counts with its default (and a renamed one under its new name).
     """
-    try:
-        saved = json.loads(config_from_dict(saved).to_json())  # as `current`: tuples → lists
-    except (TypeError, ValueError) as error:
-        raise CheckpointMismatchError(
-            f"The checkpoint {path} holds a configuration this version cannot read ({error}): "
-            "resume it with the version that wrote it, or start a new run directory."
-        ) from None
-    differing = [k for k in RESUME_SECTIONS if saved.get(k) != current.get(k)]
+    differing, changes = [], []
+    for name in RESUME_SECTIONS:
+        try:
+            old = _as_json(section_from_dict(name, saved[name])) if name in saved else None
+        except (TypeError, ValueError) as error:
+            raise CheckpointMismatchError(
+                f"The checkpoint {path} holds a configuration this version cannot read "
+                f"({error}): resume it with the version that wrote it, or start a new run "
+                "directory."
+            ) from None
+        new = current.get(name)
+        if old != new:
+            differing.append(name)
+            changes.extend(_changed_fields(name, old, new))
     if not differing:
         return
     raise CheckpointMismatchError(
         f"The checkpoint {path} was written by a run with another configuration "
-        f"(differs in: {', '.join(differing)}). Resume with the same configuration, or "
-        "start a new run directory."
+        f"(differs in: {', '.join(differing)}). {_describe(changes)}Resume with the same "
+        "configuration, or start a new run directory."
     )
+
+
+def _as_json(section: Any) -> Any:
+    """A section as ``TrainConfig.to_dict`` then JSON give it (tuples → lists)."""
+    value = dataclasses.asdict(section) if dataclasses.is_dataclass(section) else section
+    return json.loads(json.dumps(value))
+
+
+def _changed_fields(name: str, old: Any, new: Any) -> list[tuple[str, Any, Any]]:
+    """``(section.field, checkpoint's value, this run's value)`` of each differing field."""
+    if not (isinstance(old, dict) and isinstance(new, dict)):
+        return [(name, old, new)]
+    keys = sorted(set(old) | set(new))
+    return [(f"{name}.{k}", old.get(k), new.get(k)) for k in keys if old.get(k) != new.get(k)]
+
+
+def _describe(changes: list[tuple[str, Any, Any]]) -> str:
+    """``'The checkpoint has model.free_nats=3.0; this run model.free_nats=1.0. '``."""
+    if not changes:
+        return ""
+    had = ", ".join(f"{key}={old!r}" for key, old, _ in changes)
+    has = ", ".join(f"{key}={new!r}" for key, _, new in changes)
+    return f"The checkpoint has {had}; this run {has}. "

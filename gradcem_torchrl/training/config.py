@@ -26,6 +26,7 @@ __all__ = [
     "ReplayConfig",
     "TrainConfig",
     "config_from_dict",
+    "section_from_dict",
 ]
 
 
@@ -260,21 +261,41 @@ _RENAMED: dict[str, dict[str, str]] = {
 def config_from_dict(data: dict[str, Any]) -> TrainConfig:
     """Rebuilds a :class:`TrainConfig` from :meth:`TrainConfig.to_dict` (e.g. a checkpoint's).
 
-    Checkpoints written before a field was renamed (:data:`_RENAMED`) load under the new name.
+    Checkpoints written before a field was renamed (:data:`_RENAMED`) load under the new name;
+    a field added since takes its default.
+
+    Raises:
+        ValueError: an unknown section or field (a configuration written by a newer version),
+            a section that is not a mapping, or a value the section refuses.
     """
-    parts = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    kwargs = {}
-    for name, value in data.items():
-        if name not in parts:
-            raise ValueError(f"Unknown configuration section {name!r}.")
-        default = getattr(TrainConfig(), name)
-        if dataclasses.is_dataclass(default):
-            renamed = _RENAMED.get(name, {})
-            fields = {renamed.get(k, k): _tuples(v) for k, v in value.items()}
-            kwargs[name] = type(default)(**fields)
-        else:
-            kwargs[name] = value
-    return TrainConfig(**kwargs)
+    if not isinstance(data, dict):
+        raise ValueError(f"A configuration is a mapping of sections, got {type(data).__name__}.")
+    return TrainConfig(**{name: section_from_dict(name, value) for name, value in data.items()})
+
+
+def section_from_dict(name: str, value: Any) -> Any:
+    """One section of :func:`config_from_dict`: its dataclass (renamed fields under their new
+    names, added ones at their defaults), or the plain value of ``seed`` and ``device``."""
+    parts = {f.name for f in dataclasses.fields(TrainConfig)}
+    if name not in parts:
+        raise ValueError(f"Unknown configuration section {name!r}.")
+    default = getattr(TrainConfig(), name)
+    if not dataclasses.is_dataclass(default):
+        return value
+    if not isinstance(value, dict):
+        raise ValueError(
+            f"The configuration section {name!r} must be a mapping, got {type(value).__name__}."
+        )
+    renamed = _RENAMED.get(name, {})
+    fields = {renamed.get(k, k): _tuples(v) for k, v in value.items()}
+    known = {f.name for f in dataclasses.fields(default)}
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise ValueError(
+            f"Unknown field(s) {', '.join(map(repr, unknown))} in the configuration section "
+            f"{name!r} (written by a newer version?)."
+        )
+    return type(default)(**fields)
 
 
 def _tuples(value: Any) -> Any:

@@ -37,10 +37,22 @@ def find_checkpoint(path: str | Path) -> Path:
 
 
 def load_config(path: str | Path) -> TrainConfig:
-    """The training configuration stored in a checkpoint (see :func:`find_checkpoint`)."""
+    """The training configuration stored in a checkpoint (see :func:`find_checkpoint`).
+
+    Raises:
+        ValueError: a configuration this version cannot read (an unknown field, written by
+            a newer version), naming the checkpoint.
+    """
+    checkpoint = find_checkpoint(path)
     saved: dict[str, Any] = {}
-    Checkpoint(config=saved).load(find_checkpoint(path), components=["config"])
-    return config_from_dict(saved)
+    Checkpoint(config=saved).load(checkpoint, components=["config"])
+    try:
+        return config_from_dict(saved)
+    except (TypeError, ValueError) as error:
+        raise ValueError(
+            f"The checkpoint {checkpoint} holds a configuration this version cannot read "
+            f"({error}): load it with the version that wrote it."
+        ) from None
 
 
 def load_agent(

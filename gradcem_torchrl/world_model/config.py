@@ -42,7 +42,9 @@ class WorldModelConfig:
     value ``α`` in (0, 1): DreamerV2's KL balancing (Hafner et al., 2021),
     ``α·KL(sg(q) ‖ p) + (1 − α)·KL(q ‖ sg(p))`` with the free nats on each term, which trains
     the prior (the dynamics the planner imagines with) ``α / (1 − α)`` times as fast as it
-    regularises the posterior (DreamerV2: 0.8)."""
+    regularises the posterior (DreamerV2: 0.8). The free nats apply per step, as PlaNet's
+    (DreamerV2's default applies them to the batch mean); ``α = 0.5`` is PlaNet's KL with
+    half its gradient, not PlaNet's KL."""
     reward_weight: float = 1.0
     """Weight of the reward-prediction term."""
     bit_depth: int = 5
