@@ -142,10 +142,10 @@ def test_a_cached_result_of_another_checkpoint_at_the_same_path_is_evaluated_aga
     )
     assert seen == [False, True, False]
     saved = json.loads((tmp_path / "runs" / f"{spec.slug}.json").read_text())
-    assert saved["source_digest"] == "retrained"
+    assert saved["checkpoint_digest"] == "retrained"
 
 
-def test_the_checkpoint_digest_changes_with_any_file(tmp_path):
+def test_the_checkpoint_digest_tells_checkpoints_apart(tmp_path):
     from gradcem_torchrl.training.checkpointing import checkpoint_digest, write_checksums
 
     folder = tmp_path / "ckpt"
@@ -158,3 +158,8 @@ def test_the_checkpoint_digest_changes_with_any_file(tmp_path):
     assert checkpoint_digest(folder) == first  # checksums.json, as the loader verifies it
     write_checksums(folder)
     assert len({unverified, first, checkpoint_digest(folder)}) == 3
+    archive = tmp_path / "checkpoint.pt"  # a checkpoint that is one file
+    archive.write_bytes(b"one")
+    before = checkpoint_digest(archive)
+    archive.write_bytes(b"two")
+    assert checkpoint_digest(archive) != before

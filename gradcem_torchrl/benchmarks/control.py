@@ -127,10 +127,12 @@ def run_episodes(
     ``on_result(spec, result, cached)`` sees each result as it arrives. A failed evaluation
     raises :class:`RuntimeError` naming the spec and the tail of its output.
     """
+    from gradcem_torchrl.files import write_atomic
     from gradcem_torchrl.training.checkpointing import checkpoint_digest
     from gradcem_torchrl.training.inference import find_checkpoint
 
-    digest = checkpoint_digest(find_checkpoint(checkpoint))
+    resolved = find_checkpoint(checkpoint)  # once: a run checkpointing meanwhile is not mixed in
+    digest = checkpoint_digest(resolved)
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
 
@@ -144,10 +146,10 @@ def run_episodes(
                     f"The cached result {path} of {spec.text!r} is unreadable ({err}); delete "
                     "it to evaluate the spec again."
                 ) from err
-            key = tuple(cached.get(k) for k in ("episodes", "seed", "source", "source_digest"))
+            key = tuple(cached.get(k) for k in ("episodes", "seed", "source", "checkpoint_digest"))
             if key == (episodes, seed, str(checkpoint), digest):
                 return spec, cached, True
-        command = [sys.executable, "-m", "pipelines.evaluate", str(checkpoint), *spec.cli()]
+        command = [sys.executable, "-m", "pipelines.evaluate", str(resolved), *spec.cli()]
         command += ["--episodes", str(episodes), "--seed", str(seed), "--json", str(path)]
         command += ["--device", device]
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -156,8 +158,8 @@ def run_episodes(
             raise RuntimeError(f"Evaluating {spec.text!r} failed:\n{done.stderr[-2000:]}")
         result = json.loads(path.read_text())
         result.update(episodes=episodes, seed=seed, spec=spec.text, source=str(checkpoint))
-        result["source_digest"] = digest
-        path.write_text(json.dumps(result, indent=2))
+        result["checkpoint_digest"] = digest
+        write_atomic(path, json.dumps(result, indent=2))
         return spec, result, False
 
     results: dict[str, dict[str, Any]] = {}

@@ -60,8 +60,12 @@ def _files(folder: Path) -> list[Path]:
 
 
 def checkpoint_digest(folder: Path) -> str:
-    """A SHA-256 that changes whenever any file of the checkpoint ``folder`` does: that of its
-    ``checksums.json``, or, for a checkpoint written before checksums, of its files' own."""
+    """A SHA-256 that tells checkpoints apart: that of ``folder/checksums.json`` (which holds
+    every other file's, so another checkpoint, or the same run trained on, has another one);
+    for a checkpoint written before checksums, of its files' own digests; for a checkpoint
+    that is one file, of the file."""
+    if folder.is_file():
+        return _digest(folder)
     path = folder / CHECKSUMS
     if path.is_file():
         return _digest(path)
