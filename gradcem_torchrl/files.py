@@ -1,4 +1,5 @@
-"""Files written whole or not at all: the one atomic write the package's writers share."""
+"""Files written whole or not at all: the atomic write of the package's writers of small files
+(an episode log's recovery streams its rewrite, with the same steps, in ``logging.recover``)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,9 @@ __all__ = ["write_atomic"]
 
 
 def write_atomic(path: Path, data: str | bytes) -> Path:
-    """Writes ``data`` to a temporary file next to ``path`` and renames it into place, so
-    that a reader (or a process killed mid-write) never sees part of it; makes the folder.
+    """Writes ``data`` (text as UTF-8) to a temporary file next to ``path``, syncs it and
+    renames it into place, so that a reader (or a process killed mid-write) never sees part
+    of it; makes the folder.
 
     Examples:
         >>> import tempfile
@@ -22,9 +24,12 @@ def write_atomic(path: Path, data: str | bytes) -> Path:
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    if isinstance(data, bytes):
-        temporary.write_bytes(data)
-    else:
-        temporary.write_text(data)
-    os.replace(temporary, path)
+    try:
+        with open(temporary, "wb") as stream:
+            stream.write(data if isinstance(data, bytes) else data.encode())
+            stream.flush()
+            os.fsync(stream.fileno())  # on disk before the rename makes it the file
+        os.replace(temporary, path)
+    finally:  # a failed write (a full disk) leaves no temporary file behind
+        temporary.unlink(missing_ok=True)
     return path
