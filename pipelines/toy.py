@@ -8,8 +8,9 @@ One command per figure::
 Writes ``results.json`` (per planner and x: mean, std, standard error and wall time of
 the total reward, plus the configuration), ``reward.png`` (the figure) and
 ``trajectories.png`` (executed paths at the first x, as in Figs. 2 and 4). Finished cells
-are kept in ``OUT/cells``: the same command run again after an interruption goes on from
-them (another configuration into the same ``--out`` is refused).
+are kept in ``OUT/cells`` until then: the same command run again after an interruption goes
+on from them (another configuration or version of the code into the same ``--out`` is
+refused); a finished experiment run again runs again.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import shutil
 import sys
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -135,9 +137,7 @@ def report(config: ToyConfig, results: list[CellResult]) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     config, out = parse_args(argv)
     out.mkdir(parents=True, exist_ok=True)
-    finished = sorted((out / "cells").glob("*.pt"))
-    if finished:
-        print(f"going on from the {len(finished)} finished cells in {out / 'cells'}")
+    kept = len(list((out / "cells").glob("*.pt")))  # an interrupted run's, if checked below
     cells = len(config.x_values) * len(config.planners)
     with tqdm(total=cells, desc=f"{config.experiment}/{config.mode}", unit="cell") as bar:
 
@@ -160,7 +160,13 @@ def main(argv: list[str] | None = None) -> dict:
     for name, points in document["results"].items():
         line = "  ".join(f"{p['x']}:{p['mean']:.3f}±{p['std']:.3f}" for p in points)
         print(f"{name:>8}  {line}")
+    if kept:
+        print(
+            f"{kept} of {cells} cells were finished by an earlier, interrupted run of this "
+            "experiment (their wall times are that run's)"
+        )
     print(f"wrote {out / 'results.json'}, {out / 'reward.png'}, {out / 'trajectories.png'}")
+    shutil.rmtree(out / "cells")  # all in results.json now: a run again is a new run
     return document
 
 

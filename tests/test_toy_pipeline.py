@@ -36,33 +36,72 @@ def test_each_figure_pipeline_runs_end_to_end(tmp_path, experiment, mode):
         assert (out / image).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_an_interrupted_experiment_goes_on_from_its_finished_cells(tmp_path, monkeypatch):
+def test_an_interrupted_experiment_goes_on_from_its_finished_cells(tmp_path, monkeypatch, capsys):
     from gradcem_torchrl.experiments import toy as experiments
 
     out = tmp_path / "fig"
     argv = ["--preset", "debug", "--experiment", "dims", "--out", str(out)]
-    first = toy.main(argv)
-    assert len(list((out / "cells").glob("*.pt"))) == 6  # 3 planners x 2 dims
-    (out / "cells" / "gradcem_3.pt").unlink()  # the cell running when it was stopped
-    ran = []
     real = experiments.run_cell
-    monkeypatch.setattr(
-        experiments,
-        "run_cell",
-        lambda config, name, x: ran.append((name, x)) or real(config, name, x),
-    )
-    again = toy.main(argv)
-    assert ran == [("gradcem", 3)]
-    for name, points in first["results"].items():
-        returns = [point["returns"] for point in points]
-        assert [point["returns"] for point in again["results"][name]] == returns
-    before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
-    with pytest.raises(SystemExit, match=r"another experiment \(differs in: runs\)"):
-        toy.main([*argv, "--seeds", "4"])
-    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
-    (out / "cells" / "cem_2.pt").write_bytes(b"cut")
-    with pytest.raises(SystemExit, match=r"cells/cem_2\.pt cannot be read"):
+    ran, killed = [], []
+
+    def run_cell(config, name, x):
+        if (name, x) == ("gradcem", 3) and not killed:  # killed while running the last cell
+            killed.append(True)
+            raise KeyboardInterrupt
+        ran.append((name, x))
+        return real(config, name, x)
+
+    monkeypatch.setattr(experiments, "run_cell", run_cell)
+    with pytest.raises(KeyboardInterrupt):
         toy.main(argv)
+    assert len(list((out / "cells").glob("*.pt"))) == 5 and not (out / "results.json").exists()
+    before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    with pytest.raises(SystemExit, match=r"another experiment \(differs in: runs \(--seeds\): 3 "):
+        toy.main([*argv, "--seeds", "4"])
+    with pytest.raises(SystemExit, match=r"planner\.lr \(--lr\): 0\.1 here, 0\.3 asked"):
+        toy.main([*argv, "--lr", "0.3"])
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
+    ran.clear()
+    capsys.readouterr()
+    resumed = toy.main(argv)
+    assert ran == [("gradcem", 3)]  # only the cell it had not finished
+    assert "5 of 6 cells were finished by an earlier, interrupted run" in capsys.readouterr().out
+    assert not (out / "cells").exists()  # all in results.json: a run again is a new run
+    monkeypatch.setattr(experiments, "run_cell", real)
+    fresh = toy.main(["--preset", "debug", "--experiment", "dims", "--out", str(tmp_path / "b")])
+    for name, points in fresh["results"].items():  # the resumed run is the uninterrupted one
+        assert [p["returns"] for p in resumed["results"][name]] == [p["returns"] for p in points]
+    ran.clear()
+    monkeypatch.setattr(experiments, "run_cell", run_cell)
+    toy.main(argv)
+    assert len(ran) == 6  # a finished experiment run again runs again
+
+
+def test_cells_of_another_version_or_unreadable_ones_are_refused(tmp_path, monkeypatch):
+    from gradcem_torchrl.experiments import toy as experiments
+
+    config = toy.PRESETS["debug"]
+    folder = tmp_path / "fig"
+    experiments.run_experiment(config, folder=folder)
+    recorded = json.loads((folder / "cells" / "config.json").read_text())
+    assert recorded["versions"]["torch"] and recorded["config"]["runs"] == config.runs
+    monkeypatch.setattr(experiments, "_versions", lambda: {**recorded["versions"], "torch": "9"})
+    with pytest.raises(experiments.ToyFolderError, match=r"computed by .* delete .*cells to run"):
+        experiments.run_experiment(config, folder=folder)
+    monkeypatch.undo()
+    older = dict(recorded["config"])
+    del older["planner"]["lr"], older["layout"]  # fields added since: their defaults
+    (folder / "cells" / "config.json").write_text(json.dumps({**recorded, "config": older}))
+    assert len(experiments.run_experiment(config, folder=folder)) == 6
+    (folder / "cells" / "cem_2.pt").write_bytes(b"cut")
+    with pytest.raises(experiments.ToyFolderError, match=r"cells/cem_2\.pt cannot be read"):
+        experiments.run_experiment(config, folder=folder)
+    (folder / "cells" / "cem_2.pt").write_bytes((folder / "cells" / "grad_2.pt").read_bytes())
+    with pytest.raises(experiments.ToyFolderError, match="holds grad at 2, not cem at 2"):
+        experiments.run_experiment(config, folder=folder)
+    (folder / "cells" / "config.json").write_text("[1, 2]")
+    with pytest.raises(experiments.ToyFolderError, match="cannot be read as a toy experiment"):
+        experiments.run_experiment(config, folder=folder)
 
 
 def test_cli_overrides_the_preset_without_touching_it():

@@ -201,11 +201,14 @@ def run_experiment(
         config (ToyConfig): the experiment.
         on_cell (callable, optional): called with each cell's result.
         folder (Path, optional): keeps each finished cell in ``folder/cells`` and reuses the
-            cells an earlier run of the same configuration finished there.
+            cells an earlier run of the same configuration (and versions of the code)
+            finished there; the caller removes ``folder/cells`` once it has written the
+            results (``pipelines.toy`` does), so that a finished experiment run again is run
+            again.
 
     Raises:
-        ToyFolderError: ``folder`` holds the cells of another configuration, or a cell that
-            cannot be read (nothing in it is changed).
+        ToyFolderError: ``folder`` holds the cells of another configuration or version, or a
+            cell that cannot be read (nothing in it is changed).
     """
     check_cells(config)
     cells = None if folder is None else _cell_folder(config, Path(folder))
@@ -213,7 +216,7 @@ def run_experiment(
     for name, x in sweep(config):
         path = None if cells is None else cells / f"{name}_{x}.pt"
         if path is not None and path.is_file():
-            result = _load_cell(path)
+            result = _load_cell(path, name, x)
         else:
             result = run_cell(config, name, x)
             if path is not None:
@@ -225,26 +228,83 @@ def run_experiment(
 
 
 def _cell_folder(config: ToyConfig, folder: Path) -> Path:
-    """``folder/cells``, made for ``config`` or checked to hold its cells."""
+    """``folder/cells``, made for ``config`` or checked to hold its cells, computed by these
+    versions of the code (:func:`_versions`)."""
     cells = folder / "cells"
     written = cells / "config.json"
-    wanted = json.loads(json.dumps(asdict(config)))
-    if written.is_file():
-        try:
-            found = json.loads(written.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise ToyFolderError(f"{written} is unreadable ({error}).") from None
-        if found != wanted:
-            differing = sorted(k for k in wanted if found.get(k) != wanted[k])
-            raise ToyFolderError(
-                f"{folder} holds the cells of another experiment (differs in: "
-                f"{', '.join(differing) or 'fields'}): use another --out, or the same settings "
-                "to go on with it."
-            )
+    wanted = {"config": _as_json(config), "versions": _versions()}
+    if not written.is_file():
+        cells.mkdir(parents=True, exist_ok=True)
+        write_atomic(written, json.dumps(wanted, indent=2))
         return cells
-    cells.mkdir(parents=True, exist_ok=True)
-    write_atomic(written, json.dumps(wanted, indent=2))
+    try:
+        found = json.loads(written.read_text())
+        found_config = _as_json(_config_from_json(found["config"]))
+        found_versions = found["versions"]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as error:
+        raise ToyFolderError(
+            f"{written} cannot be read as a toy experiment's ({type(error).__name__}: {error}): "
+            f"use another --out, or delete {cells} to start this one over."
+        ) from None
+    differing = _differing(found_config, wanted["config"])
+    if differing:
+        raise ToyFolderError(
+            f"{folder} holds the cells of another experiment (differs in: "
+            f"{', '.join(differing)}): use another --out, or the same settings to go on with it."
+        )
+    if found_versions != wanted["versions"]:
+        raise ToyFolderError(
+            f"The finished cells in {cells} were computed by {found_versions}, not this "
+            f"{wanted['versions']}: delete {cells} to run them again with this version, or "
+            "use another --out."
+        )
     return cells
+
+
+def _as_json(config: ToyConfig) -> dict:
+    return json.loads(json.dumps(asdict(config)))
+
+
+def _config_from_json(data: dict) -> ToyConfig:
+    """A :class:`ToyConfig` from its JSON form (fields added since at their defaults)."""
+    fields_ = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    planner = PlannerConfig(**fields_.pop("planner", {}))
+    return ToyConfig(**fields_, planner=planner)
+
+
+_TOY_FLAGS = {"runs": "--seeds", "grid_sizes": "--num-obstacles", "obstacle_seed": None}
+"""Fields whose command-line flag is not ``--`` and the field's name (None: no flag)."""
+
+
+def _differing(found: dict, wanted: dict) -> list[str]:
+    """``field (--flag): found here, asked`` for each field (planner fields one by one)."""
+    rows = []
+    for key in sorted(set(found) | set(wanted)):
+        if key == "planner":
+            pairs = [(f"planner.{k}", k) for k in sorted(set(found[key]) | set(wanted[key]))]
+            values = [(name, found[key].get(k), wanted[key].get(k)) for name, k in pairs]
+            flags = {name: "--" + k.replace("_", "-") for name, k in pairs}
+        else:
+            values = [(key, found.get(key), wanted.get(key))]
+            flags = {key: _TOY_FLAGS.get(key, "--" + key.replace("_", "-"))}
+        for name, old, new in values:
+            if old != new:
+                flag = f" ({flags[name]})" if flags[name] else ""
+                rows.append(f"{name}{flag}: {old} here, {new} asked")
+    return rows
+
+
+def _versions() -> dict[str, str]:
+    """The code that computes a cell: this package, torch and TorchRL."""
+    import torchrl
+
+    from gradcem_torchrl import __version__
+
+    return {
+        "gradcem_torchrl": __version__,
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+    }
 
 
 def _save_cell(result: CellResult, path: Path) -> None:
@@ -253,10 +313,17 @@ def _save_cell(result: CellResult, path: Path) -> None:
     write_atomic(path, data.getvalue())
 
 
-def _load_cell(path: Path) -> CellResult:
+def _load_cell(path: Path, name: str, x: int) -> CellResult:
+    """The finished cell of planner ``name`` at ``x`` kept in ``path``."""
     try:
-        return CellResult(**torch.load(path, weights_only=True))
+        result = CellResult(**torch.load(path, weights_only=True))
     except (OSError, RuntimeError, EOFError, TypeError, pickle.UnpicklingError) as error:
         raise ToyFolderError(
             f"The finished cell {path} cannot be read ({error}): delete it to run it again."
         ) from None
+    if (result.planner, result.x) != (name, x):
+        raise ToyFolderError(
+            f"The finished cell {path} holds {result.planner} at {result.x}, not {name} at {x}: "
+            "delete it to run it again."
+        )
+    return result
