@@ -60,8 +60,11 @@ def main(argv: list[str] | None = None) -> str:
     table = curves_table(runs)
     if any(curves.eval_return for curves in runs.values()):
         print(table)
-    else:  # offline runs: only the loss panel
-        print("no evaluations in these runs (offline runs: `python -m pipelines.evaluate RUN`)")
+    else:  # offline runs, or runs stopped before their first evaluation: the loss panel
+        print(
+            "no evaluations in these runs yet (an offline run makes none: evaluate its model "
+            "with `python -m pipelines.evaluate RUN`)"
+        )
     print(f"figure: {args.out}")
     return table
 
