@@ -626,6 +626,12 @@ def test_offline_training_from_logged_episodes(tmp_path):
     )
     latest = RunCheckpointer(cli / "checkpoints", DEBUG.to_dict()).read_state()
     assert latest.updates == 4 and latest.episodes == 0
+    # The offline model acts in the real env as an online one does (pipelines.evaluate).
+    from pipelines import evaluate as evaluate_cli
+
+    result = evaluate_cli.main([str(cli), "--episodes", "1", "--json", str(tmp_path / "e.json")])
+    assert len(result["returns"]) == 1 and result["planning_ms"] > 0
+    assert json.loads((tmp_path / "e.json").read_text())["returns"] == result["returns"]
 
 
 def test_exported_checkpoint_is_small_and_evaluates(tmp_path):
