@@ -1,0 +1,34 @@
+"""pipelines.plot_evals: evaluation returns side by side."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pipelines import plot_evals
+
+
+def test_returns_of_evaluate_files_are_plotted_and_tabled(tmp_path):
+    files = []
+    for name, returns in (("base", [10.0, 20.0, 30.0]), ("balanced", [40.0, 44.0])):
+        path = tmp_path / name / "eval.json"
+        path.parent.mkdir()
+        path.write_text(json.dumps({"returns": returns, "return_mean": 0.0}))
+        files.append(str(path))
+    figure = tmp_path / "eval.png"
+    text = plot_evals.main([*files, "--out", str(figure)])
+    assert "| base | 3 | 20.0 ± 5.8 |" in text  # 10 / √3: the sample std's standard error
+    assert "| balanced | 2 | 42.0 ± 2.0 |" in text
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(SystemExit, match="1 labels for 2 files"):
+        plot_evals.main([*files, "--labels", "a", "--out", str(figure)])
+    with pytest.raises(SystemExit, match="give one each, all different"):
+        plot_evals.main([*files, "--labels", "a", "a", "--out", str(figure)])
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"return_mean": 1.0}')
+    with pytest.raises(SystemExit, match=r"broken\.json is not a JSON file of pipelines\.evaluate"):
+        plot_evals.main([str(broken), "--out", str(figure)])
+    broken.write_text('{"returns": [1.0, null]}')
+    with pytest.raises(SystemExit, match="holds no finite episode returns"):
+        plot_evals.main([str(broken), "--out", str(figure)])
