@@ -273,7 +273,7 @@ def _config_from_json(data: dict) -> ToyConfig:
 
 
 _TOY_FLAGS = {"runs": "--seeds", "grid_sizes": "--num-obstacles", "obstacle_seed": None}
-"""Fields whose command-line flag is not ``--`` and the field's name (None: no flag)."""
+"""Fields whose flag is not ``--<the field, dashed>`` (None: no flag)."""
 
 
 def _differing(found: dict, wanted: dict) -> list[str]:
