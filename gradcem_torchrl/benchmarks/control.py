@@ -136,19 +136,15 @@ def run_episodes(
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
 
+    # What a cached result must have been measured with to stand for this run.
+    measured = {"episodes": episodes, "seed": seed, "source": str(checkpoint)}
+    measured["checkpoint_digest"] = digest
+
     def one(spec: ControlSpec) -> tuple[ControlSpec, dict[str, Any], bool]:
         path = runs / f"{spec.slug}.json"
-        if path.exists():
-            try:
-                cached = json.loads(path.read_text())
-            except json.JSONDecodeError as err:
-                raise RuntimeError(
-                    f"The cached result {path} of {spec.text!r} is unreadable ({err}); delete "
-                    "it to evaluate the spec again."
-                ) from err
-            key = tuple(cached.get(k) for k in ("episodes", "seed", "source", "checkpoint_digest"))
-            if key == (episodes, seed, str(checkpoint), digest):
-                return spec, cached, True
+        cached = _cached_result(path, spec, measured)
+        if cached is not None:
+            return spec, cached, True
         command = [sys.executable, "-m", "pipelines.evaluate", str(resolved), *spec.cli()]
         command += ["--episodes", str(episodes), "--seed", str(seed), "--json", str(path)]
         command += ["--device", device]
@@ -156,9 +152,7 @@ def run_episodes(
         done = subprocess.run(command, capture_output=True, text=True, env=env, check=False)
         if done.returncode != 0:
             raise RuntimeError(f"Evaluating {spec.text!r} failed:\n{done.stderr[-2000:]}")
-        result = json.loads(path.read_text())
-        result.update(episodes=episodes, seed=seed, spec=spec.text, source=str(checkpoint))
-        result["checkpoint_digest"] = digest
+        result = {**json.loads(path.read_text()), **measured, "spec": spec.text}
         write_atomic(path, json.dumps(result, indent=2))
         return spec, result, False
 
@@ -169,6 +163,22 @@ def run_episodes(
             if on_result is not None:
                 on_result(spec, result, cached)
     return results
+
+
+def _cached_result(
+    path: Path, spec: ControlSpec, measured: dict[str, Any]
+) -> dict[str, Any] | None:
+    """The result cached in ``path`` if it was measured as ``measured`` says, else None."""
+    if not path.exists():
+        return None
+    try:
+        cached = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise RuntimeError(
+            f"The cached result {path} of {spec.text!r} is unreadable ({err}); delete "
+            "it to evaluate the spec again."
+        ) from err
+    return cached if all(cached.get(k) == v for k, v in measured.items()) else None
 
 
 def time_specs(
