@@ -5,7 +5,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-__all__ = ["figure_file", "non_negative_int", "out_folder", "positive_int", "task_name"]
+__all__ = [
+    "OFF",
+    "figure_file",
+    "non_negative_int",
+    "optional_float",
+    "out_folder",
+    "positive_int",
+    "task_name",
+]
 
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
 """What a figure may be saved as (matplotlib picks the format from the suffix)."""
@@ -30,6 +38,26 @@ def non_negative_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text}")
     return value
+
+
+OFF = "none"
+"""What :func:`optional_float` returns for ``none``: set the field to ``None``, which an
+argument left out (``None`` too) could not say."""
+
+
+def optional_float(text: str) -> float | str:
+    """A ``float``, or :data:`OFF` for ``none`` (any case): a setting turned off.
+
+    Examples:
+        >>> optional_float("0.8"), optional_float("None")
+        (0.8, 'none')
+    """
+    if text.lower() == OFF:
+        return OFF
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or none, got {text!r}") from None
 
 
 def out_folder(text: str) -> Path:

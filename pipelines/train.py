@@ -33,7 +33,7 @@ from gradcem_torchrl.training.inference import load_config
 from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
 from gradcem_torchrl.training.offline import train_offline
-from pipelines.cli_types import non_negative_int, positive_int, task_name
+from pipelines.cli_types import OFF, non_negative_int, optional_float, positive_int, task_name
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -137,9 +137,9 @@ def add_model_loss_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("world-model loss")
     group.add_argument(
         "--kl-balance",
-        type=float,
-        help="DreamerV2's KL balancing with this weight on the prior's term, in (0, 1) "
-        "(default: off, PlaNet's KL)",
+        type=optional_float,
+        help="DreamerV2's KL balancing with this weight on the prior's term, in (0, 1), or "
+        "none: PlaNet's KL (default: the preset's)",
     )
     group.add_argument("--free-nats", type=float, help="KL per step not penalised (PlaNet: 3)")
     group.add_argument(
@@ -167,6 +167,8 @@ def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
         preset.optim, **{k: v for k, v in optim_changes.items() if v is not None}
     )
     model_changes = {k: getattr(args, k) for k in _MODEL_LOSS_FLAGS if getattr(args, k) is not None}
+    if model_changes.get("kl_balance") == OFF:
+        model_changes["kl_balance"] = None
     model = dataclasses.replace(preset.model, **model_changes)
     log = preset.log
     if args.tensorboard is not None:

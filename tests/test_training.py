@@ -418,6 +418,9 @@ def test_cli_model_loss_flags_set_the_model_config_and_bad_values_are_refused(tm
     assert model.belief_size == PRESETS["debug"].model.belief_size  # the rest as the preset
     unchanged = train_cli.parse_args(["--preset", "debug", "--run-dir", "r"])
     assert train_cli.build_config(PRESETS["debug"], unchanged).model == PRESETS["debug"].model
+    balanced = dataclasses.replace(DEBUG, model=dataclasses.replace(DEBUG.model, kl_balance=0.8))
+    off = train_cli.parse_args(["--preset", "debug", "--run-dir", "r", "--kl-balance", "none"])
+    assert train_cli.build_config(balanced, off).model == DEBUG.model  # back to PlaNet's KL
     run = tmp_path / "run"
     with pytest.raises(SystemExit, match=r"train: error: kl_balance must be None or in \(0, 1\)"):
         train_cli.main(["--preset", "debug", "--run-dir", str(run), "--kl-balance", "1.5"])
@@ -425,6 +428,9 @@ def test_cli_model_loss_flags_set_the_model_config_and_bad_values_are_refused(tm
     with pytest.raises(SystemExit):
         train_cli.parse_args(["--run-dir", "r", "--reward-weight", "heavy"])
     assert "--reward-weight: invalid float value: 'heavy'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train_cli.parse_args(["--run-dir", "r", "--kl-balance", "off"])
+    assert "--kl-balance: expected a number or none, got 'off'" in capsys.readouterr().err
 
 
 def test_bad_training_inputs():
