@@ -756,7 +756,11 @@ def test_a_kill_between_checkpoints_leaves_no_duplicate_and_no_skipped_work(tmp_
     assert list((run / "logs").rglob("*.csv.after-checkpoint"))  # the cut rows, kept
     # TensorBoard shows what the CSVs hold: the killed session's events are set aside.
     assert _tensorboard_steps(run) == _tensorboard_steps(tmp_path / "uninterrupted")
-    assert list((run / "tensorboard.after-checkpoint").glob("events.out.tfevents.*"))
+    assert list((run / "tensorboard.after-checkpoint").glob("events.out.tf-events-after-*"))
+    from tensorboard.backend.event_processing.plugin_event_multiplexer import EventMultiplexer
+
+    runs = EventMultiplexer().AddRunsFromDirectory(str(run)).Runs()
+    assert list(runs) == ["tensorboard"]  # the set-aside events are not listed as a run
 
 
 def test_tensorboard_switched_on_at_a_resume_shows_the_earlier_steps_too(tmp_path, monkeypatch):

@@ -4,8 +4,8 @@ A run killed some time after its last checkpoint has written episode files, eval
 files and log rows that the resumed run will write again. Nothing is deleted: episode
 files are renamed ``<name>.after-checkpoint`` (no longer listed as episodes), the cut
 tail of each log file is appended to ``<name>.after-checkpoint``, and TensorBoard's event
-files go to the folder ``tensorboard.after-checkpoint``, replaced by one holding the rows
-the CSV logs kept.
+files go to the folder ``tensorboard.after-checkpoint`` (named so that TensorBoard does not
+list them as a run), replaced by one holding the rows the CSV logs kept.
 """
 
 from __future__ import annotations
@@ -29,6 +29,10 @@ __all__ = [
 ]
 
 AFTER_CHECKPOINT = ".after-checkpoint"
+
+_EVENTS_MARK, _EVENTS_ASIDE = "tfevents", "tf-events-after-checkpoint"
+"""TensorBoard reads every file whose name holds ``tfevents`` as events of a run (its folder),
+so a set-aside event file is renamed without it (rename it back to view it)."""
 
 
 @dataclass(frozen=True)
@@ -130,7 +134,9 @@ def rewind_tensorboard(folder: Path, scalars: Path, *, enabled: bool = True) -> 
 
     TensorBoard keeps every event an earlier session wrote, so after a resume the steps
     logged between the checkpoint and the kill would show twice. The event files in
-    ``folder`` are moved to ``<folder>.after-checkpoint/`` and one new event file is
+    ``folder`` are moved to ``<folder>.after-checkpoint/``, ``tfevents`` in their names
+    replaced by ``tf-events-after-checkpoint`` (else ``tensorboard --logdir`` over the run
+    would show them as a run of their own), and one new event file is
     written with every CSV row, at its step (``train/loss.csv`` → ``train/loss``); the
     resumed session's logger adds its own file after it. Without event files the file is
     written only when TensorBoard is ``enabled`` (a run that logs to it from this session
@@ -139,7 +145,7 @@ def rewind_tensorboard(folder: Path, scalars: Path, *, enabled: bool = True) -> 
     Returns:
         the event files moved aside.
     """
-    events = sorted(folder.glob("*tfevents*")) if folder.is_dir() else []
+    events = sorted(folder.glob(f"*{_EVENTS_MARK}*")) if folder.is_dir() else []
     csvs = sorted(scalars.rglob("*.csv")) if scalars.is_dir() else []
     if not events and not (enabled and any(path.stat().st_size for path in csvs)):
         return Rewound(())
@@ -147,7 +153,7 @@ def rewind_tensorboard(folder: Path, scalars: Path, *, enabled: bool = True) -> 
     moved = []
     for path in events:
         aside.mkdir(exist_ok=True)
-        target = aside / path.name
+        target = aside / path.name.replace(_EVENTS_MARK, _EVENTS_ASIDE)
         os.replace(path, target)
         moved.append(target)
     from torch.utils.tensorboard import SummaryWriter
