@@ -7,7 +7,9 @@ from pathlib import Path
 
 __all__ = [
     "OFF",
+    "add_figure_arguments",
     "figure_file",
+    "figure_labels",
     "non_negative_int",
     "optional_float",
     "out_folder",
@@ -94,6 +96,41 @@ def figure_file(text: str) -> Path:
         raise argparse.ArgumentTypeError(f"{text} is a folder, not a figure file")
     out_folder(str(path.parent))
     return path
+
+
+def add_figure_arguments(parser: argparse.ArgumentParser, inputs: str, what: str) -> None:
+    """``inputs`` (one or more paths: ``what``), ``--labels`` (one per input), ``--out`` (the
+    figure) and ``--title``: the arguments of a command that plots inputs side by side."""
+    parser.add_argument(inputs, type=Path, nargs="+", help=what)
+    parser.add_argument("--labels", nargs="+", help="one per input (default: from its path)")
+    parser.add_argument("--out", type=figure_file, required=True, help="the figure (.png)")
+    parser.add_argument("--title", default="")
+
+
+def figure_labels(prog: str, labels: list[str] | None, defaults: list[str], noun: str) -> list[str]:
+    """The labels of a figure's inputs: ``labels`` as given, else ``defaults``; one per input
+    (``noun``: what an input is, plural), all different (one curve or column per label: a
+    second input of the same label would be dropped), else ``SystemExit`` naming the problem.
+
+    Examples:
+        >>> figure_labels("plot", None, ["a", "b"], "runs")
+        ['a', 'b']
+        >>> figure_labels("plot", ["x"], ["a", "b"], "runs")
+        Traceback (most recent call last):
+        SystemExit: plot: error: 1 labels for 2 runs: give one each.
+    """
+    labels = labels or defaults
+    if len(labels) != len(defaults):
+        raise SystemExit(
+            f"{prog}: error: {len(labels)} labels for {len(defaults)} {noun}: give one each."
+        )
+    repeated = sorted({label for label in labels if labels.count(label) > 1})
+    if repeated:
+        raise SystemExit(
+            f"{prog}: error: the label(s) {', '.join(repeated)} name more than one of the "
+            f"{noun}: give --labels, one each, all different."
+        )
+    return labels
 
 
 def task_name(text: str) -> str:

@@ -16,15 +16,14 @@ import statistics
 import sys
 from pathlib import Path
 
-from pipelines.cli_types import figure_file
+from pipelines.cli_types import add_figure_arguments, figure_labels
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("files", type=Path, nargs="+", help="JSON files of pipelines.evaluate")
-    parser.add_argument("--labels", nargs="+", help="one per file (default: the parent folders)")
-    parser.add_argument("--out", type=figure_file, required=True, help="the figure (.png)")
-    parser.add_argument("--title", default="")
+    add_figure_arguments(
+        parser, "files", "JSON files of pipelines.evaluate (labels: their folders' names)"
+    )
     return parser.parse_args(argv)
 
 
@@ -91,12 +90,8 @@ def plot(columns: dict[str, list[float]], path: Path, *, title: str = "") -> Pat
 
 def main(argv: list[str] | None = None) -> str:
     args = parse_args(argv)
-    labels = args.labels or [path.parent.name for path in args.files]
-    if len(labels) != len(args.files) or len(set(labels)) != len(labels):
-        raise SystemExit(
-            f"plot_evals: error: {len(labels)} labels for {len(args.files)} files: give one "
-            "each, all different (--labels)."
-        )
+    folders = [path.parent.name for path in args.files]
+    labels = figure_labels("plot_evals", args.labels, folders, "files")
     columns = {label: read_returns(path) for label, path in zip(labels, args.files, strict=True)}
     plot(columns, args.out, title=args.title)
     text = table(columns)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from gradcem_torchrl.training.run_plots import (
     curves_table,
@@ -23,32 +22,19 @@ from gradcem_torchrl.training.run_plots import (
     read_run_curves,
     write_curve_csvs,
 )
-from pipelines.cli_types import figure_file, out_folder
+from pipelines.cli_types import add_figure_arguments, figure_labels, out_folder
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("runs", type=Path, nargs="+", help="run folders of pipelines.train")
-    parser.add_argument("--labels", nargs="+", help="one per run (default: the folder names)")
-    parser.add_argument("--out", type=figure_file, required=True, help="the figure (.png)")
-    parser.add_argument("--title", default="")
+    add_figure_arguments(parser, "runs", "run folders of pipelines.train (labels: their names)")
     parser.add_argument("--csv", type=out_folder, help="also write each run's curves here")
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> str:
     args = parse_args(argv)
-    labels = args.labels or [run.name for run in args.runs]
-    if len(labels) != len(args.runs):
-        raise SystemExit(
-            f"plot_runs: error: {len(labels)} labels for {len(args.runs)} runs: give one each."
-        )
-    repeated = sorted({label for label in labels if labels.count(label) > 1})
-    if repeated:  # one curve per label: the second run would be dropped
-        raise SystemExit(
-            f"plot_runs: error: the label(s) {', '.join(repeated)} name more than one run "
-            "(folders of the same name): give --labels, one each."
-        )
+    labels = figure_labels("plot_runs", args.labels, [run.name for run in args.runs], "runs")
     try:
         runs = {label: read_run_curves(run) for label, run in zip(labels, args.runs, strict=True)}
     except FileNotFoundError as error:

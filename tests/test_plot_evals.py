@@ -23,7 +23,7 @@ def test_returns_of_evaluate_files_are_plotted_and_tabled(tmp_path):
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(SystemExit, match="1 labels for 2 files"):
         plot_evals.main([*files, "--labels", "a", "--out", str(figure)])
-    with pytest.raises(SystemExit, match="give one each, all different"):
+    with pytest.raises(SystemExit, match=r"the label\(s\) a name more than one of the files"):
         plot_evals.main([*files, "--labels", "a", "a", "--out", str(figure)])
     broken = tmp_path / "broken.json"
     broken.write_text('{"return_mean": 1.0}')

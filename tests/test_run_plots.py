@@ -58,9 +58,9 @@ def test_a_folder_without_logs_and_mismatched_labels_are_named(debug_run, tmp_pa
         plot_runs.main([str(tmp_path), "--out", str(tmp_path / "x.png")])
     with pytest.raises(SystemExit, match="1 labels for 2 runs"):
         plot_runs.main([str(debug_run), str(debug_run), "--labels", "a", "--out", "x.png"])
-    with pytest.raises(SystemExit, match=r"the label\(s\) run name more than one run"):
+    with pytest.raises(SystemExit, match=r"the label\(s\) run name more than one of the runs"):
         plot_runs.main([str(debug_run), str(debug_run), "--out", "x.png"])  # both "run"
-    with pytest.raises(SystemExit, match=r"the label\(s\) a name more than one run"):
+    with pytest.raises(SystemExit, match=r"the label\(s\) a name more than one of the runs"):
         plot_runs.main([str(debug_run), str(debug_run), "--labels", "a", "a", "--out", "x.png"])
 
 
