@@ -1,10 +1,14 @@
-"""Evaluation returns side by side: one column of episodes per ``evaluate --json`` file.
+"""Evaluation returns side by side: one column of episodes per ``evaluate --json`` file
+(or per files pooled).
 
     python -m pipelines.plot_evals runs/a/eval10.json runs/b/eval10.json \\
         --labels base "KL balance" --out docs/figures/eval.png
+    python -m pipelines.plot_evals runs/a/eval5.json+runs/a/eval10.json ...   # pooled
 
-Plots each file's episode returns as dots with their mean ± standard error, and prints a
-markdown table of the same (the standard error from the sample standard deviation).
+Each column is one file, or several joined by ``+`` whose episodes are pooled (say, 5
+episodes on the evaluation seed and 10 with ``--seed 1000``). Plots each column's returns
+as dots with their mean ± standard error, and prints a markdown table of the same (the
+standard error from the sample standard deviation).
 """
 
 from __future__ import annotations
@@ -22,7 +26,9 @@ from pipelines.cli_types import add_figure_arguments, figure_labels
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_figure_arguments(
-        parser, "files", "JSON files of pipelines.evaluate (labels: their folders' names)"
+        parser,
+        "files",
+        "JSON files of pipelines.evaluate, FILE[+FILE...] pooled (labels: their folders' names)",
     )
     return parser.parse_args(argv)
 
@@ -39,6 +45,11 @@ def read_returns(path: Path) -> list[float]:
     if not returns or not all(isinstance(r, (int, float)) and math.isfinite(r) for r in returns):
         raise SystemExit(f"plot_evals: error: {path} holds no finite episode returns")
     return [float(r) for r in returns]
+
+
+def pooled_returns(files: Path) -> list[float]:
+    """The returns of ``FILE[+FILE...]``: each file's episodes in turn."""
+    return [r for part in str(files).split("+") for r in read_returns(Path(part))]
 
 
 def table(columns: dict[str, list[float]]) -> str:
@@ -90,9 +101,9 @@ def plot(columns: dict[str, list[float]], path: Path, *, title: str = "") -> Pat
 
 def main(argv: list[str] | None = None) -> str:
     args = parse_args(argv)
-    folders = [path.parent.name for path in args.files]
+    folders = [Path(str(files).split("+")[0]).parent.name for files in args.files]
     labels = figure_labels("plot_evals", args.labels, folders, "files")
-    columns = {label: read_returns(path) for label, path in zip(labels, args.files, strict=True)}
+    columns = {label: pooled_returns(arg) for label, arg in zip(labels, args.files, strict=True)}
     plot(columns, args.out, title=args.title)
     text = table(columns)
     print(text)

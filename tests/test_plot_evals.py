@@ -21,6 +21,10 @@ def test_returns_of_evaluate_files_are_plotted_and_tabled(tmp_path):
     assert "| base | 3 | 20.0 ± 5.8 |" in text  # 10 / √3: the sample std's standard error
     assert "| balanced | 2 | 42.0 ± 2.0 |" in text
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    pooled = plot_evals.main(
+        ["+".join(files), files[1], "--labels", "all", "b", "--out", str(figure)]
+    )
+    assert "| all | 5 | 28.8 ± 6.3 |" in pooled  # 10, 20, 30, 40, 44 in one column
     with pytest.raises(SystemExit, match="1 labels for 2 files"):
         plot_evals.main([*files, "--labels", "a", "--out", str(figure)])
     with pytest.raises(SystemExit, match=r"the label\(s\) a name more than one of the files"):
