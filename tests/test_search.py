@@ -312,6 +312,27 @@ def test_cem_ignores_the_gradient_fields_of_its_config():
         torch.testing.assert_close(plan["action_sequence"], reference["action_sequence"])
 
 
+def test_grad_ignores_grad_top_and_steps_every_start():
+    objective = quadratic(torch.zeros(4))
+    recorder = Recorder(objective)
+    plan = run(SearchConfig(8, None, 2, grad_steps=2, grad_top=2), recorder, method="grad")
+    assert {p.shape[0] for p in recorder.seen} == {8}  # all G starts, never the top 2
+    reference = run(SearchConfig(8, None, 2, grad_steps=2), objective, method="grad")
+    torch.testing.assert_close(plan["action_sequence"], reference["action_sequence"])
+
+
+@pytest.mark.parametrize("method", ["gradcem", "grad", "cem"])
+def test_a_search_under_inference_mode_is_the_search_under_no_grad(method):
+    objective = quadratic(torch.tensor([0.5, -0.5, 0.2, 0.0]))
+    config = SearchConfig(10, None if method == "grad" else 2, 3)
+    bounds = dict(low=-torch.ones(4), high=torch.ones(4))
+    reference = run(config, objective, method=method, **bounds)
+    with torch.inference_mode():
+        plan = run(config, objective, method=method, **bounds)  # inference-mode bounds too
+    torch.testing.assert_close(plan["action_sequence"], reference["action_sequence"])
+    torch.testing.assert_close(plan["return"], reference["return"])
+
+
 def test_the_plan_of_a_batched_search_is_batched_and_reports_each_iteration():
     recorder = Recorder(quadratic(torch.zeros(4)))
     plan = run(SearchConfig(10, 2, 3), recorder, shape=(3, 5, 4), method="cem")

@@ -72,7 +72,7 @@ class PlannerConfig(SearchConfig):
         if not math.isfinite(temperature) or temperature <= 0:
             raise ValueError(f"mppi_temperature must be a positive number, got {temperature}.")
         # TorchRL's CEM and MPPI need K < G as CEM does.
-        self.check(self.name if self.name in PLANNERS else "cem")
+        self.check(self.name if self.name in PLANNERS else "cem", name=self.name)
         if self.name == "torchrl_cem" and self.top_k < 2:
             raise ValueError(
                 f"torchrl_cem needs top_k >= 2, got {self.top_k}: TorchRL's CEMPlanner takes "

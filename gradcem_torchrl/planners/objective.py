@@ -95,8 +95,8 @@ def compiled_rollout(env: EnvBase, *, mode: str | None = None) -> RolloutReturns
     compiles (tens of seconds on CPU), and so does the first gradient through it; later
     calls reuse the graphs. Returns and action-gradients match the eager rollout up to
     float rounding. ``mode="reduce-overhead"`` adds CUDA graphs on a GPU: each call then
-    marks a new step, so outputs must not be kept across calls (the search consumes them
-    at once).
+    marks a new step, which overwrites the graph's outputs, so each call's returns are
+    cloned out of them (the search keeps some across calls).
 
     Args:
         env (EnvBase): an environment with a direct rollout (:class:`DirectRollout`).
@@ -125,7 +125,8 @@ def compiled_rollout(env: EnvBase, *, mode: str | None = None) -> RolloutReturns
         if mode == "reduce-overhead":
             torch.compiler.cudagraph_mark_step_begin()
         params = {name: param.detach() for name, param in module.named_parameters()}
-        return compiled(params, tensordict, actions)
+        returns = compiled(params, tensordict, actions)
+        return returns.clone() if mode == "reduce-overhead" else returns
 
     return run
 

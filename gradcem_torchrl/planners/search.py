@@ -52,15 +52,17 @@ __all__ = [
 
 @dataclass(frozen=True)
 class _Schedule:
-    """What a method does each iteration: which candidates it redraws, how many steps."""
+    """What a method does each iteration: which candidates it redraws, how many steps, on
+    how many of them (``grad_top``: the best M, Grad+CEM only; ``None``: all)."""
 
     resample: Literal["bottom", "all", "none"]
     grad_steps: int
+    grad_top: int | None = None
 
     @classmethod
     def of(cls, method: Method, config: SearchConfig) -> _Schedule:
         if method == "gradcem":
-            return cls("bottom", config.grad_steps)
+            return cls("bottom", config.grad_steps, config.grad_top)
         if method == "cem":
             return cls("bottom" if config.keep_elites else "all", 0)
         return cls("none", config.grad_steps)
@@ -124,6 +126,14 @@ def optimize_sequences(
     """
     config.check(method)
     schedule = _Schedule.of(method, config)
+    if schedule.grad_steps and torch.is_inference_mode_enabled():
+        # Inference mode turns autograd off for good (enable_grad cannot undo it): the
+        # search runs outside it, on normal copies of its inputs.
+        with torch.inference_mode(False):
+            mean, std = mean.clone(), std.clone()
+            low, high = (None if b is None else b.clone() for b in (low, high))
+            with torch.no_grad():
+                return _search(Scorer(objective), mean, std, config, schedule, bounds(low, high))
     with torch.no_grad():  # only the gradient steps record a graph (see Scorer)
         return _search(Scorer(objective), mean, std, config, schedule, bounds(low, high))
 
@@ -153,14 +163,15 @@ def _search(
         # Gradient phase: J ascent steps on every candidate (or on the scored best M).
         if steps == 0:
             returns = None
-        elif config.grad_top is None:
+        elif schedule.grad_top is None:
             returns = _ascend(scorer, actions, None, steps, config, clamp, ascent, best)
         else:
-            returns = _ascend_top(scorer, actions, steps, config, clamp, ascent, best)
+            top = schedule.grad_top
+            returns = _ascend_top(scorer, actions, top, steps, config, clamp, ascent, best)
         # Score phase: rank by fresh returns (Algorithm 1) or by the pre-step ones.
         last = iteration == config.optim_steps - 1
         needs_ranking = schedule.resample != "none" or last
-        rescored = steps > 0 and config.grad_top is not None and config.rank == "rescore"
+        rescored = steps > 0 and schedule.grad_top is not None and config.rank == "rescore"
         if returns is None or (config.rank == "rescore" and needs_ranking and not rescored):
             returns = scorer.evaluate(actions)
             best.update(actions, returns)
@@ -251,20 +262,21 @@ def _ascend(
 def _ascend_top(
     scorer: Scorer,
     actions: Tensor,
+    grad_top: int,
     steps: int,
     config: SearchConfig,
     clamp: Clamp,
     ascent: ActionAscent,
     best: RunningBest,
 ) -> Tensor:
-    """Scores all G, takes the J steps on the best ``grad_top`` only, writes them back.
+    """Scores all G, takes the J steps on the best ``grad_top`` (M) only, writes them back.
 
     Returns the population's returns ``[*batch, G]``: the stepped candidates' rescored ones
     (``rank="rescore"``) or their pre-step ones (``"stale"``).
     """
     returns = scorer.evaluate(actions)  # [*batch, G]
     best.update(actions, returns)
-    top = returns.topk(config.grad_top, dim=-1).indices  # [*batch, M]
+    top = returns.topk(grad_top, dim=-1).indices  # [*batch, M]
     chosen = gather(actions, top)  # [*batch, M, H, A], a copy
     chosen_returns = _ascend(scorer, chosen, top, steps, config, clamp, ascent, best)
     if config.rank == "rescore":

@@ -104,11 +104,12 @@ class SearchConfig:
                 f"None, got {self.grad_top}."
             )
 
-    def check(self, method: Method) -> None:
-        """Raises the ``ValueError`` of a configuration that ``method`` cannot run."""
+    def check(self, method: Method, *, name: str | None = None) -> None:
+        """Raises the ``ValueError`` of a configuration that ``method`` cannot run (``name``:
+        the planner the message names, if not the method: TorchRL's CEM checks as ``cem``)."""
         _check_choice("search method", method, METHODS)
         if method != "grad" and self.top_k is None:
-            raise ValueError(f"{method} needs top_k (K, the elites), got None.")
+            raise ValueError(f"{name or method} needs top_k (K, the elites), got None.")
         if method != "grad" and self.top_k >= self.num_candidates:
             raise ValueError(
                 f"top_k ({self.top_k}) must be smaller than num_candidates "
