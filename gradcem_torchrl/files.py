@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["write_atomic"]
+__all__ = ["free_name", "write_atomic"]
 
 
 def write_atomic(path: Path, data: str | bytes) -> Path:
@@ -33,3 +33,21 @@ def write_atomic(path: Path, data: str | bytes) -> Path:
     finally:  # a failed write (a full disk) leaves no temporary file behind
         temporary.unlink(missing_ok=True)
     return path
+
+
+def free_name(path: Path, suffix: str) -> Path:
+    """``path`` with ``suffix`` appended, and ``-2``, ``-3``... when that name is taken: where
+    to move a file aside without replacing one moved there before.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> _ = (folder / "a.mcap.old").write_text("")
+        >>> free_name(folder / "a.mcap", ".old").name
+        'a.mcap.old-2'
+    """
+    candidate, number = path.with_name(path.name + suffix), 1
+    while candidate.exists():
+        number += 1
+        candidate = path.with_name(f"{path.name}{suffix}-{number}")
+    return candidate

@@ -1042,3 +1042,76 @@ def test_seed_episodes_that_fill_no_whole_batch_say_how_many_will_be_random(tmp_
     logged = sorted((tmp_path / "run" / "episodes" / "run").glob("episode_*.mcap"))
     assert len(logged) == 4  # what the warning said: all four random, none planned
     assert all(("planner", "action_sequence") not in read_episode(p).keys(True) for p in logged)
+
+
+def test_a_kill_while_hashing_a_new_checkpoint_leaves_the_previous_one(tmp_path, monkeypatch):
+    from gradcem_torchrl.training import TrainState, checkpointing
+
+    agent = build_agent(DEBUG)
+    optimizer = torch.optim.Adam(agent.model.parameters())
+    checkpointer = RunCheckpointer(tmp_path / "ckpt", DEBUG.to_dict(), keep_last=1)
+    first = checkpointer.save(TrainState(frames=1), agent.model, optimizer, None)
+
+    def killed(path):
+        raise KeyboardInterrupt("killed while hashing")
+
+    monkeypatch.setattr(checkpointing, "write_checksums", killed)
+    with pytest.raises(KeyboardInterrupt):
+        checkpointer.save(TrainState(frames=2), agent.model, optimizer, None)
+    assert first.is_dir() and (first / "checksums.json").is_file()  # not pruned yet
+    monkeypatch.undo()
+    checkpointer.save(TrainState(frames=3), agent.model, optimizer, None)
+    names = sorted(p.name for p in (tmp_path / "ckpt").iterdir())
+    assert names == ["checkpoint-000000000003"]  # keep_last=1 once the checksums are in
+
+
+def test_a_folder_left_by_a_kill_during_the_first_save_is_not_a_checkpoint(tmp_path):
+    from gradcem_torchrl.training.layout import RunFolder
+
+    folder = RunFolder(tmp_path / "run")
+    (folder.checkpoints / ".checkpoint-000000000020.stage-1234").mkdir(parents=True)
+    assert not folder.has_checkpoint()
+    (folder.checkpoints / "checkpoint-000000000020").mkdir()
+    assert folder.has_checkpoint()
+
+
+def test_exporting_onto_an_existing_path_is_refused_and_keeps_it(tmp_path):
+    from gradcem_torchrl.training.inference import export_checkpoint
+
+    out = tmp_path / "shipped"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="shipped exists: export to a new path"):
+        export_checkpoint(tmp_path / "no-run", out)
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+
+
+@pytest.mark.parametrize(
+    ("section", "changes", "message"),
+    [
+        ("log", dict(every_updates=0), "log.every_updates must be an integer of at least 1"),
+        ("eval", dict(episodes=0), "eval.episodes must be an integer of at least 1, got 0"),
+        ("eval", dict(every_episodes=-1), "eval.every_episodes must be an integer of at least 0"),
+        ("checkpoint", dict(keep_last=0), "checkpoint.keep_last must be an integer of at least"),
+        ("replay", dict(sequence_length=21), r"sequence_length \(21\) is longer than an episode"),
+    ],
+)
+def test_settings_that_would_fail_mid_run_are_refused_at_once(section, changes, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(
+            DEBUG, **{section: dataclasses.replace(getattr(DEBUG, section), **changes)}
+        )
+
+
+def test_a_second_rewind_keeps_the_files_the_first_set_aside(tmp_path):
+    from gradcem_torchrl.training.rewind import rewind_episode_files
+
+    episode = tmp_path / "episode_000002.mcap"
+    for session in ("first killed session", "second killed session"):
+        episode.write_text(session)
+        rewind_episode_files(tmp_path, "episode", keep=2)
+    aside = {p.name: p.read_text() for p in tmp_path.iterdir()}
+    assert aside == {
+        "episode_000002.mcap.after-checkpoint": "first killed session",
+        "episode_000002.mcap.after-checkpoint-2": "second killed session",
+    }

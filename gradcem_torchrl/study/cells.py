@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from gradcem_torchrl.files import free_name
 from gradcem_torchrl.study.clock import EvalClock, read_clock
 from gradcem_torchrl.study.curves import (
     Curve,
@@ -155,19 +156,10 @@ def _checkpoint_state(config: TrainConfig, run_dir: Path) -> TrainState | None:
     if checkpointer.latest() is None:
         # Logs of a run killed before its first checkpoint: neither a fresh run (the folder
         # holds one) nor a resume (no checkpoint) can go on there. Moved aside, not deleted.
-        aside = _free_name(run_dir, ".no-checkpoint")
+        aside = free_name(run_dir, ".no-checkpoint")
         run_dir.rename(aside)
         return None
     return checkpointer.read_state()
-
-
-def _free_name(path: Path, suffix: str) -> Path:
-    """``path`` with ``suffix`` (and a number, when taken) appended."""
-    candidate, number = path.with_name(path.name + suffix), 1
-    while candidate.exists():
-        number += 1
-        candidate = path.with_name(f"{path.name}{suffix}-{number}")
-    return candidate
 
 
 def read_log(run_dir: Path, name: str) -> list[tuple[int, float]]:

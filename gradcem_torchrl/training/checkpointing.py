@@ -205,6 +205,9 @@ class RunCheckpointer:
             raise ValueError(f"step_by must be 'frames' or 'updates', got {step_by!r}.")
         self.step_by = step_by
         self.rotation = CheckpointRotation(directory, keep_last=keep_last)
+        # Saves through a rotation that keeps one more, pruned once the new checkpoint has
+        # its checksums: a kill while hashing leaves the previous one to resume from.
+        self._saving = CheckpointRotation(directory, keep_last=keep_last + 1)
         self.agent = agent
         self.logs = logs
         self.config = json.loads(json.dumps(config))  # as it reads back (tuples → lists)
@@ -239,14 +242,15 @@ class RunCheckpointer:
         optimizer: optim.Optimizer,
         buffer: ReplayBuffer | None,
     ) -> Path:
-        """Writes a checkpoint at ``state.frames`` (or ``updates``, see ``step_by``) and
-        prunes old ones; returns its path."""
+        """Writes a checkpoint at ``state.frames`` (or ``updates``, see ``step_by``) with its
+        checksums, then prunes old ones; returns its path."""
         counters = {**state.as_dict(), "log_sizes": log_sizes(self.logs)}
         checkpoint = self._checkpoint(model, optimizer, buffer, counters, self.config)
         if self.agent is not None:
             checkpoint.register(AGENT_COMPONENT, self.agent)
-        path = self.rotation.save(checkpoint, step=getattr(state, self.step_by))
+        path = self._saving.save(checkpoint, step=getattr(state, self.step_by))
         write_checksums(path)
+        self.rotation.prune()
         return path
 
     def latest(self) -> Path | None:

@@ -144,6 +144,10 @@ class EvalConfig:
     episodes: int = 1
     """Episodes per evaluation."""
 
+    def __post_init__(self) -> None:
+        _check_at_least(0, **{"eval.every_episodes": self.every_episodes})
+        _check_at_least(1, **{"eval.episodes": self.episodes})
+
 
 @dataclass(frozen=True)
 class CheckpointConfig:
@@ -157,6 +161,10 @@ class CheckpointConfig:
     """Save the replay buffer too (large for pixel runs); without it a run cannot be
     resumed (:func:`~gradcem_torchrl.training.train` refuses), only continued offline."""
 
+    def __post_init__(self) -> None:
+        _check_at_least(0, **{"checkpoint.every_episodes": self.every_episodes})
+        _check_at_least(1, **{"checkpoint.keep_last": self.keep_last})
+
 
 @dataclass(frozen=True)
 class LogConfig:
@@ -168,6 +176,9 @@ class LogConfig:
     """Log the losses every this many updates."""
     progress_bar: bool = True
     """Show a progress bar over episodes."""
+
+    def __post_init__(self) -> None:
+        _check_at_least(1, **{"log.every_updates": self.every_updates})
 
 
 MAX_SEED = 2**31
@@ -230,6 +241,13 @@ class TrainConfig:
             )
         if self.replay.sequence_length < 2:
             raise ValueError("replay.sequence_length must be at least 2.")
+        episode_steps = self.env.resolved().max_episode_steps
+        if self.replay.sequence_length > episode_steps:
+            raise ValueError(
+                f"replay.sequence_length ({self.replay.sequence_length}) is longer than an "
+                f"episode ({episode_steps} steps, env.max_episode_steps): the buffer samples "
+                "slices within episodes."
+            )
         if self.device is not None:
             try:
                 torch.device(self.device)
@@ -296,6 +314,14 @@ def section_from_dict(name: str, value: Any) -> Any:
             f"{name!r} (written by a newer version?)."
         )
     return type(default)(**fields)
+
+
+def _check_at_least(minimum: int, **values: int) -> None:
+    """Each value is an int (not a bool) of at least ``minimum``, else a ``ValueError``
+    naming its field."""
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise ValueError(f"{name} must be an integer of at least {minimum}, got {value!r}.")
 
 
 def _tuples(value: Any) -> Any:

@@ -102,7 +102,12 @@ def export_checkpoint(source: str | Path, out: str | Path) -> Path:
 
     No optimiser, replay buffer or RNG: a small checkpoint to ship and evaluate
     (:func:`load_agent` reads it); resuming training needs the full one.
+
+    Raises:
+        FileExistsError: ``out`` exists (a checkpoint save would replace it, whatever it holds).
     """
+    if Path(out).exists():
+        raise FileExistsError(f"{out} exists: export to a new path (nothing was written).")
     source = find_checkpoint(source)
     config, agent = load_agent(source)
     state: dict[str, Any] = {}

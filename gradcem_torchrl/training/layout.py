@@ -69,8 +69,12 @@ class RunFolder:
         return scalar_rows(path) if path.exists() else []
 
     def has_checkpoint(self) -> bool:
-        """The checkpoint rotation holds something (a complete checkpoint or not)."""
-        return self.checkpoints.is_dir() and any(self.checkpoints.iterdir())
+        """The checkpoint rotation holds something (a complete checkpoint or not), besides
+        the hidden folder a kill during a save leaves (TorchRL stages a checkpoint in a
+        dot-folder before renaming it into place)."""
+        if not self.checkpoints.is_dir():
+            return False
+        return any(not path.name.startswith(".") for path in self.checkpoints.iterdir())
 
     def holds_a_run(self) -> bool:
         """Checkpoints or logs of a run are here (a fresh run would mix with them). A folder

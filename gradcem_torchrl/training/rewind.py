@@ -16,6 +16,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from gradcem_torchrl.files import free_name
 from gradcem_torchrl.training.layout import RunFolder, scalar_rows
 
 __all__ = [
@@ -62,7 +63,7 @@ def rewind_episode_files(folder: Path, prefix: str, keep: int) -> Rewound:
     for path in sorted(folder.iterdir()):
         match = pattern.match(path.name)
         if match and int(match.group(1)) >= keep:
-            target = path.with_name(path.name + AFTER_CHECKPOINT)
+            target = free_name(path, AFTER_CHECKPOINT)  # a second kill's: -2, never replaced
             os.replace(path, target)
             moved.append(target)
     return Rewound(tuple(moved))
