@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 
 import pytest
 import torch
@@ -272,6 +273,45 @@ def test_two_workers_train_checkpoint_and_resume(tmp_path, collector):
     assert changes == 3 * per_batch == len(set(ids.tolist()))  # unique over the run
     saved = json.loads((run / "state.json").read_text())["worker_episodes"]
     assert saved == resumed.state.worker_episodes
+
+
+def test_a_resumed_multi_worker_run_plans_with_its_checkpoints_weights(tmp_path, monkeypatch):
+    config = _multi("multisync")
+    run = tmp_path / "run"
+    trained = train(config, run).model  # the weights of the final checkpoint
+    collected = []
+    store = Trainer.store
+
+    def keep(self, batch, seconds):
+        collected.append(batch.reshape(-1).clone())
+        return store(self, batch, seconds)
+
+    monkeypatch.setattr(Trainer, "store", keep)
+    per_batch = config.collect.episodes_per_iteration
+    longer = dataclasses.replace(
+        config, collect=dataclasses.replace(config.collect, total_episodes=3 * per_batch)
+    )
+    train(longer, run, resume=True)  # the final checkpoint owes no update: no sync after one
+    first = collected[0]  # planned by the workers before this session's first update
+    assert torch.allclose(first.get(("next", "belief")), _next_beliefs(trained, first), atol=1e-5)
+
+
+def test_a_resume_that_lays_out_its_envs_otherwise_is_refused(tmp_path):
+    config = _multi("multisync")
+    run = tmp_path / "run"
+    train(config, run)
+    per_batch = config.collect.episodes_per_iteration
+    for changes, named in [
+        (dict(envs_per_worker=2, episodes_per_iteration=4), "collect.envs_per_worker=1 (now 2)"),
+        (dict(collector="single", workers=1, episodes_per_iteration=1), "collect.collector="),
+    ]:
+        changes.setdefault("total_episodes", 4 * per_batch)
+        other = dataclasses.replace(config, collect=dataclasses.replace(config.collect, **changes))
+        with pytest.raises(ValueError, match=rf"was collected with .*{re.escape(named)}"):
+            train(other, run, resume=True)
+    fewer = dataclasses.replace(config, eval=dataclasses.replace(config.eval, episodes=2))
+    with pytest.raises(ValueError, match=r"eval\.episodes=1 \(now 2\)"):
+        train(fewer, run, resume=True)
 
 
 def _next_beliefs(model, batch: TensorDict) -> torch.Tensor:

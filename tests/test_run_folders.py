@@ -247,8 +247,11 @@ def test_a_run_whose_checkpoints_hold_no_buffer_is_refused_on_resume(tmp_path):
     train(three, run)
     before = sorted(str(p) for p in run.rglob("*"))
     more = dataclasses.replace(three, collect=DEBUG.collect)
-    with pytest.raises(ValueError, match="hold no replay buffer"):
+    with pytest.raises(ValueError, match="holds no replay buffer"):
         train(more, run, resume=True)
+    # What the checkpoint holds decides, not the session's setting.
+    with pytest.raises(ValueError, match="holds no replay buffer"):
+        train(dataclasses.replace(more, checkpoint=DEBUG.checkpoint), run, resume=True)
     assert sorted(str(p) for p in run.rglob("*") if "session-" not in str(p)) == [
         p for p in before if "session-" not in p
     ]

@@ -284,9 +284,17 @@ class RunCheckpointer:
 
     def read_state(self) -> TrainState:
         """The counters of the newest checkpoint (its configuration checked), nothing loaded."""
+        return self.read_latest().state
+
+    def read_latest(self) -> SavedRun:
+        """The newest checkpoint's counters, configuration and component names (its
+        configuration checked, its checksums verified once), nothing loaded."""
+        path = self._latest_checked()
         state: dict[str, Any] = {}
-        Checkpoint(state=state).load(self._latest_checked(), components=["state"])
-        return TrainState(**state)
+        config: dict[str, Any] = {}
+        Checkpoint(state=state, config=config).load(path, components=["state", "config"])
+        components = frozenset(Checkpoint.manifest(path)["components"])
+        return SavedRun(TrainState(**state), config, components)
 
     def load_latest(
         self, model: nn.Module, optimizer: optim.Optimizer, buffer: ReplayBuffer | None
@@ -305,6 +313,18 @@ class RunCheckpointer:
         device = next(model.parameters()).device
         self._checkpoint(model, optimizer, buffer, state, None).load(path, map_location=device)
         return TrainState(**state)
+
+
+@dataclass(frozen=True)
+class SavedRun:
+    """What the newest checkpoint of a run says of it (:meth:`RunCheckpointer.read_latest`)."""
+
+    state: TrainState
+    """Its counters."""
+    config: dict[str, Any]
+    """The configuration it was written with, as saved."""
+    components: frozenset[str]
+    """What it holds (``"buffer"`` among them when it holds the replay buffer)."""
 
 
 def log_sizes(folder: Path | None) -> dict[str, int]:

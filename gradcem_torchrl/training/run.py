@@ -21,7 +21,7 @@ from tqdm import tqdm
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
-from gradcem_torchrl.training.checkpointing import TrainState
+from gradcem_torchrl.training.checkpointing import SavedRun, TrainState
 from gradcem_torchrl.training.collection import (
     CollectionPlan,
     build_collector,
@@ -71,9 +71,11 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
     buffer = builders.build_replay_buffer(config.replay, session, agent.model.device)
     optimizer = builders.build_optimizer(config.optim, agent.model)
     checkpointer = builders.build_checkpointer(config, run_dir, agent=agent.spec.to_dict())
-    state = checkpointer.read_state() if resume else TrainState()
+    state = TrainState()
     if resume:
-        _check_resumable(state, config, run_dir)
+        saved = checkpointer.read_latest()
+        _check_resumable(saved, config, run_dir)
+        state = saved.state
     _check_budget(state, config, run_dir)
     folder.config_file.write_text(config.to_json())
     record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
@@ -92,9 +94,12 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         if isinstance(collector, BaseCollector):
             stack.callback(collector.shutdown)
         agent.policy.pop_planning_ms()  # a call made to build the collector, not a step
+        sync_weights = _weight_sync(collector, config)
         if resume:  # last: it restores the global RNG too
             state = checkpointer.load_latest(agent.model, optimizer, buffer)
             _remove_stale_buffers(buffers, keep=session)
+            if sync_weights is not None:  # the workers copied the weights before the load
+                sync_weights()
         trainer = Trainer(
             collector=collector,
             buffer=buffer,
@@ -109,7 +114,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             evaluator=lambda: _evaluate(agent, eval_env, config),
             on_batch=_progress(config, state),
             collect_metrics=lambda: {"collect/planning_ms": agent.policy.pop_planning_ms()},
-            sync_weights=_weight_sync(collector, config),
+            sync_weights=sync_weights,
         )
         trainer.run()
     folder.state_file.write_text(json.dumps(trainer.state.as_dict()))
@@ -156,19 +161,41 @@ def _check_folder(folder: RunFolder, resume: bool) -> bool:
     return resume
 
 
-def _check_resumable(state: TrainState, config: TrainConfig, run_dir: Path) -> None:
-    """The last checkpoint must be an online run's, with its replay buffer."""
-    if state.episodes == 0 and state.updates > 0:  # offline checkpoints only
+def _check_resumable(saved: SavedRun, config: TrainConfig, run_dir: Path) -> None:
+    """The last checkpoint must be an online run's, with its replay buffer, and the session
+    must lay out its envs as the run did (:data:`LAYOUT_FIELDS`)."""
+    if saved.state.episodes == 0 and saved.state.updates > 0:  # offline checkpoints only
         raise ValueError(
             f"{run_dir} holds an offline training run (updates, no episodes): online "
             "training goes in a folder of its own."
         )
-    if not config.checkpoint.include_buffer:
+    if "buffer" not in saved.components:
         raise ValueError(
-            f"The checkpoints of {run_dir} hold no replay buffer (checkpoint.include_buffer "
-            "is False), so the run cannot go on with the episodes it trained on: continue "
-            "the model offline from its episode logs (--offline RUN/episodes), or start anew."
+            f"The last checkpoint of {run_dir} holds no replay buffer (it was written with "
+            "checkpoint.include_buffer False), so the run cannot go on with the episodes it "
+            "trained on: continue the model offline from its episode logs (--offline "
+            "RUN/episodes), or start anew."
         )
+    asked, changed = config.to_dict(), []
+    for section, name in LAYOUT_FIELDS:
+        before, now = saved.config.get(section, {}).get(name), asked[section][name]
+        if before is not None and before != now:
+            changed.append(f"{section}.{name}={before!r} (now {now!r})")
+    if changed:
+        raise ValueError(
+            f"The run in {run_dir} was collected with {', '.join(changed)}: its env seeds and "
+            "episode files are numbered by these, so a resumed run keeps them (the other "
+            "collection and evaluation settings may change)."
+        )
+
+
+LAYOUT_FIELDS = (
+    ("collect", "collector"),
+    ("collect", "workers"),
+    ("collect", "envs_per_worker"),
+    ("eval", "episodes"),
+)
+"""The settings a resumed run keeps: which env makes which episode, and its file's number."""
 
 
 def _check_budget(state: TrainState, config: TrainConfig, run_dir: Path) -> None:
