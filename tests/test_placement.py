@@ -58,6 +58,9 @@ def test_the_debug_preset_trains_and_resumes_with_the_model_on_an_accelerator(tm
         resumed = train(_debug_on(device.type, memmap=memmap, episodes=4), run, resume=True)
     assert resumed.state.episodes == 4 and resumed.state.updates == 3 * updates
     assert resumed.state.evaluations == 2
+    # Adam's step counters stay on the host, as torch keeps them (else a sync per parameter).
+    steps = [state["step"] for state in resumed.optimizer.state.values()]
+    assert steps and {step.device.type for step in steps} == {"cpu"}
     config = _debug_on("meta", memmap=memmap, episodes=4).to_dict()
     assert RunCheckpointer(run / "checkpoints", config).read_state().episodes == 4
     # The policy's outputs crossed back to the env: the planned episodes carry the plans.

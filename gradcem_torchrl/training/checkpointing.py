@@ -312,6 +312,7 @@ class RunCheckpointer:
         # the buffer loads into its own storage, whatever the map.
         device = next(model.parameters()).device
         self._checkpoint(model, optimizer, buffer, state, None).load(path, map_location=device)
+        _steps_on_the_host(optimizer)
         return TrainState(**state)
 
 
@@ -325,6 +326,20 @@ class SavedRun:
     """The configuration it was written with, as saved."""
     components: frozenset[str]
     """What it holds (``"buffer"`` among them when it holds the replay buffer)."""
+
+
+def _steps_on_the_host(optimizer: optim.Optimizer) -> None:
+    """Puts an optimiser's ``step`` counters back on the CPU, where torch keeps them unless
+    the optimiser is ``capturable`` or ``fused``: loaded with ``map_location`` they went to
+    the model's device, and each update would then read every one back (a GPU sync per
+    parameter)."""
+    for group in optimizer.param_groups:
+        if group.get("capturable") or group.get("fused"):
+            continue
+        for param in group["params"]:
+            step = optimizer.state.get(param, {}).get("step")
+            if isinstance(step, torch.Tensor) and step.device.type != "cpu":
+                optimizer.state[param]["step"] = step.cpu()
 
 
 def log_sizes(folder: Path | None) -> dict[str, int]:
