@@ -32,6 +32,8 @@ def test_a_run_killed_before_its_first_checkpoint_resumes_afresh_and_keeps_its_f
     with pytest.warns(UserWarning, match="no checkpoint yet .* starting it afresh"):
         resumed = train(DEBUG, run, resume=True)
     assert resumed.state.episodes == 4 and resumed.state.updates == 9
+    # The killed session's replay storage is gone: only this session's is left.
+    assert len(list(RunFolder(run).buffers.glob("session-*"))) == 1
     # The new session's episodes are numbered from 0; the old ones are kept aside.
     assert _episodes(run) == [f"episode_{i:06d}.mcap" for i in range(4)] + [
         "eval_000000.mcap",

@@ -47,9 +47,9 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
 
     A run killed before its first checkpoint (its ``config.json`` written, no checkpoint)
     has nothing to continue: ``resume`` then starts it afresh, with the logs and episode
-    files of the killed session moved aside (``*.after-checkpoint``, nothing is deleted). A
-    fresh run moves aside the episode files a run that died at start-up left behind, so
-    that its own are numbered from 0.
+    files of the killed session moved aside (``*.after-checkpoint``) and its replay storage
+    (a copy of those episodes) deleted. A fresh run moves aside the episode files a run that
+    died at start-up left behind, so that its own are numbered from 0.
 
     Raises:
         FileExistsError: a fresh run (no ``resume``) in a folder that holds a run already
@@ -77,6 +77,8 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         _check_resumable(saved, config, run_dir)
         state = saved.state
     _check_budget(state, config, run_dir)
+    if not resume:  # a session killed before its first checkpoint left its storage
+        _remove_stale_buffers(buffers, keep=session)
     folder.config_file.write_text(config.to_json())
     record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
     _rewind(run_dir, record, state, config)
@@ -284,7 +286,9 @@ def _run_info(config: TrainConfig, run_dir: Path) -> RunInfo:
 
 
 def _remove_stale_buffers(folder: Path, keep: Path) -> None:
-    """Earlier sessions' memory-mapped storage: superseded by the checkpoint just loaded."""
+    """Earlier sessions' memory-mapped storage: superseded by the checkpoint just loaded, or,
+    on a fresh start, left by a session killed before its first checkpoint (a copy of the
+    episodes it recorded, which are kept)."""
     for stale in folder.glob("session-*"):
         if stale != keep and stale.is_dir():
             shutil.rmtree(stale)
