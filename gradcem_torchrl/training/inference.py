@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +13,7 @@ from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.training.agent import Agent, AgentSpec, build_agent
 from gradcem_torchrl.training.checkpointing import (
     AGENT_COMPONENT,
+    CHECKSUMS,
     verify_checksums,
     write_checksums,
 )
@@ -22,7 +24,12 @@ __all__ = ["export_checkpoint", "find_checkpoint", "load_agent", "load_config"]
 
 
 def find_checkpoint(path: str | Path) -> Path:
-    """A checkpoint from a run folder, a ``checkpoints`` folder or a checkpoint itself."""
+    """A checkpoint from a run folder, a ``checkpoints`` folder or a checkpoint itself.
+
+    In a folder, the newest checkpoint with its checksums: a newer one without them is being
+    written (a live run) or was interrupted, and is passed over with a warning naming it. A
+    folder whose checkpoints all predate checksums gives its newest.
+    """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"No such checkpoint or run folder: {path}")
@@ -30,10 +37,30 @@ def find_checkpoint(path: str | Path) -> Path:
         return path
     for folder in (RunFolder(path).checkpoints, path):
         if folder.is_dir():
-            latest = CheckpointRotation(folder, keep_last=1_000_000).latest()
-            if latest is not None:
-                return latest
+            found = CheckpointRotation(folder, keep_last=1_000_000).checkpoints()
+            if found:
+                return _newest_complete(found)
     raise ValueError(f"{path} is neither a checkpoint nor a folder holding checkpoints.")
+
+
+def _has_checksums(checkpoint: Path) -> bool:
+    return checkpoint.is_file() or (checkpoint / CHECKSUMS).is_file()  # a file: an archive
+
+
+def _newest_complete(checkpoints: tuple[Path, ...]) -> Path:
+    """The newest of ``checkpoints`` (oldest first) that has its checksums, if any has."""
+    complete = [c for c in checkpoints if _has_checksums(c)]
+    if not complete:
+        return checkpoints[-1]
+    newer = checkpoints[checkpoints.index(complete[-1]) + 1 :]
+    if newer:
+        warnings.warn(
+            f"{', '.join(map(str, newer))}: no {CHECKSUMS} yet (being written by a live run, "
+            f"or interrupted): using {complete[-1]}",
+            UserWarning,
+            stacklevel=3,
+        )
+    return complete[-1]
 
 
 def load_config(path: str | Path) -> TrainConfig:
@@ -72,8 +99,15 @@ def load_agent(
             (:func:`load_config`), so that it is not read twice.
     """
     source = find_checkpoint(path)
-    if source.is_dir():
-        verify_checksums(source, required=False)  # exports from before checksums have none
+    if not _has_checksums(source):
+        warnings.warn(
+            f"{source} has no {CHECKSUMS}: loading it unverified (it predates checksums, or "
+            "its save was interrupted)",
+            UserWarning,
+            stacklevel=2,
+        )
+    elif source.is_dir():
+        verify_checksums(source)
     config = load_config(source) if config is None else config
     overrides: dict[str, Any] = {"device": device} if device is not None else {}
     if planner is not None:

@@ -1,0 +1,49 @@
+"""Which checkpoint evaluation loads from a run folder, and what it says when it cannot
+verify one."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+from gradcem_torchrl.training.checkpointing import CheckpointCorruptError
+from gradcem_torchrl.training.inference import find_checkpoint, load_agent
+from gradcem_torchrl.training.layout import RunFolder
+
+SHIPPED = "checkpoints/cartpole-swingup"
+
+
+def _rotation(run, *steps):
+    """A run folder whose rotation holds a copy of the shipped checkpoint at each step."""
+    folders = []
+    for step in steps:
+        folder = RunFolder(run).checkpoints / f"checkpoint-{step:012d}"
+        shutil.copytree(SHIPPED, folder)
+        folders.append(folder)
+    return folders
+
+
+def test_a_newer_checkpoint_without_checksums_is_passed_over_with_a_warning(tmp_path):
+    old, new = _rotation(tmp_path / "run", 100, 200)
+    (new / "checksums.json").unlink()  # a live run hashing it, or a kill meanwhile
+    with pytest.warns(UserWarning, match=rf"{new.name}: no checksums\.json yet .* using {old}"):
+        assert find_checkpoint(tmp_path / "run") == old
+    (old / "checksums.json").unlink()  # every one predates checksums: the newest
+    assert find_checkpoint(tmp_path / "run") == new
+    assert find_checkpoint(RunFolder(tmp_path / "run").checkpoints) == new
+
+
+def test_an_unverifiable_checkpoint_loads_with_a_warning_and_a_damaged_one_is_refused(
+    tmp_path,
+):
+    (folder,) = _rotation(tmp_path / "run", 100)
+    (folder / "checksums.json").unlink()
+    with pytest.warns(UserWarning, match=r"has no checksums\.json: loading it unverified"):
+        config, _ = load_agent(folder, device="cpu")
+    assert config.env.task == "cartpole-swingup"
+    damaged = tmp_path / "damaged"
+    shutil.copytree(SHIPPED, damaged)
+    (damaged / "manifest.json").write_text((damaged / "manifest.json").read_text() + " ")
+    with pytest.raises(CheckpointCorruptError, match=r"changed or truncated manifest\.json"):
+        load_agent(damaged, device="cpu")
