@@ -10,6 +10,7 @@ and Gradient-Based Optimization", L4DC 2020, Algorithm 1.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Literal
 
@@ -126,15 +127,14 @@ def optimize_sequences(
     """
     config.check(method)
     schedule = _Schedule.of(method, config)
-    if schedule.grad_steps and torch.is_inference_mode_enabled():
-        # Inference mode turns autograd off for good (enable_grad cannot undo it): the
-        # search runs outside it, on normal copies of its inputs.
-        with torch.inference_mode(False):
+    with contextlib.ExitStack() as modes:
+        if schedule.grad_steps and torch.is_inference_mode_enabled():
+            # Inference mode turns autograd off for good (enable_grad cannot undo it): the
+            # search runs outside it, on normal copies of its inputs.
+            modes.enter_context(torch.inference_mode(False))
             mean, std = mean.clone(), std.clone()
             low, high = (None if b is None else b.clone() for b in (low, high))
-            with torch.no_grad():
-                return _search(Scorer(objective), mean, std, config, schedule, bounds(low, high))
-    with torch.no_grad():  # only the gradient steps record a graph (see Scorer)
+        modes.enter_context(torch.no_grad())  # only the gradient steps record a graph (Scorer)
         return _search(Scorer(objective), mean, std, config, schedule, bounds(low, high))
 
 
