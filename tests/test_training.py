@@ -1044,37 +1044,6 @@ def test_seed_episodes_that_fill_no_whole_batch_say_how_many_will_be_random(tmp_
     assert all(("planner", "action_sequence") not in read_episode(p).keys(True) for p in logged)
 
 
-def test_a_kill_while_hashing_a_new_checkpoint_leaves_the_previous_one(tmp_path, monkeypatch):
-    from gradcem_torchrl.training import TrainState, checkpointing
-
-    agent = build_agent(DEBUG)
-    optimizer = torch.optim.Adam(agent.model.parameters())
-    checkpointer = RunCheckpointer(tmp_path / "ckpt", DEBUG.to_dict(), keep_last=1)
-    first = checkpointer.save(TrainState(frames=1), agent.model, optimizer, None)
-
-    def killed(path):
-        raise KeyboardInterrupt("killed while hashing")
-
-    monkeypatch.setattr(checkpointing, "write_checksums", killed)
-    with pytest.raises(KeyboardInterrupt):
-        checkpointer.save(TrainState(frames=2), agent.model, optimizer, None)
-    assert first.is_dir() and (first / "checksums.json").is_file()  # not pruned yet
-    monkeypatch.undo()
-    checkpointer.save(TrainState(frames=3), agent.model, optimizer, None)
-    names = sorted(p.name for p in (tmp_path / "ckpt").iterdir())
-    assert names == ["checkpoint-000000000003"]  # keep_last=1 once the checksums are in
-
-
-def test_a_folder_left_by_a_kill_during_the_first_save_is_not_a_checkpoint(tmp_path):
-    from gradcem_torchrl.training.layout import RunFolder
-
-    folder = RunFolder(tmp_path / "run")
-    (folder.checkpoints / ".checkpoint-000000000020.stage-1234").mkdir(parents=True)
-    assert not folder.has_checkpoint()
-    (folder.checkpoints / "checkpoint-000000000020").mkdir()
-    assert folder.has_checkpoint()
-
-
 def test_exporting_onto_an_existing_path_is_refused_and_keeps_it(tmp_path):
     from gradcem_torchrl.training.inference import export_checkpoint
 

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
+import os
+import shutil
+import uuid
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -16,7 +18,13 @@ from torch import nn, optim
 from torchrl.checkpoint import Checkpoint, CheckpointRotation, GlobalRNGState
 from torchrl.data import ReplayBuffer
 
-from gradcem_torchrl.files import write_atomic
+from gradcem_torchrl.training.checksums import (
+    CHECKSUMS,
+    CheckpointCorruptError,
+    checkpoint_digest,
+    verify_checksums,
+    write_checksums,
+)
 from gradcem_torchrl.training.config import section_from_dict
 
 __all__ = [
@@ -31,93 +39,12 @@ __all__ = [
     "write_checksums",
 ]
 
-CHECKSUMS = "checksums.json"
-"""The SHA-256 of every file of a checkpoint folder, written once the checkpoint is."""
-
-
 AGENT_COMPONENT = "agent"
 """The checkpoint component holding the agent's environment facts (``AgentSpec``)."""
 
 
 class CheckpointMismatchError(ValueError):
     """A checkpoint was written by a run with another configuration."""
-
-
-class CheckpointCorruptError(ValueError):
-    """A checkpoint's files are missing, truncated or changed since it was written."""
-
-
-def _digest(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as stream:
-        for block in iter(lambda: stream.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def _files(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.rglob("*") if p.is_file() and p.name != CHECKSUMS)
-
-
-def checkpoint_digest(folder: Path) -> str:
-    """A SHA-256 that tells checkpoints apart: that of ``folder/checksums.json`` (which holds
-    every other file's, so another checkpoint, or the same run trained on, has another one);
-    for a checkpoint written before checksums, of its files' own digests; for a checkpoint
-    that is one file, of the file."""
-    if folder.is_file():
-        return _digest(folder)
-    path = folder / CHECKSUMS
-    if path.is_file():
-        return _digest(path)
-    digest = hashlib.sha256()
-    for file in _files(folder):
-        digest.update(f"{file.relative_to(folder)}:{_digest(file)}\n".encode())
-    return digest.hexdigest()
-
-
-def write_checksums(folder: Path) -> Path:
-    """Writes ``folder/checksums.json`` (atomically) for every other file of ``folder``."""
-    sums = {str(p.relative_to(folder)): _digest(p) for p in _files(folder)}
-    return write_atomic(folder / CHECKSUMS, json.dumps(sums, indent=1, sort_keys=True))
-
-
-def verify_checksums(folder: Path, *, required: bool = True) -> None:
-    """Raises :class:`CheckpointCorruptError` naming every missing or changed file (files
-    added since are not checked: nothing reads them).
-
-    Args:
-        folder (Path): a checkpoint folder.
-        required (bool): a folder without ``checksums.json`` is an error (``False``: it is
-            accepted unverified, for checkpoints written before checksums existed).
-    """
-    path = folder / CHECKSUMS
-    if not path.exists():
-        if required:
-            raise CheckpointCorruptError(
-                f"{folder} has no {CHECKSUMS}: it was interrupted while being written (or "
-                "predates checksums). Delete it to resume from the previous checkpoint."
-            )
-        return
-    try:
-        expected = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CheckpointCorruptError(f"{path} is unreadable: {err}") from err
-    actual = {str(p.relative_to(folder)) for p in _files(folder)}
-    missing = sorted(set(expected) - actual)
-    changed = sorted(n for n in set(expected) & actual if _digest(folder / n) != expected[n])
-    if missing or changed:
-        raise CheckpointCorruptError(
-            f"{folder} is damaged: "
-            + "; ".join(
-                part
-                for part in (
-                    f"missing {', '.join(missing)}" if missing else "",
-                    f"changed or truncated {', '.join(changed)}" if changed else "",
-                )
-                if part
-            )
-            + ". Delete it to resume from the previous checkpoint."
-        )
 
 
 @dataclass
@@ -248,8 +175,14 @@ class RunCheckpointer:
         checkpoint = self._checkpoint(model, optimizer, buffer, counters, self.config)
         if self.agent is not None:
             checkpoint.register(AGENT_COMPONENT, self.agent)
-        path = self._saving.save(checkpoint, step=getattr(state, self.step_by))
-        write_checksums(path)
+        step = getattr(state, self.step_by)
+        prefix = f"{self.rotation.prefix}-"
+        same_step = [p for p in self.rotation.checkpoints() if _step(p, prefix) == step]
+        if same_step:  # the end-of-run save after a checkpoint batch's updates
+            path = _replace(same_step[-1], checkpoint)
+        else:
+            path = self._saving.save(checkpoint, step=step)
+            write_checksums(path)
         self.rotation.prune()
         return path
 
@@ -347,6 +280,23 @@ def log_sizes(folder: Path | None) -> dict[str, int]:
     if folder is None or not folder.is_dir():
         return {}
     return {str(p.relative_to(folder)): p.stat().st_size for p in sorted(folder.rglob("*.csv"))}
+
+
+def _replace(existing: Path, checkpoint: Checkpoint) -> Path:
+    """Saves ``checkpoint`` over the checkpoint folder ``existing``, which stays whole until
+    its replacement has its checksums: written beside it under a hidden name (which no
+    rotation lists), then swapped in by two renames."""
+    for leftover in existing.parent.glob(f".{existing.name}.replacement-*"):  # a kill's
+        shutil.rmtree(leftover)
+    tag = uuid.uuid4().hex[:8]
+    staged = existing.with_name(f".{existing.name}.replacement-{tag}")
+    checkpoint.save(staged)
+    write_checksums(staged)
+    replaced = existing.with_name(f".{existing.name}.replaced-{tag}")
+    os.replace(existing, replaced)
+    os.replace(staged, existing)
+    shutil.rmtree(replaced)
+    return existing
 
 
 def _step(path: Path, prefix: str) -> int:

@@ -1,0 +1,97 @@
+"""Checksums of checkpoint folders: written once a checkpoint is, verified before one loads."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from gradcem_torchrl.files import write_atomic
+
+__all__ = [
+    "CHECKSUMS",
+    "CheckpointCorruptError",
+    "checkpoint_digest",
+    "verify_checksums",
+    "write_checksums",
+]
+
+CHECKSUMS = "checksums.json"
+"""The SHA-256 of every file of a checkpoint folder, written once the checkpoint is."""
+
+
+class CheckpointCorruptError(ValueError):
+    """A checkpoint's files are missing, truncated or changed since it was written."""
+
+
+def _digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.name != CHECKSUMS)
+
+
+def checkpoint_digest(folder: Path) -> str:
+    """A SHA-256 that tells checkpoints apart: that of ``folder/checksums.json`` (which holds
+    every other file's, so another checkpoint, or the same run trained on, has another one);
+    for a checkpoint written before checksums, of its files' own digests; for a checkpoint
+    that is one file, of the file."""
+    if folder.is_file():
+        return _digest(folder)
+    path = folder / CHECKSUMS
+    if path.is_file():
+        return _digest(path)
+    digest = hashlib.sha256()
+    for file in _files(folder):
+        digest.update(f"{file.relative_to(folder)}:{_digest(file)}\n".encode())
+    return digest.hexdigest()
+
+
+def write_checksums(folder: Path) -> Path:
+    """Writes ``folder/checksums.json`` (atomically) for every other file of ``folder``."""
+    sums = {str(p.relative_to(folder)): _digest(p) for p in _files(folder)}
+    return write_atomic(folder / CHECKSUMS, json.dumps(sums, indent=1, sort_keys=True))
+
+
+def verify_checksums(folder: Path, *, required: bool = True) -> None:
+    """Raises :class:`CheckpointCorruptError` naming every missing or changed file (files
+    added since are not checked: nothing reads them).
+
+    Args:
+        folder (Path): a checkpoint folder.
+        required (bool): a folder without ``checksums.json`` is an error (``False``: it is
+            accepted unverified, for checkpoints written before checksums existed).
+    """
+    path = folder / CHECKSUMS
+    if not path.exists():
+        if required:
+            raise CheckpointCorruptError(
+                f"{folder} has no {CHECKSUMS}: it was interrupted while being written (or "
+                "predates checksums). Delete it to resume from the previous checkpoint."
+            )
+        return
+    try:
+        expected = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CheckpointCorruptError(f"{path} is unreadable: {err}") from err
+    actual = {str(p.relative_to(folder)) for p in _files(folder)}
+    missing = sorted(set(expected) - actual)
+    changed = sorted(n for n in set(expected) & actual if _digest(folder / n) != expected[n])
+    if missing or changed:
+        raise CheckpointCorruptError(
+            f"{folder} is damaged: "
+            + "; ".join(
+                part
+                for part in (
+                    f"missing {', '.join(missing)}" if missing else "",
+                    f"changed or truncated {', '.join(changed)}" if changed else "",
+                )
+                if part
+            )
+            + ". Delete it to resume from the previous checkpoint."
+        )

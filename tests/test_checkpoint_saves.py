@@ -1,0 +1,82 @@
+"""Checkpoint saves that a kill can interrupt at any point without losing the last good one."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gradcem_torchrl.training import (
+    PRESETS,
+    RunCheckpointer,
+    TrainState,
+    build_agent,
+    checkpointing,
+)
+from gradcem_torchrl.training.checksums import verify_checksums
+from gradcem_torchrl.training.layout import RunFolder
+
+DEBUG = PRESETS["debug"]
+
+
+def _killed(path):
+    raise KeyboardInterrupt("killed while hashing")
+
+
+def test_a_kill_while_hashing_a_new_checkpoint_leaves_the_previous_one(tmp_path, monkeypatch):
+    agent = build_agent(DEBUG)
+    optimizer = torch.optim.Adam(agent.model.parameters())
+    checkpointer = RunCheckpointer(tmp_path / "ckpt", DEBUG.to_dict(), keep_last=1)
+    first = checkpointer.save(TrainState(frames=1), agent.model, optimizer, None)
+
+    monkeypatch.setattr(checkpointing, "write_checksums", _killed)
+    with pytest.raises(KeyboardInterrupt):
+        checkpointer.save(TrainState(frames=2), agent.model, optimizer, None)
+    assert first.is_dir() and (first / "checksums.json").is_file()  # not pruned yet
+    monkeypatch.undo()
+    checkpointer.save(TrainState(frames=3), agent.model, optimizer, None)
+    names = sorted(p.name for p in (tmp_path / "ckpt").iterdir())
+    assert names == ["checkpoint-000000000003"]  # keep_last=1 once the checksums are in
+
+
+def test_a_folder_left_by_a_kill_during_the_first_save_is_not_a_checkpoint(tmp_path):
+    folder = RunFolder(tmp_path / "run")
+    (folder.checkpoints / ".checkpoint-000000000020.stage-1234").mkdir(parents=True)
+    assert not folder.has_checkpoint()
+    (folder.checkpoints / "checkpoint-000000000020").mkdir()
+    assert folder.has_checkpoint()
+
+
+def test_a_kill_while_the_final_save_replaces_its_steps_checkpoint_keeps_that_one(
+    tmp_path, monkeypatch
+):
+    # The end-of-run save comes at the step of the last batch's checkpoint (taken before that
+    # batch's updates): it must not leave that step without a checkpoint to resume from.
+    agent = build_agent(DEBUG)
+    optimizer = torch.optim.Adam(agent.model.parameters())
+    checkpointer = RunCheckpointer(tmp_path / "ckpt", DEBUG.to_dict(), keep_last=1)
+    saved = checkpointer.save(TrainState(frames=80), agent.model, optimizer, None)
+    before = {k: v.clone() for k, v in agent.model.state_dict().items()}
+    with torch.no_grad():
+        for param in agent.model.parameters():
+            param.add_(1.0)
+    monkeypatch.setattr(checkpointing, "write_checksums", _killed)
+    with pytest.raises(KeyboardInterrupt):
+        checkpointer.save(TrainState(frames=80, updates=9), agent.model, optimizer, None)
+    monkeypatch.undo()
+    verify_checksums(saved)  # whole: the replacement was written beside it
+    assert checkpointer.latest() == saved
+    assert checkpointer.load_latest(agent.model, optimizer, None).updates == 0
+    assert all(torch.equal(v, before[k]) for k, v in agent.model.state_dict().items())
+    # Saved again, the replacement is swapped in and the killed attempt's folder cleared.
+    with torch.no_grad():
+        for param in agent.model.parameters():
+            param.add_(1.0)
+    assert (
+        checkpointer.save(TrainState(frames=80, updates=9), agent.model, optimizer, None) == saved
+    )
+    verify_checksums(saved)
+    assert [p.name for p in (tmp_path / "ckpt").iterdir()] == [saved.name]
+    after = {k: v.clone() for k, v in agent.model.state_dict().items()}
+    assert checkpointer.load_latest(agent.model, optimizer, None).updates == 9
+    assert all(torch.equal(v, after[k]) for k, v in agent.model.state_dict().items())
+    assert not all(torch.equal(v, before[k]) for k, v in after.items())
