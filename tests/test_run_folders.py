@@ -271,3 +271,31 @@ def test_offline_resume_refuses_other_logs_than_those_it_converted(tmp_path):
         train_offline(DEBUG, tmp_path / "b" / "episodes", offline, updates=4, resume=True)
     more = train_offline(DEBUG, tmp_path / "a" / "episodes", offline, updates=4, resume=True)
     assert more.state.updates == 4
+
+
+def test_a_second_session_in_a_run_folder_is_refused_and_changes_nothing(tmp_path, capsys):
+    from gradcem_torchrl.training.layout import RunFolderBusyError
+    from gradcem_torchrl.training.offline import train_offline
+
+    run = tmp_path / "run"
+    leftover = run / "episodes" / "run" / "episode_000000.mcap"
+    leftover.parent.mkdir(parents=True)
+    leftover.write_bytes(b"the live session's episode")
+    (run / "config.json").write_text(DEBUG.to_json())
+    before = sorted((str(p), p.read_bytes()) for p in run.rglob("*") if p.is_file())
+    with RunFolder(run).lock():  # the live session
+        for start in (
+            lambda: train(DEBUG, run, resume=True),
+            lambda: train(DEBUG, run),
+            lambda: train_offline(DEBUG, leftover.parent, run, updates=2, resume=True),
+        ):
+            with pytest.raises(RunFolderBusyError, match=r"in use by another training session"):
+                start()
+        with pytest.raises(SystemExit, match=r"train: error: .* in use by another training"):
+            train_cli.main(["--run-dir", str(run), "--resume"])
+        after = sorted((str(p), p.read_bytes()) for p in run.rglob("*") if p.is_file())
+    assert [a for a in after if not a[0].endswith(".lock")] == before
+    # Once the live session ends, the folder is free again (a lock held by a process that
+    # died is released with it).
+    with RunFolder(run).lock() as lock:
+        assert lock.folder.lock_file.read_text().strip().isdigit()

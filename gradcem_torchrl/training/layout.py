@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
+from types import TracebackType
 
 from torchrl.checkpoint import Checkpoint
 
-__all__ = ["RunFolder", "scalar_rows"]
+try:
+    import fcntl
+except ImportError:  # not POSIX: run folders are not locked
+    fcntl = None
+
+__all__ = ["RunFolder", "RunFolderBusyError", "RunLock", "scalar_rows"]
 
 
 @dataclass(frozen=True)
@@ -76,6 +83,16 @@ class RunFolder:
             return False
         return any(not path.name.startswith(".") for path in self.checkpoints.iterdir())
 
+    @property
+    def lock_file(self) -> Path:
+        """Locked by the session training in the folder (:meth:`lock`)."""
+        return self.root / ".lock"
+
+    def lock(self) -> RunLock:
+        """The folder's session lock (held from :meth:`RunLock.acquire` to the end of a
+        ``with`` block): a second session in the same folder is refused."""
+        return RunLock(self)
+
     def holds_a_run(self) -> bool:
         """Checkpoints or logs of a run are here (a fresh run would mix with them). A folder
         whose run died before writing either does not count: training there is safe."""
@@ -110,3 +127,73 @@ def scalar_rows(path: Path) -> list[tuple[int, float]]:
             step, value = line.split(",")
             rows.append((int(float(step)), float(value)))
     return rows
+
+
+class RunFolderBusyError(OSError):
+    """Another session is training in the run folder."""
+
+
+class RunLock:
+    """An exclusive lock on a run folder for one training session (``fcntl.flock`` on its
+    ``.lock`` file, released when the session ends or its process dies).
+
+    Two sessions in one folder (a ``--resume`` started while the run still trains) would
+    rewind each other's logs, move each other's episode files aside and delete each other's
+    replay storage. :meth:`acquire` is called once the folder exists (a run that is refused
+    before it creates the folder leaves none); entering the ``with`` block acquires it if the
+    folder exists already.
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     with RunFolder(Path(tmp)).lock():
+        ...         try:
+        ...             RunFolder(Path(tmp)).lock().acquire()
+        ...         except RunFolderBusyError as error:
+        ...             print("refused")
+        refused
+    """
+
+    def __init__(self, folder: RunFolder) -> None:
+        self.folder = folder
+        self._file = None
+
+    def acquire(self) -> None:
+        """Takes the lock (again: nothing); raises :class:`RunFolderBusyError` naming the
+        other session's process when it holds it."""
+        if self._file is not None or fcntl is None:
+            return
+        file = open(self.folder.lock_file, "a+")  # noqa: SIM115 (held until release)
+        try:
+            fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            file.seek(0)
+            holder = file.read().strip() or "unknown"
+            file.close()
+            raise RunFolderBusyError(
+                f"{self.folder.root} is in use by another training session (process "
+                f"{holder}): wait for it to end, or stop it, before training there again."
+            ) from None
+        file.seek(0)
+        file.truncate()
+        file.write(f"{os.getpid()}\n")
+        file.flush()
+        self._file = file
+
+    def release(self) -> None:
+        if self._file is not None:
+            self._file.close()  # closing the file releases the lock
+            self._file = None
+
+    def __enter__(self) -> RunLock:
+        if self.folder.root.is_dir():
+            self.acquire()
+        return self
+
+    def __exit__(
+        self,
+        kind: type[BaseException] | None,
+        error: BaseException | None,
+        trace: TracebackType | None,
+    ) -> None:
+        self.release()

@@ -20,7 +20,7 @@ from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
 from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.config import TrainConfig
-from gradcem_torchrl.training.layout import RunFolder
+from gradcem_torchrl.training.layout import RunFolder, RunLock
 from gradcem_torchrl.training.loop import Trainer
 from gradcem_torchrl.training.rewind import rewind_scalars
 from gradcem_torchrl.world_model import PlaNetLoss
@@ -51,10 +51,27 @@ def train_offline(
         checkpoint_every (int): checkpoint every this many updates (0: only at the end).
         resume (bool): continue from the last checkpoint in ``run_dir`` (a run stopped
             before its first checkpoint starts afresh, with a warning).
+
+    Raises:
+        RunFolderBusyError: another session is training in ``run_dir``.
     """
     if updates < 1:
         raise ValueError(f"updates must be positive, got {updates}.")
     folder = RunFolder(run_dir)
+    with folder.lock() as lock:
+        return _train_offline(config, episodes, folder, updates, checkpoint_every, resume, lock)
+
+
+def _train_offline(
+    config: TrainConfig,
+    episodes: Path,
+    folder: RunFolder,
+    updates: int,
+    checkpoint_every: int,
+    resume: bool,
+    lock: RunLock,
+) -> Trainer:
+    run_dir = folder.root
     folder.refuse_unless_free(resume)
     if resume and not folder.has_checkpoint() and folder.config_file.exists():
         warnings.warn(
@@ -75,6 +92,7 @@ def train_offline(
     if resume:
         _check_resumable(checkpointer.read_state(), run_dir, updates)
     run_dir.mkdir(parents=True, exist_ok=True)
+    lock.acquire()  # before anything in the folder changes
     folder.config_file.write_text(config.to_json())
     buffer = _logged_buffer(config, episodes, folder)
     _check_logs_fit(buffer, agent, config, episodes)

@@ -30,7 +30,7 @@ from gradcem_torchrl.training.collection import (
 )
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.evaluation import evaluate
-from gradcem_torchrl.training.layout import RunFolder
+from gradcem_torchrl.training.layout import RunFolder, RunLock
 from gradcem_torchrl.training.loop import Trainer
 from gradcem_torchrl.training.rewind import rewind_run_episodes, rewind_scalars
 from gradcem_torchrl.world_model import PlaNetLoss
@@ -61,12 +61,20 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
             no updates or evaluation owed by its last checkpoint), with episodes left that
             are not a whole number of collected batches, of an offline run, or of a run
             whose checkpoints hold no replay buffer.
+        RunFolderBusyError: another session is training in ``run_dir``.
     """
     folder = RunFolder(run_dir)
+    with folder.lock() as lock:
+        return _train(config, folder, resume, lock)
+
+
+def _train(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) -> Trainer:
+    run_dir = folder.root
     resume = _check_folder(folder, resume)
     torch.manual_seed(config.seed)
     agent = build_agent(config)  # first: an env that cannot be built leaves no folder
     run_dir.mkdir(parents=True, exist_ok=True)
+    lock.acquire()  # before anything in the folder changes
     buffers, session = folder.buffers, _session_dir(folder.buffers)
     buffer = builders.build_replay_buffer(config.replay, session, agent.model.device)
     optimizer = builders.build_optimizer(config.optim, agent.model)
