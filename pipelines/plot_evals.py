@@ -95,6 +95,7 @@ def plot(columns: dict[str, list[float]], path: Path, *, title: str = "") -> Pat
     ax.set_ylabel("episode return")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3, axis="y")
+    path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=130)
     return path
 

@@ -16,7 +16,7 @@ def test_returns_of_evaluate_files_are_plotted_and_tabled(tmp_path):
         path.parent.mkdir()
         path.write_text(json.dumps({"returns": returns, "return_mean": 0.0}))
         files.append(str(path))
-    figure = tmp_path / "eval.png"
+    figure = tmp_path / "figures" / "eval.png"  # its folder is made
     text = plot_evals.main([*files, "--out", str(figure)])
     assert "| base | 3 | 20.0 ± 5.8 |" in text  # 10 / √3: the sample std's standard error
     assert "| balanced | 2 | 42.0 ± 2.0 |" in text
