@@ -334,12 +334,40 @@ def test_torchrl_mppi_through_the_factory_is_torchrls_with_the_plain_return(dire
     td["position"] = torch.tensor([0.3, -0.2, 0.1])
     torch.manual_seed(0)
     ours = make_planner(config, direct_env)(td.clone())["action"]
-    advantage = _zero_advantage(direct_env)
+    advantage = _zero_advantage(direct_env).estimator  # shifted, see the next test
     assert isinstance(advantage, TDLambdaEstimator)
     reference = TDLambdaEstimator(gamma=1.0, lmbda=1.0, value_network=advantage.value_network)
     torch.manual_seed(0)
     theirs = MPPIPlanner(direct_env, reference, 1.0, 4, 2, 16, 4)(td.clone())["action"]
     torch.testing.assert_close(ours, theirs)
+
+
+@pytest.mark.parametrize("offset", [100.0, -100.0])
+def test_torchrl_mppi_through_the_factory_plans_with_large_returns(direct_env, offset):
+    # exp(temperature * return) overflows above ~88 and underflows for all K below ~-104:
+    # TorchRL's weights are then inf/inf or 0/0. The factory's advantage is shifted per
+    # entry, which leaves the normalised weights unchanged.
+    from torchrl.envs import RewardScaling, TransformedEnv
+    from torchrl.modules.planners import MPPIPlanner
+
+    from gradcem_torchrl.planners import PlannerConfig, make_planner
+    from gradcem_torchrl.planners.factory import _zero_advantage
+
+    env = TransformedEnv(direct_env, RewardScaling(loc=offset, scale=1.0))
+    config = PlannerConfig(
+        name="torchrl_mppi", planning_horizon=4, optim_steps=2, num_candidates=16, top_k=4
+    )
+    td = env.reset()
+    torch.manual_seed(0)
+    ours = make_planner(config, env)(td.clone())["action"]
+    torch.manual_seed(0)
+    unshifted = _zero_advantage(env).estimator
+    theirs = MPPIPlanner(env, unshifted, 1.0, 4, 2, 16, 4)(td.clone())["action"]
+    assert torch.isnan(theirs).all() and torch.isfinite(ours).all()
+    # The same plan as with the offset removed (a shift of every return by 4 * offset).
+    torch.manual_seed(0)
+    plain = make_planner(config, direct_env)(direct_env.reset())["action"]
+    torch.testing.assert_close(ours, plain)
 
 
 def test_the_planners_hold_no_state_dict_and_no_plan_before_the_first_call(direct_env):

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import Literal
 
+from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.modules import ValueOperator
@@ -122,8 +123,32 @@ class _ZeroValue(nn.Module):
         return observation.new_zeros(*observation.shape[:-1], 1)
 
 
-def _zero_advantage(env: EnvBase) -> TDLambdaEstimator:
-    """MPPI's advantage with no learned value: the lambda-return of the imagined rewards."""
+class _ShiftedAdvantage(nn.Module):
+    """An advantage estimator whose output, ``[*batch, G, H, 1]``, is shifted so that each
+    batch entry's best first-step advantage is 0.
+
+    TorchRL's ``MPPIPlanner`` weights the top K by ``exp(temperature * advantage)`` and
+    divides by their sum without subtracting the max: in float32 a return above ~88 (or,
+    for all K, below ~-104) makes the weights inf/inf or 0/0 and the action NaN. A shift per
+    batch entry leaves the normalised weights as they are.
+    """
+
+    def __init__(self, estimator: nn.Module, key: str = "advantage") -> None:
+        super().__init__()
+        self.estimator = estimator
+        self.key = key
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.estimator(tensordict)
+        advantage = tensordict.get(self.key)  # [*batch, G, H, 1]
+        best = advantage[..., :1, :].amax(dim=-3, keepdim=True)  # [*batch, 1, 1, 1]
+        tensordict.set(self.key, advantage - best)
+        return tensordict
+
+
+def _zero_advantage(env: EnvBase) -> nn.Module:
+    """MPPI's advantage with no learned value: the lambda-return of the imagined rewards,
+    shifted for stable weights (:class:`_ShiftedAdvantage`)."""
     key = next(iter(env.observation_spec.keys(True, True)))
     value = ValueOperator(_ZeroValue(), in_keys=[key])
-    return TDLambdaEstimator(gamma=1.0, lmbda=1.0, value_network=value)
+    return _ShiftedAdvantage(TDLambdaEstimator(gamma=1.0, lmbda=1.0, value_network=value))
