@@ -79,6 +79,19 @@ def test_the_bf16_copy_follows_the_model_after_every_update():
     torch.testing.assert_close(after - before, torch.full_like(before, 6.0), rtol=0, atol=0.1)
 
 
+def test_building_the_bf16_copy_draws_nothing_from_the_global_rng():
+    # The copy is built at the first planning call: a resumed run would otherwise draw at a
+    # point where the uninterrupted one did not.
+    model = _model()
+    fast = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (2,)), precision="bfloat16")
+    start, actions = _start(model), torch.zeros(3, 5, 6, 2)
+    torch.manual_seed(0)
+    expected = torch.rand(4)
+    torch.manual_seed(0)
+    fast.rollout_returns(start, actions)  # builds the copy
+    assert torch.equal(torch.rand(4), expected)
+
+
 def test_auto_is_bf16_only_where_the_hardware_multiplies_it(monkeypatch):
     monkeypatch.setattr(precision_module, "_cpu_flags", lambda: frozenset({"avx2", "amx_bf16"}))
     assert has_fast_bfloat16(torch.device("cpu"))

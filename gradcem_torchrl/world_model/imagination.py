@@ -149,8 +149,10 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         device = self.model.device
         if not self._copies or self._copies[0].device != device:
             # Normal tensors even when first built under inference mode, so that a later
-            # call outside it (a gradient planner's search) can refresh and use them.
-            with torch.inference_mode(False):
+            # call outside it (a gradient planner's search) can refresh and use them; the
+            # initialisation's draws (overwritten below) leave the global RNG where it was,
+            # so that a resumed run draws what the uninterrupted one does.
+            with torch.inference_mode(False), torch.random.fork_rng(devices=[]):
                 copy = PlaNetWorldModel(self.model.config).to(device, dtype)
             self._copies[:] = [copy.requires_grad_(False).eval()]
         copy = self._copies[0]
