@@ -378,6 +378,19 @@ def test_a_float64_action_spec_plans_with_a_float32_model(planner):
     assert out["next", "belief"].dtype == torch.float32
 
 
+def test_a_float64_replay_batch_trains_a_float32_model_as_its_float32_copy():
+    # What a float64 action or observation spec (a DMC env without DoubleToFloat) stores.
+    model = vector_model()
+    batch = sequences(4, 6)
+    torch.manual_seed(0)
+    expected = PlaNetLoss(model)(batch)
+    torch.manual_seed(0)
+    losses = PlaNetLoss(model)(batch.apply(lambda x: x.double() if x.is_floating_point() else x))
+    for name in ("loss", "loss_kl", "loss_reconstruction", "loss_reward"):
+        assert losses[name].dtype == torch.float32
+        torch.testing.assert_close(losses[name], expected[name])
+
+
 def test_a_pixel_model_refuses_frames_it_cannot_take():
     from gradcem_torchrl.envs import EnvConfig
     from gradcem_torchrl.training.builders import model_config_for

@@ -65,7 +65,7 @@ class PlaNetLoss(nn.Module):
                 f"predicts {tuple(predicted.shape)} (one reward per step, a trailing 1 as "
                 "TorchRL's reward specs have)."
             )
-        reward = (predicted - observed).pow(2).mean()
+        reward = (predicted - observed.to(predicted.dtype)).pow(2).mean()
         total = config.kl_weight * kl + reconstruction + config.reward_weight * reward
         losses = {"loss": total, "loss_kl": kl, "loss_reconstruction": reconstruction}
         return TensorDict({**losses, "loss_reward": reward}, batch_size=[])

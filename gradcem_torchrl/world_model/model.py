@@ -171,12 +171,19 @@ class PlaNetWorldModel(nn.Module):
     def observe(self, batch: TensorDictBase) -> TensorDictBase:
         """Runs encoder, RSSM, decoder and reward head over sequences ``[B, T]``.
 
-        Each sequence starts from the zero state and belief, as in PlaNet's training.
+        Each sequence starts from the zero state and belief, as in PlaNet's training. Actions
+        and vector observations are taken in the model's dtype (a float64 action or
+        observation spec meets a float32 model), as :meth:`transition` takes actions.
         """
         td = batch.copy()
+        param = next(self.parameters())
         key = ("next", self.config.observation_key)
-        td.set(key, self.preprocess(td.get(key)))
-        zeros = td.get("action").new_zeros
+        observation = self.preprocess(td.get(key))
+        if observation.is_floating_point():
+            observation = observation.to(param.dtype)
+        td.set(key, observation)
+        td.set("action", td.get("action").to(param.dtype))
+        zeros = param.new_zeros
         td.set("state", zeros(*td.batch_size, self.config.state_size))
         td.set("belief", zeros(*td.batch_size, self.config.belief_size))
         return self.sequence_model(td)
