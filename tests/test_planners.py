@@ -310,6 +310,10 @@ def test_planner_config_checks_its_own_fields():
         (dict(lr="0.1"), "lr must be a number, got '0.1'"),
         (dict(name="torchrl_cem", top_k=1), "torchrl_cem needs top_k >= 2, got 1"),
         (dict(name="torchrl_mppi", top_k=None), r"^torchrl_mppi needs top_k \(K, the elites\)"),
+        (
+            dict(name="torchrl_cem", precision="bfloat16"),
+            r"torchrl_cem scores through env\.rollout, which computes in float32",
+        ),
     ]:
         with pytest.raises(ValueError, match=message):
             PlannerConfig(**bad)

@@ -60,7 +60,9 @@ class PlannerConfig(SearchConfig):
     """The ``torch.compile`` mode (``"reduce-overhead"``: CUDA graphs on a GPU)."""
     precision: Precision = "float32"
     """What a learned model's imagined rollouts compute in: ``float32``, ``bfloat16``, or
-    ``auto`` (bf16 where the device has bf16 matrix units: Intel AMX, CUDA compute 8.0+)."""
+    ``auto`` (bf16 where the device has bf16 matrix units: Intel AMX, CUDA compute 8.0+).
+    TorchRL's planners score through ``env.rollout``, always in float32 (``bfloat16`` is
+    refused for them)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -74,6 +76,11 @@ class PlannerConfig(SearchConfig):
             raise ValueError(f"mppi_temperature must be a positive number, got {temperature}.")
         # TorchRL's CEM and MPPI need K < G as CEM does.
         self.check(self.name if self.name in PLANNERS else "cem", name=self.name)
+        if self.name.startswith("torchrl_") and self.precision == "bfloat16":
+            raise ValueError(
+                f"{self.name} scores through env.rollout, which computes in float32: "
+                "precision='bfloat16' applies to our planners (gradcem, cem, grad) only."
+            )
         if self.name == "torchrl_cem" and self.top_k < 2:
             raise ValueError(
                 f"torchrl_cem needs top_k >= 2, got {self.top_k}: TorchRL's CEMPlanner takes "
