@@ -285,7 +285,9 @@ def log_sizes(folder: Path | None) -> dict[str, int]:
 def _replace(existing: Path, checkpoint: Checkpoint) -> Path:
     """Saves ``checkpoint`` over the checkpoint folder ``existing``, which stays whole until
     its replacement has its checksums: written beside it under a hidden name (which no
-    rotation lists), then swapped in by two renames."""
+    rotation lists), then swapped in by two renames. Only a kill between the two renames
+    (microseconds, against the seconds a save and its hashing take) leaves the step's old
+    checkpoint hidden, as ``.NAME.replaced-*``: rename it back to resume from it."""
     for leftover in existing.parent.glob(f".{existing.name}.replacement-*"):  # a kill's
         shutil.rmtree(leftover)
     tag = uuid.uuid4().hex[:8]
