@@ -465,6 +465,23 @@ def _script_commands(module: str) -> list[list[str]]:
     return [c.split("\n")[0].replace('"$out', "out").replace('"', "").split() for c in commands]
 
 
+def test_prepared_gpu_script_installs_what_the_package_imports():
+    # The training steps import the episode logs' codecs: a requirement neither on the image
+    # nor among the wheels fails every step that trains (zstandard once did).
+    root = Path(__file__).parents[1]
+    script = (root / "pipelines" / "bench_gpu.sh").read_text().replace("\\\n", " ")
+
+    def array(name: str) -> set[str]:
+        words = re.search(rf"^{name}=\(([^)]*)\)", script, re.M).group(1).split()
+        return {re.split(r"[=<>\[]", word)[0].lower().replace("_", "-") for word in words}
+
+    pyproject = (root / "pyproject.toml").read_text()
+    core = re.search(r"^dependencies = \[(.*?)\]", pyproject, re.M | re.S).group(1)
+    logs = re.search(r"^logs = \[(.*?)\]", pyproject, re.M).group(1)
+    needed = {re.split(r"[=<>\[]", r)[0].lower() for r in re.findall(r'"([^"]+)"', core + logs)}
+    assert needed <= array("WHEELS") | array("IMAGE_HAS"), needed - array("WHEELS")
+
+
 def test_prepared_gpu_script_names_valid_planners_and_options():
     commands = _script_commands("pipelines.bench_planners")
     assert len(commands) == 2
