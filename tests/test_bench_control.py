@@ -141,8 +141,14 @@ def test_a_cached_result_of_another_checkpoint_at_the_same_path_is_evaluated_aga
         checkpoint, [spec], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])
     )
     assert seen == [False, True, False]
-    saved = json.loads((tmp_path / "runs" / f"{spec.slug}.json").read_text())
-    assert saved["checkpoint_digest"] == "retrained"
+    path = tmp_path / "runs" / f"{spec.slug}.json"
+    saved = json.loads(path.read_text())
+    assert saved["checkpoint_digest"] == "retrained" and saved["device"] == "cpu"
+    path.write_text(json.dumps({**saved, "device": "cuda"}))  # measured on another device
+    run_episodes(
+        checkpoint, [spec], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])
+    )
+    assert seen == [False, True, False, False]
 
 
 def test_the_checkpoint_digest_tells_checkpoints_apart(tmp_path):

@@ -121,8 +121,8 @@ def run_episodes(
 ) -> dict[str, dict[str, Any]]:
     """Evaluates every spec (``jobs`` one-thread processes at once, the model on
     ``device``); cached results of the same checkpoint (path and content: a run trained on
-    since, or another checkpoint copied to the same path, is evaluated again), episodes and
-    seed are kept.
+    since, or another checkpoint copied to the same path, is evaluated again), episodes,
+    seed and device are kept.
 
     ``on_result(spec, result, cached)`` sees each result as it arrives. A failed evaluation
     raises :class:`RuntimeError` naming the spec and the tail of its output.
@@ -137,7 +137,7 @@ def run_episodes(
     runs.mkdir(parents=True, exist_ok=True)
 
     # What a cached result must have been measured with to stand for this run.
-    measured = {"episodes": episodes, "seed": seed, "source": str(checkpoint)}
+    measured = {"episodes": episodes, "seed": seed, "source": str(checkpoint), "device": device}
     measured["checkpoint_digest"] = digest
 
     def one(spec: ControlSpec) -> tuple[ControlSpec, dict[str, Any], bool]:
