@@ -38,6 +38,8 @@ def test_specs_parse_to_the_planner_config_the_cli_builds():
         ("cem@fast", "Unknown settings 'fast'"),
         ("cem:optim_steps", "expected FIELD=VALUE"),
         ("cem:name=grad", "'name' is not a planner field"),
+        ("cem:compile=true", "'compile' cannot be set in a spec"),
+        ("torchrl_mppi:mppi_temperature=2", "'mppi_temperature' cannot be set in a spec"),
     ],
 )
 def test_bad_specs_are_named(text, message):

@@ -87,7 +87,7 @@ def parse_control_spec(text: str) -> ControlSpec:
          '--warm-start']
     """
     from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig
-    from gradcem_torchrl.planners.settings import SETTINGS
+    from gradcem_torchrl.planners.settings import SETTINGS, WITHOUT_FLAGS
 
     head, _, tail = text.partition(":")
     planner, _, settings = head.partition("@")
@@ -102,6 +102,11 @@ def parse_control_spec(text: str) -> ControlSpec:
             raise ValueError(f"Spec {text!r}: expected FIELD=VALUE, got {item!r}.")
         if name not in PlannerConfig.__dataclass_fields__ or name == "name":
             raise ValueError(f"Spec {text!r}: {name!r} is not a planner field.")
+        if name in WITHOUT_FLAGS:
+            raise ValueError(
+                f"Spec {text!r}: {name!r} cannot be set in a spec (pipelines.evaluate, which "
+                "runs it, has no flag for it)."
+            )
         fields.append((name, value))
     spec = ControlSpec(text, planner, settings or None, tuple(fields))
     spec.planner_config(PlannerConfig())  # rejects bad values now, not in a worker

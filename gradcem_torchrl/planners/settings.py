@@ -23,6 +23,7 @@ from gradcem_torchrl.planners.search_config import METHOD_FIELDS, Method, Search
 __all__ = [
     "SETTINGS",
     "SETTING_FIELDS",
+    "WITHOUT_FLAGS",
     "add_planner_arguments",
     "planner_from_args",
     "planner_settings",
@@ -116,7 +117,9 @@ def with_settings(config: PlannerConfig, name: str) -> PlannerConfig:
     return dataclasses.replace(config, **planner_settings(name))
 
 
-_SKIPPED = ("name", "compile", "compile_mode", "mppi_temperature")
+WITHOUT_FLAGS = ("name", "compile", "compile_mode", "mppi_temperature")
+"""The :class:`PlannerConfig` fields :func:`add_planner_arguments` gives no flag of their own
+(``name`` is ``--planner``; the others are set in code or by a benchmark's own flags)."""
 
 
 def add_planner_arguments(parser: argparse.ArgumentParser, *, name: bool = True) -> None:
@@ -136,7 +139,7 @@ def add_planner_arguments(parser: argparse.ArgumentParser, *, name: bool = True)
     )
     hints = typing.get_type_hints(PlannerConfig)
     for field in dataclasses.fields(PlannerConfig):
-        if field.name in _SKIPPED:
+        if field.name in WITHOUT_FLAGS:
             continue
         flag = "--" + field.name.replace("_", "-")
         kind = hints[field.name]
@@ -165,7 +168,7 @@ def planner_from_args(base: PlannerConfig, args: argparse.Namespace) -> PlannerC
         changes["name"] = args.planner
     for field in dataclasses.fields(PlannerConfig):
         value = getattr(args, field.name, None)
-        if field.name not in _SKIPPED and value is not None:
+        if field.name not in WITHOUT_FLAGS and value is not None:
             changes[field.name] = None if value == _NONE else value
     config = dataclasses.replace(config, **changes)
     if hasattr(args, "planner"):  # one planner (without --planner, pipelines compare several)
