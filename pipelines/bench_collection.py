@@ -30,7 +30,7 @@ from gradcem_torchrl.benchmarks.collection import (
 from gradcem_torchrl.benchmarks.timing import machine_info
 from gradcem_torchrl.training import PRESETS
 from gradcem_torchrl.training.config import COLLECTORS
-from pipelines.cli_types import out_folder
+from pipelines.cli_types import out_folder, positive_int
 from pipelines.outputs import write_results
 
 DEFAULT_CASES = [
@@ -60,8 +60,10 @@ def parse_case(text: str) -> CollectionCase:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cases", nargs="+", type=parse_case, default=None)
-    parser.add_argument("--episodes", type=int, default=4, help="measured episodes per case")
-    parser.add_argument("--updates", type=int, default=10, help="timed updates per model")
+    parser.add_argument(
+        "--episodes", type=positive_int, default=4, help="measured episodes per case"
+    )
+    parser.add_argument("--updates", type=positive_int, default=10, help="timed updates per model")
     parser.add_argument("--out", type=out_folder, help="write results.json and table.md here")
     args = parser.parse_args(argv)
     args.cases = args.cases or [parse_case(text) for text in DEFAULT_CASES]

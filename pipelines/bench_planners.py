@@ -295,12 +295,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     args.argv = list(argv if argv is not None else sys.argv[1:])
     config = resolve(args)
+    low: set[str] = set()  # specs in a reduced precision
     try:  # a planner name or a budget its planner refuses: said before anything is measured
         for case in config.cases:
             for spec in config.planners:
-                planner_config(spec, case)
+                if planner_config(spec, case).precision != "float32":
+                    low.add(spec)
     except ValueError as error:
         raise SystemExit(f"bench_planners: error: {error}") from None
+    if low and config.toy_dims and "quality" in (args.what or ["quality"]):
+        raise SystemExit(
+            f"bench_planners: error: {', '.join(sorted(low))} imagine in a learned model's reduced "
+            "precision, which the toy point mass has not: give --toy-dims with no values to "
+            "measure quality on the world model only."
+        )
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device is available.")

@@ -497,3 +497,11 @@ def test_prepared_gpu_script_names_valid_planners_and_options():
     checked = [evaluate.parse_args(argv) for argv in _script_commands("pipelines.evaluate")]
     assert len(checked) == 4
     assert all(args.device == "cuda" for args in [*runs, *checked])
+
+
+def test_a_bf16_quality_run_with_toy_panels_is_refused_before_anything_runs(tmp_path):
+    # The toy point mass has no bf16 copy: the sweep used to fail after the toy's float32 runs.
+    argv = ["--preset", "quick", "--what", "quality", "--planners", "cem", "cem+bf16"]
+    with pytest.raises(SystemExit, match=r"cem\+bf16 imagine in .* give --toy-dims with no"):
+        bench_planners.main([*argv, "--out", str(tmp_path / "out")])
+    assert not (tmp_path / "out").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import statistics
 
 import pytest
 from tensordict import TensorDict
@@ -28,7 +29,8 @@ def test_each_figure_pipeline_runs_end_to_end(tmp_path, experiment, mode):
         assert [p["x"] for p in points] == x_values
         for point in points:
             assert len(point["returns"]) == 3
-            assert point["sem"] == pytest.approx(point["std"] / 3**0.5)
+            # The mean's standard error, from the sample standard deviation.
+            assert point["sem"] == pytest.approx(statistics.stdev(point["returns"]) / 3**0.5)
             assert point["wall_time_s"] > 0
             assert all(r <= 0 for r in point["returns"])  # the reward is −‖p − 1‖²
     assert saved["config"]["mode"] == mode

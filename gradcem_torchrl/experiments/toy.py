@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import pickle
 import time
 from collections.abc import Callable, Iterator
@@ -117,13 +118,16 @@ class CellResult:
     """Executed actions ``[runs, H, D]``."""
 
     def summary(self) -> dict[str, float | int | list[float]]:
+        """Mean, the runs' spread (``std``, over the runs as a population) and the mean's
+        standard error (``sem``, from the sample standard deviation; NaN for one run)."""
         returns = torch.tensor(self.returns, dtype=torch.float64)
-        std = float(returns.std(correction=0))
+        runs = len(self.returns)
+        sample_std = float(returns.std(correction=1)) if runs > 1 else math.nan
         return {
             "x": self.x,
             "mean": float(returns.mean()),
-            "std": std,
-            "sem": std / len(self.returns) ** 0.5,
+            "std": float(returns.std(correction=0)),
+            "sem": sample_std / runs**0.5,
             "wall_time_s": self.wall_time_s,
             "returns": self.returns,
         }
