@@ -171,3 +171,34 @@ def test_the_checkpoint_digest_tells_checkpoints_apart(tmp_path):
     before = checkpoint_digest(archive)
     archive.write_bytes(b"two")
     assert checkpoint_digest(archive) != before
+
+
+def test_every_spec_is_timed_on_the_same_latents(monkeypatch):
+    from gradcem_torchrl.training import builders
+
+    seen: dict[int, list[float]] = {}
+    build = builders.build_planner
+
+    class Recording:
+        """A planner that notes the belief of each call it plans."""
+
+        def __init__(self, planner):
+            self.planner = planner
+
+        def __getattr__(self, name):
+            return getattr(self.planner, name)
+
+        def __call__(self, td):
+            seen.setdefault(id(self), []).append(float(td["belief"].sum()))
+            return self.planner(td)
+
+    monkeypatch.setattr(builders, "build_planner", lambda *a, **k: Recording(build(*a, **k)))
+    specs = [
+        parse_control_spec("cem:optim_steps=1,num_candidates=10,top_k=2"),
+        parse_control_spec("grad:optim_steps=1,num_candidates=10,top_k=2"),
+    ]
+    time_specs(SHIPPED, specs, starts=3, repeats=4)
+    calls = [c for c in seen.values() if len(c) >= 4]  # the timed planners
+    assert len(calls) == 2
+    assert calls[0] == calls[1]  # each planner from latent 0, 1, 2, 0, ...
+    assert len(set(calls[0][:3])) == 3

@@ -14,6 +14,7 @@ e.g. ``cem``, ``gradcem@authors``, ``gradcem:num_candidates=60,top_k=6,optimizer
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -218,12 +219,12 @@ def time_specs(
         for spec in specs
     }
     real.close()
-    position = {"next": 0}
 
     def call(planner: Any) -> Callable[[], Any]:
+        calls = itertools.count()  # each planner's own: every spec plans from the same latents
+
         def run() -> Any:
-            index = position["next"] % starts
-            position["next"] += 1
+            index = next(calls) % starts
             if hasattr(planner, "reset"):
                 planner.reset()
             return planner(latents[index].clone())
