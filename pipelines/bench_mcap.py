@@ -3,7 +3,7 @@ of recording a simulated collection loop (measured in the same process).
 
     python -m pipelines.bench_mcap                                   # 3 episodes of 1000 steps
     python -m pipelines.bench_mcap --steps 20 --episodes 1 --overhead-steps 20   # CI-sized
-    python -m pipelines.bench_mcap --compression lz4     # faster chunks, ~2.5x the bytes
+    python -m pipelines.bench_mcap --compression lz4     # faster chunks, 2.6-3.3x the bytes
 
 Episodes hold 64×64 RGB frames of a synthetic rendered scene (:class:`SceneRenderer`, with a
 panning ``tracking`` camera and a fixed ``static`` one, see

@@ -19,6 +19,7 @@ __all__ = [
     "plot_latency",
     "plot_precision",
     "plot_quality",
+    "precision_groups",
     "precision_table",
     "quality_table",
     "target_table",
@@ -258,14 +259,16 @@ def plot_precision(
 ) -> Path:
     """bf16 planners against their float32 twins (:func:`~gradcem_torchrl.benchmarks.
     quality.precision_pairs`): the paired difference of the plans' float32 returns in % of
-    the float32 return, ± 2 standard errors, one group of bars per model (panel)."""
-    fig = Figure(figsize=(1.2 + 1.6 * max(len(panels), 1), 3.4))
+    the float32 return, ± 2 standard errors, one group of bars per model (panel) and budget
+    (G, T; named under the model when a panel has several)."""
+    groups = precision_groups(panels)
+    fig = Figure(figsize=(1.2 + 1.6 * max(len(groups), 1), 3.4))
     ax = fig.add_subplot(1, 1, 1)
-    planners = list(dict.fromkeys(p["planner"] for pairs in panels.values() for p in pairs))
+    planners = list(dict.fromkeys(p["planner"] for pairs in groups.values() for p in pairs))
     width = 0.8 / max(len(planners), 1)
     for offset, planner in enumerate(planners):
         xs, ys, errors = [], [], []
-        for group, pairs in enumerate(panels.values()):
+        for group, pairs in enumerate(groups.values()):
             for pair in (p for p in pairs if p["planner"] == planner):
                 scale = 100.0 / abs(pair["float32"]) if pair["float32"] else float("nan")
                 xs.append(group + (offset - (len(planners) - 1) / 2) * width)
@@ -273,7 +276,7 @@ def plot_precision(
                 errors.append(2 * pair["difference_sem"] * scale)
         ax.bar(xs, ys, width, yerr=errors, capsize=3, label=label(planner))
     ax.axhline(0.0, color="black", linewidth=0.8)
-    ax.set_xticks(range(len(panels)), list(panels), fontsize=8)
+    ax.set_xticks(range(len(groups)), list(groups), fontsize=8)
     ax.set_ylabel("bf16 − float32 plan return (%)")
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7)
@@ -281,6 +284,28 @@ def plot_precision(
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def precision_groups(
+    panels: Mapping[str, Sequence[Mapping[str, Any]]],
+) -> dict[str, list[Mapping[str, Any]]]:
+    """The precision pairs by figure group: one per panel and budget, labelled with the panel
+    (and ``G=…, T=…`` when the panel has more than one budget).
+
+    Examples:
+        >>> pair = lambda g, t: {"planner": "cem", "candidates": g, "iterations": t}
+        >>> list(precision_groups({"model": [pair(10, 1), pair(100, 1)], "toy": [pair(10, 1)]}))
+        ['model\\nG=10, T=1', 'model\\nG=100, T=1', 'toy']
+    """
+    groups: dict[str, list[Mapping[str, Any]]] = {}
+    for panel, pairs in panels.items():
+        budgets = list(dict.fromkeys((p["candidates"], p["iterations"]) for p in pairs))
+        for candidates, iterations in budgets:
+            name = panel if len(budgets) == 1 else f"{panel}\nG={candidates}, T={iterations}"
+            groups[name] = [
+                p for p in pairs if (p["candidates"], p["iterations"]) == (candidates, iterations)
+            ]
+    return groups
 
 
 def _save(fig: Figure, path: str | Path) -> Path:
