@@ -80,7 +80,7 @@ def sweep_quality(
         one row per planner, G and T: ``return_mean``, ``return_std``, ``return_sem``,
         ``returns`` (every run), ``plan_returns`` (on a learned model: every run's acted-on
         plan scored by the model in float32, whatever precision planned it; else ``None``),
-        ``ms`` (median wall time per call) and ``ms_all``.
+        ``ms`` (median wall time per call, after one untimed call) and ``ms_all``.
 
     Examples:
         >>> from gradcem_torchrl.envs import PointMassEnv
@@ -102,6 +102,7 @@ def sweep_quality(
                     top_k=sweep.top_k(candidates),
                 )
                 planner = planner_on(config, env)
+                _plan_once(planner, starts, env, seed, 0)  # untimed: compilation, first calls
                 runs = [_plan_once(planner, starts, env, seed, run) for run in range(sweep.runs)]
                 rows.append(_row(name, candidates, iterations, config.top_k, runs))
     return rows
