@@ -271,7 +271,8 @@ def test_latency_case_measures_every_planner_against_torchrl_cem(one_thread, mon
     by_name = {row["planner"]: row for row in rows}
     assert min(by_name["cem"]["ms_all"]) >= 40.0
     assert by_name["cem"]["ms"] == sorted(by_name["cem"]["ms_all"])[1]  # the median of 3
-    assert by_name["cem"]["ratio"] > 1.0
+    baseline = by_name["torchrl_cem"]
+    assert by_name["cem"]["ratio"] == pytest.approx(by_name["cem"]["ms"] / baseline["ms"])
     assert [row["planner"] for row in rows] == [
         "gradcem",
         "cem",
@@ -279,7 +280,6 @@ def test_latency_case_measures_every_planner_against_torchrl_cem(one_thread, mon
         "torchrl_cem",
         "torchrl_mppi",
     ]
-    baseline = next(row for row in rows if row["planner"] == "torchrl_cem")
     assert baseline["ratio"] == pytest.approx(1.0)
     assert all(row["ms"] > 0 and row["peak_mb"] >= 0 and len(row["ms_all"]) == 3 for row in rows)
     assert baseline["matmul_ratio"] == pytest.approx(baseline["matmul_ms"] / baseline["ms"])
@@ -310,6 +310,10 @@ def test_quality_sweep_scores_bf16_plans_in_float32_and_pairs_them(one_thread, t
     rows = sweep_quality(env, starts, 5, sweep, seed=4)
     full, low = rows
     assert low["planner"] == "cem+bf16" and len(low["plan_returns"]) == 3
+    # Both rows' means are of the float32-scored plans (the bf16 one's own returns differ).
+    for row in rows:
+        assert row["return_mean"] == pytest.approx(sum(row["plan_returns"]) / 3)
+    assert low["returns"] != low["plan_returns"]
     # Run i of either planner starts from starts[i % 3] with the seed 4 + i: replaying run 1
     # of the float32 planner gives its plan, whose float32 return is the one recorded.
     planner = planner_on(

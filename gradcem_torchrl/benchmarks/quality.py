@@ -77,9 +77,12 @@ def sweep_quality(
         seed (int): run ``i`` seeds torch with ``seed + i``.
 
     Returns:
-        one row per planner, G and T: ``return_mean``, ``return_std``, ``return_sem``,
-        ``returns`` (every run), ``plan_returns`` (on a learned model: every run's acted-on
-        plan scored by the model in float32, whatever precision planned it; else ``None``),
+        one row per planner, G and T: ``return_mean``, ``return_std``, ``return_sem`` (of
+        ``plan_returns`` on a learned model, so that a bf16 row and a float32 one compare
+        on one scale, as the Pareto fronts and times to target do; else of ``returns``),
+        ``returns`` (every run's return as its planner computed it), ``plan_returns`` (on a
+        learned model: every run's acted-on plan scored by the model in float32, whatever
+        precision planned it; else ``None``),
         ``ms`` (median wall time per call, after one untimed call) and ``ms_all``.
 
     Examples:
@@ -134,13 +137,14 @@ def _row(
     name: str, candidates: int, iterations: int, top_k: int, runs: list[tuple]
 ) -> dict[str, Any]:
     returns, seconds, scored = (list(column) for column in zip(*runs, strict=True))
-    std = statistics.pstdev(returns) if len(returns) > 1 else 0.0
+    compared = returns if scored[0] is None else scored  # a learned model: all in float32
+    std = statistics.pstdev(compared) if len(compared) > 1 else 0.0
     return {
         "planner": name,
         "candidates": candidates,
         "iterations": iterations,
         "top_k": top_k,
-        "return_mean": statistics.fmean(returns),
+        "return_mean": statistics.fmean(compared),
         "return_std": std,
         "return_sem": std / math.sqrt(max(len(returns) - 1, 1)),
         "returns": returns,
