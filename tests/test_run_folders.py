@@ -72,6 +72,8 @@ def test_a_renamed_run_rewinds_the_files_under_its_old_name(tmp_path, monkeypatc
     (run / "episodes" / "old" / "episode_000002.mcap").write_bytes(b"written after it")
     assert sorted((run / "checkpoints").iterdir())[-1].name == "checkpoint-000000000040"
     train(DEBUG, run, resume=True)
+    # The killed session's replay storage is superseded by the checkpoint: only one is left.
+    assert len(list(RunFolder(run).buffers.glob("session-*"))) == 1
     kept = sorted(p.relative_to(run / "episodes").as_posix() for p in run.glob("episodes/*/ep*"))
     assert [name for name in kept if name.endswith(".mcap")] == [
         "new/episode_000002.mcap",

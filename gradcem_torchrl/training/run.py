@@ -85,8 +85,7 @@ def _train(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) 
         _check_resumable(saved, config, run_dir)
         state = saved.state
     _check_budget(state, config, run_dir)
-    if not resume:  # a session killed before its first checkpoint left its storage
-        _remove_stale_buffers(buffers, keep=session)
+    _remove_stale_buffers(buffers, keep=session)  # once every refusal has had its say
     folder.config_file.write_text(config.to_json())
     record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
     _rewind(run_dir, record, state, config)
@@ -107,7 +106,6 @@ def _train(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) 
         sync_weights = _weight_sync(collector, config)
         if resume:  # last: it restores the global RNG too
             state = checkpointer.load_latest(agent.model, optimizer, buffer)
-            _remove_stale_buffers(buffers, keep=session)
             if sync_weights is not None:  # the workers copied the weights before the load
                 sync_weights()
         trainer = Trainer(
@@ -294,9 +292,9 @@ def _run_info(config: TrainConfig, run_dir: Path) -> RunInfo:
 
 
 def _remove_stale_buffers(folder: Path, keep: Path) -> None:
-    """Earlier sessions' memory-mapped storage: superseded by the checkpoint just loaded, or,
-    on a fresh start, left by a session killed before its first checkpoint (a copy of the
-    episodes it recorded, which are kept)."""
+    """Earlier sessions' memory-mapped storage: superseded by the checkpoint a resume loads
+    (which holds the buffer), or, on a fresh start, left by a session killed before its
+    first checkpoint (a copy of the episodes it recorded, which are kept)."""
     for stale in folder.glob("session-*"):
         if stale != keep and stale.is_dir():
             shutil.rmtree(stale)
