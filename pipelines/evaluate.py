@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 from gradcem_torchrl.training import evaluate
@@ -61,8 +62,21 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     except (ValueError, FileNotFoundError) as error:
         raise SystemExit(f"evaluate: error: {error}") from None
     torch.manual_seed(args.seed)
+
+    def progress(index: int, rollout: TensorDictBase, seconds: float) -> None:
+        reward = float(rollout["next", "reward"].sum())
+        print(
+            f"episode {index + 1}/{args.episodes}: return {reward:.1f} "
+            f"({rollout.numel()} steps, {seconds:.0f} s)",
+            flush=True,
+        )
+
     metrics, rollouts = evaluate(
-        agent.policy, env, episodes=args.episodes, max_steps=episode_steps(config.env)
+        agent.policy,
+        env,
+        episodes=args.episodes,
+        max_steps=episode_steps(config.env),
+        on_episode=progress,
     )
     elites = "" if planner.name == "grad" else f", K={planner.top_k}"  # Grad has none
     print(

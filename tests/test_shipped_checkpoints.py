@@ -53,3 +53,19 @@ def test_the_shipped_pixel_model_plans_from_camera_frames(tmp_path):
     )
     result = json.loads(out.read_text())
     assert len(result["returns"]) == 1 and result["checkpoint"].endswith(PIXELS.name)
+
+
+def test_evaluate_prints_each_episode_as_it_ends(tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    evaluate.main(
+        [
+            *(str(STUDY / TASKS[0]), "--planner", "cem", "--episodes", "2", "--optim-steps", "1"),
+            *("--num-candidates", "8", "--top-k", "2", "--json", str(out)),
+        ]
+    )
+    returns = json.loads(out.read_text())["returns"]
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("episode")]
+    assert [line.split(":")[0] for line in lines] == ["episode 1/2", "episode 2/2"]
+    assert [float(line.split("return ")[1].split()[0]) for line in lines] == pytest.approx(
+        returns, abs=0.05
+    )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDictBase
@@ -33,10 +34,26 @@ class TimedPolicy(TensorDictModuleBase):
         return out
 
 
+EpisodeCallback = Callable[[int, TensorDictBase, float], None]
+"""Called after each evaluation episode with its index, its rollout and its wall seconds."""
+
+
 def evaluate(
-    policy: TensorDictModuleBase, env: EnvBase, *, episodes: int, max_steps: int
+    policy: TensorDictModuleBase,
+    env: EnvBase,
+    *,
+    episodes: int,
+    max_steps: int,
+    on_episode: EpisodeCallback | None = None,
 ) -> tuple[dict[str, float], list[TensorDictBase]]:
     """Runs ``episodes`` episodes without exploration noise.
+
+    Args:
+        policy: the acting policy (its device may differ from the env's).
+        env: the evaluation env.
+        episodes: how many episodes to run.
+        max_steps: the longest an episode may run.
+        on_episode: called after each episode (progress for a long evaluation).
 
     Returns:
         the metrics ``return_mean``, ``return_std``, ``planning_ms`` (per action) and the
@@ -45,13 +62,16 @@ def evaluate(
     timed = TimedPolicy(policy)
     returns, rollouts = [], []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes):
+        for index in range(episodes):
+            begin = time.perf_counter()
             # The policy's device may not be the env's: each step's data is moved both ways.
             rollout = env.rollout(
                 max_steps, timed, break_when_any_done=True, auto_cast_to_device=True
             )
             rollouts.append(rollout)
             returns.append(float(rollout["next", "reward"].sum()))
+            if on_episode is not None:
+                on_episode(index, rollout, time.perf_counter() - begin)
     values = torch.tensor(returns, dtype=torch.float64)
     metrics = {
         "return_mean": float(values.mean()),
