@@ -134,6 +134,45 @@ def test_converting_episodes_without_steps_is_a_clear_error(tmp_path):
         convert_to_buffer(tmp_path / "logs", tmp_path / "buffer")
 
 
+def test_an_overwrite_with_nothing_to_convert_keeps_the_earlier_buffer(tmp_path):
+    from gradcem_torchrl.logging import EpisodeFormatError, convert_to_buffer, load_replay_buffer
+
+    good = tmp_path / "good" / "episode_000000.mcap"
+    with EpisodeWriter(good, run=RunInfo("run"), episode=0) as writer:
+        writer.write(
+            TensorDict({"action": torch.zeros(3, 1), ("next", "reward"): torch.ones(3, 1)}, [3])
+        )
+    out = convert_to_buffer(good.parent, tmp_path / "buffer")
+    with EpisodeWriter(tmp_path / "empty" / "episode_000000.mcap", run=RunInfo("run"), episode=0):
+        pass
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    with pytest.raises(EpisodeFormatError, match="holds a complete step"):
+        convert_to_buffer(tmp_path / "empty", out, overwrite=True)
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert len(load_replay_buffer(out)) == 3
+
+
+def test_loading_an_unfinished_or_damaged_conversion_says_so(tmp_path):
+    from gradcem_torchrl.logging import EpisodeFormatError, convert_to_buffer, load_replay_buffer
+    from gradcem_torchrl.logging.buffer import CONVERTING, MANIFEST
+
+    path = tmp_path / "logs" / "episode_000000.mcap"
+    with EpisodeWriter(path, run=RunInfo("run"), episode=0) as writer:
+        writer.write(
+            TensorDict({"action": torch.zeros(2, 1), ("next", "reward"): torch.ones(2, 1)}, [2])
+        )
+    out = convert_to_buffer(path.parent, tmp_path / "buffer")
+    manifest = (out / MANIFEST).read_text()
+    (out / MANIFEST).write_text(manifest[: len(manifest) // 2])  # cut short
+    with pytest.raises(EpisodeFormatError, match=r"episodes\.json.*unreadable manifest"):
+        load_replay_buffer(out)
+    (out / MANIFEST).write_text(manifest)
+    (out / CONVERTING).touch()  # as a conversion killed before its end leaves it
+    with pytest.raises(FileNotFoundError, match="did not finish"):
+        load_replay_buffer(out)
+    assert len(load_replay_buffer(convert_to_buffer(path.parent, out, overwrite=True))) == 2
+
+
 def test_converting_into_a_folder_of_other_files_touches_none_of_them(tmp_path):
     from gradcem_torchrl.logging import convert_to_buffer, load_replay_buffer
 

@@ -26,6 +26,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from tqdm import tqdm
 
+from gradcem_torchrl.files import write_atomic
 from gradcem_torchrl.logging.errors import (
     EpisodeFormatError,
     LeftOutEntriesWarning,
@@ -114,10 +115,12 @@ def convert_to_buffer(
     if not files:
         raise FileNotFoundError(f"{path}: no episode files")
     summaries, skipped = _readable(path, files, include_partial, skip_damaged, progress)
+    total = sum(s.steps for s in summaries)
+    if not total:  # before the clear: an earlier conversion is not dropped for nothing
+        raise _no_complete_step(path, files)
     _clear(out)  # an earlier conversion goes only once these can replace it
     out.mkdir(parents=True, exist_ok=True)
     (out / CONVERTING).touch()
-    total = sum(s.steps for s in summaries)
     stored, left_out = _common_entries(summaries)
     storage = LazyMemmapStorage(max(total, 1), scratch_dir=out / "storage")
     buffer = TensorDictReplayBuffer(storage=storage)
@@ -125,9 +128,7 @@ def convert_to_buffer(
     episodes = _extend(buffer, logs, stored, traj_key=traj_key, total=total)
     steps = sum(e["steps"] for e in episodes)
     if not steps:
-        raise EpisodeFormatError(
-            Path(path), f"none of its {len(files)} episode files holds a complete step"
-        )
+        raise _no_complete_step(path, files)
     if left_out:
         warnings.warn(_left_out_note(path, left_out, len(episodes)), LeftOutEntriesWarning, 2)
     storage.dumps(out / "storage")
@@ -141,9 +142,25 @@ def convert_to_buffer(
         "include_partial": include_partial,
         "skipped": [{"file": str(f), "status": status, "error": e} for f, status, e in skipped],
     }
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
+    write_atomic(out / MANIFEST, json.dumps(manifest, indent=1))  # whole, or not there
     (out / CONVERTING).unlink()
     return out
+
+
+def _read_manifest(buffer_dir: Path) -> dict[str, Any]:
+    """The manifest of a converted folder; an :class:`EpisodeFormatError` naming it when it
+    cannot be parsed (a manifest written before they were written atomically)."""
+    path = buffer_dir / MANIFEST
+    try:
+        return json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise EpisodeFormatError(path, f"unreadable manifest ({error})") from None
+
+
+def _no_complete_step(path: str | Path, files: list[Path]) -> EpisodeFormatError:
+    return EpisodeFormatError(
+        Path(path), f"none of its {len(files)} episode files holds a complete step"
+    )
 
 
 UNREADABLE = ("damaged", "invalid")
@@ -319,12 +336,16 @@ def load_replay_buffer(
         FileNotFoundError: ...: not a converted buffer (no episodes.json); run convert_to_buffer
     """
     buffer_dir = Path(buffer_dir)
-    manifest_path = buffer_dir / MANIFEST
-    if not manifest_path.exists():
+    if (buffer_dir / CONVERTING).exists():
+        raise FileNotFoundError(
+            f"{buffer_dir}: a conversion into it did not finish (interrupted); run "
+            "convert_to_buffer again with overwrite=True"
+        )
+    if not (buffer_dir / MANIFEST).exists():
         raise FileNotFoundError(
             f"{buffer_dir}: not a converted buffer (no {MANIFEST}); run convert_to_buffer"
         )
-    manifest = json.loads(manifest_path.read_text())
+    manifest = _read_manifest(buffer_dir)
     storage = LazyMemmapStorage(max(manifest["steps"], 1), scratch_dir=buffer_dir / "storage")
     storage.loads(buffer_dir / "storage")
     return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size, **kwargs)
@@ -377,7 +398,7 @@ def episodes_to_replay_buffer(
 
 def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
     """Refuses to reuse a conversion of other episode files than those under ``path``."""
-    manifest = json.loads((buffer_dir / MANIFEST).read_text())
+    manifest = _read_manifest(buffer_dir)
     # Conversions before "sources" was written list only the episodes with steps.
     sources = manifest.get("sources", [episode["file"] for episode in manifest["episodes"]])
     converted = {Path(file).resolve() for file in sources}
