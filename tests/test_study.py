@@ -370,3 +370,67 @@ def test_a_cross_evaluation_of_another_cell_or_with_bad_returns_is_an_error(tmp_
         write_cross(path, header, {"cem": {"return_mean": bad, "returns": [1.0]}})
         with pytest.raises(ResultFileError, match="not a finite number"):
             read_cross(path, header)
+
+
+def test_a_cell_whose_run_trains_in_another_session_is_refused_not_moved(tmp_path):
+    from gradcem_torchrl.training.layout import RunFolder, RunFolderBusyError
+
+    paths = CellPaths(CELL, tmp_path / "out", tmp_path / "runs")
+    log = RunFolder(paths.run_dir).logs / "scalars" / "collect" / "episodes.csv"
+    log.parent.mkdir(parents=True)
+    log.write_text("20,1\n")  # a live run before its first checkpoint
+    busy = pytest.raises(RunFolderBusyError, match="in use by another training session")
+    with RunFolder(paths.run_dir).lock(), busy:  # the lock: held by the other session
+        run_cell(paths)
+    assert log.read_text() == "20,1\n"
+    assert [p.name for p in paths.run_dir.parent.iterdir()] == [paths.run_dir.name]
+
+
+def _finished_copy(debug_study, tmp_path) -> CellPaths:
+    """A copy of the debug study's finished CELL, its curve file deleted."""
+    out, runs, _ = debug_study
+    source = CellPaths(CELL, out, runs)
+    paths = CellPaths(CELL, tmp_path / "out", tmp_path / "runs")
+    shutil.copytree(source.run_dir, paths.run_dir)
+    paths.cross.parent.mkdir(parents=True)
+    shutil.copy(source.cross, paths.cross)
+    return paths
+
+
+def test_a_cross_evaluation_of_another_model_or_budget_is_refused(debug_study, tmp_path):
+    paths = _finished_copy(debug_study, tmp_path)
+    document = json.loads(paths.cross.read_text())
+    assert document["model"] == {"episodes": 4, "frames": 80, "updates": 9}
+    changes = {
+        "of another model": lambda d: d["model"].update(episodes=2),
+        "model \\(not recorded": lambda d: d.pop("model"),
+        "holds the planners": lambda d: d["results"].pop("cem"),
+        "its planners ran \\[3\\] episodes": lambda d: [
+            result.update(episodes=3) for result in d["results"].values()
+        ],
+    }
+    for match, change in changes.items():
+        stale = json.loads(json.dumps(document))
+        change(stale)
+        paths.cross.write_text(json.dumps(stale))
+        with pytest.raises(ResultFileError, match=match):
+            run_cell(paths)
+        assert not paths.curve.exists()
+    paths.cross.write_text(json.dumps(document))  # the current one is kept, the curve written
+    run_cell(paths)
+    assert paths.curve.exists() and json.loads(paths.cross.read_text()) == document
+
+
+def test_a_cross_evaluation_does_not_depend_on_the_global_generator(debug_study, tmp_path):
+    import torch
+
+    from gradcem_torchrl.study.cells import cross_evaluate
+
+    paths = _finished_copy(debug_study, tmp_path)
+    torch.manual_seed(1)
+    first = cross_evaluate(paths, episodes=1)
+    torch.manual_seed(2)
+    again = cross_evaluate(paths, episodes=1)
+    assert {name: result["returns"] for name, result in again.items()} == {
+        name: result["returns"] for name, result in first.items()
+    }

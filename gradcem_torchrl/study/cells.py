@@ -4,7 +4,9 @@ A cell is finished when its curve file exists (it is written last, atomically, w
 completion marker). Its run folder (checkpoints, buffers, logs) lives under a separate,
 git-ignored runs folder; an interrupted cell resumes from its checkpoints. A curve file
 that cannot be read, or that records another configuration, is a
-:class:`~gradcem_torchrl.study.curves.ResultFileError`: never recomputed or overwritten.
+:class:`~gradcem_torchrl.study.curves.ResultFileError`: never recomputed or overwritten; so is
+a cross-evaluation file of another model (checkpoint counters), planners or episode count.
+A cell whose run folder another session trains in is refused (the run's lock).
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import torch
 
 from gradcem_torchrl.files import free_name
 from gradcem_torchrl.study.clock import EvalClock, read_clock
@@ -131,7 +135,8 @@ def run_cell(paths: CellPaths) -> tuple[Curve, bool]:
     if cell_status(paths) == "finished":
         return finished_curve(paths), True
     config, run_dir = paths.cell.config(), paths.run_dir
-    state = _checkpoint_state(config, run_dir)
+    with RunFolder(run_dir).lock():  # a live session's folder is refused, never moved aside
+        state = _checkpoint_state(config, run_dir)
     owed = state is not None and (state.pending_updates > 0 or state.pending_eval)
     if state is None or state.episodes < config.collect.total_episodes or owed:
         # A run killed after its last checkpoint resumes and makes the updates it owed.
@@ -139,12 +144,36 @@ def run_cell(paths: CellPaths) -> tuple[Curve, bool]:
         with EvalClock(run_dir, kept_below=0 if state is None else state.frames):
             train(config, run_dir, resume=state is not None)
     episodes = paths.cell.grid.cross_episodes
-    if episodes and not paths.cross.exists():
-        write_cross(paths.cross, cell_header(paths.cell), cross_evaluate(paths, episodes))
-    elif episodes:
-        read_cross(paths.cross, cell_header(paths.cell))  # corrupt: an error here, not later
+    if episodes:
+        model = model_record(config, run_dir)
+        if not paths.cross.exists():
+            results = cross_evaluate(paths, episodes)
+            write_cross(paths.cross, cell_header(paths.cell), results, model=model)
+        else:  # corrupt or stale: an error here, not later
+            _check_cross(paths, model, episodes)
     write_curve(build_curve(paths.cell, config, run_dir), paths.curve)
     return read_curve(paths.curve), False
+
+
+def model_record(config: TrainConfig, run_dir: Path) -> dict[str, int]:
+    """What a cross-evaluation records of the model it evaluated: the counters of the run's
+    newest checkpoint (a run trained further makes another model)."""
+    state = RunCheckpointer(RunFolder(run_dir).checkpoints, config.to_dict()).read_state()
+    return {"episodes": state.episodes, "frames": state.frames, "updates": state.updates}
+
+
+def _check_cross(paths: CellPaths, model: dict[str, int], episodes: int) -> None:
+    """Refuses a cross-evaluation file of another model, planners or episode count than the
+    cell's now (e.g. a run resumed to a larger budget after its curve file was deleted)."""
+    results = read_cross(paths.cross, cell_header(paths.cell), model=model)
+    planners = set(paths.cell.grid.planners)
+    if set(results) != planners:
+        problem = f"it holds the planners {sorted(results)}, the grid has {sorted(planners)}"
+        raise ResultFileError(paths.cross, problem)
+    counts = sorted({result.get("episodes") for result in results.values()}, key=str)
+    if counts != [episodes]:
+        problem = f"its planners ran {counts} episodes, the grid's cross_episodes is {episodes}"
+        raise ResultFileError(paths.cross, problem)
 
 
 def _checkpoint_state(config: TrainConfig, run_dir: Path) -> TrainState | None:
@@ -212,6 +241,9 @@ def cross_evaluate(paths: CellPaths, episodes: int) -> dict[str, dict[str, Any]]
         config, agent = load_agent(paths.run_dir, planner=dataclasses.replace(base, name=name))
         env = builders.build_env(config.env, agent.policy, seed=CROSS_EVAL_SEED)
         steps = builders.episode_steps(config.env)
+        # The planners sample from the global generator: each from the same seed, so that a
+        # result does not depend on the process it ran in or on the planners before it.
+        torch.manual_seed(CROSS_EVAL_SEED)
         metrics, rollouts = evaluate(agent.policy, env, episodes=episodes, max_steps=steps)
         env.close()
         returns = [float(rollout["next", "reward"].sum()) for rollout in rollouts]

@@ -212,19 +212,28 @@ def _point(path: Path, number: int, row: str) -> CurvePoint:
     return CurvePoint(int(steps), int(episodes), *rest)
 
 
-def write_cross(path: Path, cell: dict[str, Any], results: dict[str, dict[str, Any]]) -> Path:
-    """Writes a cross-evaluation (``planner -> {returns, return_mean, planning_ms, ...}``)."""
-    document = {"version": CROSS_VERSION, "cell": cell, "results": results}
+def write_cross(
+    path: Path,
+    cell: dict[str, Any],
+    results: dict[str, dict[str, Any]],
+    *,
+    model: dict[str, Any] | None = None,
+) -> Path:
+    """Writes a cross-evaluation (``planner -> {returns, return_mean, planning_ms, ...}``) of
+    ``cell``'s model (``model``: what identifies it, e.g. its checkpoint's counters)."""
+    document = {"version": CROSS_VERSION, "cell": cell, "model": model, "results": results}
     return write_atomic(path, json.dumps(document, indent=1, sort_keys=True) + "\n")
 
 
-def read_cross(path: Path, cell: dict[str, Any] | None = None) -> dict[str, dict[str, Any]]:
-    """The ``planner -> result`` mapping of a cross-evaluation file (of ``cell``, when given:
-    the header :func:`write_cross` recorded).
+def read_cross(
+    path: Path, cell: dict[str, Any] | None = None, *, model: dict[str, Any] | None = None
+) -> dict[str, dict[str, Any]]:
+    """The ``planner -> result`` mapping of a cross-evaluation file (of ``cell`` and of
+    ``model``, when given: what :func:`write_cross` recorded).
 
     Raises:
-        ResultFileError: unparsable, of another version or cell, or a result without a
-            finite ``return_mean`` and a list of finite ``returns``.
+        ResultFileError: unparsable, of another version, cell or model, or a result without
+            a finite ``return_mean`` and a list of finite ``returns``.
     """
     try:
         document = json.loads(_read_text(path))
@@ -234,6 +243,9 @@ def read_cross(path: Path, cell: dict[str, Any] | None = None) -> dict[str, dict
         raise ResultFileError(path, f"not a cross-evaluation file ({CROSS_VERSION!r})")
     if cell is not None and document.get("cell") != cell:
         raise ResultFileError(path, f"of another cell ({document.get('cell')}, not {cell})")
+    if model is not None and document.get("model") != model:
+        recorded = document.get("model") or "not recorded"
+        raise ResultFileError(path, f"of another model ({recorded}, the run's is {model})")
     results = document.get("results")
     if not isinstance(results, dict) or not results:
         raise ResultFileError(path, "no results")
