@@ -82,6 +82,19 @@ def aggregate(args: argparse.Namespace) -> str:
     return table
 
 
+def _aggregate_finished(args: argparse.Namespace) -> None:
+    """The table and figures of the cells that finished, when others failed (a result file
+    that cannot be read is said, not raised: the failure of the cells comes first)."""
+    from gradcem_torchrl.study.curves import ResultFileError
+
+    try:
+        aggregate(args)
+    except ResultFileError as error:
+        print(f"study: note: no table: {error}", file=sys.stderr)
+    else:
+        print(f"study: table and figures of the finished cells: {args.out}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> str:
     args = parse_args(argv)
     from gradcem_torchrl.study.cells import CellError
@@ -90,7 +103,11 @@ def main(argv: list[str] | None = None) -> str:
 
     try:
         if not args.aggregate_only:
-            run(args)
+            try:
+                run(args)
+            except CellFailed:
+                _aggregate_finished(args)
+                raise
         table = aggregate(args)
     except (ResultFileError, CellError, CellFailed) as error:
         raise SystemExit(f"study: error: {error}") from None

@@ -434,3 +434,55 @@ def test_a_cross_evaluation_does_not_depend_on_the_global_generator(debug_study,
     assert {name: result["returns"] for name, result in again.items()} == {
         name: result["returns"] for name, result in first.items()
     }
+
+
+def test_a_failed_cell_still_leaves_the_table_of_the_finished_ones(
+    debug_study, tmp_path, monkeypatch, capsys
+):
+    from gradcem_torchrl.study.runner import CellFailed
+
+    out, runs, table = debug_study
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    (copy / "table.md").unlink()
+
+    def failing(args):
+        raise CellFailed("1 cell failed: cartpole-swingup/cem/seed-1")
+
+    monkeypatch.setattr(study_cli, "run", failing)
+    argv = ["--grid", "debug", "--out", str(copy), "--runs", str(runs)]
+    with pytest.raises(SystemExit, match="1 cell failed"):
+        study_cli.main(argv)
+    assert (copy / "table.md").read_text() == table
+    assert "table and figures of the finished cells" in capsys.readouterr().err
+
+
+def test_a_cell_log_keeps_the_output_of_earlier_sessions(tmp_path, monkeypatch):
+    from gradcem_torchrl.study import runner
+
+    sessions = iter(["Traceback: the first session broke\n", "the second one too\n"])
+
+    class FailingChild:
+        def __init__(self, command, stdout, **kwargs):
+            stdout.write(next(sessions))
+
+        def wait(self) -> int:
+            return 1
+
+    monkeypatch.setattr(runner.subprocess, "Popen", FailingChild)
+    paths = CellPaths(CELL, tmp_path / "out", tmp_path / "runs")
+    first = runner._run_child(paths, set())
+    second = runner._run_child(paths, set())
+    assert "the first session broke" in first and "the second one too" in second
+    log = paths.run_dir.with_name(paths.run_dir.name + ".log").read_text()
+    assert log.count("--- ") == 2 and log.index("first session") < log.index("second one")
+
+
+@pytest.mark.parametrize("field", ["updates_per_episode", "max_episode_steps"])
+@pytest.mark.parametrize("value", [0, -3, 2.5, True])
+def test_a_task_budget_refuses_settings_that_are_not_positive_integers(field, value):
+    from gradcem_torchrl.study.grid import TaskBudget
+
+    with pytest.raises(ValueError, match=f"pendulum: {field} must be"):
+        TaskBudget("pendulum", episodes=20, eval_every=10, **{field: value})
+    assert getattr(TaskBudget("pendulum", 20, 10, **{field: 7}), field) == 7

@@ -59,6 +59,14 @@ class TaskBudget:
         check_task(self.task)
         if self.eval_every < 1 or self.eval_episodes < 1:
             raise ValueError(f"{self.task}: eval_every and eval_episodes must be at least 1.")
+        for name in ("updates_per_episode", "max_episode_steps"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+                raise ValueError(f"{self.task}: {name} must be an integer or None, got {value!r}.")
+            if value is not None and value < 1:
+                raise ValueError(
+                    f"{self.task}: {name} must be at least 1 (None: the preset's), got {value}."
+                )
         if self.episodes < self.eval_every or self.episodes % self.eval_every:
             raise ValueError(
                 f"{self.task}: episodes ({self.episodes}) must be a positive multiple of "
@@ -186,11 +194,11 @@ class Cell:
         """The preset with this cell's task (from state vectors), planner, seed and budget."""
         preset = PRESETS[self.grid.preset]
         budget = self.grid.budget(self.task)
-        steps = budget.max_episode_steps or preset.env.max_episode_steps
+        steps = _or_preset(budget.max_episode_steps, preset.env.max_episode_steps)
         env = dataclasses.replace(
             preset.env, task=self.task, from_pixels=False, max_episode_steps=steps
         )
-        updates = budget.updates_per_episode or preset.optim.updates_per_iteration
+        updates = _or_preset(budget.updates_per_episode, preset.optim.updates_per_iteration)
         return dataclasses.replace(
             preset,
             env=env,
@@ -260,3 +268,8 @@ GRIDS: dict[str, StudyGrid] = {
     ),
 }
 """The study grids by name (``python -m pipelines.study --grid NAME``)."""
+
+
+def _or_preset(value: int | None, preset: int) -> int:
+    """A budget's setting, or the preset's where the budget leaves it ``None``."""
+    return preset if value is None else value

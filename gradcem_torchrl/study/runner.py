@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
@@ -136,7 +137,9 @@ def _run_child(paths: CellPaths, running: set[subprocess.Popen]) -> str | None:
     command = [sys.executable, "-m", "gradcem_torchrl.study.runner", paths.cell.grid.name]
     command += [paths.cell.name, str(paths.results), str(paths.runs)]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    with open(log, "w") as out:
+    with open(log, "a") as out:  # appended: an earlier session's traceback is kept
+        out.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {paths.cell.name}\n")
+        out.flush()
         child = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
         running.add(child)
         try:
