@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -486,3 +487,26 @@ def test_a_task_budget_refuses_settings_that_are_not_positive_integers(field, va
     with pytest.raises(ValueError, match=f"pendulum: {field} must be"):
         TaskBudget("pendulum", episodes=20, eval_every=10, **{field: value})
     assert getattr(TaskBudget("pendulum", 20, 10, **{field: 7}), field) == 7
+
+
+def test_the_random_return_is_that_of_the_seed_episodes_in_batches_of_several(tmp_path):
+    from gradcem_torchrl.study.cells import build_curve
+    from gradcem_torchrl.training.layout import RunFolder
+
+    run_dir = tmp_path / "run"
+    scalars = RunFolder(run_dir).logs / "scalars"
+    logs = {  # batches of 2 episodes of 20 steps; the first 2 batches are the seed episodes
+        "collect/episodes": [(40, 2), (80, 4), (120, 6), (160, 8)],
+        "collect/episode_return": [(40, 1.0), (80, 3.0), (120, 50.0), (160, 70.0)],
+        "eval/return_mean": [(80, 5.0), (160, 60.0)],
+    }
+    for name, rows in logs.items():
+        (scalars / name).parent.mkdir(parents=True, exist_ok=True)
+        (scalars / f"{name}.csv").write_text("".join(f"{s},{v}\n" for s, v in rows))
+    config = CELL.config()
+    config = dataclasses.replace(
+        config, collect=dataclasses.replace(config.collect, seed_episodes=4)
+    )
+    curve = build_curve(CELL, config, run_dir)
+    assert curve.random_return == pytest.approx(2.0)  # not the first 4 rows' mean (31)
+    assert curve.column("episodes") == [4, 8]

@@ -227,7 +227,10 @@ def build_curve(cell: Cell, config: TrainConfig, run_dir: Path) -> Curve:
         )
         for step, value in returns
     )
-    seeds = [value for _, value in collected[: config.collect.seed_episodes]]
+    # A row per collected batch (its episodes' mean): the random ones are the rows up to the
+    # seed episodes' count, however many episodes a batch holds.
+    seed_episodes = config.collect.seed_episodes
+    seeds = [value for step, value in collected if _at(episodes, step) <= seed_episodes]
     random_return = sum(seeds) / len(seeds) if seeds else math.nan
     return Curve(cell_header(cell), json.loads(json.dumps(cell.summary())), random_return, points)
 
