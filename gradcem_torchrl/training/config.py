@@ -353,17 +353,17 @@ PRESETS: dict[str, TrainConfig] = {
     # cartpole-swingup from 64×64 pixels sized for 2 CPU cores: 16 conv channels (PlaNet: 32)
     # and 16 sequences of 32 frames per update (PlaNet: 50 × 50), about 0.66 s an update on
     # one core, 0.40 s with bf16 autocast (auto: where the CPU or GPU has bf16 matrix units;
-    # docs/results/precision.md); the planner of the cpu preset. 120 episodes: 2 h on one
-    # core to a 5-episode evaluation of 441 (docs/results/pixels-cpu). DreamerV2's KL
-    # balancing (0.8): seeds 1 and 2 at 120 episodes 392 and 711 over 15 episodes, against
-    # 299 and 369 with PlaNet's KL (--kl-balance none).
+    # docs/results/precision.md); the planner of the cpu preset. DreamerV2's KL balancing
+    # (0.8) and 140 episodes: seeds 0-3 evaluate 643, 433, 698 and 407 over 15 episodes, in
+    # 2 h 26 min - 2 h 48 min on one shared AMD EPYC core (docs/results/pixels-cpu); at 120
+    # episodes 415, 392, 711 and 376, and 371 and 299 (seeds 0, 1) with PlaNet's KL.
     "pixels-cpu": dataclasses.replace(
         _PLANET,
         model=WorldModelConfig(
             belief_size=100, state_size=30, hidden_size=100, cnn_channels=16, kl_balance=0.8
         ),
         planner=PlannerConfig(planning_horizon=12, optim_steps=2, num_candidates=200, top_k=20),
-        collect=CollectConfig(seed_episodes=5, total_episodes=120),
+        collect=CollectConfig(seed_episodes=5, total_episodes=140),
         replay=ReplayConfig(capacity=100_000, batch_sequences=16, sequence_length=32, memmap=False),
         optim=OptimConfig(updates_per_iteration=50, precision="auto"),
         eval=EvalConfig(every_episodes=10, episodes=1),
