@@ -134,14 +134,22 @@ def test_converting_episodes_without_steps_is_a_clear_error(tmp_path):
         convert_to_buffer(tmp_path / "logs", tmp_path / "buffer")
 
 
+def _one_episode(path: Path, steps: int) -> Path:
+    """An episode file of ``steps`` zero actions and unit rewards."""
+    with EpisodeWriter(path, run=RunInfo("run"), episode=0) as writer:
+        writer.write(
+            TensorDict(
+                {"action": torch.zeros(steps, 1), ("next", "reward"): torch.ones(steps, 1)},
+                [steps],
+            )
+        )
+    return path
+
+
 def test_an_overwrite_with_nothing_to_convert_keeps_the_earlier_buffer(tmp_path):
     from gradcem_torchrl.logging import EpisodeFormatError, convert_to_buffer, load_replay_buffer
 
-    good = tmp_path / "good" / "episode_000000.mcap"
-    with EpisodeWriter(good, run=RunInfo("run"), episode=0) as writer:
-        writer.write(
-            TensorDict({"action": torch.zeros(3, 1), ("next", "reward"): torch.ones(3, 1)}, [3])
-        )
+    good = _one_episode(tmp_path / "good" / "episode_000000.mcap", 3)
     out = convert_to_buffer(good.parent, tmp_path / "buffer")
     with EpisodeWriter(tmp_path / "empty" / "episode_000000.mcap", run=RunInfo("run"), episode=0):
         pass
@@ -156,11 +164,7 @@ def test_loading_an_unfinished_or_damaged_conversion_says_so(tmp_path):
     from gradcem_torchrl.logging import EpisodeFormatError, convert_to_buffer, load_replay_buffer
     from gradcem_torchrl.logging.buffer import CONVERTING, MANIFEST
 
-    path = tmp_path / "logs" / "episode_000000.mcap"
-    with EpisodeWriter(path, run=RunInfo("run"), episode=0) as writer:
-        writer.write(
-            TensorDict({"action": torch.zeros(2, 1), ("next", "reward"): torch.ones(2, 1)}, [2])
-        )
+    path = _one_episode(tmp_path / "logs" / "episode_000000.mcap", 2)
     out = convert_to_buffer(path.parent, tmp_path / "buffer")
     manifest = (out / MANIFEST).read_text()
     (out / MANIFEST).write_text(manifest[: len(manifest) // 2])  # cut short
@@ -176,11 +180,7 @@ def test_loading_an_unfinished_or_damaged_conversion_says_so(tmp_path):
 def test_converting_into_a_folder_of_other_files_touches_none_of_them(tmp_path):
     from gradcem_torchrl.logging import convert_to_buffer, load_replay_buffer
 
-    path = tmp_path / "logs" / "episode_000000.mcap"
-    with EpisodeWriter(path, run=RunInfo("run"), episode=0) as writer:
-        writer.write(
-            TensorDict({"action": torch.zeros(3, 1), ("next", "reward"): torch.ones(3, 1)}, [3])
-        )
+    path = _one_episode(tmp_path / "logs" / "episode_000000.mcap", 3)
     mine = tmp_path / "mine"
     (mine / "storage").mkdir(parents=True)  # a folder of the user's, named as ours would be
     (mine / "storage" / "notes.txt").write_text("keep")
