@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-__all__ = ["TimedPolicy", "evaluate"]
+__all__ = ["EpisodeCallback", "TimedPolicy", "evaluate"]
 
 
 class TimedPolicy(TensorDictModuleBase):
