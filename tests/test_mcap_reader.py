@@ -454,3 +454,19 @@ def test_data_section_and_attachment_crcs_are_checked(episode, tmp_path):
     damaged.write_bytes(raw[:attachment] + bytes([raw[attachment] ^ 0x01]) + raw[attachment + 1 :])
     with pytest.raises(CorruptLogError, match="attachment CRC mismatch"):
         read_episode_log(damaged)
+
+
+def test_payloads_of_the_wrong_size_are_named_even_when_their_total_is_right(episode, tmp_path):
+    path, _ = episode
+
+    def shifted(topic, sequence, data):
+        if topic != "/action" or sequence not in (2, 3):
+            return data
+        tensor = Tensor.FromString(data)
+        # a byte moved from message 2's payload to message 3's: the total still matches
+        tensor.data = tensor.data[:-1] if sequence == 2 else tensor.data + b"\x00"
+        return tensor.SerializeToString()
+
+    bad = rewrite(path, tmp_path / "bad.mcap", message=shifted)
+    with pytest.raises(EpisodeFormatError, match=r"message 2 of \[\('action',\)\] holds \d+ byt"):
+        read_episode_log(bad)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import warnings
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
@@ -204,6 +205,9 @@ def _decode(messages: list[Message], entries: _Entries, path: Path) -> list[torc
     if entries.channels_first:  # the messages hold [H, W, C]
         shapes = [(s[1], s[2], s[0]) for s in shapes]
     expected = list(zip(entries.names, shapes, entries.dtypes, strict=True))
+    # Each payload's bytes are checked on their own: a short and a long one could add up to
+    # the right total and shift every later step.
+    sizes = [math.prod(shape) * DTYPES[dtype].itemsize for _, shape, dtype in expected]
     parts: list[list[bytes]] = [[] for _ in expected]
     for sequence, _, _, data in messages:
         payloads = _payloads(data, entries)
@@ -211,7 +215,13 @@ def _decode(messages: list[Message], entries: _Entries, path: Path) -> list[torc
             raise EpisodeFormatError(
                 path, f"message {sequence} of {entries.keys} does not match its channel"
             )
-        for part, payload in zip(parts, payloads, strict=True):
+        for part, payload, size in zip(parts, payloads, sizes, strict=True):
+            if len(payload[3]) != size:
+                raise EpisodeFormatError(
+                    path,
+                    f"message {sequence} of {entries.keys} holds {len(payload[3])} bytes of "
+                    f"{payload[0] or 'data'}, its shape and dtype make {size}",
+                )
             part.append(payload[3])
     out = []
     for part, shape, dtype in zip(parts, shapes, entries.dtypes, strict=True):
