@@ -23,6 +23,7 @@ from tensordict import TensorDictBase
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 from gradcem_torchrl.training import evaluate
 from gradcem_torchrl.training.builders import build_env, episode_steps
+from gradcem_torchrl.training.evaluation import EpisodeCallback
 from gradcem_torchrl.training.inference import find_checkpoint, load_agent, load_config
 from gradcem_torchrl.training.prediction import PredictionReport, prediction_report
 from pipelines.cli_types import positive_int
@@ -62,21 +63,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     except (ValueError, FileNotFoundError) as error:
         raise SystemExit(f"evaluate: error: {error}") from None
     torch.manual_seed(args.seed)
-
-    def progress(index: int, rollout: TensorDictBase, seconds: float) -> None:
-        reward = float(rollout["next", "reward"].sum())
-        print(
-            f"episode {index + 1}/{args.episodes}: return {reward:.1f} "
-            f"({rollout.numel()} steps, {seconds:.0f} s)",
-            flush=True,
-        )
-
     metrics, rollouts = evaluate(
         agent.policy,
         env,
         episodes=args.episodes,
         max_steps=episode_steps(config.env),
-        on_episode=progress,
+        on_episode=_print_episode(args.episodes),
     )
     elites = "" if planner.name == "grad" else f", K={planner.top_k}"  # Grad has none
     print(
@@ -92,21 +84,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "checkpoint": str(source),
     }
     if ("planner", "return") in rollouts[0].keys(True):
-        reports = [prediction_report(rollout, planner.planning_horizon) for rollout in rollouts]
-        prediction = PredictionReport.merge(reports).summary()
-        if prediction["steps"]:
-            print(
-                f"predicted {planner.planning_horizon}-step return "
-                f"{prediction['predicted_mean']:.1f}, real {prediction['realized_mean']:.1f} "
-                f"(gap {prediction['gap_mean']:+.1f}) over {prediction['steps']} steps"
-            )
-        else:
-            print(
-                f"no predicted return compared: the episodes ({rollouts[0].numel()} steps) are "
-                f"shorter than the {planner.planning_horizon}-step horizon"
-            )
-        result["prediction"] = prediction
-        result["prediction_per_episode"] = [report.to_dict() for report in reports]
+        result.update(_prediction(rollouts, planner.planning_horizon))
     if args.json is not None:  # first: the figures are what the episodes cost
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(_strict(result), indent=2, allow_nan=False))
@@ -116,6 +94,42 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         save_frames(rollouts[0], args.frames)
         print(f"wrote {args.frames}")
     return result
+
+
+def _print_episode(episodes: int) -> EpisodeCallback:
+    """Progress of a long evaluation: a line per episode as it ends."""
+
+    def progress(index: int, rollout: TensorDictBase, seconds: float) -> None:
+        reward = float(rollout["next", "reward"].sum())
+        print(
+            f"episode {index + 1}/{episodes}: return {reward:.1f} "
+            f"({rollout.numel()} steps, {seconds:.0f} s)",
+            flush=True,
+        )
+
+    return progress
+
+
+def _prediction(rollouts: list[TensorDictBase], horizon: int) -> dict[str, Any]:
+    """The planner's predicted ``horizon``-step returns against the real ones (printed), for
+    the JSON: merged and per episode."""
+    reports = [prediction_report(rollout, horizon) for rollout in rollouts]
+    prediction = PredictionReport.merge(reports).summary()
+    if prediction["steps"]:
+        print(
+            f"predicted {horizon}-step return {prediction['predicted_mean']:.1f}, real "
+            f"{prediction['realized_mean']:.1f} (gap {prediction['gap_mean']:+.1f}) over "
+            f"{prediction['steps']} steps"
+        )
+    else:
+        print(
+            f"no predicted return compared: the episodes ({rollouts[0].numel()} steps) are "
+            f"shorter than the {horizon}-step horizon"
+        )
+    return {
+        "prediction": prediction,
+        "prediction_per_episode": [report.to_dict() for report in reports],
+    }
 
 
 def _strict(value: Any) -> Any:
