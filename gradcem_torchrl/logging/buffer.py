@@ -103,14 +103,7 @@ def convert_to_buffer(
         (12, [0, 1])
     """
     out = Path(out)
-    if (out / MANIFEST).exists() and not overwrite:
-        raise FileExistsError(f"{out} holds a converted buffer (pass overwrite=True)")
-    ours = (out / MANIFEST).exists() or (out / CONVERTING).exists()
-    if out.is_dir() and any(out.iterdir()) and not ours:
-        raise FileExistsError(
-            f"{out} holds other files than a converted buffer: convert into a new or empty "
-            "folder (nothing there is touched)."
-        )
+    _refuse_out(out, overwrite)
     files = list_episode_files(path, include_partial=include_partial)
     if not files:
         raise FileNotFoundError(f"{path}: no episode files")
@@ -145,6 +138,19 @@ def convert_to_buffer(
     write_atomic(out / MANIFEST, json.dumps(manifest, indent=1))  # whole, or not there
     (out / CONVERTING).unlink()
     return out
+
+
+def _refuse_out(out: Path, overwrite: bool) -> None:
+    """A :class:`FileExistsError` when ``out`` holds a conversion (unless ``overwrite``) or
+    files that are not a conversion's (whatever ``overwrite`` says)."""
+    if (out / MANIFEST).exists() and not overwrite:
+        raise FileExistsError(f"{out} holds a converted buffer (pass overwrite=True)")
+    ours = (out / MANIFEST).exists() or (out / CONVERTING).exists()
+    if out.is_dir() and any(out.iterdir()) and not ours:
+        raise FileExistsError(
+            f"{out} holds other files than a converted buffer: convert into a new or empty "
+            "folder (nothing there is touched)."
+        )
 
 
 def _read_manifest(buffer_dir: Path) -> dict[str, Any]:
