@@ -20,7 +20,7 @@ from torchrl.envs import TransformedEnv
 from gradcem_torchrl.envs import EnvConfig, make_env
 from gradcem_torchrl.logging import RecorderConfig, RunInfo, read_episode
 from gradcem_torchrl.training import PRESETS, build_agent, train
-from gradcem_torchrl.training.builders import build_replay_buffer
+from gradcem_torchrl.training.builders import batched_env, build_replay_buffer
 from gradcem_torchrl.training.checkpointing import TrainState
 from gradcem_torchrl.training.collection import (
     CollectionPlan,
@@ -388,6 +388,25 @@ def test_one_process_plans_for_two_envs_in_one_call(tmp_path):
     assert names == [f"episode_{i:06d}.mcap" for i in range(4)]
     episode = read_episode(tmp_path / "run" / "episodes" / "run" / names[2])
     assert episode.shape == torch.Size([DEBUG.env.max_episode_steps])
+
+
+def test_the_envs_of_neighbouring_seeds_replay_no_episode_of_each_other():
+    # With ``seed + i``, seed 0's second env was seed 1's first: a two-seed study with two
+    # envs each shared half its episodes.
+    starts = {}
+    for seed in (0, 1):
+        env = batched_env(DEBUG.env, seed, render=False, envs=2)
+        try:
+            observation = env.reset().get("observation")
+        finally:
+            env.close()
+        starts[seed] = [observation[i] for i in range(2)]
+    single = make_env(dataclasses.replace(DEBUG.env, seed=1)).reset().get("observation")
+    torch.testing.assert_close(starts[1][0], single)  # the first env keeps the run's seed
+    firsts = [first for pair in starts.values() for first in pair]
+    for i, a in enumerate(firsts):
+        for b in firsts[i + 1 :]:
+            assert not torch.equal(a, b)
 
 
 def test_total_episodes_must_fill_whole_batches():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 from pathlib import Path
 from typing import Any, Literal
 
@@ -38,6 +39,7 @@ from gradcem_torchrl.world_model import (
 __all__ = [
     "TRAJ_KEY",
     "batched_env",
+    "env_seed",
     "build_checkpointer",
     "build_env",
     "build_loggers",
@@ -87,7 +89,7 @@ def build_env(
     """The real environment, with the policy's belief carried from step to step, and every
     step written to ``recorder``'s episode files as it is made (when given). ``render``
     adds camera frames to a state-based env (for the episode logs); ``envs`` > 1 steps that
-    many (seeded ``seed``, ``seed + 1``, ...) together in a batched env, planned for in one
+    many (seeded by :func:`env_seed`) together in a batched env, planned for in one
     call. Each env's first reset starts episode ``first_episode`` of its seed's sequence
     (:func:`~gradcem_torchrl.envs.make_env`): a resumed run's envs go on where its own left
     off."""
@@ -103,8 +105,9 @@ def build_env(
 def batched_env(
     config: EnvConfig, seed: int, render: bool, envs: int, first_episode: int = 0
 ) -> EnvBase:
-    """One env, or a :class:`~torchrl.envs.SerialEnv` of ``envs`` differently seeded ones,
-    each starting at episode ``first_episode`` of its seed's sequence."""
+    """One env, or a :class:`~torchrl.envs.SerialEnv` of ``envs`` differently seeded ones
+    (env ``i`` seeded ``env_seed(seed, i)``), each starting at episode ``first_episode`` of
+    its seed's sequence."""
     if envs == 1:
         return make_env(
             dataclasses.replace(config, seed=seed), render=render, first_episode=first_episode
@@ -112,13 +115,35 @@ def batched_env(
     makers = [
         functools.partial(
             make_env,
-            dataclasses.replace(config, seed=seed + i),
+            dataclasses.replace(config, seed=env_seed(seed, i)),
             render=render,
             first_episode=first_episode,
         )
         for i in range(envs)
     ]
     return SerialEnv(envs, makers)
+
+
+def env_seed(seed: int, index: int) -> int:
+    """The seed of env ``index`` of a batch seeded ``seed``: ``seed`` itself for the first,
+    a 31-bit hash of ``(seed, index)`` for the others.
+
+    A run's other envs must not replay another run's: with ``seed + index``, the second env
+    of seed 0 would be the first of seed 1, so the runs of a multi-seed study with two envs
+    each would share half their episodes.
+
+    Examples:
+        >>> env_seed(7, 0)
+        7
+        >>> env_seed(0, 1) != env_seed(1, 0) and env_seed(0, 1) == env_seed(0, 1)
+        True
+    """
+    if index < 0:
+        raise ValueError(f"env index must be >= 0, got {index}.")
+    if index == 0:
+        return seed
+    digest = hashlib.sha256(f"gradcem-torchrl env {seed} {index}".encode()).digest()
+    return int.from_bytes(digest[:4], "little") >> 1
 
 
 def episode_steps(config: EnvConfig) -> int:
