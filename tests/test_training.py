@@ -957,6 +957,20 @@ def test_checksums_name_every_missing_and_changed_file(tmp_path):
         f"{folder} is damaged: changed or truncated components/a.bin, components/c.bin. "
         "Delete it to resume from the previous checkpoint."
     )
+
+
+def test_checksums_refuse_a_damaged_or_missing_manifest(tmp_path):
+    from gradcem_torchrl.training.checkpointing import (
+        CheckpointCorruptError,
+        verify_checksums,
+        write_checksums,
+    )
+
+    folder = tmp_path / "checkpoint"
+    folder.mkdir()
+    (folder / "manifest.json").write_text("{}")
+    write_checksums(folder)
+    verify_checksums(folder)
     (folder / "checksums.json").write_text("{not json")
     with pytest.raises(CheckpointCorruptError, match=r"checksums\.json is unreadable"):
         verify_checksums(folder)
@@ -967,7 +981,6 @@ def test_checksums_name_every_missing_and_changed_file(tmp_path):
         f"{folder} has no checksums.json: it was interrupted while being written (or "
         "predates checksums). Delete it to resume from the previous checkpoint."
     )
-    verify_checksums(folder, required=False)  # checkpoints from before checksums
 
 
 def test_log_sizes_and_rotation_steps():

@@ -39,7 +39,6 @@ from gradcem_torchrl.world_model import (
 __all__ = [
     "TRAJ_KEY",
     "batched_env",
-    "env_seed",
     "build_checkpointer",
     "build_env",
     "build_loggers",
@@ -47,6 +46,7 @@ __all__ = [
     "build_planner",
     "build_replay_buffer",
     "build_world_model",
+    "env_seed",
     "episode_steps",
     "model_config_for",
     "recorder_config",

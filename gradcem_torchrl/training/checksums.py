@@ -58,23 +58,16 @@ def write_checksums(folder: Path) -> Path:
     return write_atomic(folder / CHECKSUMS, json.dumps(sums, indent=1, sort_keys=True))
 
 
-def verify_checksums(folder: Path, *, required: bool = True) -> None:
-    """Raises :class:`CheckpointCorruptError` naming every missing or changed file (files
-    added since are not checked: nothing reads them).
-
-    Args:
-        folder (Path): a checkpoint folder.
-        required (bool): a folder without ``checksums.json`` is an error (``False``: it is
-            accepted unverified, for checkpoints written before checksums existed).
-    """
+def verify_checksums(folder: Path) -> None:
+    """Raises :class:`CheckpointCorruptError` naming every missing or changed file of the
+    checkpoint ``folder``, or a missing ``checksums.json`` (files added since are not
+    checked: nothing reads them)."""
     path = folder / CHECKSUMS
     if not path.exists():
-        if required:
-            raise CheckpointCorruptError(
-                f"{folder} has no {CHECKSUMS}: it was interrupted while being written (or "
-                "predates checksums). Delete it to resume from the previous checkpoint."
-            )
-        return
+        raise CheckpointCorruptError(
+            f"{folder} has no {CHECKSUMS}: it was interrupted while being written (or "
+            "predates checksums). Delete it to resume from the previous checkpoint."
+        )
     try:
         expected = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
