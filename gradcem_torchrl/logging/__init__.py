@@ -21,8 +21,8 @@ __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
         "convert_to_buffer": "gradcem_torchrl.logging.buffer",
-        "episodes_to_replay_buffer": "gradcem_torchrl.logging.buffer",
-        "load_replay_buffer": "gradcem_torchrl.logging.buffer",
+        "episodes_to_replay_buffer": "gradcem_torchrl.logging.buffer_load",
+        "load_replay_buffer": "gradcem_torchrl.logging.buffer_load",
         "RecorderConfig": "gradcem_torchrl.logging.config",
         "RunInfo": "gradcem_torchrl.logging.config",
         "package_versions": "gradcem_torchrl.logging.config",

@@ -1,8 +1,8 @@
 """Episode logs into a TorchRL replay buffer with memory-mapped storage (convert once).
 
 Reading MCAP per sample would be far too slow for training: :func:`convert_to_buffer` decodes
-every episode once into a ``LazyMemmapStorage`` folder, and :func:`load_replay_buffer` maps it
-back in milliseconds. Offline training calls :func:`episodes_to_replay_buffer`.
+every episode once into a ``LazyMemmapStorage`` folder, and
+:func:`~gradcem_torchrl.logging.buffer_load.load_replay_buffer` maps it back in milliseconds.
 
 A buffer holds one set of entries: those common to every converted episode. A run's folder
 mixes random seed episodes (no planner diagnostics) with planned ones (with them): the
@@ -23,7 +23,6 @@ from typing import Any
 import torch
 from tensordict import NestedKey, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
-from torchrl.data.replay_buffers.samplers import Sampler
 from tqdm import tqdm
 
 from gradcem_torchrl.files import write_atomic
@@ -37,10 +36,12 @@ from gradcem_torchrl.logging.layout import as_tuple
 from gradcem_torchrl.logging.reader import Entry, EpisodeLog, Key, data_entries, read_episode_log
 from gradcem_torchrl.logging.summary import EpisodeSummary, summarize
 
-__all__ = ["MANIFEST", "convert_to_buffer", "episodes_to_replay_buffer", "load_replay_buffer"]
+__all__ = ["CONVERTING", "MANIFEST", "convert_to_buffer"]
 
 MANIFEST = "episodes.json"
+"""A converted folder's manifest: its episodes, entries and sources; written last."""
 CONVERTING = ".converting"
+"""The marker of a conversion under way (or interrupted): such a folder is not loaded."""
 """Written into ``out`` while a conversion runs: a folder holding it and no manifest is an
 interrupted conversion, which the next one may clear."""
 _FORMAT = "gradcem_torchrl.buffer/1"
@@ -90,7 +91,7 @@ def convert_to_buffer(
     Examples:
         >>> import tempfile, torch
         >>> from tensordict import TensorDict
-        >>> from gradcem_torchrl.logging import EpisodeWriter, RunInfo
+        >>> from gradcem_torchrl.logging import EpisodeWriter, RunInfo, load_replay_buffer
         >>> obs = torch.randn(7, 2)
         >>> steps = TensorDict({"obs": obs[:-1], "action": torch.randn(6, 1),
         ...     "next": {"obs": obs[1:], "reward": torch.randn(6, 1)}}, [6])
@@ -151,16 +152,6 @@ def _refuse_out(out: Path, overwrite: bool) -> None:
             f"{out} holds other files than a converted buffer: convert into a new or empty "
             "folder (nothing there is touched)."
         )
-
-
-def _read_manifest(buffer_dir: Path) -> dict[str, Any]:
-    """The manifest of a converted folder; an :class:`EpisodeFormatError` naming it when it
-    cannot be parsed (a manifest written before they were written atomically)."""
-    path = buffer_dir / MANIFEST
-    try:
-        return json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise EpisodeFormatError(path, f"unreadable manifest ({error})") from None
 
 
 def _no_complete_step(path: str | Path, files: list[Path]) -> EpisodeFormatError:
@@ -312,108 +303,3 @@ def _ids(log: EpisodeLog) -> dict[str, Any]:
         "episode": log.start.get("episode"),
         "return": end.get("return"),
     }
-
-
-def load_replay_buffer(
-    buffer_dir: str | Path,
-    *,
-    sampler: Sampler | None = None,
-    batch_size: int | None = None,
-    **kwargs: Any,
-) -> TensorDictReplayBuffer:
-    """Maps a converted folder back into a ``TensorDictReplayBuffer`` (no copy).
-
-    The storage maps the converted files: extending the buffer overwrites them (from the
-    first row, as a full ring buffer does). Keep a copy of the folder if that matters.
-
-    Args:
-        buffer_dir (str or Path): a folder written by :func:`convert_to_buffer`.
-        sampler (Sampler, optional): e.g. ``SliceSampler(slice_len=L,
-            traj_key=("collector", "traj_ids"), strict_length=True)``; default random.
-        batch_size (int, optional): the default sample size.
-        **kwargs: further ``TensorDictReplayBuffer`` arguments.
-
-    Examples:
-        >>> import tempfile
-        >>> with tempfile.TemporaryDirectory() as tmp:
-        ...     load_replay_buffer(tmp)
-        Traceback (most recent call last):
-        ...
-        FileNotFoundError: ...: not a converted buffer (no episodes.json); run convert_to_buffer
-    """
-    buffer_dir = Path(buffer_dir)
-    if (buffer_dir / CONVERTING).exists():
-        raise FileNotFoundError(
-            f"{buffer_dir}: a conversion into it did not finish (interrupted); run "
-            "convert_to_buffer again with overwrite=True"
-        )
-    if not (buffer_dir / MANIFEST).exists():
-        raise FileNotFoundError(
-            f"{buffer_dir}: not a converted buffer (no {MANIFEST}); run convert_to_buffer"
-        )
-    manifest = _read_manifest(buffer_dir)
-    storage = LazyMemmapStorage(max(manifest["steps"], 1), scratch_dir=buffer_dir / "storage")
-    storage.loads(buffer_dir / "storage")
-    return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size, **kwargs)
-
-
-def episodes_to_replay_buffer(
-    path: str | Path,
-    buffer_dir: str | Path,
-    *,
-    sampler: Sampler | None = None,
-    batch_size: int | None = None,
-    progress: bool = False,
-    **kwargs: Any,
-) -> TensorDictReplayBuffer:
-    """The extension point of offline training: episode logs as a replay buffer.
-
-    Converts ``path`` into ``buffer_dir`` unless it was converted before, then loads it.
-
-    Args:
-        path (str or Path): an episode file or folder.
-        buffer_dir (str or Path): where the converted buffer lives.
-        sampler, batch_size, **kwargs: see :func:`load_replay_buffer`.
-        progress (bool): progress bar while converting.
-
-    Examples:
-        >>> import tempfile, torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl.data.replay_buffers.samplers import SliceSampler
-        >>> from gradcem_torchrl.logging import EpisodeWriter, RunInfo
-        >>> obs = torch.randn(9, 2)
-        >>> steps = TensorDict({"obs": obs[:-1], "action": torch.randn(8, 1),
-        ...     "next": {"obs": obs[1:], "reward": torch.randn(8, 1)}}, [8])
-        >>> sampler = SliceSampler(slice_len=4, traj_key=("collector", "traj_ids"),
-        ...                        strict_length=True)
-        >>> with tempfile.TemporaryDirectory() as tmp:
-        ...     with EpisodeWriter(f"{tmp}/logs/e.mcap", run=RunInfo("demo")) as w:
-        ...         w.write(steps)
-        ...     rb = episodes_to_replay_buffer(f"{tmp}/logs", f"{tmp}/rb", sampler=sampler,
-        ...                                    batch_size=8)
-        ...     rb.sample().batch_size
-        torch.Size([8])
-    """
-    buffer_dir = Path(buffer_dir)
-    if not (buffer_dir / MANIFEST).exists():
-        convert_to_buffer(path, buffer_dir, progress=progress)
-    else:
-        _check_same_sources(path, buffer_dir)
-    return load_replay_buffer(buffer_dir, sampler=sampler, batch_size=batch_size, **kwargs)
-
-
-def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
-    """Refuses to reuse a conversion of other episode files than those under ``path``."""
-    manifest = _read_manifest(buffer_dir)
-    # Conversions before "sources" was written list only the episodes with steps.
-    sources = manifest.get("sources", [episode["file"] for episode in manifest["episodes"]])
-    converted = {Path(file).resolve() for file in sources}
-    partial = manifest.get("include_partial", False)
-    listed = {Path(file).resolve() for file in list_episode_files(path, include_partial=partial)}
-    if converted != listed:
-        raise ValueError(
-            f"{buffer_dir} holds a conversion of other episode files than those under {path} "
-            f"({len(converted - listed)} converted files are not there, {len(listed - converted)}"
-            " there were not converted): pass the episodes it was converted from, or convert "
-            "them into another folder."
-        )

@@ -1,0 +1,134 @@
+"""Converted episode logs back into a TorchRL replay buffer: :func:`load_replay_buffer` maps
+a folder written by :func:`~gradcem_torchrl.logging.buffer.convert_to_buffer`, and
+:func:`episodes_to_replay_buffer` (offline training's entry point) converts once, then loads,
+refusing a conversion of other episode files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import Sampler
+
+from gradcem_torchrl.logging.buffer import CONVERTING, MANIFEST, convert_to_buffer
+from gradcem_torchrl.logging.errors import EpisodeFormatError
+from gradcem_torchrl.logging.folder import list_episode_files
+
+__all__ = ["episodes_to_replay_buffer", "load_replay_buffer"]
+
+
+def load_replay_buffer(
+    buffer_dir: str | Path,
+    *,
+    sampler: Sampler | None = None,
+    batch_size: int | None = None,
+    **kwargs: Any,
+) -> TensorDictReplayBuffer:
+    """Maps a converted folder back into a ``TensorDictReplayBuffer`` (no copy).
+
+    The storage maps the converted files: extending the buffer overwrites them (from the
+    first row, as a full ring buffer does). Keep a copy of the folder if that matters.
+
+    Args:
+        buffer_dir (str or Path): a folder written by :func:`convert_to_buffer`.
+        sampler (Sampler, optional): e.g. ``SliceSampler(slice_len=L,
+            traj_key=("collector", "traj_ids"), strict_length=True)``; default random.
+        batch_size (int, optional): the default sample size.
+        **kwargs: further ``TensorDictReplayBuffer`` arguments.
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     load_replay_buffer(tmp)
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: ...: not a converted buffer (no episodes.json); run convert_to_buffer
+    """
+    buffer_dir = Path(buffer_dir)
+    if (buffer_dir / CONVERTING).exists():
+        raise FileNotFoundError(
+            f"{buffer_dir}: a conversion into it did not finish (interrupted); run "
+            "convert_to_buffer again with overwrite=True"
+        )
+    if not (buffer_dir / MANIFEST).exists():
+        raise FileNotFoundError(
+            f"{buffer_dir}: not a converted buffer (no {MANIFEST}); run convert_to_buffer"
+        )
+    manifest = _read_manifest(buffer_dir)
+    storage = LazyMemmapStorage(max(manifest["steps"], 1), scratch_dir=buffer_dir / "storage")
+    storage.loads(buffer_dir / "storage")
+    return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size, **kwargs)
+
+
+def episodes_to_replay_buffer(
+    path: str | Path,
+    buffer_dir: str | Path,
+    *,
+    sampler: Sampler | None = None,
+    batch_size: int | None = None,
+    progress: bool = False,
+    **kwargs: Any,
+) -> TensorDictReplayBuffer:
+    """The extension point of offline training: episode logs as a replay buffer.
+
+    Converts ``path`` into ``buffer_dir`` unless it was converted before, then loads it.
+
+    Args:
+        path (str or Path): an episode file or folder.
+        buffer_dir (str or Path): where the converted buffer lives.
+        sampler, batch_size, **kwargs: see :func:`load_replay_buffer`.
+        progress (bool): progress bar while converting.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data.replay_buffers.samplers import SliceSampler
+        >>> from gradcem_torchrl.logging import EpisodeWriter, RunInfo
+        >>> obs = torch.randn(9, 2)
+        >>> steps = TensorDict({"obs": obs[:-1], "action": torch.randn(8, 1),
+        ...     "next": {"obs": obs[1:], "reward": torch.randn(8, 1)}}, [8])
+        >>> sampler = SliceSampler(slice_len=4, traj_key=("collector", "traj_ids"),
+        ...                        strict_length=True)
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     with EpisodeWriter(f"{tmp}/logs/e.mcap", run=RunInfo("demo")) as w:
+        ...         w.write(steps)
+        ...     rb = episodes_to_replay_buffer(f"{tmp}/logs", f"{tmp}/rb", sampler=sampler,
+        ...                                    batch_size=8)
+        ...     rb.sample().batch_size
+        torch.Size([8])
+    """
+    buffer_dir = Path(buffer_dir)
+    if not (buffer_dir / MANIFEST).exists():
+        convert_to_buffer(path, buffer_dir, progress=progress)
+    else:
+        _check_same_sources(path, buffer_dir)
+    return load_replay_buffer(buffer_dir, sampler=sampler, batch_size=batch_size, **kwargs)
+
+
+def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
+    """Refuses to reuse a conversion of other episode files than those under ``path``."""
+    manifest = _read_manifest(buffer_dir)
+    # Conversions before "sources" was written list only the episodes with steps.
+    sources = manifest.get("sources", [episode["file"] for episode in manifest["episodes"]])
+    converted = {Path(file).resolve() for file in sources}
+    partial = manifest.get("include_partial", False)
+    listed = {Path(file).resolve() for file in list_episode_files(path, include_partial=partial)}
+    if converted != listed:
+        raise ValueError(
+            f"{buffer_dir} holds a conversion of other episode files than those under {path} "
+            f"({len(converted - listed)} converted files are not there, {len(listed - converted)}"
+            " there were not converted): pass the episodes it was converted from, or convert "
+            "them into another folder."
+        )
+
+
+def _read_manifest(buffer_dir: Path) -> dict[str, Any]:
+    """The manifest of a converted folder; an :class:`EpisodeFormatError` naming it when it
+    cannot be parsed (a manifest written before they were written atomically)."""
+    path = buffer_dir / MANIFEST
+    try:
+        return json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise EpisodeFormatError(path, f"unreadable manifest ({error})") from None
