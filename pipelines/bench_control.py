@@ -21,14 +21,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from gradcem_torchrl.benchmarks.control import (
+from gradcem_torchrl.benchmarks.control import parse_control_spec, run_episodes, time_specs
+from gradcem_torchrl.benchmarks.control_report import (
     control_rows,
     control_table,
-    parse_control_spec,
     plot_control,
     plot_prediction,
-    run_episodes,
-    time_specs,
 )
 from gradcem_torchrl.benchmarks.timing import machine_info
 from pipelines.cli_types import non_negative_int, out_folder, positive_int

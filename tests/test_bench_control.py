@@ -8,14 +8,12 @@ from pathlib import Path
 
 import pytest
 
-from gradcem_torchrl.benchmarks.control import (
+from gradcem_torchrl.benchmarks.control import parse_control_spec, run_episodes, time_specs
+from gradcem_torchrl.benchmarks.control_report import (
     control_rows,
     control_table,
-    parse_control_spec,
     plot_control,
     plot_prediction,
-    run_episodes,
-    time_specs,
 )
 from gradcem_torchrl.planners import PlannerConfig
 
