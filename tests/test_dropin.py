@@ -79,9 +79,16 @@ def test_nested_done_masks_the_rewards_after_it():
     assert float(objective(actions)[0]) == pytest.approx(sum(per_step[:2]), rel=1e-5)
 
 
-@pytest.mark.parametrize("top_k", [0, 10, 11])
-def test_grad_planner_rejects_nonsense_top_k(top_k):
-    with pytest.raises(ValueError, match=r"top_k \(\d+\) must be None or between 1"):
+@pytest.mark.parametrize(
+    "top_k, message",
+    [
+        (0, r"top_k must be at least 1, got 0"),
+        (10, r"top_k \(10\) must be None or between 1 and num_candidates - 1 \(9\)"),
+        (11, r"top_k \(11\) must be None or between 1"),
+    ],
+)
+def test_grad_planner_rejects_nonsense_top_k(top_k, message):
+    with pytest.raises(ValueError, match=message):
         GradPlanner(NestedDoneEnv(), 5, 2, 10, top_k)
 
 
@@ -243,5 +250,8 @@ def test_one_sided_action_bounds_give_finite_actions_within_them(planner_class):
     inf = float("inf")
     env.action_spec = Bounded(torch.tensor([0.0, -inf]), torch.tensor([inf, inf]), (2,))
     torch.manual_seed(0)
-    action = planner_class(env, 3, 2, 8, 2)(env.reset())["action"]
+    planner = planner_class(env, 3, 2, 8, 2)
+    action = planner(env.reset())["action"]
     assert action.isfinite().all() and action[0] >= 0, action
+    plan = planner.last_plan["action_sequence"]  # the returned action is projected anyway
+    assert plan.isfinite().all() and (plan[..., 0] >= 0).all(), plan

@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from conftest import GOAL, DirectDriftEnv, DriftEnv
 from tensordict import TensorDict
 from torchrl.collectors import Collector
-from torchrl.envs import EnvBase, InitTracker, TransformedEnv
+from torchrl.data import Bounded
+from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
 from torchrl.modules.planners import MPCPlannerBase
 
 from gradcem_torchrl import CEMPlanner, GradCEMPlanner, GradPlanner
-from gradcem_torchrl.planners import NonDifferentiableObjectiveError, env_objective
+from gradcem_torchrl.planners import (
+    NonDifferentiableObjectiveError,
+    WarmStartWithoutResetWarning,
+    env_objective,
+)
 
 PLANNERS = {
     "gradcem": lambda env, **kw: GradCEMPlanner(env, 5, 4, 12, 3, **kw),
@@ -32,7 +39,10 @@ def test_contract(name, batch, env_cls):
     with torch.no_grad():
         out = planner(td)
     assert out["action"].shape == (*batch, 3)
-    assert env.action_spec.is_in(out["action"])
+    # TorchRL's forward projects the action onto the spec: the plan shows the clamping.
+    plan = planner.last_plan["action_sequence"]
+    assert plan.shape == (*batch, 5, 3) and bool((plan.abs() <= 1).all())
+    torch.testing.assert_close(out["action"], plan[..., 0, :])
     assert set(out.keys()) == {"position", "other", "action"}
     for key in ("position", "other"):
         assert torch.equal(out[key], before[key])
@@ -98,6 +108,7 @@ def test_grad_cem_lr_zero_acts_like_cem_keeping_elites(direct_env):
 
 def test_warm_start_shifts_the_previous_mean(direct_env):
     planner = GradCEMPlanner(direct_env, 5, 3, 10, 2, warm_start=True)
+    planner.reset()
     td = direct_env.reset()
     planner(td.clone())
     previous = planner.last_plan["mean"]
@@ -175,6 +186,8 @@ class LockedEnv(DriftEnv):
         (lambda e: GradCEMPlanner(e, 5, 3, 10, 2, bounds="tanh"), ValueError, "bounds"),
         (lambda e: CEMPlanner(e, 5, 3, 10, 2, init_std=0.0), ValueError, "init_std"),
         (lambda e: GradCEMPlanner(LockedEnv(), 5, 3, 10, 2), ValueError, "batch_locked"),
+        # the population's own error first, not the unused K's bound computed from it
+        (lambda e: GradPlanner(e, 5, 3, -3, 1), ValueError, "num_candidates must be a positive"),
     ],
 )
 def test_bad_arguments(build, error, message, drift_env: EnvBase):
@@ -261,13 +274,66 @@ def test_a_float64_action_spec_gives_float64_plans(name):
         assert planner.last_plan[key].dtype == torch.float64, key
 
 
-def test_a_warm_started_planner_plans_again_without_an_is_init_key(direct_env):
+def test_a_warm_start_without_episode_starts_warns_once(direct_env):
+    # TorchRL's planners keep no state between calls: a loop written for them marks no
+    # episode start, and a warm start would carry the last episode's plan into the next.
     planner = GradCEMPlanner(direct_env, 5, 2, 10, 2)
     td = direct_env.reset()
     assert "is_init" not in td
     first = planner(td.clone())["action"]
-    second = planner(td.clone())["action"]  # shifted previous plan as the start
+    with pytest.warns(WarmStartWithoutResetWarning, match=r"no 'is_init' entry .*InitTracker"):
+        second = planner(td.clone())["action"]  # shifted previous plan as the start
     assert first.shape == second.shape == (3,)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        planner(td.clone())  # once only
+        managed = GradCEMPlanner(direct_env, 5, 2, 10, 2)
+        managed.reset()  # the caller marks episode starts
+        managed(td.clone()), managed(td.clone())
+        flagged = GradCEMPlanner(direct_env, 5, 2, 10, 2)
+        td["is_init"] = torch.zeros(1, dtype=torch.bool)
+        flagged(td.clone()), flagged(td.clone())
+        cold = GradCEMPlanner(direct_env, 5, 2, 10, 2, warm_start=False)
+        cold(td.exclude("is_init")), cold(td.exclude("is_init"))
+
+
+def test_a_warm_start_restarts_at_each_episode_start_inside_a_collector():
+    class Recording(GradCEMPlanner):
+        def _initial_distribution(self, tensordict):
+            self.previous.append(self._previous_mean)
+            mean, std = super()._initial_distribution(tensordict)
+            self.starts.append(mean.clone())
+            return mean, std
+
+    env = TransformedEnv(DirectDriftEnv(), Compose(InitTracker(), StepCounter(max_steps=3)))
+    planner = Recording(DirectDriftEnv(), 5, 2, 10, 2)
+    planner.starts, planner.previous = [], []
+    collector = Collector(env, planner, frames_per_batch=7, total_frames=7)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch["is_init"].squeeze(-1).tolist() == [True, False, False] * 2 + [True]
+    # The collector's first call is a dry run on a fake tensordict (to read the policy's
+    # output keys); the 7 steps' calls follow.
+    starts, previous = planner.starts[-7:], planner.previous[-7:]
+    assert [bool((start == 0).all()) for start in starts] == [True, False, False] * 2 + [True]
+    for step in (1, 2, 4, 5):  # the previous plan's tail, shifted one step
+        torch.testing.assert_close(starts[step][:-1], previous[step][1:])
+
+
+def test_a_bound_written_as_the_largest_float_counts_as_none():
+    class OneSided(DirectDriftEnv):
+        def __init__(self):
+            super().__init__(dims=2)
+            big = torch.finfo(torch.float32).max
+            self.action_spec = Bounded(torch.tensor([0.0, -1.0]), torch.tensor([big, 1.0]), (2,))
+
+    env = OneSided()
+    planner = GradCEMPlanner(env, 5, 2, 10, 2)
+    torch.testing.assert_close(planner._centre, torch.zeros(2))  # not 1.7e38
+    torch.manual_seed(0)
+    planner(env.reset())
+    plan = planner.last_plan["action_sequence"]
+    assert bool(torch.isfinite(planner.last_plan["return"])) and bool((plan[..., 0] >= 0).all())
 
 
 def test_from_config_reads_its_methods_fields_and_passes_the_planner_keywords(direct_env):
@@ -389,6 +455,30 @@ def test_constructor_arguments_reach_the_planner(direct_env):
     assert GradPlanner(direct_env, 5, 2, 10, 1).top_k == 1  # the smallest valid K
 
 
+def test_a_batched_env_without_a_direct_rollout_is_refused_with_what_to_do():
+    class Batched(_BatchedDriftEnv):
+        rollout_returns = None  # the generic env.rollout path only
+
+    # TorchRL's own CEMPlanner fails at the first call ("Expected a tensordict with
+    # shape==env.batch_size"): env.rollout cannot take [*batch, candidates] inputs.
+    with pytest.raises(ValueError, match=r"batch size \(2,\).*give the env batch_size \[\]"):
+        CEMPlanner(Batched(), 5, 2, 10, 2)
+
+
+def test_an_entry_the_rollout_reads_but_no_spec_declares_is_named():
+    class GoalEnv(DriftEnv):  # reads a per-episode goal it does not declare
+        def _step(self, tensordict):
+            tensordict = tensordict.clone(False)
+            tensordict["position"] = tensordict["position"] - tensordict["goal"]
+            return super()._step(tensordict)
+
+    env = GoalEnv()
+    start = env.reset()
+    start["goal"] = torch.ones(3)
+    with pytest.raises(KeyError, match=r"did not pass .*'position'.*Declare the entry"):
+        CEMPlanner(env, 5, 2, 10, 2)(start)
+
+
 def test_constructor_errors_say_exactly_what_is_wrong(direct_env):
     with pytest.raises(TypeError) as error:
         CEMPlanner(direct_env, 5, 2, 10, 2, lr=0.1, optimizer="adam")
@@ -402,6 +492,10 @@ def test_constructor_errors_say_exactly_what_is_wrong(direct_env):
         "top_k (10) must be None or between 1 and num_candidates - 1 (9); GradPlanner does "
         "not use it."
     )
+    grad = GradPlanner(direct_env, 5, 2, 10)
+    with pytest.raises(ValueError, match=r"top_k \(12\) must be None or between 1 and"):
+        grad.top_k = 12  # the setter checks as the constructor does
+    assert grad.top_k is None
 
     class MatrixActions(DirectDriftEnv):
         def __init__(self):
@@ -603,6 +697,7 @@ def test_a_batched_env_plans_with_the_bounds_of_one_row():
     planner = GradCEMPlanner(env, 5, 3, 12, 3)
     out = planner(TensorDict({"position": torch.zeros(2, 3)}, [2]))
     assert out["action"].shape == (2, 3) and env.action_spec.is_in(out["action"])
+    assert bool((planner.last_plan["action_sequence"].abs() <= 1).all())  # not only projected
     torch.testing.assert_close(planner._low, -torch.ones(3))
 
 

@@ -244,9 +244,12 @@ def _profiled(found: dict[str, Any] | None, base: float | None) -> dict[str, Any
 def _planning_call(
     planner: MPCPlannerBase, start: TensorDictBase, plans: list[Tensor]
 ) -> Callable[[], Any]:
-    """One planning call from ``start``; our planners' plans are appended to ``plans``."""
+    """One planning call from ``start`` (an episode's first: no warm start from the last
+    call, as TorchRL's planners); our planners' plans are appended to ``plans``."""
 
     def call() -> Any:
+        if hasattr(planner, "reset"):
+            planner.reset()
         with torch.no_grad():  # as inside a collector
             out = planner(start.clone())
         plan = getattr(planner, "last_plan", None)

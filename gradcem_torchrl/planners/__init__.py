@@ -1,11 +1,12 @@
 """Grad+CEM, CEM and Grad planners and the optimiser they share."""
 
 from gradcem_torchrl.planners.ascent import ActionAscent
-from gradcem_torchrl.planners.base import SequencePlanner
+from gradcem_torchrl.planners.base import SequencePlanner, WarmStartWithoutResetWarning
 from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig, make_planner
 from gradcem_torchrl.planners.objective import (
     DirectRollout,
     RolloutReturns,
+    UndeclaredEntryError,
     compiled_rollout,
     env_objective,
     has_direct_rollout,
@@ -32,6 +33,8 @@ __all__ = [
     "RolloutReturns",
     "SearchConfig",
     "SequencePlanner",
+    "UndeclaredEntryError",
+    "WarmStartWithoutResetWarning",
     "compiled_rollout",
     "env_objective",
     "has_direct_rollout",

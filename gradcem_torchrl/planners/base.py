@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any, ClassVar, Literal
 
 import torch
@@ -12,7 +13,12 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
-from gradcem_torchrl.planners.objective import RolloutReturns, compiled_rollout, env_objective
+from gradcem_torchrl.planners.objective import (
+    RolloutReturns,
+    compiled_rollout,
+    env_objective,
+    has_direct_rollout,
+)
 from gradcem_torchrl.planners.search import optimize_sequences
 from gradcem_torchrl.planners.search_config import (
     METHOD_FIELDS,
@@ -21,7 +27,13 @@ from gradcem_torchrl.planners.search_config import (
     check_planning_horizon,
 )
 
-__all__ = ["SequencePlanner"]
+__all__ = ["SequencePlanner", "WarmStartWithoutResetWarning"]
+
+
+class WarmStartWithoutResetWarning(UserWarning):
+    """A warm-starting planner got no episode-start flag and was never :meth:`reset`: a new
+    episode would start from the previous episode's plan."""
+
 
 Bounds = Literal["clamp", "none"]
 
@@ -60,6 +72,13 @@ class SequencePlanner(MPCPlannerBase):
         if bounds not in ("clamp", "none"):
             raise ValueError(f"Unknown bounds mode {bounds!r}: use 'clamp' or 'none'.")
         super().__init__(env=env, action_key=action_key)
+        if env.batch_size and not has_direct_rollout(env):
+            raise ValueError(
+                f"{type(self).__name__} scores candidates with env.rollout, which takes only "
+                f"inputs of the env's batch size {tuple(env.batch_size)}, not the "
+                "[*batch, candidates] the search needs: give the env batch_size [] (it is "
+                "batch-unlocked), or a rollout_returns(tensordict, actions) method."
+            )
         # TorchRL's base keeps env.action_spec, a Composite when the env's action is not
         # under "action": the spec of the planner's key, when the env has one.
         if action_key in env.full_action_spec.keys(True, True):
@@ -94,6 +113,8 @@ class SequencePlanner(MPCPlannerBase):
         )
         # A buffer, so that ``planner.to(device)`` moves the warm start with the planner.
         self.register_buffer("_previous_mean", None, persistent=False)
+        # Whether the caller marks episode starts (reset() called) or was warned it does not.
+        self._starts_known = False
         self.last_plan: TensorDict | None = None
         """The last call's plan: ``action_sequence``, ``return``, ``mean``, ``std``, and the
         per-iteration ``iteration_best_return`` / ``iteration_mean_return``."""
@@ -109,16 +130,23 @@ class SequencePlanner(MPCPlannerBase):
                 f"{cls.__name__} has no option {', '.join(map(repr, unknown))}; "
                 f"its options are {', '.join(METHOD_FIELDS[cls.search_method])}."
             )
-        if cls.search_method == "grad" and top_k is not None and not 1 <= top_k < num_candidates:
-            raise ValueError(
-                f"top_k ({top_k}) must be None or between 1 and num_candidates - 1 "
-                f"({num_candidates - 1}); {cls.__name__} does not use it."
-            )
         search = SearchConfig(
             num_candidates=num_candidates, top_k=top_k, optim_steps=optim_steps, **options
         )
-        search.check(cls.search_method)
+        cls._check(search)
         return search
+
+    @classmethod
+    def _check(cls, search: SearchConfig) -> None:
+        """:meth:`SearchConfig.check` for this method, and Grad's unused ``top_k`` (TorchRL's
+        positional slot) kept to what the CEM planners accept, or ``None``."""
+        search.check(cls.search_method)
+        top_k, candidates = search.top_k, search.num_candidates
+        if cls.search_method == "grad" and top_k is not None and not 1 <= top_k < candidates:
+            raise ValueError(
+                f"top_k ({top_k}) must be None or between 1 and num_candidates - 1 "
+                f"({candidates - 1}); {cls.__name__} does not use it."
+            )
 
     @classmethod
     def from_config(
@@ -183,7 +211,7 @@ class SequencePlanner(MPCPlannerBase):
     def _set_search(self, **changes: Any) -> None:
         """The budget set after construction (as TorchRL's planners allow), checked anew."""
         search = dataclasses.replace(self.search, **changes)
-        search.check(self.search_method)
+        self._check(search)
         self.search = search
 
     def __getstate__(self) -> dict[str, Any]:
@@ -214,6 +242,7 @@ class SequencePlanner(MPCPlannerBase):
 
     def reset(self) -> None:
         """Forgets the previous plan: call at episode start when warm starting."""
+        self._starts_known = True
         self._previous_mean = None
         self.last_plan = None
 
@@ -266,10 +295,26 @@ class SequencePlanner(MPCPlannerBase):
         # Shift by one step: the plan's tail becomes the head, the last step starts afresh.
         shifted = torch.cat([previous[..., 1:, :], mean[..., -1:, :]], dim=-2)
         started = tensordict.get(self.reset_key, None)
-        if started is not None:
-            started = started.reshape(*tensordict.batch_size, 1, 1)
-            shifted = torch.where(started, mean, shifted)
-        return shifted, std
+        if started is None:
+            self._warn_no_reset()
+            return shifted, std
+        started = started.reshape(*tensordict.batch_size, 1, 1)
+        return torch.where(started, mean, shifted), std
+
+    def _warn_no_reset(self) -> None:
+        """Warns once that a warm start cannot tell episodes apart (TorchRL's planners keep no
+        state between calls, so a loop written for them gives no start flag)."""
+        if self._starts_known:
+            return
+        self._starts_known = True
+        warnings.warn(
+            f"{type(self).__name__} warm-starts from its previous plan, but its input has no "
+            f"{self.reset_key!r} entry and reset() was never called: a new episode would start "
+            "from the last episode's plan. Add torchrl.envs.InitTracker() to the env, call "
+            "planner.reset() at each episode start, or pass warm_start=False.",
+            WarmStartWithoutResetWarning,
+            stacklevel=2,
+        )
 
     def _bounds(self, mode: Bounds) -> tuple[Tensor | None, Tensor | None, Tensor]:
         spec = self.action_spec
@@ -279,7 +324,10 @@ class SequencePlanner(MPCPlannerBase):
         low = spec.space.low.reshape(-1, self._action_dim)[0]
         high = spec.space.high.reshape(-1, self._action_dim)[0]
         # The midpoint where both bounds are finite; else the point of [low, high] nearest 0.
-        finite = low.isfinite() & high.isfinite()
+        # A bound at half the dtype's range or beyond stands for "none" (TorchRL's Unbounded
+        # shows ±finfo.max): the midpoint of [0, finfo.max] is no place to start a search.
+        limit = torch.finfo(dtype).max / 2
+        finite = (low.abs() < limit) & (high.abs() < limit)
         centre = torch.where(finite, (low + high) / 2, torch.zeros_like(low).clamp(low, high))
         if mode == "none":
             return None, None, centre

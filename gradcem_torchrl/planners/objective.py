@@ -22,6 +22,7 @@ from gradcem_torchrl.planners.search import Objective
 __all__ = [
     "DirectRollout",
     "RolloutReturns",
+    "UndeclaredEntryError",
     "compiled_rollout",
     "env_objective",
     "has_direct_rollout",
@@ -142,6 +143,14 @@ class _DirectRolloutModule(nn.Module):
         return self.env.rollout_returns(tensordict, actions)
 
 
+class UndeclaredEntryError(KeyError):
+    """The planning env read an input entry that none of its specs declares (a ``KeyError``
+    whose message reads as a sentence, not as a quoted key)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
 class _RolloutObjective:
     """Scores actions with ``env.rollout``: the generic, slower path."""
 
@@ -169,13 +178,24 @@ class _RolloutObjective:
         num_candidates, horizon = actions.shape[batch_dims], actions.shape[batch_dims + 1]
         start = self._start.unsqueeze(-1).expand(*self._start.batch_size, num_candidates).clone()
         steps = actions.unbind(batch_dims + 1)  # H tensors [*batch, G, A]
-        rollout = self._env.rollout(
-            max_steps=horizon,
-            policy=_Sequence(steps, self._action_key),
-            tensordict=start,
-            auto_reset=False,
-            break_when_any_done=False,
-        )
+        try:
+            rollout = self._env.rollout(
+                max_steps=horizon,
+                policy=_Sequence(steps, self._action_key),
+                tensordict=start,
+                auto_reset=False,
+                break_when_any_done=False,
+            )
+        except KeyError as error:
+            raise UndeclaredEntryError(
+                f"The planning env's rollout read an entry the planner did not pass "
+                f"({error.args[0] if error.args else error}): "
+                "only the entries of its observation_spec, state_spec and done keys are "
+                f"carried from the input into the imagined rollouts (they are, "
+                f"{sorted(map(str, self._start.keys(True, True)))}; pixels and other inputs "
+                "are not copied once per candidate). Declare the entry in the env's "
+                "state_spec."
+            ) from error
         reward = rollout.get(self._reward_key)  # [*batch, G, H, *r]
         flags = [rollout.get(key, None) for key in self._done_keys]  # each [*batch, G, H, *d]
         flags = [flag for flag in flags if flag is not None]
