@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 __all__ = [
@@ -10,6 +11,7 @@ __all__ = [
     "add_figure_arguments",
     "figure_file",
     "figure_labels",
+    "keyword_value",
     "non_negative_int",
     "optional_float",
     "out_folder",
@@ -142,6 +144,28 @@ def task_name(text: str) -> str:
         return check_task(text)
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def keyword_value(text: str) -> tuple[str, bool | int | float | str | None]:
+    """``NAME=VALUE``, the value read as JSON (``false``, ``3``, ``0.5``, ``null``, ``"x"``)
+    or else as a string: one ``(name, value)`` pair of ``EnvConfig.gymnasium_kwargs``.
+
+    Examples:
+        >>> keyword_value("terminate_when_unhealthy=false"), keyword_value("mode=fast")
+        (('terminate_when_unhealthy', False), ('mode', 'fast'))
+    """
+    name, sep, raw = text.partition("=")
+    if not sep or not name.strip():
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    if isinstance(value, (list, dict)):
+        raise argparse.ArgumentTypeError(
+            f"{name.strip()}: a value is a bool, number, string or null, got {raw!r}"
+        )
+    return name.strip(), value
 
 
 def _int(text: str) -> int:

@@ -33,7 +33,14 @@ from gradcem_torchrl.training.inference import load_config
 from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
 from gradcem_torchrl.training.offline import train_offline
-from pipelines.cli_types import OFF, non_negative_int, optional_float, positive_int, task_name
+from pipelines.cli_types import (
+    OFF,
+    keyword_value,
+    non_negative_int,
+    optional_float,
+    positive_int,
+    task_name,
+)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -59,6 +66,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "MountainCarContinuous-v0)",
     )
     parser.add_argument("--pixels", action=argparse.BooleanOptionalAction, help="observe pixels")
+    parser.add_argument(
+        "--gymnasium-kwarg",
+        dest="gymnasium_kwargs",
+        type=keyword_value,
+        action="append",
+        metavar="NAME=VALUE",
+        help="a gymnasium.make argument of a Gymnasium task (repeatable; VALUE read as JSON), "
+        "e.g. terminate_when_unhealthy=false for fixed-length Hopper-v5 episodes",
+    )
     parser.add_argument("--episodes", type=int, help="total episodes, seed episodes included")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--device", help="cpu, cuda, ... (default: CUDA when available)")
@@ -152,7 +168,8 @@ _MODEL_LOSS_FLAGS = ("kl_balance", "free_nats", "reward_weight")
 
 def build_config(preset: TrainConfig, args: argparse.Namespace) -> TrainConfig:
     """The preset with the command line's overrides (a new frozen config)."""
-    env_changes = {"task": args.task, "from_pixels": args.pixels}
+    kwargs = tuple(args.gymnasium_kwargs) if args.gymnasium_kwargs is not None else None
+    env_changes = {"task": args.task, "from_pixels": args.pixels, "gymnasium_kwargs": kwargs}
     env = dataclasses.replace(preset.env, **{k: v for k, v in env_changes.items() if v is not None})
     planner = planner_from_args(preset.planner, args)
     collect_changes = {k: getattr(args, k) for k in _COLLECT_FLAGS if getattr(args, k) is not None}

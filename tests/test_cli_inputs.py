@@ -42,6 +42,12 @@ from pipelines import train as train_cli
             ["--run-dir", "r", "--task", "Foo-v0"],
             "not a registered Gymnasium id",
         ),
+        (train_cli.parse_args, ["--run-dir", "r", "--gymnasium-kwarg", "x"], "NAME=VALUE"),
+        (
+            train_cli.parse_args,
+            ["--run-dir", "r", "--gymnasium-kwarg", "a=[1]"],
+            "a: a value is a bool, number, string or null",
+        ),
     ],
 )
 def test_bad_numbers_and_names_are_named(main, argv, flag, capsys):

@@ -8,6 +8,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import collections
+import dataclasses
 import subprocess
 import sys
 
@@ -178,6 +179,38 @@ def test_a_dmc_task_without_actuator_limits_is_refused():
 def test_bad_fields_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         EnvConfig("cartpole-swingup", **{field: value})
+
+
+@pytest.mark.parametrize(
+    ("pairs", "message"),
+    [
+        ((("render_mode", "human"),), "'render_mode' is set from the config's from_pixels"),
+        ((("max_episode_steps", 5),), "'max_episode_steps' is set from the config's"),
+        ((("a", 1), ("a", 2)), "'a' is given more than once"),
+        ((("a", [1]),), r"a=\[1\] is not a JSON scalar"),
+        ((("not a name", 1),), "'not a name' is not an argument name"),
+        ([("a", 1)], "must be a tuple of"),
+    ],
+)
+def test_bad_gymnasium_kwargs_are_named(pairs, message):
+    with pytest.raises(ValueError, match=message):
+        EnvConfig("Hopper-v5", gymnasium_kwargs=pairs)
+
+
+def test_gymnasium_kwargs_reach_gymnasium_make():
+    # Hopper ends an episode when it falls; training needs fixed-length episodes.
+    fixed = (("terminate_when_unhealthy", False),)
+    config = EnvConfig("Hopper-v5", from_pixels=False, max_episode_steps=200)
+    env = make_env(dataclasses.replace(config, gymnasium_kwargs=fixed))
+    torch.manual_seed(0)
+    rollout = env.rollout(200, break_when_any_done=False)
+    assert not rollout["next", "terminated"].any() and bool(rollout["next", "truncated"][-1])
+    falls = make_env(config).rollout(200, break_when_any_done=False)
+    assert falls["next", "terminated"].any()  # random actions topple it within 200 steps
+    with pytest.raises(ValueError, match=r"Hopper-v5 does not take the gymnasium kwargs \{'x'"):
+        make_env(dataclasses.replace(config, gymnasium_kwargs=(("x", 1),)))
+    with pytest.raises(ValueError, match="a DMC task takes none"):
+        EnvConfig("cartpole-swingup", gymnasium_kwargs=fixed)
 
 
 def test_defaults_follow_planet_and_gymnasium_limits():

@@ -193,6 +193,10 @@ def test_the_cli_says_in_one_line_why_a_run_cannot_start(tmp_path, monkeypatch):
         ([*debug, str(a_file)], "is a file, not a run folder"),
         ([*debug, str(tmp_path / "new"), "--device", "banana"], "device 'banana' is not a device"),
         ([*debug, str(tmp_path / "missing"), "--resume"], "missing does not exist"),
+        (
+            [*debug, str(tmp_path / "new"), "--task", "Hopper-v5", "--gymnasium-kwarg", "x=1"],
+            r"Hopper-v5 does not take the gymnasium kwargs \{'x': 1\}",
+        ),
     ]
     for argv, message in cases:
         with pytest.raises(SystemExit, match=message) as stopped:

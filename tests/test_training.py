@@ -520,6 +520,20 @@ def test_a_batch_with_nan_rewards_is_refused_before_it_is_stored(tmp_path):
     assert len(trainer.buffer) == 0 and trainer.state.episodes == 0
 
 
+def test_a_gymnasium_task_that_ends_early_trains_with_its_termination_turned_off(tmp_path):
+    run = tmp_path / "hopper"
+    hopper = ["--preset", "debug", "--task", "Hopper-v5", "--no-tensorboard", "--run-dir"]
+    with pytest.raises(ValueError, match=r"--gymnasium-kwarg terminate_when_unhealthy=false"):
+        train_cli.main([*hopper, str(tmp_path / "falls")])
+    train_cli.main([*hopper, str(run), "--gymnasium-kwarg", "terminate_when_unhealthy=false"])
+    config = json.loads((run / "config.json").read_text())
+    assert config["env"]["gymnasium_kwargs"] == [["terminate_when_unhealthy", False]]
+    assert json.loads((run / "state.json").read_text())["episodes"] == DEBUG.collect.total_episodes
+    # resumed with the run's own kwargs (not the preset's none: Hopper would fall again)
+    train_cli.main(["--resume", "--run-dir", str(run), "--episodes", "6", "--no-tensorboard"])
+    assert json.loads((run / "state.json").read_text())["episodes"] == 6
+
+
 def test_a_batch_in_which_an_episode_terminated_is_refused(tmp_path):
     keys = ["action", ("next", "observation"), ("next", "reward"), ("next", "done"), TRAJ_KEY]
     trainer = _small_trainer(tmp_path, keys)

@@ -173,6 +173,10 @@ class EnvConfig:
             limit needs one given). Longer episodes are allowed (the underlying limits are
             set to match).
         seed (int): seed of the task's randomness (DMC task RNG / first Gymnasium reset).
+        gymnasium_kwargs (tuple): further keyword arguments of ``gymnasium.make`` for a
+            Gymnasium task, as ``(name, value)`` pairs of JSON scalars, e.g.
+            ``(("terminate_when_unhealthy", False),)``: Hopper, Walker2d and Ant then run
+            fixed-length episodes, which training needs.
 
     Examples:
         >>> cfg = EnvConfig("cartpole-swingup").resolved()
@@ -198,6 +202,8 @@ class EnvConfig:
     """Episode length in env steps after repeat; ``None``: the task's limit // repeat."""
     seed: int = 0
     """Seed of the task's randomness."""
+    gymnasium_kwargs: tuple[tuple[str, GymnasiumValue], ...] = ()
+    """``gymnasium.make`` keyword arguments ``(name, value)`` (Gymnasium tasks only)."""
 
     def __post_init__(self) -> None:
         check_task(self.task)
@@ -207,6 +213,7 @@ class EnvConfig:
         _check_int("action_repeat", self.action_repeat, 1, optional=True)
         _check_int("max_episode_steps", self.max_episode_steps, 1, optional=True)
         _check_int("seed", self.seed, 0)
+        _check_gymnasium_kwargs(self.gymnasium_kwargs, self.backend)
 
     @property
     def backend(self) -> str:
@@ -234,6 +241,48 @@ class EnvConfig:
                 )
         steps = self.max_episode_steps or max(1, limit // repeat)
         return dataclasses.replace(self, action_repeat=repeat, max_episode_steps=steps)
+
+
+GymnasiumValue = bool | int | float | str | None
+"""A value of :attr:`EnvConfig.gymnasium_kwargs`: a JSON scalar, so configs stay JSON."""
+
+RESERVED_GYMNASIUM_KWARGS = {
+    "max_episode_steps": "max_episode_steps",
+    "render_mode": "from_pixels",
+    "width": "image_size",
+    "height": "image_size",
+}
+"""``gymnasium.make`` arguments the env factory sets itself, and the field that sets each."""
+
+
+def _check_gymnasium_kwargs(pairs: object, backend: str) -> None:
+    """Refuses :attr:`EnvConfig.gymnasium_kwargs` that are not unique ``(name, scalar)`` pairs,
+    that name an argument the factory sets, or that are given for a DMC task."""
+    if not isinstance(pairs, tuple) or not all(
+        isinstance(pair, tuple) and len(pair) == 2 and isinstance(pair[0], str) for pair in pairs
+    ):
+        raise ValueError(f"gymnasium_kwargs must be a tuple of (name, value) pairs, got {pairs!r}")
+    if pairs and backend != "gymnasium":
+        raise ValueError(
+            f"gymnasium_kwargs are arguments of gymnasium.make: a DMC task takes none, got "
+            f"{dict(pairs)!r}"
+        )
+    names = [name for name, _ in pairs]
+    for name, value in pairs:
+        if not name.isidentifier():
+            raise ValueError(f"gymnasium_kwargs: {name!r} is not an argument name")
+        if name in RESERVED_GYMNASIUM_KWARGS:
+            raise ValueError(
+                f"gymnasium_kwargs: {name!r} is set from the config's "
+                f"{RESERVED_GYMNASIUM_KWARGS[name]}; set that instead"
+            )
+        if names.count(name) > 1:
+            raise ValueError(f"gymnasium_kwargs: {name!r} is given more than once")
+        if value is not None and not isinstance(value, (bool, int, float, str)):
+            raise ValueError(
+                f"gymnasium_kwargs: {name}={value!r} is not a JSON scalar (bool, number, "
+                "string or None)"
+            )
 
 
 def _gymnasium_defaults(env_id: str) -> tuple[int, int | None]:
@@ -312,6 +361,7 @@ def make_env(
 
         base = make_gymnasium_env(
             cfg.gymnasium_id,
+            make_kwargs=dict(cfg.gymnasium_kwargs),
             action_repeat=cfg.action_repeat,
             max_episode_steps=cfg.max_episode_steps,
             from_pixels=cfg.from_pixels or render,

@@ -23,6 +23,8 @@ from __future__ import annotations
 import atexit
 import os
 import sys
+from collections.abc import Mapping
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
@@ -196,6 +198,7 @@ def make_gymnasium_env(
     image_size: int = 64,
     seed: int = 0,
     device: torch.device | str | None = None,
+    make_kwargs: Mapping[str, Any] | None = None,
 ) -> GymWrapper:
     """Builds the base (untransformed) TorchRL env of a Gymnasium task.
 
@@ -215,6 +218,9 @@ def make_gymnasium_env(
         image_size (int): ``S``. Defaults to 64.
         seed (int): seed of the first reset. Defaults to 0.
         device (torch.device, optional): device of the output tensors.
+        make_kwargs (Mapping, optional): further ``gymnasium.make`` keyword arguments, e.g.
+            ``{"terminate_when_unhealthy": False}`` (an argument the env does not take is a
+            ``ValueError`` naming it).
 
     Examples:
         >>> env = make_gymnasium_env("Pendulum-v1", action_repeat=2, max_episode_steps=100)
@@ -228,10 +234,17 @@ def make_gymnasium_env(
         kwargs["render_mode"] = "rgb_array"
         if is_mujoco:
             kwargs.update(width=image_size, height=image_size)
+    extra = dict(make_kwargs or {})
     try:
-        env = gymnasium.make(env_id, **kwargs)
+        env = gymnasium.make(env_id, **extra, **kwargs)
     except gymnasium.error.DependencyNotInstalled as error:
         raise ImportError(f"{env_id} needs a package this install lacks: {error}") from None
+    except TypeError as error:
+        if not extra or "argument" not in str(error):
+            raise
+        raise ValueError(
+            f"{env_id} does not take the gymnasium kwargs {extra!r}: {error}"
+        ) from None
     if is_mujoco:
         # HalfCheetah asks for a 4096² shadow map, slow under Mesa's software rendering;
         # dm_control's 2048 looks the same at 64×64.

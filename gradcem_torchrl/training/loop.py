@@ -301,8 +301,10 @@ def _refuse_early_termination(batch: TensorDictBase) -> None:
         raise ValueError(
             f"The environment terminated {int(terminated.sum())} episode(s) in this batch "
             "before the step limit: training counts fixed-length episodes (PlaNet's tasks end "
-            "by time limit only), so tasks that end early (Gymnasium's InvertedPendulum, or "
-            "Hopper when it falls) are not supported for training; evaluate runs on them."
+            "by time limit only), so tasks that end early are not supported for training; "
+            "evaluate runs on them. Gymnasium's Hopper, Walker2d, Ant and Humanoid run "
+            "fixed-length episodes with terminate_when_unhealthy=False (EnvConfig."
+            "gymnasium_kwargs; --gymnasium-kwarg terminate_when_unhealthy=false)."
         )
 
 
