@@ -32,7 +32,6 @@ from gradcem_torchrl.training.config import COLLECTORS, config_from_dict
 from gradcem_torchrl.training.inference import load_config
 from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
-from gradcem_torchrl.training.offline import train_offline
 from pipelines.cli_types import (
     OFF,
     keyword_value,
@@ -275,6 +274,8 @@ def run(config: TrainConfig, args: argparse.Namespace) -> Trainer:
     """Online training, or offline from ``--offline`` logs."""
     if args.offline is None:
         return train(config, args.run_dir, resume=args.resume)
+    from gradcem_torchrl.training.offline import train_offline  # reads MCAP logs: [logs]
+
     return train_offline(
         config,
         args.offline,

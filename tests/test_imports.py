@@ -17,10 +17,39 @@ def loaded_after(statement: str) -> list[str]:
     return json.loads(done.stdout.splitlines()[-1])
 
 
-@pytest.mark.parametrize("module", ["gradcem_torchrl", "gradcem_torchrl.logging.errors"])
+@pytest.mark.parametrize(
+    "module",
+    [
+        "gradcem_torchrl",
+        "gradcem_torchrl.logging.errors",
+        "gradcem_torchrl.world_model.config",
+        "gradcem_torchrl.training.checksums",
+    ],
+)
 def test_light_imports_load_nothing_heavy(module):
     modules = loaded_after(f"import {module}")
     assert [name for name in HEAVY if name in modules] == []
+
+
+def test_a_training_submodule_loads_no_collector_world_model_or_logs():
+    modules = loaded_after("import gradcem_torchrl.training.layout")
+    mine = [name for name in modules if name.startswith("gradcem_torchrl.")]
+    assert [name for name in mine if name.startswith("gradcem_torchrl.world_model.")] == []
+    assert "gradcem_torchrl.training.run" not in modules and "mcap" not in modules
+
+
+def test_training_without_recording_needs_no_mcap(tmp_path):
+    # [control] without [logs]: mcap is missing; --no-record must train, recording must say so.
+    block = "import sys; sys.modules['mcap'] = None; from pipelines import train"
+    argv = ["--preset", "debug", "--no-tensorboard", "--run-dir"]
+    quiet = f"{block}; train.main({[*argv, str(tmp_path / 'quiet'), '--no-record']!r})"
+    done = subprocess.run([sys.executable, "-c", quiet], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "done: 4 episodes" in done.stdout and not (tmp_path / "quiet" / "episodes").exists()
+    recording = f"{block}; train.main({[*argv, str(tmp_path / 'logged')]!r})"
+    done = subprocess.run([sys.executable, "-c", recording], capture_output=True, text=True)
+    assert done.returncode != 0 and "pip install 'gradcem-torchrl[logs]'" in done.stderr
+    assert "--no-record" in done.stderr and not (tmp_path / "logged").exists()
 
 
 @pytest.mark.parametrize(

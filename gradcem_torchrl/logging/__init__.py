@@ -52,6 +52,6 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "plot_episode": "gradcem_torchrl.logging.views",
         "save_frames": "gradcem_torchrl.logging.views",
         "EpisodeWriter": "gradcem_torchrl.logging.writer",
-        "episode_path": "gradcem_torchrl.logging.writer",
+        "episode_path": "gradcem_torchrl.logging.episode_files",
     },
 )

@@ -5,13 +5,17 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tensordict import TensorDictBase
 
 from gradcem_torchrl.logging.config import RecorderConfig, RunInfo
+from gradcem_torchrl.logging.episode_files import CloseOrAbort, episode_path
 from gradcem_torchrl.logging.layout import StepLayout, as_tuple, take
-from gradcem_torchrl.logging.writer import CloseOrAbort, EpisodeWriter, episode_path
+
+if TYPE_CHECKING:
+    from gradcem_torchrl.logging.writer import EpisodeWriter
 
 __all__ = ["CollectorRecorder"]
 
@@ -260,6 +264,8 @@ class CollectorRecorder(CloseOrAbort):
         """The open episode of ``traj_id``, or a new one with ``layout`` (from ``row``)."""
         writer = self._open.get(traj_id)
         if writer is None:
+            from gradcem_torchrl.logging.writer import EpisodeWriter  # needs mcap: [logs]
+
             index = self._next_index
             self._next_index += 1
             writer = EpisodeWriter(

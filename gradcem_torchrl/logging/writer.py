@@ -6,8 +6,6 @@ import os
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from types import TracebackType
-from typing import Self
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -16,6 +14,7 @@ from tensordict import TensorDictBase
 from gradcem_torchrl import __version__
 from gradcem_torchrl.logging.config import RecorderConfig, RunInfo, json_float, to_json
 from gradcem_torchrl.logging.dtypes import as_float64
+from gradcem_torchrl.logging.episode_files import CloseOrAbort, episode_path
 from gradcem_torchrl.logging.layout import OBSERVATION, StepLayout, Stream, as_tuple, take
 from gradcem_torchrl.logging.lock import hold_write_lock
 from gradcem_torchrl.logging.schemas import ENCODING, schema_data
@@ -32,41 +31,6 @@ _COMPRESSION = {
     "lz4": CompressionType.LZ4,
     "none": CompressionType.NONE,
 }
-
-
-def episode_path(folder: str | Path, run_id: str, index: int, prefix: str = "episode") -> Path:
-    """Where episode ``index`` of a run goes: names sort by run, then episode.
-
-    Examples:
-        >>> episode_path("runs", "seed0", 7).as_posix()
-        'runs/seed0/episode_000007.mcap'
-    """
-    return Path(folder) / run_id / f"{prefix}_{index:06d}.mcap"
-
-
-class CloseOrAbort:
-    """The ``with`` protocol of the log writers: :meth:`close` on a clean exit, and
-    :meth:`abort` (the file stays a ``.part``) when an exception leaves the block."""
-
-    def close(self) -> object:
-        raise NotImplementedError
-
-    def abort(self, reason: str) -> object:
-        raise NotImplementedError
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        if exc is None:
-            self.close()
-        else:
-            self.abort(f"{type(exc).__name__}: {exc}")
 
 
 class EpisodeWriter(CloseOrAbort):

@@ -1,27 +1,25 @@
-"""Training pipelines on top of TorchRL collectors, replay buffers and checkpoints."""
+"""Training pipelines on top of TorchRL collectors, replay buffers and checkpoints.
 
-from gradcem_torchrl.training.agent import Agent, build_agent
-from gradcem_torchrl.training.checkpointing import (
-    CheckpointMismatchError,
-    RunCheckpointer,
-    TrainState,
+Names are loaded on first use: ``gradcem_torchrl.training.layout`` alone loads no collector,
+no world model and no episode logs.
+"""
+
+from gradcem_torchrl._lazy import lazy_exports
+
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        "Agent": "gradcem_torchrl.training.agent",
+        "build_agent": "gradcem_torchrl.training.agent",
+        "CheckpointMismatchError": "gradcem_torchrl.training.checkpointing",
+        "RunCheckpointer": "gradcem_torchrl.training.checkpointing",
+        "TrainState": "gradcem_torchrl.training.checkpointing",
+        "PRESETS": "gradcem_torchrl.training.config",
+        "TrainConfig": "gradcem_torchrl.training.config",
+        "config_from_dict": "gradcem_torchrl.training.config",
+        "evaluate": "gradcem_torchrl.training.evaluation",
+        "LoopSettings": "gradcem_torchrl.training.loop",
+        "Trainer": "gradcem_torchrl.training.loop",
+        "train": "gradcem_torchrl.training.run",
+    },
 )
-from gradcem_torchrl.training.config import PRESETS, TrainConfig, config_from_dict
-from gradcem_torchrl.training.evaluation import evaluate
-from gradcem_torchrl.training.loop import LoopSettings, Trainer
-from gradcem_torchrl.training.run import train
-
-__all__ = [
-    "PRESETS",
-    "Agent",
-    "CheckpointMismatchError",
-    "LoopSettings",
-    "RunCheckpointer",
-    "TrainConfig",
-    "TrainState",
-    "Trainer",
-    "build_agent",
-    "config_from_dict",
-    "evaluate",
-    "train",
-]

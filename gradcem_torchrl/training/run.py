@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib.util
 import json
 import os
 import shutil
@@ -71,6 +72,7 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
 def _train(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) -> Trainer:
     run_dir = folder.root
     resume = _check_folder(folder, resume)
+    _check_recording_installed(config)
     torch.manual_seed(config.seed)
     agent = build_agent(config)  # first: an env that cannot be built leaves no folder
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -142,6 +144,16 @@ def _eval_env(
         render=config.record.enabled and config.record.render_frames,
         first_episode=first_episode,
     )
+
+
+def _check_recording_installed(config: TrainConfig) -> None:
+    """Refuses, before anything is made, a recording run without the MCAP library (the
+    ``[logs]`` extra): it would fail at its first episode's file."""
+    if config.record.enabled and importlib.util.find_spec("mcap") is None:
+        raise ImportError(
+            "Recording episodes to MCAP needs the mcap package: pip install "
+            "'gradcem-torchrl[logs]', or train with record.enabled=False (--no-record)."
+        )
 
 
 def _session_dir(buffers: Path) -> Path:

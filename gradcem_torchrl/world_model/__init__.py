@@ -1,18 +1,19 @@
-"""PlaNet world model built from TensorDict modules, and planning in its latent space."""
+"""PlaNet world model built from TensorDict modules, and planning in its latent space.
 
-from gradcem_torchrl.world_model.config import WorldModelConfig
-from gradcem_torchrl.world_model.imagination import LatentImaginationEnv
-from gradcem_torchrl.world_model.loss import PlaNetLoss
-from gradcem_torchrl.world_model.model import PlaNetWorldModel, preprocess_pixels
-from gradcem_torchrl.world_model.networks import TransitionPrior
-from gradcem_torchrl.world_model.policy import PlaNetPolicy
+Names are loaded on first use: ``gradcem_torchrl.world_model.config`` alone loads no torch.
+"""
 
-__all__ = [
-    "LatentImaginationEnv",
-    "PlaNetLoss",
-    "PlaNetPolicy",
-    "PlaNetWorldModel",
-    "TransitionPrior",
-    "WorldModelConfig",
-    "preprocess_pixels",
-]
+from gradcem_torchrl._lazy import lazy_exports
+
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        "WorldModelConfig": "gradcem_torchrl.world_model.config",
+        "LatentImaginationEnv": "gradcem_torchrl.world_model.imagination",
+        "PlaNetLoss": "gradcem_torchrl.world_model.loss",
+        "PlaNetWorldModel": "gradcem_torchrl.world_model.model",
+        "preprocess_pixels": "gradcem_torchrl.world_model.model",
+        "TransitionPrior": "gradcem_torchrl.world_model.networks",
+        "PlaNetPolicy": "gradcem_torchrl.world_model.policy",
+    },
+)
