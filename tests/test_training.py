@@ -1090,9 +1090,24 @@ def test_exporting_onto_an_existing_path_is_refused_and_keeps_it(tmp_path):
         ("eval", dict(every_episodes=-1), "eval.every_episodes must be an integer of at least 0"),
         ("checkpoint", dict(keep_last=0), "checkpoint.keep_last must be an integer of at least"),
         ("replay", dict(sequence_length=21), r"sequence_length \(21\) is longer than an episode"),
+        ("replay", dict(capacity=0), "replay.capacity must be an integer of at least 1, got 0"),
+        ("replay", dict(capacity=10), r"replay.capacity \(10\) holds less than one episode"),
+        ("replay", dict(batch_sequences=0), "replay.batch_sequences must be an integer of at"),
+        ("replay", dict(sequence_length=1), "replay.sequence_length must be an integer of at"),
+        # a negative clip flips the gradients (Adam would ascend the loss), zero erases them
+        ("optim", dict(grad_clip=-1.0), "optim.grad_clip must be above 0, got -1.0"),
+        ("optim", dict(grad_clip=0.0), "optim.grad_clip must be above 0, got 0.0"),
+        ("optim", dict(lr=float("nan")), "optim.lr must be a finite number, got nan"),
+        ("optim", dict(eps=0.0), "optim.eps must be above 0"),
+        ("optim", dict(updates_per_iteration=-3), "optim.updates_per_iteration must be an"),
+        ("collect", dict(episodes_per_iteration=0), "collect.episodes_per_iteration must be an"),
+        ("collect", dict(total_episodes=-1), "collect.total_episodes must be an integer of at"),
+        ("collect", dict(exploration_noise=-0.1), "collect.exploration_noise must be at least 0"),
     ],
 )
 def test_settings_that_would_fail_mid_run_are_refused_at_once(section, changes, message):
+    unlimited = dataclasses.replace(DEBUG.optim, grad_clip=float("inf"))  # inf: no clipping
+    assert dataclasses.replace(DEBUG, optim=unlimited).optim.grad_clip == float("inf")
     with pytest.raises(ValueError, match=message):
         dataclasses.replace(
             DEBUG, **{section: dataclasses.replace(getattr(DEBUG, section), **changes)}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -60,6 +61,14 @@ class CollectConfig:
     with ``single``, environments in the learner's process."""
 
     def __post_init__(self) -> None:
+        _check_at_least(
+            1,
+            **{
+                "collect.episodes_per_iteration": self.episodes_per_iteration,
+                "collect.total_episodes": self.total_episodes,
+            },
+        )
+        _check_positive_float("collect.exploration_noise", self.exploration_noise, zero=True)
         if self.collector not in COLLECTORS:
             raise ValueError(
                 f"collect.collector must be one of {', '.join(COLLECTORS)}, got {self.collector!r}."
@@ -109,6 +118,12 @@ class ReplayConfig:
     memmap: bool = True
     """Store on disk with memory-mapped tensors (large buffers); else in RAM."""
 
+    def __post_init__(self) -> None:
+        _check_at_least(
+            1, **{"replay.capacity": self.capacity, "replay.batch_sequences": self.batch_sequences}
+        )
+        _check_at_least(2, **{"replay.sequence_length": self.sequence_length})
+
 
 @dataclass(frozen=True)
 class OptimConfig:
@@ -129,6 +144,10 @@ class OptimConfig:
     models; vector models :data:`~gradcem_torchrl.precision.AUTO_MIN_WIDTH` wide)."""
 
     def __post_init__(self) -> None:
+        _check_positive_float("optim.lr", self.lr)
+        _check_positive_float("optim.eps", self.eps)
+        _check_positive_float("optim.grad_clip", self.grad_clip, infinite=True)
+        _check_at_least(0, **{"optim.updates_per_iteration": self.updates_per_iteration})
         if self.precision not in PRECISIONS:
             raise ValueError(
                 f"optim.precision must be one of {PRECISIONS}, got {self.precision!r}."
@@ -239,9 +258,13 @@ class TrainConfig:
                 "when its env is built, and Ray runs the collection on another thread. Use "
                 "--collector multisync or multiasync for pixels."
             )
-        if self.replay.sequence_length < 2:
-            raise ValueError("replay.sequence_length must be at least 2.")
         episode_steps = self.env.resolved().max_episode_steps
+        if self.replay.capacity < episode_steps:
+            raise ValueError(
+                f"replay.capacity ({self.replay.capacity}) holds less than one episode "
+                f"({episode_steps} steps, env.max_episode_steps): no whole episode to sample "
+                "sequences from."
+            )
         if self.replay.sequence_length > episode_steps:
             raise ValueError(
                 f"replay.sequence_length ({self.replay.sequence_length}) is longer than an "
@@ -322,6 +345,20 @@ def _check_at_least(minimum: int, **values: int) -> None:
     for name, value in values.items():
         if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
             raise ValueError(f"{name} must be an integer of at least {minimum}, got {value!r}.")
+
+
+def _check_positive_float(
+    name: str, value: float, *, zero: bool = False, infinite: bool = False
+) -> None:
+    """``value`` is a real number above 0 (``zero``: or 0), finite unless ``infinite``
+    (``grad_clip=inf``: no clipping); else a ``ValueError`` naming the field. A negative
+    clip would flip the gradients, a zero one erase them."""
+    real = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not real or math.isnan(value) or (math.isinf(value) and not infinite):
+        raise ValueError(f"{name} must be a finite number, got {value!r}.")
+    if value < 0 or (value == 0 and not zero):
+        bound = "at least 0" if zero else "above 0"
+        raise ValueError(f"{name} must be {bound}, got {value!r}.")
 
 
 def _tuples(value: Any) -> Any:
