@@ -103,9 +103,27 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.offline is None and (args.updates is not None or args.checkpoint_every is not None):
         parser.error("--updates and --checkpoint-every apply to --offline training only")
-    if args.offline is not None and args.episodes is not None:
-        parser.error("--episodes applies to online training; an --offline run counts --updates")
+    if args.offline is not None:
+        online = [flag for flag, dest in ONLINE_ONLY.items() if getattr(args, dest) is not None]
+        if online:
+            parser.error(
+                f"{', '.join(online)} applies to online training only; an --offline run "
+                "collects nothing and counts --updates"
+            )
     return args
+
+
+ONLINE_ONLY = {
+    "--episodes": "episodes",
+    "--updates-per-iteration": "updates_per_iteration",
+    "--collector": "collector",
+    "--workers": "workers",
+    "--envs-per-worker": "envs_per_worker",
+    "--episodes-per-iteration": "episodes_per_iteration",
+    "--record/--no-record": "record",
+    "--record-frames": "record_frames",
+}
+"""The flags of collection, which an ``--offline`` run (no env stepped) would ignore."""
 
 
 OFFLINE_UPDATES = 1000
@@ -114,7 +132,12 @@ OFFLINE_CHECKPOINT_EVERY = 250
 
 def add_offline_arguments(parser: argparse.ArgumentParser) -> None:
     """``--offline``, ``--updates``, ``--checkpoint-every``: training from logged episodes."""
-    parser.add_argument("--offline", type=Path, help="train from these MCAP episode logs")
+    parser.add_argument(
+        "--offline",
+        type=Path,
+        help="train from these MCAP episode logs (every file under the folder: a run's "
+        "RUN/episodes holds its evaluation episodes too)",
+    )
     parser.add_argument(
         "--updates", type=positive_int, help=f"offline: total updates (default {OFFLINE_UPDATES})"
     )

@@ -39,6 +39,16 @@ from pipelines import train as train_cli
         ),
         (
             train_cli.parse_args,
+            ["--run-dir", "r", "--offline", "l", "--updates-per-iteration", "50", "--workers", "2"],
+            "--updates-per-iteration, --workers applies to online training only",
+        ),
+        (
+            train_cli.parse_args,
+            ["--run-dir", "r", "--offline", "l", "--no-record"],
+            "--record/--no-record applies to online training only",
+        ),
+        (
+            train_cli.parse_args,
             ["--run-dir", "r", "--task", "Foo-v0"],
             "not a registered Gymnasium id",
         ),
