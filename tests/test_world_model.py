@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from conftest import DriftEnv
@@ -277,6 +279,24 @@ def test_planet_loss_against_a_hand_computed_value(monkeypatch):
     expected = config.kl_weight * 6.25 + 7.5 + config.reward_weight * 1.0
     assert float(losses["loss"]) == pytest.approx(expected)
     assert losses.batch_size == torch.Size([])
+
+
+def test_the_kl_runs_from_the_posterior_to_the_prior(monkeypatch):
+    # With equal stds KL is symmetric: unequal ones tell KL(q ‖ p) from KL(p ‖ q).
+    # q = N(0, 1), p = N(0, 2): KL(q ‖ p) = log 2 + 1/8 − 1/2 ≈ 0.318 a state dim, while
+    # KL(p ‖ q) = −log 2 + 2 − 1/2 ≈ 0.807. Free nats 0 to see it unclamped.
+    model = vector_model(obs_dim=3, action_dim=1, free_nats=0.0)
+    target = torch.zeros(1, 2, 3)
+    observed = _observed("observation", target, target)
+    step = observed["next"]
+    step["prior_mean"] = torch.zeros(1, 2, 1)
+    step["prior_std"] = torch.full((1, 2, 1), 2.0, requires_grad=True)
+    monkeypatch.setattr(model, "observe", lambda batch: observed)
+    kl = PlaNetLoss(model)(TensorDict({}, [1, 2]))["loss_kl"]
+    assert float(kl.detach()) == pytest.approx(math.log(2) + 1 / 8 - 1 / 2)
+    kl.backward()
+    # d/dσ_p of log σ_p + σ_q²/(2σ_p²) − 1/2 = 1/σ_p − σ_q²/σ_p³ = 1/2 − 1/8, over 2 steps
+    torch.testing.assert_close(step["prior_std"].grad, torch.full((1, 2, 1), 3 / 8 / 2))
 
 
 @pytest.mark.parametrize("kl_balance", [None, 0.8, 0.3])
