@@ -672,6 +672,30 @@ def test_exported_checkpoint_is_small_and_evaluates(tmp_path):
         export.main([str(tmp_path / "run"), str(out)])
 
 
+def test_a_runs_evaluations_act_in_eval_mode_and_training_goes_on_in_train_mode(
+    tmp_path, monkeypatch
+):
+    # In train mode a pixel model adds dequantisation noise to what it observes: a run's
+    # own evaluations must measure the policy pipelines.evaluate measures (eval mode).
+    from torchrl.envs.utils import ExplorationType, exploration_type
+
+    from gradcem_torchrl.world_model import PlaNetPolicy
+
+    seen, forward = [], PlaNetPolicy.forward
+
+    def recording(self, tensordict):
+        seen.append((exploration_type() == ExplorationType.DETERMINISTIC, self.model.training))
+        return forward(self, tensordict)
+
+    monkeypatch.setattr(PlaNetPolicy, "forward", recording)
+    trainer = train(DEBUG, tmp_path / "run")
+    assert trainer.state.evaluations >= 1
+    evaluating = {training for deterministic, training in seen if deterministic}
+    assert evaluating == {False}
+    assert True in {training for deterministic, training in seen if not deterministic}
+    assert trainer.loss.training  # back in train mode for the updates after
+
+
 def test_the_shipped_checkpoint_loads_and_plans():
     from pathlib import Path
 

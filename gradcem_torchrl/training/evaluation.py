@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -46,7 +48,9 @@ def evaluate(
     max_steps: int,
     on_episode: EpisodeCallback | None = None,
 ) -> tuple[dict[str, float], list[TensorDictBase]]:
-    """Runs ``episodes`` episodes without exploration noise.
+    """Runs ``episodes`` episodes without exploration noise, with the policy's modules in
+    eval mode (no dequantisation noise on pixels; their modes are restored after), so that a
+    run's own evaluations and ``pipelines.evaluate`` measure the same policy.
 
     Args:
         policy: the acting policy (its device may differ from the env's).
@@ -61,7 +65,11 @@ def evaluate(
     """
     timed = TimedPolicy(policy)
     returns, rollouts = [], []
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+    with (
+        torch.no_grad(),
+        set_exploration_type(ExplorationType.DETERMINISTIC),
+        _eval_mode(policy),
+    ):
         for index in range(episodes):
             begin = time.perf_counter()
             # The policy's device may not be the env's: each step's data is moved both ways.
@@ -79,3 +87,15 @@ def evaluate(
         "planning_ms": 1000.0 * sum(timed.seconds) / max(len(timed.seconds), 1),
     }
     return metrics, rollouts
+
+
+@contextlib.contextmanager
+def _eval_mode(module: nn.Module) -> Iterator[None]:
+    """``module`` and its submodules in eval mode, each put back in its own mode after."""
+    modes = [(child, child.training) for child in module.modules()]
+    module.eval()
+    try:
+        yield
+    finally:
+        for child, training in modes:
+            child.training = training
