@@ -14,6 +14,7 @@ __all__ = [
     "keyword_value",
     "non_negative_int",
     "optional_float",
+    "out_file",
     "out_folder",
     "positive_int",
     "task_name",
@@ -94,8 +95,20 @@ def figure_file(text: str) -> Path:
         raise argparse.ArgumentTypeError(
             f"{text}: give a figure file ending in {', '.join(FIGURE_SUFFIXES)}"
         )
+    return out_file(text, "figure file")
+
+
+def out_file(text: str, what: str = "file") -> Path:
+    """A file to write: not an existing folder, under no file; checked before a long job
+    runs, so that its results are not lost at the end.
+
+    Examples:
+        >>> out_file("results/eval.json")
+        PosixPath('results/eval.json')
+    """
+    path = Path(text)
     if path.is_dir():
-        raise argparse.ArgumentTypeError(f"{text} is a folder, not a figure file")
+        raise argparse.ArgumentTypeError(f"{text} is a folder, not a {what}")
     out_folder(str(path.parent))
     return path
 

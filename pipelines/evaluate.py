@@ -26,7 +26,7 @@ from gradcem_torchrl.training.builders import build_env, episode_steps
 from gradcem_torchrl.training.evaluation import EpisodeCallback
 from gradcem_torchrl.training.inference import find_checkpoint, load_agent, load_config
 from gradcem_torchrl.training.prediction import PredictionReport, prediction_report
-from pipelines.cli_types import positive_int
+from pipelines.cli_types import out_file, positive_int
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -37,8 +37,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_planner_arguments(parser)
     parser.add_argument("--episodes", type=positive_int, default=5)
     parser.add_argument("--seed", type=int, default=12345, help="seed of the evaluation env")
-    parser.add_argument("--frames", type=Path, help="save frames of episode 1 (.png or .gif)")
-    parser.add_argument("--json", type=Path, help="also write the figures to this file")
+    parser.add_argument("--frames", type=out_file, help="save frames of episode 1 (.png or .gif)")
+    parser.add_argument("--json", type=out_file, help="also write the figures to this file")
     parser.add_argument("--device")
     args = parser.parse_args(argv)
     if args.frames is not None and args.frames.suffix.lower() not in FRAME_SUFFIXES:

@@ -66,6 +66,20 @@ def test_bad_numbers_and_names_are_named(main, argv, flag, capsys):
     assert flag in capsys.readouterr().err
 
 
+def test_evaluate_refuses_output_paths_it_could_not_write_before_any_episode(tmp_path, capsys):
+    # The figures of a long evaluation used to be lost at the end, in a traceback.
+    (tmp_path / "taken.json").mkdir()
+    (tmp_path / "a-file").write_text("mine")
+    for flags, message in [
+        (["--json", str(tmp_path / "taken.json")], "taken.json is a folder, not a file"),
+        (["--frames", str(tmp_path / "a-file" / "f.png")], "a-file is a file, not a folder"),
+    ]:
+        with pytest.raises(SystemExit):
+            evaluate.parse_args(["ckpt", *flags])
+        assert message in capsys.readouterr().err
+    assert (tmp_path / "a-file").read_text() == "mine"
+
+
 def test_replay_view_count_zero_is_named(tmp_path, capsys):
     with pytest.raises(SystemExit):
         replay.main(["view", str(tmp_path), "--count", "0", "--out", str(tmp_path / "a.png")])
