@@ -452,3 +452,20 @@ def test_an_action_spec_of_another_size_than_the_models_is_refused():
     model = vector_model(obs_dim=3, action_dim=2)
     with pytest.raises(ValueError, match=r"shape \(3,\); the model takes actions of 2"):
         LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,)))
+
+
+def test_a_model_made_float64_still_plans_in_the_planning_precision():
+    # model.double() changes the weights, not the env's float32 specs or planning dtype:
+    # the imagination runs in a float32 copy instead of mixing dtypes in one product.
+    model = vector_model(obs_dim=3, action_dim=2)
+    env = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (2,)))
+    start = env.reset(TensorDict(batch_size=[2]))
+    actions = torch.rand(2, 5, 4, 2) * 2 - 1
+    expected = env.rollout_returns(start, actions)
+    model.double()
+    for latent in (start, start.apply(lambda t: t.double())):
+        returns = env.rollout_returns(latent, actions)
+        assert returns.dtype == torch.float32
+        torch.testing.assert_close(returns, expected, rtol=1e-4, atol=1e-4)
+    planner = GradCEMPlanner(env, 4, 2, 8, 2)
+    assert planner(start)["action"].shape == (2, 2)

@@ -115,11 +115,13 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         """Returns ``[*batch, G]`` of ``actions [*batch, G, H, A]`` from ``tensordict``'s latent."""
         state, belief = tensordict.get("state"), tensordict.get("belief")
         dtype = self.planning_dtype
-        if dtype == state.dtype == actions.dtype:
+        own = next(self.model.parameters()).dtype == dtype
+        if own and dtype == state.dtype == actions.dtype:
             return self.model.imagine_returns(state, belief, actions, sample=self.sample)
-        # Another planning precision, or actions of another dtype than the model's (a
-        # float64 action spec): computed in the planning dtype, returned in the actions'.
-        model = self.model if dtype == state.dtype else self._model_in(dtype)
+        # Another planning precision than the model's dtype (a bf16 copy; a float32 one of a
+        # model made float64), or inputs of another dtype (a float64 action spec): computed
+        # in the planning dtype, returned in the actions'.
+        model = self.model if own else self._model_in(dtype)
         returns = model.imagine_returns(
             state.to(dtype), belief.to(dtype), actions.to(dtype), sample=self.sample
         )
