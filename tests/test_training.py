@@ -319,6 +319,10 @@ def test_a_checkpoint_written_before_a_config_field_existed_resumes_with_its_def
     newer_planner = DEBUG.to_dict()
     newer_planner["planner"]["from_the_future"] = 1
     assert check_config(newer_planner, DEBUG.to_dict(), tmp_path) is None
+    # A to_dict() holds tuples (gymnasium_kwargs' pairs) where the checkpoint's JSON has lists.
+    env = dataclasses.replace(DEBUG.env, task="Pendulum-v1", gymnasium_kwargs=(("g", 9.81),))
+    pendulum = dataclasses.replace(DEBUG, env=env).to_dict()
+    assert check_config(json.loads(json.dumps(pendulum)), pendulum, tmp_path) is None
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):

@@ -330,7 +330,7 @@ def check_config(saved: dict[str, Any], current: dict[str, Any], path: Path) -> 
                 f"({error}): resume it with the version that wrote it, or start a new run "
                 "directory."
             ) from None
-        new = current.get(name)
+        new = _as_json(current.get(name))  # a to_dict() holds tuples where JSON has lists
         if old != new:
             differing.append(name)
             changes.extend(_changed_fields(name, old, new))
