@@ -544,6 +544,7 @@ def test_scatter_candidates_in_place_or_not_with_tensors_or_scalars():
     assert population[1, :, 2].tolist() == [7.0, 0.0, 7.0, 0.0]
 
 
+@pytest.mark.filterwarnings("ignore::gradcem_torchrl.planners.WarmStartWithoutResetWarning")
 @pytest.mark.parametrize("bounded", [True, False], ids=["bounded", "unbounded"])
 @pytest.mark.parametrize(
     "make",
@@ -743,6 +744,7 @@ def test_a_planner_plans_under_nested_keys_as_under_flat_ones():
     torch.testing.assert_close(planner(env.reset())["agent", "push"], expected)
 
 
+@pytest.mark.filterwarnings("ignore::gradcem_torchrl.planners.WarmStartWithoutResetWarning")
 def test_moving_a_planner_after_a_call_moves_its_warm_start():
     from stand_in_device import MetaAccelerator
     from torchrl.data import Bounded
@@ -829,6 +831,7 @@ def test_a_copy_of_a_compiled_planner_compiles_its_own_envs_rollout(direct_env, 
     assert len(compiled_for) == 3
 
 
+@pytest.mark.filterwarnings("ignore::gradcem_torchrl.planners.WarmStartWithoutResetWarning")
 def test_a_low_precision_copy_built_under_inference_mode_serves_gradient_planners():
     from torchrl.data import Bounded
 
