@@ -29,7 +29,7 @@ from gradcem_torchrl.benchmarks.control_report import (
     plot_prediction,
 )
 from gradcem_torchrl.benchmarks.timing import machine_info
-from pipelines.cli_types import non_negative_int, out_folder, positive_int
+from pipelines.cli_types import device_name, non_negative_int, out_folder, positive_int
 
 DEFAULT_SPECS = ("cem", "gradcem", "gradcem@authors", "gradcem@paper", "cem:warm_start=true")
 
@@ -47,7 +47,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=positive_int, default=10)
     parser.add_argument("--seed", type=int, default=12345, help="seed of the evaluation env")
     parser.add_argument("--jobs", type=positive_int, default=2, help="evaluations at once")
-    parser.add_argument("--device", default="cpu", help="where the model plans (default: cpu)")
+    parser.add_argument(
+        "--device", type=device_name, default="cpu", help="where the model plans (default: cpu)"
+    )
     parser.add_argument(
         "--timing-repeats",
         type=non_negative_int,
@@ -64,6 +66,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> list[dict]:
     args = parse_args(argv)
+    _check_inputs(args)
     with tqdm(total=len(args.specs), unit="spec", desc="episodes") as bar:
 
         def on_result(spec, result, cached) -> None:
@@ -101,6 +104,22 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(f"{document['machine']['device_name']}, {args.episodes} episodes per spec")
     print(table)
     return rows
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    """Refuses, before the first episode, a checkpoint that is not there and a spec its
+    planner configuration refuses (each spec used to fail only when its turn came)."""
+    from gradcem_torchrl.training.inference import find_checkpoint, load_config
+
+    try:
+        config = load_config(find_checkpoint(args.checkpoint))
+        for spec in args.specs:
+            try:
+                spec.planner_config(config.planner)
+            except ValueError as error:
+                raise ValueError(f"spec {spec.text!r}: {error}") from None
+    except (FileNotFoundError, ValueError) as error:
+        raise SystemExit(f"bench_control: error: {error}") from None
 
 
 if __name__ == "__main__":

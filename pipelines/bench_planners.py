@@ -53,7 +53,7 @@ from gradcem_torchrl.benchmarks import (
     time_to_target,
 )
 from gradcem_torchrl.envs import PointMassEnv
-from pipelines.cli_types import out_folder, positive_int
+from pipelines.cli_types import device_name, out_folder, positive_int
 
 
 @dataclass(frozen=True)
@@ -106,7 +106,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     parser.add_argument("--what", nargs="+", choices=("latency", "quality"))
     parser.add_argument("--out", type=out_folder, required=True, help="output folder")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", type=device_name, default="cpu")
     parser.add_argument(
         "--threads", type=positive_int, help="torch threads (default: 1 on CPU, torch's on CUDA)"
     )
@@ -309,9 +309,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "precision, which the toy point mass has not: give --toy-dims with no values to "
             "measure quality on the world model only."
         )
+    if args.checkpoint is not None and "quality" in (args.what or ["quality"]):
+        from gradcem_torchrl.training.inference import find_checkpoint, load_config
+
+        try:  # before the latency run and the toy sweep, not after them
+            load_config(find_checkpoint(args.checkpoint))
+        except (FileNotFoundError, ValueError) as error:
+            raise SystemExit(f"bench_planners: error: --checkpoint: {error}") from None
     device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("--device cuda: no CUDA device is available.")
     threads = torch.get_num_threads()
     # On a shared CPU, several threads mostly measure the scheduler: one by default.
     wanted = args.threads if args.threads is not None else (1 if device.type == "cpu" else None)

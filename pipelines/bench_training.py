@@ -25,7 +25,7 @@ import torch
 from gradcem_torchrl.benchmarks.timing import machine_info
 from gradcem_torchrl.benchmarks.training import PHASES, bench_config, measure_training
 from gradcem_torchrl.training import PRESETS
-from pipelines.cli_types import non_negative_int, out_folder, positive_int
+from pipelines.cli_types import device_name, non_negative_int, out_folder, positive_int
 from pipelines.outputs import write_results
 
 _UNIT = {"env": "step", "plan": "call", "update": "update", "record": "step"}
@@ -40,7 +40,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--updates", type=non_negative_int, help="updates per episode (default: preset's)"
     )
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
-    parser.add_argument("--device", help="cpu, cuda, ... (default: the preset's)")
+    parser.add_argument("--device", type=device_name, help="cpu, cuda, ... (default: the preset's)")
     parser.add_argument("--out", type=out_folder, help="write results.json and table.md here")
     args = parser.parse_args(argv)
     if not 1 <= args.seed_episodes < args.episodes:

@@ -26,7 +26,7 @@ from gradcem_torchrl.benchmarks.updates import measure_updates
 from gradcem_torchrl.precision import has_fast_bfloat16
 from gradcem_torchrl.training import PRESETS, build_agent
 from gradcem_torchrl.training.builders import resolve_device
-from pipelines.cli_types import out_folder, positive_int
+from pipelines.cli_types import device_name, out_folder, positive_int
 from pipelines.outputs import write_results
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
@@ -38,7 +38,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--dtypes", nargs="+", choices=sorted(DTYPES), default=list(DTYPES))
     parser.add_argument("--repeats", type=positive_int, default=5, help="timed rounds (median)")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
-    parser.add_argument("--device", help="cpu, cuda, ... (default: the preset's)")
+    parser.add_argument("--device", type=device_name, help="cpu, cuda, ... (default: the preset's)")
     parser.add_argument("--out", type=out_folder, help="write results.json and table.md here")
     return parser.parse_args(argv)
 

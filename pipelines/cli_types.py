@@ -9,6 +9,7 @@ from pathlib import Path
 __all__ = [
     "OFF",
     "add_figure_arguments",
+    "device_name",
     "figure_file",
     "figure_labels",
     "keyword_value",
@@ -157,6 +158,23 @@ def task_name(text: str) -> str:
         return check_task(text)
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def device_name(text: str) -> str:
+    """A device torch reads and this machine has (``cuda`` only where CUDA is), checked
+    before a benchmark measures anything.
+
+    Examples:
+        >>> device_name("cpu")
+        'cpu'
+    """
+    from gradcem_torchrl.training.builders import resolve_device
+
+    try:
+        resolve_device(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return text
 
 
 def keyword_value(text: str) -> tuple[str, bool | int | float | str | None]:

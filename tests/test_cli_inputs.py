@@ -107,6 +107,8 @@ def test_evaluate_refuses_impossible_flags_with_a_message(flags, message, monkey
     [
         (["--planners", "foo"], "Unknown planner 'foo'"),
         (["--num-candidates", "1"], "top_k (2) must be smaller than num_candidates (1)"),
+        # was a traceback after the whole latency run and the toy sweep
+        (["--checkpoint", "no-such-run"], "--checkpoint: No such checkpoint or run folder"),
     ],
 )
 def test_bench_planners_refuses_a_planner_or_budget_before_measuring(tmp_path, flags, message):
@@ -115,3 +117,31 @@ def test_bench_planners_refuses_a_planner_or_budget_before_measuring(tmp_path, f
         bench_planners.main(["--preset", "quick", "--out", str(out), *flags])
     assert str(error.value).startswith("bench_planners: error: ") and message in str(error.value)
     assert not out.exists()  # nothing measured, nothing written
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["no-such-run"], "No such checkpoint or run folder: no-such-run"),
+        # was found only when the spec's turn came, after the others' episodes
+        (
+            ["checkpoints/cartpole-swingup", "--specs", "cem", "gradcem:top_k=500"],
+            "spec 'gradcem:top_k=500': top_k (500) must be smaller than num_candidates (200)",
+        ),
+    ],
+)
+def test_bench_control_refuses_a_checkpoint_or_spec_before_any_episode(tmp_path, argv, message):
+    out = tmp_path / "control"
+    with pytest.raises(SystemExit) as error:
+        bench_control.main([*argv, "--out", str(out)])
+    assert str(error.value).startswith("bench_control: error: ") and message in str(error.value)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("main", "argv"), [(bench_planners, ["--out", "o"]), (bench_control, ["ckpt", "--out", "o"])]
+)
+def test_benchmarks_refuse_a_device_torch_does_not_know_at_parse_time(main, argv, capsys):
+    with pytest.raises(SystemExit):
+        main.parse_args([*argv, "--device", "banana"])
+    assert "device 'banana' is not a device" in capsys.readouterr().err
