@@ -73,16 +73,19 @@ def main(argv: list[str] | None = None) -> list[dict]:
             bar.set_postfix_str(f"{spec.text}: {result['return_mean']:.1f}")
             bar.update()
 
-        results = run_episodes(
-            args.checkpoint,
-            args.specs,
-            args.out,
-            episodes=args.episodes,
-            seed=args.seed,
-            jobs=args.jobs,
-            device=args.device,
-            on_result=on_result,
-        )
+        try:
+            results = run_episodes(
+                args.checkpoint,
+                args.specs,
+                args.out,
+                episodes=args.episodes,
+                seed=args.seed,
+                jobs=args.jobs,
+                device=args.device,
+                on_result=on_result,
+            )
+        except ValueError as error:  # cached results of other settings: nothing evaluated
+            raise SystemExit(f"bench_control: error: {error}") from None
     timing = None
     if args.timing_repeats:
         timing = time_specs(

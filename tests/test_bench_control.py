@@ -69,6 +69,11 @@ def test_episodes_are_cached_timed_tabled_and_plotted(tmp_path):
         SHIPPED, specs, tmp_path, episodes=1, seed=3, on_result=lambda *a: seen.append(a)
     )
     assert [cached for _, _, cached in seen] == [True, True] and again == results
+    # A run of other settings into this folder would have replaced these results.
+    before = (tmp_path / "runs" / f"{specs[0].slug}.json").read_text()
+    with pytest.raises(ValueError, match=r"measured with episodes=1 \(this run: episodes=2\)"):
+        run_episodes(SHIPPED, specs, tmp_path, episodes=2, seed=3)
+    assert (tmp_path / "runs" / f"{specs[0].slug}.json").read_text() == before
     timing = time_specs(SHIPPED, specs, starts=2, repeats=1)
     rows = control_rows(specs, results, timing)
     assert rows[0]["ms_ratio"] == 1.0
@@ -145,10 +150,9 @@ def test_a_cached_result_of_another_checkpoint_at_the_same_path_is_evaluated_aga
     saved = json.loads(path.read_text())
     assert saved["checkpoint_digest"] == "retrained" and saved["device"] == "cpu"
     path.write_text(json.dumps({**saved, "device": "cuda"}))  # measured on another device
-    run_episodes(
-        checkpoint, [spec], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])
-    )
-    assert seen == [False, True, False, False]
+    with pytest.raises(ValueError, match=r"device='cuda' \(this run: device='cpu'\)"):
+        run_episodes(checkpoint, [spec], tmp_path, episodes=1, seed=0)  # not replaced
+    assert json.loads(path.read_text())["device"] == "cuda"
 
 
 def test_the_checkpoint_digest_tells_checkpoints_apart(tmp_path):

@@ -124,7 +124,9 @@ def run_episodes(
     """Evaluates every spec (``jobs`` one-thread processes at once, the model on
     ``device``); cached results of the same checkpoint (path and content: a run trained on
     since, or another checkpoint copied to the same path, is evaluated again), episodes,
-    seed and device are kept.
+    seed and device are kept. A cached result of other episodes, seed, device or source is
+    refused with a ``ValueError`` naming what differs, before anything is evaluated (a quick
+    run into a results folder would have replaced its long runs).
 
     ``on_result(spec, result, cached)`` sees each result as it arrives. A failed evaluation
     raises :class:`RuntimeError` naming the spec and the tail of its output.
@@ -158,6 +160,8 @@ def run_episodes(
         write_atomic(path, json.dumps(result, indent=2))
         return spec, result, False
 
+    for spec in specs:
+        _refuse_other_settings(runs / f"{spec.slug}.json", spec, measured)
     results: dict[str, dict[str, Any]] = {}
     with ThreadPoolExecutor(max_workers=max(jobs, 1)) as pool:
         for spec, result, cached in pool.map(one, specs):
@@ -167,19 +171,44 @@ def run_episodes(
     return results
 
 
-def _cached_result(
-    path: Path, spec: ControlSpec, measured: dict[str, Any]
-) -> dict[str, Any] | None:
-    """The result cached in ``path`` if it was measured as ``measured`` says, else None."""
+_SETTINGS = ("episodes", "seed", "device", "source")
+"""What a cached result must share with this benchmark run to be kept or replaced."""
+
+
+def _refuse_other_settings(path: Path, spec: ControlSpec, measured: dict[str, Any]) -> None:
+    """Raises ``ValueError`` if ``path`` caches ``spec`` measured with other settings."""
+    cached = _read_cached(path, spec)
+    if cached is None:
+        return
+    differ = [key for key in _SETTINGS if key in cached and cached[key] != measured[key]]
+    if differ:
+        was = ", ".join(f"{key}={cached[key]!r}" for key in differ)
+        now = ", ".join(f"{key}={measured[key]!r}" for key in differ)
+        raise ValueError(
+            f"{path} holds {spec.text!r} measured with {was} (this run: {now}): give another "
+            "--out, or delete the file to measure it again."
+        )
+
+
+def _read_cached(path: Path, spec: ControlSpec) -> dict[str, Any] | None:
     if not path.exists():
         return None
     try:
-        cached = json.loads(path.read_text())
+        return json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise RuntimeError(
             f"The cached result {path} of {spec.text!r} is unreadable ({err}); delete "
             "it to evaluate the spec again."
         ) from err
+
+
+def _cached_result(
+    path: Path, spec: ControlSpec, measured: dict[str, Any]
+) -> dict[str, Any] | None:
+    """The result cached in ``path`` if it was measured as ``measured`` says, else None."""
+    cached = _read_cached(path, spec)
+    if cached is None:
+        return None
     return cached if all(cached.get(k) == v for k, v in measured.items()) else None
 
 
