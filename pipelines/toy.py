@@ -80,6 +80,11 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     parser.add_argument("--out", type=out_folder, required=True, help="output folder")
     add_planner_arguments(parser, name=False)
     args = parser.parse_args(argv)
+    unused = {"obstacles": ["--dims"], "dims": ["--num-obstacles", "--layout"]}[args.experiment]
+    other = "obstacles" if args.experiment == "dims" else "dims"
+    given = [flag for flag in unused if getattr(args, flag[2:].replace("-", "_")) is not None]
+    if given:  # it would be recorded in results.json, though the experiment never reads it
+        parser.error(f"{', '.join(given)} applies to --experiment {other} only")
     preset = PRESETS[args.preset]
     overrides = {
         "dims": tuple(args.dims) if args.dims else None,
@@ -136,6 +141,7 @@ def report(config: ToyConfig, results: list[CellResult]) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     config, out = parse_args(argv)
+    _refuse_another_finished_experiment(config, out)
     out.mkdir(parents=True, exist_ok=True)
     kept = len(list((out / "cells").glob("*.pt")))  # an interrupted run's, if checked below
     cells = len(config.x_values) * len(config.planners)
@@ -168,6 +174,25 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"wrote {out / 'results.json'}, {out / 'reward.png'}, {out / 'trajectories.png'}")
     shutil.rmtree(out / "cells")  # all in results.json now: a run again is a new run
     return document
+
+
+def _refuse_another_finished_experiment(config: ToyConfig, out: Path) -> None:
+    """A folder's finished experiment (``results.json``) of another configuration is kept:
+    this run would replace it and its figures."""
+    path = out / "results.json"
+    if not path.exists():
+        return
+    try:
+        saved = json.loads(path.read_text()).get("config", {})
+    except (json.JSONDecodeError, AttributeError):
+        raise SystemExit(f"toy: error: {path} is unreadable: give another --out") from None
+    ours = json.loads(json.dumps(asdict(config)))
+    differ = sorted(key for key in {*saved, *ours} if saved.get(key) != ours.get(key))
+    if differ:
+        raise SystemExit(
+            f"toy: error: {out} holds a finished experiment of another configuration (differs "
+            f"in {', '.join(differ)}): give another --out, or delete {path.name} to replace it."
+        )
 
 
 if __name__ == "__main__":

@@ -21,6 +21,13 @@ from pipelines import train as train_cli
         (bench_control.parse_args, ["ckpt", "--out", "o", "--specs", "cem:colour=red"], "colour"),
         (toy.parse_args, ["--out", "o", "--planners", "torchrl_cem"], "--planners"),
         (toy.parse_args, ["--out", "o", "--seeds", "0"], "--seeds"),
+        # recorded in results.json though never read
+        (
+            toy.parse_args,
+            ["--out", "o", "--experiment", "obstacles", "--dims", "10"],
+            "--dims applies to --experiment dims only",
+        ),
+        (toy.parse_args, ["--out", "o", "--layout", "authors"], "--layout applies to --experiment"),
         (toy.parse_args, ["--out", "o", "--dims", "2", "1"], "dims must be >= 2"),
         (toy.parse_args, ["--out", "o", "--planning-horizon", "1"], "horizon must be >= 2"),
         (toy.parse_args, ["--out", "o", "--top-k", "2", "--num-candidates", "2"], "top_k (2)"),

@@ -77,6 +77,10 @@ def test_an_interrupted_experiment_goes_on_from_its_finished_cells(tmp_path, mon
     monkeypatch.setattr(experiments, "run_cell", run_cell)
     toy.main(argv)
     assert len(ran) == 6  # a finished experiment run again runs again
+    finished = (out / "results.json").read_bytes()
+    with pytest.raises(SystemExit, match=r"finished experiment of another configuration .*runs"):
+        toy.main([*argv, "--seeds", "2"])  # would replace it and its figures
+    assert (out / "results.json").read_bytes() == finished
 
 
 def test_cells_of_another_version_or_unreadable_ones_are_refused(tmp_path, monkeypatch):
