@@ -80,6 +80,9 @@ def bench_scene(
 def main(argv: list[str] | None = None) -> dict:
     """Runs the benchmark and prints its figures; returns them."""
     args = parse_args(argv)
+    if args.out is not None and args.out.is_dir() and any(args.out.iterdir()):
+        # episode logs are never overwritten: a second run would fail partway through
+        raise SystemExit(f"bench_mcap: error: --out {args.out} is not empty: give a new folder")
     results: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)

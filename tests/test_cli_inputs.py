@@ -152,3 +152,12 @@ def test_benchmarks_refuse_a_device_torch_does_not_know_at_parse_time(main, argv
     with pytest.raises(SystemExit):
         main.parse_args([*argv, "--device", "banana"])
     assert "device 'banana' is not a device" in capsys.readouterr().err
+
+
+def test_bench_mcap_refuses_a_folder_with_files_before_writing(tmp_path):
+    from pipelines import bench_mcap
+
+    (tmp_path / "earlier.mcap").write_text("a previous run's")
+    with pytest.raises(SystemExit, match="is not empty: give a new folder"):
+        bench_mcap.main(["--steps", "2", "--episodes", "1", "--out", str(tmp_path)])
+    assert [p.name for p in tmp_path.iterdir()] == ["earlier.mcap"]

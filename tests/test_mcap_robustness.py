@@ -395,7 +395,10 @@ def test_viewing_an_episode_without_steps_names_the_file(tmp_path, capsys):
         f"{good}: no actions under 'steer'; entries: ('action',),"
     )
     assert replay.main(["view", str(good), "--out", str(tmp_path / "v.png"), "--key", "x"]) == 1
-    assert capsys.readouterr().err.startswith(f"error: {good}: no frames under 'x'")
+    assert capsys.readouterr().err.startswith(
+        f"error: {good}: no frames under 'x' (a state-based run logs camera frames with "
+        "record.render_frames=True: train --record-frames); entries: "
+    )
 
 
 def _folder_with_bad_files(folder: Path) -> tuple[list[TensorDict], list[Path]]:

@@ -39,7 +39,13 @@ def _entry(data: TensorDictBase, key: NestedKey, where: str, what: str) -> torch
     value = data.get(key, None)
     if value is None:
         entries = ", ".join(sorted(str(as_tuple(k)) for k in data.keys(True, True)))
-        raise KeyError(f"{where}: no {what} under {key!r}; entries: {entries}")
+        hint = (
+            " (a state-based run logs camera frames with record.render_frames=True: "
+            "train --record-frames)"
+            if what == "frames"
+            else ""
+        )
+        raise KeyError(f"{where}: no {what} under {key!r}{hint}; entries: {entries}")
     return value
 
 
