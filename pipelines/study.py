@@ -37,7 +37,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--out", type=out_folder, help="results folder (default results/study/GRID)"
     )
-    parser.add_argument("--runs", type=Path, help="run folders (default runs/study/GRID)")
+    parser.add_argument("--runs", type=out_folder, help="run folders (default runs/study/GRID)")
     args = parser.parse_args(argv)
     grid = GRIDS[args.grid]
     unknown = [task for task in args.only_tasks or () if task not in grid.tasks]
@@ -75,6 +75,11 @@ def aggregate(args: argparse.Namespace) -> str:
     from gradcem_torchrl.study.plots import plot_study
 
     results = load_results(GRIDS[args.grid], args.out)
+    if args.aggregate_only and not results.curves:  # a typo in --out, most likely
+        raise SystemExit(
+            f"study: error: {args.out} holds no finished cell of the grid {args.grid!r}: "
+            "nothing to aggregate (run without --aggregate-only to train the cells)"
+        )
     table = study_table(results)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text(table)

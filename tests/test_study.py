@@ -283,6 +283,18 @@ def test_unknown_tasks_are_refused_by_the_command_line(capsys):
     assert "has no tasks ['pendulum']" in capsys.readouterr().err
 
 
+def test_output_folders_that_cannot_be_right_are_refused_before_anything_runs(tmp_path, capsys):
+    a_file = tmp_path / "a-file"
+    a_file.write_text("mine")
+    with pytest.raises(SystemExit):
+        study_cli.parse_args(["--grid", "debug", "--runs", str(a_file)])
+    assert "a-file is a file, not a folder" in capsys.readouterr().err
+    # --aggregate-only over a folder without results: a typo, not an all-"not run" table
+    with pytest.raises(SystemExit, match="holds no finished cell of the grid 'debug'"):
+        study_cli.main(["--grid", "debug", "--aggregate-only", "--out", str(tmp_path / "typo")])
+    assert not (tmp_path / "typo").exists() and a_file.read_text() == "mine"
+
+
 def test_with_one_job_a_failing_cell_leaves_the_others_running(tmp_path, monkeypatch):
     from gradcem_torchrl.study import runner
 
