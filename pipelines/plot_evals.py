@@ -42,7 +42,9 @@ def read_returns(path: Path) -> list[float]:
             f"plot_evals: error: {path} is not a JSON file of pipelines.evaluate --json "
             f"({type(error).__name__}: {error})"
         ) from None
-    if not returns or not all(isinstance(r, (int, float)) and math.isfinite(r) for r in returns):
+    if not isinstance(returns, list) or not returns:
+        raise SystemExit(f"plot_evals: error: {path} holds no list of episode returns")
+    if not all(isinstance(r, (int, float)) and math.isfinite(r) for r in returns):
         raise SystemExit(f"plot_evals: error: {path} holds no finite episode returns")
     return [float(r) for r in returns]
 
@@ -102,7 +104,9 @@ def plot(columns: dict[str, list[float]], path: Path, *, title: str = "") -> Pat
 
 def main(argv: list[str] | None = None) -> str:
     args = parse_args(argv)
-    folders = [Path(str(files).split("+")[0]).parent.name for files in args.files]
+    # each input's folder names it (a file in the current folder: its own name)
+    firsts = [Path(str(files).split("+")[0]) for files in args.files]
+    folders = [first.parent.name or first.stem for first in firsts]
     labels = figure_labels("plot_evals", args.labels, folders, "files")
     columns = {label: pooled_returns(arg) for label, arg in zip(labels, args.files, strict=True)}
     plot(columns, args.out, title=args.title)

@@ -36,7 +36,7 @@ from gradcem_torchrl.logging import (
     summarize,
 )
 from gradcem_torchrl.logging.scan import scan_file
-from pipelines.cli_types import figure_file, positive_int
+from pipelines.cli_types import figure_file, out_folder, positive_int
 
 
 def _episode_file(path: Path, index: int) -> Path:
@@ -159,7 +159,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.set_defaults(func=cmd_summary)
     p = sub.add_parser("convert", help="decode episodes into a memmapped replay buffer")
     p.add_argument("path", type=Path)
-    p.add_argument("--out", type=Path, required=True, help="buffer folder")
+    p.add_argument("--out", type=out_folder, required=True, help="buffer folder")
     p.add_argument("--include-partial", action="store_true", help="also .mcap.part files")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument(

@@ -36,3 +36,14 @@ def test_returns_of_evaluate_files_are_plotted_and_tabled(tmp_path):
     broken.write_text('{"returns": [1.0, null]}')
     with pytest.raises(SystemExit, match="holds no finite episode returns"):
         plot_evals.main([str(broken), "--out", str(figure)])
+    broken.write_text('{"returns": 5}')  # was a TypeError traceback
+    with pytest.raises(SystemExit, match=r"broken\.json holds no list of episode returns"):
+        plot_evals.main([str(broken), "--out", str(figure)])
+
+
+def test_files_in_the_current_folder_are_labelled_by_their_names(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for name, returns in (("seed0.json", [1.0, 3.0]), ("seed1.json", [5.0])):
+        (tmp_path / name).write_text(json.dumps({"returns": returns}))
+    text = plot_evals.main(["seed0.json", "seed1.json", "--out", "f.png"])
+    assert "| seed0 | 2 | 2.0 ± 1.0 |" in text and "| seed1 | 1 | 5.0 ± – |" in text
