@@ -35,6 +35,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> str:
     args = parse_args(argv)
     labels = figure_labels("plot_runs", args.labels, [run.name for run in args.runs], "runs")
+    if args.csv is not None:  # each label names a folder under --csv
+        bad = [label for label in labels if label in ("", ".", "..") or "/" in label]
+        if bad:
+            raise SystemExit(
+                f"plot_runs: error: with --csv each label names a folder under {args.csv}: "
+                f"{', '.join(map(repr, bad))} would not (give --labels without '/' or '..')"
+            )
     try:
         runs = {label: read_run_curves(run) for label, run in zip(labels, args.runs, strict=True)}
     except FileNotFoundError as error:

@@ -62,6 +62,10 @@ def test_a_folder_without_logs_and_mismatched_labels_are_named(debug_run, tmp_pa
         plot_runs.main([str(debug_run), str(debug_run), "--out", "x.png"])  # both "run"
     with pytest.raises(SystemExit, match=r"the label\(s\) a name more than one of the runs"):
         plot_runs.main([str(debug_run), str(debug_run), "--labels", "a", "a", "--out", "x.png"])
+    csv = tmp_path / "csv" / "in"  # a label '..' wrote its CSVs into csv/, beside the others
+    with pytest.raises(SystemExit, match=r"'\.\.' would not"):
+        plot_runs.main([str(debug_run), "--labels", "..", "--csv", str(csv), "--out", "x.png"])
+    assert not (tmp_path / "csv").exists()
 
 
 def test_export_refuses_what_is_not_a_run_in_one_line(tmp_path):
