@@ -486,7 +486,9 @@ def test_prepared_gpu_script_installs_what_the_package_imports():
     assert needed <= array("WHEELS") | array("IMAGE_HAS"), needed - array("WHEELS")
 
 
-def test_prepared_gpu_script_names_valid_planners_and_options():
+def test_prepared_gpu_script_names_valid_planners_and_options(monkeypatch):
+    # The script's flags, as the GPU machine parses them: --device cuda is checked there.
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     commands = _script_commands("pipelines.bench_planners")
     assert len(commands) == 2
     for argv in commands:
