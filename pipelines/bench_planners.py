@@ -256,8 +256,9 @@ def summarise(latency: list | None, quality: dict | None, info: dict[str, Any]) 
             lines += _section(
                 "Plan quality: the planned sequence's model return (float32 scoring)",
                 report.plan_return_table(latency),
-                "Mean ± s.e. over every call from the same start (warm-up included); the",
-                "planners warm-start from their previous plan, as they do in an episode.",
+                "Mean ± s.e. over every call from the same start (warm-up included); each",
+                "call starts afresh (planner.reset()), as TorchRL's planners do (before",
+                "2026-12-18 ours warm-started from the previous call's plan).",
             )
         if any(row["peak_mb"] is not None for row in latency):
             lines += _section(
@@ -347,9 +348,26 @@ def _run(args: argparse.Namespace, config: BenchConfig, device: torch.device) ->
         if any(pairs.values()):
             report.plot_precision(pairs, args.out / "precision.png", title=info["device_name"])
     summary = summarise(results.get("latency"), results.get("quality"), info)
+    summary += _earlier_parts(args.out, what)
     (args.out / "summary.md").write_text(summary + "\n")
     print(summary)
     return results
+
+
+def _earlier_parts(out: Path, what: list[str]) -> str:
+    """The summary of the part (latency or quality) an earlier run measured into ``out`` and
+    this one did not, under that run's own machine line: rewriting ``summary.md`` must not
+    drop what ``out``'s JSON and figures still hold."""
+    parts = []
+    for part, key in (("latency", "rows"), ("quality", "panels")):
+        path = out / f"{part}.json"
+        if part in what or not path.exists():
+            continue
+        earlier = json.loads(path.read_text())
+        data = {part: earlier[key]}
+        summary = summarise(data.get("latency"), data.get("quality"), earlier["machine"])
+        parts.append(f"\n## {part.capitalize()}, measured earlier ({path.name})\n\n{summary}")
+    return "".join(parts)
 
 
 def _write(path: Path, data: dict[str, Any]) -> None:

@@ -412,6 +412,13 @@ def test_benchmark_script_runs_in_a_tiny_configuration(tmp_path):
     assert saved["panels"]["toy D=2"]["time_to_target"]
     summary = (tmp_path / "summary.md").read_text()
     assert "ratio to TorchRL CEM" in summary and "Time in matrix products" in summary
+    # Quality alone into that folder: the summary keeps the latency its JSON still holds.
+    bench_planners.main(
+        ["--preset", "quick", "--out", str(tmp_path), "--runs", "2", "--what", "quality"]
+    )
+    summary = (tmp_path / "summary.md").read_text()
+    assert "## Latency, measured earlier (latency.json)" in summary
+    assert "ratio to TorchRL CEM" in summary and "Quality per compute" in summary
 
 
 def test_benchmark_presets_and_overrides():
