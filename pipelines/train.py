@@ -65,15 +65,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "MountainCarContinuous-v0)",
     )
     parser.add_argument("--pixels", action=argparse.BooleanOptionalAction, help="observe pixels")
-    parser.add_argument(
-        "--gymnasium-kwarg",
-        dest="gymnasium_kwargs",
-        type=keyword_value,
-        action="append",
-        metavar="NAME=VALUE",
-        help="a gymnasium.make argument of a Gymnasium task (repeatable; VALUE read as JSON), "
-        "e.g. terminate_when_unhealthy=false for fixed-length Hopper-v5 episodes",
-    )
+    add_gymnasium_kwarg_argument(parser)
     parser.add_argument("--episodes", type=int, help="total episodes, seed episodes included")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--device", help="cpu, cuda, ... (default: CUDA when available)")
@@ -101,6 +93,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_offline_arguments(parser)
     add_planner_arguments(parser)
     args = parser.parse_args(argv)
+    _refuse_flags_of_the_other_mode(parser, args)
+    return args
+
+
+def _refuse_flags_of_the_other_mode(
+    parser: argparse.ArgumentParser, args: argparse.Namespace
+) -> None:
+    """An offline flag given online, or a collection flag given offline: it would be ignored."""
     if args.offline is None and (args.updates is not None or args.checkpoint_every is not None):
         parser.error("--updates and --checkpoint-every apply to --offline training only")
     if args.offline is not None:
@@ -110,7 +110,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                 f"{', '.join(online)} applies to online training only; an --offline run "
                 "collects nothing and counts --updates"
             )
-    return args
+
+
+def add_gymnasium_kwarg_argument(parser: argparse.ArgumentParser) -> None:
+    """``--gymnasium-kwarg NAME=VALUE`` (repeatable): ``EnvConfig.gymnasium_kwargs``."""
+    parser.add_argument(
+        "--gymnasium-kwarg",
+        dest="gymnasium_kwargs",
+        type=keyword_value,
+        action="append",
+        metavar="NAME=VALUE",
+        help="a gymnasium.make argument of a Gymnasium task (repeatable; VALUE read as JSON), "
+        "e.g. terminate_when_unhealthy=false for fixed-length Hopper-v5 episodes",
+    )
 
 
 ONLINE_ONLY = {

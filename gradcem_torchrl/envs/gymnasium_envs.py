@@ -189,6 +189,21 @@ def _check_spaces(env: gymnasium.Env, env_id: str) -> None:
         )
 
 
+def _make(env_id: str, extra: dict[str, Any], kwargs: dict[str, Any]) -> gymnasium.Env:
+    """``gymnasium.make`` with the user's ``extra`` arguments and the factory's ``kwargs``; a
+    missing package or an argument the env does not take is an error naming it."""
+    try:
+        return gymnasium.make(env_id, **extra, **kwargs)
+    except gymnasium.error.DependencyNotInstalled as error:
+        raise ImportError(f"{env_id} needs a package this install lacks: {error}") from None
+    except TypeError as error:
+        if not extra or "argument" not in str(error):
+            raise
+        raise ValueError(
+            f"{env_id} does not take the gymnasium kwargs {extra!r}: {error}"
+        ) from None
+
+
 def make_gymnasium_env(
     env_id: str,
     *,
@@ -234,17 +249,7 @@ def make_gymnasium_env(
         kwargs["render_mode"] = "rgb_array"
         if is_mujoco:
             kwargs.update(width=image_size, height=image_size)
-    extra = dict(make_kwargs or {})
-    try:
-        env = gymnasium.make(env_id, **extra, **kwargs)
-    except gymnasium.error.DependencyNotInstalled as error:
-        raise ImportError(f"{env_id} needs a package this install lacks: {error}") from None
-    except TypeError as error:
-        if not extra or "argument" not in str(error):
-            raise
-        raise ValueError(
-            f"{env_id} does not take the gymnasium kwargs {extra!r}: {error}"
-        ) from None
+    env = _make(env_id, dict(make_kwargs or {}), kwargs)
     if is_mujoco:
         # HalfCheetah asks for a 4096² shadow map, slow under Mesa's software rendering;
         # dm_control's 2048 looks the same at 64×64.

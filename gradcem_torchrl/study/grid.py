@@ -13,12 +13,8 @@ from typing import Any
 
 from gradcem_torchrl.envs import check_task
 from gradcem_torchrl.planners import PLANNER_NAMES
-from gradcem_torchrl.training.config import (
-    PRESETS,
-    CheckpointConfig,
-    EvalConfig,
-    TrainConfig,
-)
+from gradcem_torchrl.training.config import CheckpointConfig, EvalConfig, TrainConfig
+from gradcem_torchrl.training.presets import PRESETS
 from gradcem_torchrl.world_model import WorldModelConfig
 
 __all__ = ["GRIDS", "Cell", "StudyGrid", "TaskBudget"]

@@ -14,7 +14,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "CheckpointMismatchError": "gradcem_torchrl.training.checkpointing",
         "RunCheckpointer": "gradcem_torchrl.training.checkpointing",
         "TrainState": "gradcem_torchrl.training.checkpointing",
-        "PRESETS": "gradcem_torchrl.training.config",
+        "PRESETS": "gradcem_torchrl.training.presets",
         "TrainConfig": "gradcem_torchrl.training.config",
         "config_from_dict": "gradcem_torchrl.training.config",
         "evaluate": "gradcem_torchrl.training.evaluation",
