@@ -680,26 +680,41 @@ def test_the_plan_spec_describes_the_last_plan(name):
 
 
 class _BatchedDriftEnv(DirectDriftEnv):
-    """:class:`DirectDriftEnv` with a batch size of 2: its specs are ``[2, ...]``."""
+    """:class:`DirectDriftEnv` with a batch size of 2: its specs are ``[2, ...]``, its action
+    bounds ``[-high, high]`` per row (``high`` ``[2, 3]``; ``±1`` for both rows by default)."""
 
-    def __init__(self) -> None:
+    def __init__(self, high: torch.Tensor | None = None) -> None:
         EnvBase.__init__(self, batch_size=(2,))
         from torchrl.data import Bounded, Composite, Unbounded
 
+        high = torch.ones(2, 3) if high is None else high
         self.dims, self.differentiable = 3, True
         self.observation_spec = Composite(position=Unbounded((2, 3)), shape=(2,))
         self.state_spec = Composite(position=Unbounded((2, 3)), shape=(2,))
-        self.action_spec = Bounded(-1.0, 1.0, (2, 3))
+        self.action_spec = Bounded(-high, high, (2, 3))
         self.reward_spec = Unbounded((2, 1))
 
 
-def test_a_batched_env_plans_with_the_bounds_of_one_row():
+def test_a_batched_env_with_one_bound_for_all_rows_plans_with_it():
     env = _BatchedDriftEnv()
     planner = GradCEMPlanner(env, 5, 3, 12, 3)
     out = planner(TensorDict({"position": torch.zeros(2, 3)}, [2]))
     assert out["action"].shape == (2, 3) and env.action_spec.is_in(out["action"])
     assert bool((planner.last_plan["action_sequence"].abs() <= 1).all())  # not only projected
     torch.testing.assert_close(planner._low, -torch.ones(3))
+
+
+@pytest.mark.parametrize("cls", [GradCEMPlanner, CEMPlanner, GradPlanner])
+def test_a_batched_env_plans_each_row_within_its_own_bounds(cls):
+    # Row 1 may push by 0.2 at most, row 0 by 1: the goal (0.75) pulls both to their bound.
+    high = torch.tensor([[1.0, 1.0, 1.0], [0.2, 0.2, 0.2]])
+    planner = cls(_BatchedDriftEnv(high), 5, 10, 100, None if cls is GradPlanner else 10)
+    torch.manual_seed(0)
+    planner(TensorDict({"position": torch.zeros(2, 3)}, [2]))
+    sequence = planner.last_plan["action_sequence"]  # [2, H, A]
+    assert bool((sequence.abs() <= high.unsqueeze(-2)).all())
+    assert bool((sequence[0, 0] > 0.2).all())  # row 0 is not held to row 1's bound
+    assert bool((sequence[1] > 0.1).all())  # row 1 pushes towards the goal, inside its bound
 
 
 class _NestedDriftEnv(EnvBase):

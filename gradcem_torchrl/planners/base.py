@@ -317,12 +317,13 @@ class SequencePlanner(MPCPlannerBase):
         )
 
     def _bounds(self, mode: Bounds) -> tuple[Tensor | None, Tensor | None, Tensor]:
+        """``low``, ``high`` (``None`` for none) and the search's starting point, ``[A]``, or
+        ``[*env.batch_size, 1, A]`` when a batched env's rows have bounds of their own."""
         spec = self.action_spec
         dtype, device = spec.dtype, spec.device
         if not isinstance(spec, Bounded):
             return None, None, torch.zeros(self._action_dim, dtype=dtype, device=device)
-        low = spec.space.low.reshape(-1, self._action_dim)[0]
-        high = spec.space.high.reshape(-1, self._action_dim)[0]
+        low, high = (per_row(b, self._action_dim) for b in (spec.space.low, spec.space.high))
         # The midpoint where both bounds are finite; else the point of [low, high] nearest 0.
         # A bound at half the dtype's range or beyond stands for "none" (TorchRL's Unbounded
         # shows ±finfo.max): the midpoint of [0, finfo.max] is no place to start a search.
@@ -331,4 +332,15 @@ class SequencePlanner(MPCPlannerBase):
         centre = torch.where(finite, (low + high) / 2, torch.zeros_like(low).clamp(low, high))
         if mode == "none":
             return None, None, centre
+        if low.dim() > 1:  # [*env_batch, 1, 1, A], against candidates [*env_batch, G, H, A]
+            low, high = low.unsqueeze(-2), high.unsqueeze(-2)
         return low, high, centre
+
+
+def per_row(bound: Tensor, action_dim: int) -> Tensor:
+    """A spec's bound of shape ``[*env_batch, A]`` as ``[A]`` when every row holds the same
+    one, else as ``[*env_batch, 1, A]`` (a row per batch entry, broadcast over the horizon)."""
+    rows = bound.reshape(-1, action_dim)
+    if bool((rows == rows[0]).all()):
+        return rows[0]
+    return bound.unsqueeze(-2)

@@ -94,7 +94,8 @@ def optimize_sequences(
         std (Tensor): the initial standard deviation ``[*batch, H, A]``.
         config (SearchConfig): the search hyper-parameters.
         method (str): ``"gradcem"`` (Algorithm 1), ``"cem"`` or ``"grad"``.
-        low, high (Tensor, optional): action bounds broadcastable to ``[A]``; candidates are
+        low, high (Tensor, optional): action bounds broadcastable to ``[*batch, G, H, A]``
+            (``[A]``, or ``[*batch, 1, 1, A]`` for bounds per batch entry); candidates are
             clamped to them after every sampling and gradient step.
 
     Returns:
