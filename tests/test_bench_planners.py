@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -518,3 +520,20 @@ def test_a_bf16_quality_run_with_toy_panels_is_refused_before_anything_runs(tmp_
     with pytest.raises(SystemExit, match=r"cem\+bf16 imagine in .* give --toy-dims with no"):
         bench_planners.main([*argv, "--out", str(tmp_path / "out")])
     assert not (tmp_path / "out").exists()
+
+
+def test_prepared_gpu_script_refuses_a_folder_of_an_earlier_run(tmp_path):
+    # A rerun into the same folder would append its steps to the earlier run's steps.tsv.
+    script = Path(__file__).parents[1] / "pipelines" / "bench_gpu.sh"
+    earlier = tmp_path / "gpu" / "steps.tsv"
+    earlier.parent.mkdir()
+    earlier.write_text("train-debug\t0\t12\n")
+    done = subprocess.run(
+        ["bash", str(script), "run"],
+        env={**os.environ, "OUT": str(tmp_path)},
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 1
+    assert "holds an earlier run's results" in done.stderr
+    assert earlier.read_text() == "train-debug\t0\t12\n"
