@@ -141,11 +141,16 @@ def test_a_cached_result_of_another_checkpoint_at_the_same_path_is_evaluated_aga
             checkpoint, [spec], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])
         )
     assert seen == [False, True]
+    monkeypatch.chdir(tmp_path)  # the same checkpoint, its path written another way
+    run_episodes(
+        Path("model"), [spec], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])
+    )
+    assert seen == [False, True, True]
     monkeypatch.setattr(checkpointing, "checkpoint_digest", lambda folder: "retrained")
     run_episodes(
         checkpoint, [spec], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])
     )
-    assert seen == [False, True, False]
+    assert seen == [False, True, True, False]
     path = tmp_path / "runs" / f"{spec.slug}.json"
     saved = json.loads(path.read_text())
     assert saved["checkpoint_digest"] == "retrained" and saved["device"] == "cpu"

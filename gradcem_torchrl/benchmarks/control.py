@@ -144,10 +144,15 @@ def run_episodes(
     measured = {"episodes": episodes, "seed": seed, "source": str(checkpoint), "device": device}
     measured["checkpoint_digest"] = digest
 
+    # Each cached file read once: checked against this run, then kept or measured again.
+    cache = {spec.text: _read_cached(runs / f"{spec.slug}.json", spec) for spec in specs}
+    for spec in specs:
+        _refuse_other_settings(runs / f"{spec.slug}.json", spec, cache[spec.text], measured)
+
     def one(spec: ControlSpec) -> tuple[ControlSpec, dict[str, Any], bool]:
         path = runs / f"{spec.slug}.json"
-        cached = _cached_result(path, spec, measured)
-        if cached is not None:
+        cached = cache[spec.text]
+        if cached is not None and all(_same(k, cached.get(k), v) for k, v in measured.items()):
             return spec, cached, True
         command = [sys.executable, "-m", "pipelines.evaluate", str(resolved), *spec.cli()]
         command += ["--episodes", str(episodes), "--seed", str(seed), "--json", str(path)]
@@ -160,8 +165,6 @@ def run_episodes(
         write_atomic(path, json.dumps(result, indent=2))
         return spec, result, False
 
-    for spec in specs:
-        _refuse_other_settings(runs / f"{spec.slug}.json", spec, measured)
     results: dict[str, dict[str, Any]] = {}
     with ThreadPoolExecutor(max_workers=max(jobs, 1)) as pool:
         for spec, result, cached in pool.map(one, specs):
@@ -175,12 +178,22 @@ _SETTINGS = ("episodes", "seed", "device", "source")
 """What a cached result must share with this benchmark run to be kept or replaced."""
 
 
-def _refuse_other_settings(path: Path, spec: ControlSpec, measured: dict[str, Any]) -> None:
-    """Raises ``ValueError`` if ``path`` caches ``spec`` measured with other settings."""
-    cached = _read_cached(path, spec)
+def _same(key: str, cached: Any, measured: Any) -> bool:
+    """Whether a cached setting is this run's: a ``source`` is the same checkpoint however
+    its path is written (``./ckpt/``, an absolute path)."""
+    if key == "source" and isinstance(cached, str):
+        return Path(cached).resolve() == Path(measured).resolve()
+    return cached == measured
+
+
+def _refuse_other_settings(
+    path: Path, spec: ControlSpec, cached: dict[str, Any] | None, measured: dict[str, Any]
+) -> None:
+    """Raises ``ValueError`` if ``cached`` (``path``'s) holds ``spec`` measured with other
+    settings."""
     if cached is None:
         return
-    differ = [key for key in _SETTINGS if key in cached and cached[key] != measured[key]]
+    differ = [k for k in _SETTINGS if k in cached and not _same(k, cached[k], measured[k])]
     if differ:
         was = ", ".join(f"{key}={cached[key]!r}" for key in differ)
         now = ", ".join(f"{key}={measured[key]!r}" for key in differ)
@@ -200,16 +213,6 @@ def _read_cached(path: Path, spec: ControlSpec) -> dict[str, Any] | None:
             f"The cached result {path} of {spec.text!r} is unreadable ({err}); delete "
             "it to evaluate the spec again."
         ) from err
-
-
-def _cached_result(
-    path: Path, spec: ControlSpec, measured: dict[str, Any]
-) -> dict[str, Any] | None:
-    """The result cached in ``path`` if it was measured as ``measured`` says, else None."""
-    cached = _read_cached(path, spec)
-    if cached is None:
-        return None
-    return cached if all(cached.get(k) == v for k, v in measured.items()) else None
 
 
 def time_specs(
