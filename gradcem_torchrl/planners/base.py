@@ -72,34 +72,16 @@ class SequencePlanner(MPCPlannerBase):
         if bounds not in ("clamp", "none"):
             raise ValueError(f"Unknown bounds mode {bounds!r}: use 'clamp' or 'none'.")
         super().__init__(env=env, action_key=action_key)
-        if env.batch_size and not has_direct_rollout(env):
-            raise ValueError(
-                f"{type(self).__name__} scores candidates with env.rollout, which takes only "
-                f"inputs of the env's batch size {tuple(env.batch_size)}, not the "
-                "[*batch, candidates] the search needs: give the env batch_size [] (it is "
-                "batch-unlocked), or a rollout_returns(tensordict, actions) method."
-            )
+        _check_env(type(self).__name__, env)
         # TorchRL's base keeps env.action_spec, a Composite when the env's action is not
         # under "action": the spec of the planner's key, when the env has one.
         if action_key in env.full_action_spec.keys(True, True):
             self.action_spec = env.full_action_spec[action_key]
-        action_shape = self.action_spec.shape[len(env.batch_size) :]
-        if len(action_shape) != 1:
-            raise ValueError(
-                f"Planners expect a flat action vector, got an action spec of shape "
-                f"{tuple(self.action_spec.shape)} for env batch size {tuple(env.batch_size)}."
-            )
-        if not self.action_spec.dtype.is_floating_point:
-            raise ValueError(
-                f"Planners search continuous actions; the action spec "
-                f"{type(self.action_spec).__name__} has dtype {self.action_spec.dtype} "
-                "(a discrete action space)."
-            )
+        self._action_dim = _action_dim(self.action_spec, env.batch_size)
         self.planning_horizon = planning_horizon
         self.search = search
         self.reward_key = reward_key
         self.reset_key = reset_key
-        self._action_dim = action_shape[0]
         low, high, centre = self._bounds(bounds)
         self.register_buffer("_low", low, persistent=False)
         self.register_buffer("_high", high, persistent=False)
@@ -335,6 +317,33 @@ class SequencePlanner(MPCPlannerBase):
         if low.dim() > 1:  # [*env_batch, 1, 1, A], against candidates [*env_batch, G, H, A]
             low, high = low.unsqueeze(-2), high.unsqueeze(-2)
         return low, high, centre
+
+
+def _check_env(planner: str, env: EnvBase) -> None:
+    """Refuses a batched env the search cannot score ``[*batch, G]`` candidates in."""
+    if env.batch_size and not has_direct_rollout(env):
+        raise ValueError(
+            f"{planner} scores candidates with env.rollout, which takes only "
+            f"inputs of the env's batch size {tuple(env.batch_size)}, not the "
+            "[*batch, candidates] the search needs: give the env batch_size [] (it is "
+            "batch-unlocked), or a rollout_returns(tensordict, actions) method."
+        )
+
+
+def _action_dim(spec: Any, batch_size: torch.Size) -> int:
+    """A, of an action spec ``[*env_batch, A]`` of floats; anything else is refused."""
+    action_shape = spec.shape[len(batch_size) :]
+    if len(action_shape) != 1:
+        raise ValueError(
+            f"Planners expect a flat action vector, got an action spec of shape "
+            f"{tuple(spec.shape)} for env batch size {tuple(batch_size)}."
+        )
+    if not spec.dtype.is_floating_point:
+        raise ValueError(
+            f"Planners search continuous actions; the action spec "
+            f"{type(spec).__name__} has dtype {spec.dtype} (a discrete action space)."
+        )
+    return action_shape[0]
 
 
 def per_row(bound: Tensor, action_dim: int) -> Tensor:
