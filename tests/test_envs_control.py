@@ -443,6 +443,16 @@ def test_dmc_repeat_rescales_actions_and_stops_at_episode_end():
     assert ts.reward.dtype == np.float32
 
 
+@pytest.mark.parametrize("name", ["frame_skip", "from_pixels"])
+def test_dmc_repeat_env_refuses_what_its_repeating_env_does(name):
+    # TorchRL would repeat each already repeated step frame_skip times more.
+    from gradcem_torchrl.envs.dmc import DMControlRepeatEnv
+
+    inner = ActionRepeatRenderOnce(FakeControlEnv(length=5), repeat=2, from_pixels=False)
+    with pytest.raises(TypeError, match=f"{name} is handled by ActionRepeatRenderOnce"):
+        DMControlRepeatEnv(inner, **{name: 4 if name == "frame_skip" else True})
+
+
 def test_gymnasium_repeat_stops_at_episode_end():
     inner = gymnasium.make("Pendulum-v1", max_episode_steps=3)
     env = ActionRepeatPixels(inner, repeat=2, from_pixels=False, seed=0)

@@ -19,6 +19,7 @@ import collections
 import os
 import sys
 import warnings
+from typing import Any
 
 _GL_CHOSEN_BEFORE = "MUJOCO_GL" not in os.environ and "dm_control._render" in sys.modules
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -218,6 +219,14 @@ class DMControlRepeatEnv(DMControlWrapper):
         torch.Size([2, 1])
     """
 
+    def __init__(self, env: ActionRepeatRenderOnce | None = None, **kwargs: Any) -> None:
+        # TorchRL's wrapper takes frame_skip out of the kwargs before _check_kwargs sees them.
+        if "frame_skip" in kwargs:
+            raise TypeError(
+                "frame_skip is handled by ActionRepeatRenderOnce (its repeat); do not pass it"
+            )
+        super().__init__(env, **kwargs)
+
     def _build_env(self, env: ActionRepeatRenderOnce, **kwargs) -> ActionRepeatRenderOnce:
         env = super()._build_env(env, **kwargs)
         self.from_pixels = env.from_pixels
@@ -227,9 +236,8 @@ class DMControlRepeatEnv(DMControlWrapper):
         env = kwargs.get("env")
         if not isinstance(env, ActionRepeatRenderOnce):
             raise TypeError(f"env must be an ActionRepeatRenderOnce, got {type(env).__name__}")
-        for name in ("frame_skip", "from_pixels"):
-            if name in kwargs:
-                raise TypeError(f"{name} is handled by ActionRepeatRenderOnce; do not pass it")
+        if "from_pixels" in kwargs:
+            raise TypeError("from_pixels is handled by ActionRepeatRenderOnce; do not pass it")
 
 
 def make_dmc_env(
