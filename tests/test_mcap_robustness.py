@@ -457,6 +457,22 @@ def test_a_refused_overwrite_keeps_the_earlier_conversion(tmp_path):
         convert_to_buffer(bad[0], tmp_path / "other", skip_damaged=True)
 
 
+def test_an_overwrite_refused_for_another_layout_keeps_the_earlier_conversion(tmp_path):
+    logs = tmp_path / "logs"
+    for i in range(2):
+        write_episode(logs / f"episode_00000{i}.mcap", make_steps(3, seed=i))
+    out = convert_to_buffer(logs, tmp_path / "buffer")
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    wider = make_steps(3, seed=2)
+    wider["position"] = torch.zeros(3, 5)  # another observation size
+    wider["next", "position"] = torch.zeros(3, 5)
+    write_episode(logs / "episode_000002.mcap", wider)
+    with pytest.raises(EpisodeFormatError, match="one buffer cannot hold both"):
+        convert_to_buffer(logs, out, overwrite=True)
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert len(load_replay_buffer(out)) == 6
+
+
 def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):
     good, bad = _folder_with_bad_files(tmp_path / "logs")
     for path in bad:

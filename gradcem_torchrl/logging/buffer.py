@@ -112,10 +112,10 @@ def convert_to_buffer(
     total = sum(s.steps for s in summaries)
     if not total:  # before the clear: an earlier conversion is not dropped for nothing
         raise _no_complete_step(path, files)
+    stored, left_out = _common_entries(summaries)  # before the clear, as the check above
     _clear(out)  # an earlier conversion goes only once these can replace it
     out.mkdir(parents=True, exist_ok=True)
     (out / CONVERTING).touch()
-    stored, left_out = _common_entries(summaries)
     storage = LazyMemmapStorage(max(total, 1), scratch_dir=out / "storage")
     buffer = TensorDictReplayBuffer(storage=storage)
     logs = _read_logs([s.path for s in summaries], progress)
