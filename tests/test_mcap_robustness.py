@@ -485,3 +485,60 @@ def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):
     part.rename(part.with_name(part.name + ".part"))
     convert_to_buffer(tmp_path / "logs", tmp_path / "all", include_partial=True)
     assert len(episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "all")) == len(first) + 2
+
+
+def _plain_steps(n: int) -> TensorDict:
+    """``n`` steps with no done flag (so no flush at the episode's end)."""
+    obs = torch.randn(n + 1, 2)
+    return TensorDict(
+        {
+            "obs": obs[:-1],
+            "action": torch.randn(n, 1),
+            "next": {"obs": obs[1:], "reward": torch.randn(n, 1)},
+        },
+        [n],
+    )
+
+
+def _records(data: bytes) -> list[tuple[int, int]]:
+    """(offset, opcode) of the records of an MCAP file, to its footer."""
+    import struct
+
+    pos, records = 8, []
+    while pos + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        records.append((pos, opcode))
+        pos += 9 + length
+        if opcode == 0x0F:  # the footer
+            break
+    return records
+
+
+def _write_plain(path: Path, n: int, *, end_record_first: bool = False) -> Path:
+    writer = EpisodeWriter(path, run=RUN, config=RecorderConfig(flush_every=5))
+    for step in _plain_steps(n).unbind(0):
+        writer.write(step)
+    if end_record_first:  # the order of earlier versions: end record, then the last chunk
+        writer._writer.flush = lambda: None
+    return writer.close()
+
+
+def test_an_episode_file_writes_its_last_chunk_before_its_end_record(tmp_path):
+    # A crash once the end record is written has then lost no step.
+    records = _records(_write_plain(tmp_path / "e.mcap", 12).read_bytes())
+    end = max(offset for offset, opcode in records if opcode == 0x0C)  # metadata
+    assert max(offset for offset, opcode in records if opcode == 0x06) < end  # chunks
+
+
+def test_a_file_cut_after_an_end_record_written_before_its_last_chunk_is_truncated(tmp_path):
+    # Earlier versions wrote the end record first: cut in the last chunk, such a file lost
+    # steps its end record counts. It is read as truncated, not refused as damaged.
+    path = _write_plain(tmp_path / "e.mcap", 12, end_record_first=True)
+    data = path.read_bytes()
+    records = _records(data)
+    end = max(offset for offset, opcode in records if opcode == 0x0C)
+    last_chunk = min(offset for offset, opcode in records if opcode == 0x06 and offset > end)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: last_chunk + 20])
+    with pytest.warns(TruncatedEpisodeWarning, match="recovered 10 complete steps"):
+        assert read_episode_log(cut).steps == 10

@@ -280,7 +280,9 @@ def read_episode_log(
     if not scan.complete and strict:
         raise TruncatedLogError(path, "no footer: the writer crashed or is still writing")
     log, dropped = log_from_scan(scan)
-    expected = (log.end or {}).get("length")
+    # A file cut short after its end record (written before the last chunk, by earlier
+    # versions) lost steps: truncated, as any file without a footer, not damaged.
+    expected = (log.end or {}).get("length") if scan.complete else None
     if expected is not None and expected != log.steps:
         raise CorruptLogError(
             path,

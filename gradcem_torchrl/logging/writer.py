@@ -328,6 +328,8 @@ class EpisodeWriter(CloseOrAbort):
         }
         if reason:
             end["reason"] = reason
+        # The last chunk first: a crash after the end record then has lost no step of it.
+        self._writer.flush()
         self._writer.add_metadata("episode_end", {k: to_json(v) for k, v in end.items()})
         self._writer.finish()
         self._file.flush()
