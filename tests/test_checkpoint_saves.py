@@ -33,9 +33,28 @@ def test_a_kill_while_hashing_a_new_checkpoint_leaves_the_previous_one(tmp_path,
         checkpointer.save(TrainState(frames=2), agent.model, optimizer, None)
     assert first.is_dir() and (first / "checksums.json").is_file()  # not pruned yet
     monkeypatch.undo()
+    # A resume now starts from the previous one, naming the one it passes over.
+    with pytest.warns(UserWarning, match=r"000000000002: no checksums\.json yet .* using"):
+        assert checkpointer.read_latest().state.frames == 1
+    with pytest.warns(UserWarning, match="000000000002"):
+        assert checkpointer.load_latest(agent.model, optimizer, None).frames == 1
     checkpointer.save(TrainState(frames=3), agent.model, optimizer, None)
     names = sorted(p.name for p in (tmp_path / "ckpt").iterdir())
     assert names == ["checkpoint-000000000003"]  # keep_last=1 once the checksums are in
+
+
+def test_a_kill_while_hashing_the_first_checkpoint_says_the_run_must_start_afresh(
+    tmp_path, monkeypatch
+):
+    agent = build_agent(DEBUG)
+    optimizer = torch.optim.Adam(agent.model.parameters())
+    checkpointer = RunCheckpointer(tmp_path / "ckpt", DEBUG.to_dict())
+    monkeypatch.setattr(checkpointing, "write_checksums", _killed)
+    with pytest.raises(KeyboardInterrupt):
+        checkpointer.save(TrainState(frames=2), agent.model, optimizer, None)
+    monkeypatch.undo()
+    with pytest.raises(checkpointing.CheckpointCorruptError, match="its first checkpoint"):
+        checkpointer.read_latest()
 
 
 def test_a_folder_left_by_a_kill_during_the_first_save_is_not_a_checkpoint(tmp_path):

@@ -22,6 +22,8 @@ from gradcem_torchrl.training.checksums import (
     CHECKSUMS,
     CheckpointCorruptError,
     checkpoint_digest,
+    has_checksums,
+    newest_complete,
     verify_checksums,
     write_checksums,
 )
@@ -190,10 +192,20 @@ class RunCheckpointer:
         return self.rotation.latest()
 
     def _latest_checked(self) -> Path:
-        path = self.latest()
-        self._refuse_unreadable_newer(path)
-        if path is None:
+        """The checkpoint to resume from: the newest with its checksums. A newer one without
+        them was killed while being saved (its step is collected again), and is passed
+        over with a warning; it is replaced when the run saves that step again."""
+        found = self.rotation.checkpoints()
+        self._refuse_unreadable_newer(found[-1] if found else None)
+        if not found:
             raise FileNotFoundError(f"No checkpoint to resume from in {self.rotation.directory}.")
+        path = newest_complete(found, stacklevel=4)
+        if not has_checksums(path) and len(found) == 1:
+            raise CheckpointCorruptError(
+                f"{path} has no {CHECKSUMS}: the run was stopped while saving its first "
+                "checkpoint, so it has none to resume from. Start it afresh (without --resume, "
+                "in a new run folder)."
+            )
         verify_checksums(path)
         saved: dict[str, Any] = {}
         Checkpoint(config=saved).load(path, components=["config"])

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 from gradcem_torchrl.files import write_atomic
@@ -12,6 +14,8 @@ __all__ = [
     "CHECKSUMS",
     "CheckpointCorruptError",
     "checkpoint_digest",
+    "has_checksums",
+    "newest_complete",
     "verify_checksums",
     "write_checksums",
 ]
@@ -56,6 +60,30 @@ def write_checksums(folder: Path) -> Path:
     """Writes ``folder/checksums.json`` (atomically) for every other file of ``folder``."""
     sums = {str(p.relative_to(folder)): _digest(p) for p in _files(folder)}
     return write_atomic(folder / CHECKSUMS, json.dumps(sums, indent=1, sort_keys=True))
+
+
+def has_checksums(checkpoint: Path) -> bool:
+    """Whether a checkpoint was written whole: its folder has its checksums (a file is an
+    archive, written at once)."""
+    return checkpoint.is_file() or (checkpoint / CHECKSUMS).is_file()
+
+
+def newest_complete(checkpoints: Sequence[Path], *, stacklevel: int = 2) -> Path:
+    """The newest of ``checkpoints`` (oldest first) that has its checksums, warning about
+    the newer ones passed over; the newest of all if none has (they predate checksums, or
+    the only one was interrupted: :func:`verify_checksums` says so)."""
+    complete = [c for c in checkpoints if has_checksums(c)]
+    if not complete:
+        return checkpoints[-1]
+    newer = checkpoints[checkpoints.index(complete[-1]) + 1 :]
+    if newer:
+        warnings.warn(
+            f"{', '.join(map(str, newer))}: no {CHECKSUMS} yet (being written by a live run, "
+            f"or interrupted): using {complete[-1]}",
+            UserWarning,
+            stacklevel=stacklevel + 1,
+        )
+    return complete[-1]
 
 
 def verify_checksums(folder: Path) -> None:

@@ -17,6 +17,7 @@ from gradcem_torchrl.training.checkpointing import (
     verify_checksums,
     write_checksums,
 )
+from gradcem_torchrl.training.checksums import has_checksums, newest_complete
 from gradcem_torchrl.training.config import TrainConfig, config_from_dict
 from gradcem_torchrl.training.layout import RunFolder
 
@@ -39,28 +40,8 @@ def find_checkpoint(path: str | Path) -> Path:
         if folder.is_dir():
             found = CheckpointRotation(folder, keep_last=1_000_000).checkpoints()
             if found:
-                return _newest_complete(found)
+                return newest_complete(found, stacklevel=2)
     raise ValueError(f"{path} is neither a checkpoint nor a folder holding checkpoints.")
-
-
-def _has_checksums(checkpoint: Path) -> bool:
-    return checkpoint.is_file() or (checkpoint / CHECKSUMS).is_file()  # a file: an archive
-
-
-def _newest_complete(checkpoints: tuple[Path, ...]) -> Path:
-    """The newest of ``checkpoints`` (oldest first) that has its checksums, if any has."""
-    complete = [c for c in checkpoints if _has_checksums(c)]
-    if not complete:
-        return checkpoints[-1]
-    newer = checkpoints[checkpoints.index(complete[-1]) + 1 :]
-    if newer:
-        warnings.warn(
-            f"{', '.join(map(str, newer))}: no {CHECKSUMS} yet (being written by a live run, "
-            f"or interrupted): using {complete[-1]}",
-            UserWarning,
-            stacklevel=3,
-        )
-    return complete[-1]
 
 
 def load_config(path: str | Path) -> TrainConfig:
@@ -99,7 +80,7 @@ def load_agent(
             (:func:`load_config`), so that it is not read twice.
     """
     source = find_checkpoint(path)
-    if not _has_checksums(source):
+    if not has_checksums(source):
         warnings.warn(
             f"{source} has no {CHECKSUMS}: loading it unverified (it predates checksums, or "
             "its save was interrupted)",
