@@ -473,6 +473,18 @@ def test_an_overwrite_refused_for_another_layout_keeps_the_earlier_conversion(tm
     assert len(load_replay_buffer(out)) == 6
 
 
+def test_a_conversion_is_reused_from_another_working_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for i in range(2):
+        write_episode(Path("logs") / f"episode_00000{i}.mcap", make_steps(3, seed=i))
+    first = episodes_to_replay_buffer("logs", "buffer")  # relative paths
+    (tmp_path / "sub").mkdir()
+    monkeypatch.chdir(tmp_path / "sub")
+    again = episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "buffer")
+    assert len(again) == len(first) == 6
+    assert_bit_equal(again[:], first[:])
+
+
 def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):
     good, bad = _folder_with_bad_files(tmp_path / "logs")
     for path in bad:

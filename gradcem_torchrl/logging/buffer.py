@@ -65,8 +65,8 @@ def convert_to_buffer(
     with a :class:`LeftOutEntriesWarning`. ``out/episodes.json`` lists the episodes (file,
     first row, steps, return), the entries kept (``"entries"``) and those left out
     (``"left_out"``: each with the number of episodes that hold it), every source file
-    (``"sources"``) and those skipped (``"skipped"``); it is written last, so a folder
-    without it is an interrupted conversion. Every file is read and CRC-checked before
+    (``"sources"``, absolute paths) and those skipped (``"skipped"``); it is written last,
+    so a folder without it is an interrupted conversion. Every file is read and CRC-checked before
     anything is written: damaged or invalid files are all named in one error, or, with
     ``skip_damaged``, left out with a :class:`SkippedEpisodesWarning`.
 
@@ -132,7 +132,7 @@ def convert_to_buffer(
         "traj_key": list(as_tuple(traj_key)),
         **_entries_manifest(stored, left_out),
         "episodes": episodes,
-        "sources": [str(file) for file in files],
+        "sources": [str(file.resolve()) for file in files],  # whatever the working folder
         "include_partial": include_partial,
         "skipped": [{"file": str(f), "status": status, "error": e} for f, status, e in skipped],
     }
