@@ -222,6 +222,28 @@ def _rng_state_of_a_gpu_run_loads_on_a_cpu_machine(monkeypatch) -> None:
     assert torch.equal(torch.rand(3), expected)
 
 
+def test_rng_state_of_a_run_on_more_gpus_loads_the_states_of_the_devices_here(monkeypatch):
+    # torch.cuda.set_rng_state_all would index a second device this machine lacks.
+    from torchrl.checkpoint import GlobalRNGState
+
+    from gradcem_torchrl.training.checkpointing import PortableRNGState
+
+    restored = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "set_rng_state_all", restored.extend)
+    states = [torch.full((16,), i, dtype=torch.uint8) for i in range(2)]
+    saved = {**GlobalRNGState().state_dict(), "torch_cuda": states}
+    with pytest.warns(UserWarning, match="states of 2 CUDA devices, this machine has 1"):
+        PortableRNGState().load_state_dict(saved)
+    assert len(restored) == 1 and torch.equal(restored[0], states[0])
+    restored.clear()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # as many as here: all, without a warning
+        PortableRNGState().load_state_dict({**saved, "torch_cuda": states[:1]})
+    assert len(restored) == 1
+
+
 def _as_if_written_on_cuda(checkpoint) -> None:
     """Marks every saved tensor of ``checkpoint`` as saved from ``cuda:0`` (what a GPU run
     writes) and rewrites its checksums: loading it here needs the map to the CPU."""

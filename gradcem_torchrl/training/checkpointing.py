@@ -81,7 +81,8 @@ class TrainState:
 class PortableRNGState(GlobalRNGState):
     """TorchRL's process-global RNG state, loadable where the accelerator it was saved
     with is missing: a run trained on a GPU resumes on a CPU machine (whose CUDA generators
-    it does not use), with a warning that those streams were not restored."""
+    it does not use), with a warning that those streams were not restored, and one trained
+    on more GPUs than this machine has resumes with the states of the first ones."""
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
         if "torch_cuda" in state_dict and not torch.cuda.is_available():
@@ -92,6 +93,16 @@ class PortableRNGState(GlobalRNGState):
                 stacklevel=2,
             )
             state_dict = {k: v for k, v in state_dict.items() if k != "torch_cuda"}
+        elif len(state_dict.get("torch_cuda", ())) > torch.cuda.device_count():
+            # Saved on a machine with more GPUs: one state per device there.
+            count = torch.cuda.device_count()
+            warnings.warn(
+                f"The checkpoint holds the random-generator states of "
+                f"{len(state_dict['torch_cuda'])} CUDA devices, this machine has {count}: the "
+                f"first {count} are restored.",
+                stacklevel=2,
+            )
+            state_dict = {**state_dict, "torch_cuda": list(state_dict["torch_cuda"])[:count]}
         super().load_state_dict(state_dict)
 
 
