@@ -100,11 +100,12 @@ def _said(error: Exception) -> str:
 
 
 def _damaged(files: list[Path]) -> list[Path]:
-    """The files without footer, or failing validation."""
+    """The files to recover: without footer, failing validation, or aborted (a ``.part``
+    whole file, which conversion and offline training leave out until it is recovered)."""
     out = []
     for file in files:
         try:
-            if not scan_file(file).complete:
+            if file.name.endswith(".part") or not scan_file(file).complete:
                 out.append(file)
         except EpisodeLogError:  # damaged, empty or not MCAP: recovery says which
             out.append(file)

@@ -31,6 +31,7 @@ from gradcem_torchrl.logging import (
     TruncatedEpisodeWarning,
     TruncatedLogError,
     convert_to_buffer,
+    list_episode_files,
     load_replay_buffer,
     read_episode,
     read_episode_log,
@@ -510,6 +511,25 @@ def test_recover_a_folder_twice_and_past_a_bad_file(episode_file, tmp_path, caps
     assert "nothing to recover" in capsys.readouterr().out
     [summary] = summarize(folder)
     assert summary.status == "recovered" and 0 < summary.steps < 23
+
+
+def test_recover_turns_an_aborted_episode_into_one_conversion_reads(tmp_path, capsys):
+    # A whole .part file (an exception inside the recorder's with block) is left out of
+    # conversions until it is recovered.
+    from pipelines import replay
+
+    folder = tmp_path / "aborted"
+    writer = EpisodeWriter(folder / "episode_000000.mcap", run=RUN)
+    for step in make_steps(4).unbind(0):
+        writer.write(step)
+    part = writer.abort("interrupted")
+    assert list_episode_files(folder) == []
+    assert replay.main(["recover", str(folder)]) == 0
+    assert (
+        f"{part} -> {folder / 'episode_000000.mcap'}: 4 complete steps" in capsys.readouterr().out
+    )
+    assert list_episode_files(folder) == [folder / "episode_000000.mcap"]
+    assert read_episode(folder / "episode_000000.mcap").batch_size == (4,)
 
 
 def test_recover_leaves_the_file_a_live_writer_has_open(episode_file, tmp_path, capsys):
