@@ -1176,3 +1176,23 @@ def test_a_second_rewind_keeps_the_files_the_first_set_aside(tmp_path):
         "episode_000002.mcap.after-checkpoint": "first killed session",
         "episode_000002.mcap.after-checkpoint-2": "second killed session",
     }
+
+
+def test_a_rewind_sets_aside_recovered_episodes_and_a_recorder_numbers_after_them(tmp_path):
+    # `replay recover` of a damaged episode_000003.mcap makes episode_000003.recovered.mcap
+    # (the source becomes .orig): a resume from before episode 3 must not keep it beside
+    # the episode it collects again.
+    from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
+    from gradcem_torchrl.training.rewind import rewind_episode_files
+
+    names = ["episode_000001.mcap", "episode_000003.recovered.mcap", "episode_000003.mcap.orig"]
+    for name in names:
+        (tmp_path / "run" / name).parent.mkdir(exist_ok=True)
+        (tmp_path / "run" / name).write_bytes(b"")
+    recorder = CollectorRecorder(RecorderConfig(folder=tmp_path), RunInfo("run"))
+    assert recorder._next_index == 4  # after the recovered one
+    (tmp_path / "run" / "episode_000007.mcap.after-checkpoint").write_bytes(b"")
+    recorder = CollectorRecorder(RecorderConfig(folder=tmp_path), RunInfo("run"))
+    assert recorder._next_index == 4  # a file set aside takes no index
+    moved = rewind_episode_files(tmp_path / "run", "episode", keep=2)
+    assert [p.name for p in moved.files] == ["episode_000003.recovered.mcap.after-checkpoint"]

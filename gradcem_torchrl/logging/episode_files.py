@@ -8,7 +8,12 @@ from pathlib import Path
 from types import TracebackType
 from typing import Self
 
-__all__ = ["CloseOrAbort", "episode_path"]
+__all__ = ["EPISODE_SUFFIX", "CloseOrAbort", "episode_path"]
+
+EPISODE_SUFFIX = r"(\.recovered)?\.mcap(\.part)?$"
+"""The end of an episode file's name after its index, as a regular expression: as written
+(``.mcap``), aborted or still open (``.mcap.part``), or rewritten by ``replay recover``
+(``.recovered.mcap``); not the names of files set aside (``.orig``, ``.after-checkpoint``)."""
 
 
 def episode_path(folder: str | Path, run_id: str, index: int, prefix: str = "episode") -> Path:

@@ -11,7 +11,7 @@ import numpy as np
 from tensordict import TensorDictBase
 
 from gradcem_torchrl.logging.config import RecorderConfig, RunInfo
-from gradcem_torchrl.logging.episode_files import CloseOrAbort, episode_path
+from gradcem_torchrl.logging.episode_files import EPISODE_SUFFIX, CloseOrAbort, episode_path
 from gradcem_torchrl.logging.layout import StepLayout, as_tuple, take
 
 if TYPE_CHECKING:
@@ -95,7 +95,7 @@ class CollectorRecorder(CloseOrAbort):
         """Every episode file this recorder closed, in order."""
 
     def _first_free_index(self) -> int:
-        pattern = re.compile(rf"{re.escape(self.prefix)}_(\d+)\.mcap")
+        pattern = re.compile(rf"{re.escape(self.prefix)}_(\d+){EPISODE_SUFFIX}")
         if not self.folder.is_dir():
             return 0
         taken = [int(m.group(1)) for p in self.folder.iterdir() if (m := pattern.match(p.name))]

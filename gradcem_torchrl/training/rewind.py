@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gradcem_torchrl.files import free_name
+from gradcem_torchrl.logging.episode_files import EPISODE_SUFFIX
 from gradcem_torchrl.training.layout import RunFolder, scalar_rows
 
 __all__ = [
@@ -45,7 +46,8 @@ class Rewound:
 
 
 def rewind_episode_files(folder: Path, prefix: str, keep: int) -> Rewound:
-    """Renames ``{prefix}_{index}.mcap[.part]`` with ``index >= keep`` aside.
+    """Renames ``{prefix}_{index}.mcap[.part]`` (and ``{prefix}_{index}.recovered.mcap``,
+    which ``replay recover`` makes of a damaged file) with ``index >= keep`` aside.
 
     Examples:
         >>> import tempfile
@@ -58,7 +60,7 @@ def rewind_episode_files(folder: Path, prefix: str, keep: int) -> Rewound:
     """
     if not folder.is_dir():
         return Rewound(())
-    pattern = re.compile(rf"{re.escape(prefix)}_(\d+)\.mcap(\.part)?$")
+    pattern = re.compile(rf"{re.escape(prefix)}_(\d+){EPISODE_SUFFIX}")
     moved = []
     for path in sorted(folder.iterdir()):
         match = pattern.match(path.name)
@@ -102,7 +104,7 @@ def rewind_run_episodes(root: Path, keep: Mapping[str, int]) -> Rewound:
     return Rewound(tuple(moved))
 
 
-_EPISODE_FILE = re.compile(r"(.+)_\d+\.mcap(\.part)?$")
+_EPISODE_FILE = re.compile(rf"(.+)_\d+{EPISODE_SUFFIX}")
 
 
 def rewind_logs(folder: Path, sizes: dict[str, int]) -> Rewound:
