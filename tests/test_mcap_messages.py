@@ -433,5 +433,23 @@ def test_episodes_with_other_entries_are_named_with_the_file(tmp_path):
     with pytest.raises(EpisodeFormatError) as error:
         read_episodes(folder)
     assert error.value.path == odd
-    expected = f"{odd}: its entries differ from the first episode's"
-    assert re.fullmatch(re.escape(expected), str(error.value))
+    first = folder / "episode_000000.mcap"
+    assert str(error.value).startswith(
+        f"{odd}: its entries differ from those of {first} (no ('planner', "
+    )
+    assert "convert_to_buffer keeps the entries every episode holds" in str(error.value)
+    # The same entries in another shape: named, not a bare torch.cat error.
+    wide = steps(3)
+    wide["action"] = torch.zeros(3, 4)
+    odd.unlink()
+    write(folder / "episode_000001.mcap", wide)
+    with pytest.raises(
+        EpisodeFormatError, match=r"\('action',\) is float32 \[4\], not float64 \[1\]"
+    ):
+        read_episodes(folder)
+    # Files, but no step in any: said so.
+    for file in folder.iterdir():
+        file.unlink()
+    write(folder / "episode_000000.mcap", steps(0))
+    with pytest.raises(FileNotFoundError, match="1 episode files, none with a complete step"):
+        read_episodes(folder)

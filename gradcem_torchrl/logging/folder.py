@@ -11,7 +11,7 @@ from tensordict import NestedKey, TensorDict
 from tqdm import tqdm
 
 from gradcem_torchrl.logging.errors import EpisodeFormatError
-from gradcem_torchrl.logging.reader import EpisodeLog, read_episode_log
+from gradcem_torchrl.logging.reader import EpisodeLog, data_entries, read_episode_log
 from gradcem_torchrl.logging.writer import PART_SUFFIX
 
 __all__ = ["iter_episode_logs", "list_episode_files", "read_episodes"]
@@ -93,16 +93,37 @@ def read_episodes(
         >>> data["collector", "traj_ids"].tolist()
         [0, 0, 0, 1, 1, 1]
     """
-    parts = []
+    parts, first, files = [], None, 0
     logs = iter_episode_logs(path, include_partial=include_partial, progress=progress, **kwargs)
     for index, log in enumerate(logs):
-        data = log.data
+        files += 1
         if not log.steps:
             continue
+        entries = data_entries(log.data)
+        if first is None:
+            first = (log.path, entries)
+        elif entries != first[1]:
+            raise EpisodeFormatError(log.path, _differs(entries, *first))
+        data = log.data
         data.set(traj_key, torch.full((log.steps,), index, dtype=torch.int64))
-        if parts and set(parts[0].keys(True, True)) != set(data.keys(True, True)):
-            raise EpisodeFormatError(log.path, "its entries differ from the first episode's")
         parts.append(data)
     if not parts:
-        raise FileNotFoundError(f"{path}: no episode files")
+        found = f"{files} episode files, none with a complete step" if files else "no episode files"
+        raise FileNotFoundError(f"{path}: {found}")
     return torch.cat(parts, 0)
+
+
+def _differs(entries: dict, first_path: Path, first: dict) -> str:
+    """What an episode holds unlike the first one read, for :func:`read_episodes`' error."""
+    only = [f"{k} only here" for k in sorted(set(entries) - set(first))]
+    only += [f"no {k}" for k in sorted(set(first) - set(entries))]
+    only += [
+        f"{k} is {entries[k][1]} {list(entries[k][0])}, not {first[k][1]} {list(first[k][0])}"
+        for k in sorted(set(entries) & set(first))
+        if entries[k] != first[k]
+    ]
+    return (
+        f"its entries differ from those of {first_path} ({'; '.join(only)}): one tensordict "
+        "cannot hold both. convert_to_buffer keeps the entries every episode holds (a run's "
+        "seed episodes have no planner diagnostics)."
+    )
