@@ -66,7 +66,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> list[dict]:
     args = parse_args(argv)
-    _check_inputs(args)
+    # Found once: the episodes and the timing use it, if the run saves another meanwhile.
+    checkpoint = _checked_checkpoint(args)
     with tqdm(total=len(args.specs), unit="spec", desc="episodes") as bar:
 
         def on_result(spec, result, cached) -> None:
@@ -83,13 +84,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 jobs=args.jobs,
                 device=args.device,
                 on_result=on_result,
+                resolved=checkpoint,
             )
         except ValueError as error:  # cached results of other settings: nothing evaluated
             raise SystemExit(f"bench_control: error: {error}") from None
     timing = None
     if args.timing_repeats:
         timing = time_specs(
-            args.checkpoint, args.specs, repeats=args.timing_repeats, device=args.device
+            checkpoint, args.specs, repeats=args.timing_repeats, seed=args.seed, device=args.device
         )
     rows = control_rows(args.specs, results, timing)
     table = control_table(rows)
@@ -109,13 +111,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     return rows
 
 
-def _check_inputs(args: argparse.Namespace) -> None:
-    """Refuses, before the first episode, a checkpoint that is not there and a spec its
-    planner configuration refuses (each spec used to fail only when its turn came)."""
+def _checked_checkpoint(args: argparse.Namespace) -> Path:
+    """The checkpoint ``--checkpoint`` stands for; refuses, before the first episode, one
+    that is not there and a spec its planner configuration refuses (each spec used to fail
+    only when its turn came)."""
     from gradcem_torchrl.training.inference import find_checkpoint, load_config
 
     try:
-        config = load_config(find_checkpoint(args.checkpoint))
+        checkpoint = find_checkpoint(args.checkpoint)
+        config = load_config(checkpoint)
         for spec in args.specs:
             try:
                 spec.planner_config(config.planner)
@@ -123,6 +127,7 @@ def _check_inputs(args: argparse.Namespace) -> None:
                 raise ValueError(f"spec {spec.text!r}: {error}") from None
     except (FileNotFoundError, ValueError) as error:
         raise SystemExit(f"bench_control: error: {error}") from None
+    return checkpoint
 
 
 if __name__ == "__main__":

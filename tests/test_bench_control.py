@@ -209,3 +209,27 @@ def test_every_spec_is_timed_on_the_same_latents(monkeypatch):
     assert len(calls) == 2
     assert calls[0] == calls[1]  # each planner from latent 0, 1, 2, 0, ...
     assert len(set(calls[0][:3])) == 3
+
+
+def test_the_timing_uses_the_checkpoint_and_seed_of_the_episodes(tmp_path, monkeypatch):
+    # A run that saves a checkpoint between the episodes and the timing: one checkpoint,
+    # found once, for both; and the seed given, not 0.
+    from pipelines import bench_control
+
+    seen = {}
+
+    def episodes(checkpoint, specs, out, *, resolved, **kwargs):
+        seen["episodes"] = resolved
+        out.mkdir(parents=True)
+        result = {"returns": [1.0, 2.0], "return_mean": 1.5, "return_std": 0.5, "planning_ms": 1}
+        return {spec.text: result for spec in specs}
+
+    def timing(checkpoint, specs, *, seed, **kwargs):
+        seen["timing"], seen["seed"] = checkpoint, seed
+        return {spec.text: 1.0 for spec in specs}
+
+    monkeypatch.setattr(bench_control, "run_episodes", episodes)
+    monkeypatch.setattr(bench_control, "time_specs", timing)
+    argv = [SHIPPED, "--specs", "cem", "gradcem", "--out", tmp_path / "out", "--seed", "5"]
+    bench_control.main([str(a) for a in argv] + ["--timing-repeats", "1"])
+    assert seen == {"episodes": SHIPPED, "timing": SHIPPED, "seed": 5}

@@ -537,3 +537,25 @@ def test_prepared_gpu_script_refuses_a_folder_of_an_earlier_run(tmp_path):
     assert done.returncode == 1
     assert "holds an earlier run's results" in done.stderr
     assert earlier.read_text() == "train-debug\t0\t12\n"
+
+
+def test_start_latents_are_filtered_one_episode_at_a_time(monkeypatch):
+    # A filter run across an episode's reset describes no state the env can be in.
+    import dataclasses
+
+    from gradcem_torchrl.benchmarks import observed_latents
+    from gradcem_torchrl.envs import make_env
+    from gradcem_torchrl.training.inference import load_agent
+
+    config, agent = load_agent(Path(__file__).parents[1] / "checkpoints" / "cartpole-swingup")
+    env = make_env(dataclasses.replace(config.env, max_episode_steps=20))
+    observe, lengths = agent.model.observe, []
+
+    def recording(data):
+        lengths.append(data.batch_size[-1])
+        return observe(data)
+
+    monkeypatch.setattr(agent.model, "observe", recording)
+    latents = observed_latents(agent.model, env, 8, steps=100)
+    assert lengths == [20] * 5 and latents.batch_size == (8,)
+    assert bool(latents["belief"].isfinite().all())

@@ -367,7 +367,9 @@ def test_episodes_with_other_entries_and_empty_folders_are_named(tmp_path):
     folder = tmp_path / "run"
     write(folder / "episode_000000.mcap", steps(3))
     odd = write(folder / "episode_000001.mcap", steps(3, planner=False))
-    with pytest.raises(EpisodeFormatError, match="differ from those of .*episode_000000.mcap") as error:
+    with pytest.raises(
+        EpisodeFormatError, match=r"differ from those of .*episode_000000\.mcap"
+    ) as error:
         read_episodes(folder)
     assert error.value.path == odd
     (tmp_path / "empty").mkdir()

@@ -120,6 +120,7 @@ def run_episodes(
     jobs: int = 2,
     device: str = "cpu",
     on_result: Callable[[ControlSpec, dict[str, Any], bool], None] | None = None,
+    resolved: Path | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Evaluates every spec (``jobs`` one-thread processes at once, the model on
     ``device``); cached results of the same checkpoint (path and content: a run trained on
@@ -129,13 +130,16 @@ def run_episodes(
     run into a results folder would have replaced its long runs).
 
     ``on_result(spec, result, cached)`` sees each result as it arrives. A failed evaluation
-    raises :class:`RuntimeError` naming the spec and the tail of its output.
+    raises :class:`RuntimeError` naming the spec and the tail of its output. ``resolved`` is
+    the checkpoint ``checkpoint`` stands for, when the caller found it already (to time the
+    same one with :func:`time_specs`); by default it is found here.
     """
     from gradcem_torchrl.files import write_atomic
     from gradcem_torchrl.training.checkpointing import checkpoint_digest
     from gradcem_torchrl.training.inference import find_checkpoint
 
-    resolved = find_checkpoint(checkpoint)  # once: a run checkpointing meanwhile is not mixed in
+    if resolved is None:  # once: a run checkpointing meanwhile is not mixed in
+        resolved = find_checkpoint(checkpoint)
     digest = checkpoint_digest(resolved)
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)

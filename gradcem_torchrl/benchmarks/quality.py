@@ -316,23 +316,30 @@ def _find(rows: Sequence[dict[str, Any]], candidates: int, iterations: int) -> d
 def observed_latents(
     model: PlaNetWorldModel, real_env: EnvBase, count: int, *, steps: int = 100, seed: int = 0
 ) -> TensorDictBase:
-    """``count`` start latents ``[count]`` filtered from a random-action episode of ``real_env``.
+    """``count`` start latents ``[count]`` filtered from ``steps`` random-action steps of
+    ``real_env``.
 
-    The episode is observed by :meth:`PlaNetWorldModel.observe` (from the zero latent, as in
-    training); the latents (posterior mean state, belief) are taken at evenly spaced steps.
+    Each episode is observed by :meth:`PlaNetWorldModel.observe` on its own (from the zero
+    latent, as in training: an episode shorter than ``steps`` is followed by another, never
+    filtered on across the reset). The latents (posterior mean state, belief) are taken at
+    evenly spaced steps, past each episode's first ``steps // 10`` (the filter's warm-up).
     """
     torch.manual_seed(seed)
     real_env.set_seed(seed)
-    episode = real_env.rollout(steps, break_when_any_done=False)
     keys = ["action", ("next", model.config.observation_key), ("next", "reward")]
-    with torch.no_grad():
-        observed = model.observe(episode.select(*keys).unsqueeze(0).to(model_device(model)))[0]
-    index = torch.linspace(steps // 10, episode.batch_size[0] - 1, count).long()
+    states, beliefs, seen = [], [], 0
+    while seen < steps:
+        episode = real_env.rollout(steps - seen, break_when_any_done=True)
+        with torch.no_grad():
+            observed = model.observe(episode.select(*keys).unsqueeze(0).to(model_device(model)))
+        warmup = min(steps // 10, episode.batch_size[0] - 1)
+        states.append(observed[0, warmup:]["next", "posterior_mean"])
+        beliefs.append(observed[0, warmup:]["next", "belief"])
+        seen += episode.batch_size[0]
+    state, belief = torch.cat(states), torch.cat(beliefs)
+    index = torch.linspace(0, state.shape[0] - 1, count).long()
     return TensorDict(
-        {
-            "state": observed["next", "posterior_mean"][index],
-            "belief": observed["next", "belief"][index],
-        },
+        {"state": state[index], "belief": belief[index]},
         batch_size=[count],
         device=model_device(model),
     )
