@@ -77,6 +77,11 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     )
     parser.add_argument("--layout", choices=LAYOUTS, help="obstacle-grid jitter (Fig. 3b)")
     parser.add_argument("--seed", type=int)
+    parser.add_argument(
+        "--episode-horizon",
+        type=positive_int,
+        help="steps of an episode (default: the planning horizon); --mode mpc may plan fewer",
+    )
     parser.add_argument("--out", type=out_folder, required=True, help="output folder")
     add_planner_arguments(parser, name=False)
     args = parser.parse_args(argv)
@@ -93,6 +98,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
         "planners": tuple(args.planners) if args.planners else None,
         "seed": args.seed,
         "layout": args.layout,
+        "episode_horizon": args.episode_horizon,
     }
     try:  # a value the configs, an env or a planner refuse: named before anything runs
         config = replace(

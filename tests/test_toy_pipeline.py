@@ -180,3 +180,31 @@ def test_mpc_warm_starts_unless_the_planner_says_not_to(monkeypatch):
         )
         run_cell(config, "cem", 2)
     assert built == [True, False, False]  # open loop plans once per run: nothing to carry
+
+
+def test_mpc_may_plan_over_fewer_steps_than_an_episode_has(monkeypatch):
+    # The planner's horizon sets the env's length (dt, the reward's step) only by default.
+    from gradcem_torchrl.experiments import toy as experiment
+
+    budget = PlannerConfig(planning_horizon=5, num_candidates=6, top_k=2, optim_steps=1)
+    envs = []
+    monkeypatch.setattr(
+        experiment,
+        "make_planner",
+        lambda config, env: envs.append(env) or make_planner(config, env),
+    )
+    config = ToyConfig(dims=(2,), runs=2, mode="mpc", planner=budget, episode_horizon=20)
+    result = run_cell(config, "cem", 2)
+    assert result.actions.shape == (2, 20, 2)
+    assert envs[0].horizon == 20 and envs[0].dt == pytest.approx(2.5 / 20)
+    assert ToyConfig(dims=(2,), planner=budget).horizon == 5  # by default, the planner's
+    with pytest.raises(ValueError, match=r"open_loop executes its one plan whole"):
+        ToyConfig(dims=(2,), planner=budget, episode_horizon=20)
+    with pytest.raises(ValueError, match="episode_horizon must be positive"):
+        ToyConfig(dims=(2,), mode="mpc", episode_horizon=0)
+    parsed, _ = toy.parse_args(
+        ["--preset", "debug", "--mode", "mpc", "--episode-horizon", "30", "--out", "x"]
+    )
+    assert parsed.horizon == 30 and parsed.planner.planning_horizon == 10
+    with pytest.raises(SystemExit):
+        toy.parse_args(["--preset", "debug", "--episode-horizon", "30", "--out", "x"])

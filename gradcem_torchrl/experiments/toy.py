@@ -82,6 +82,10 @@ class ToyConfig:
     released code's accumulating jitter from NumPy's RNG seeded with ``obstacle_seed``)."""
     seed: int = 0
     """Seed of the planners' sampling; each (point, planner) starts from it."""
+    episode_horizon: int | None = None
+    """Steps of an episode, the env's H (``dt = 2.5/H``, the reward on its last step);
+    ``None``: the planner's ``planning_horizon`` (the paper's 50 for both). Only ``mpc``
+    may plan over fewer steps than an episode has (open loop executes the one plan whole)."""
 
     def __post_init__(self) -> None:
         if self.experiment not in ("dims", "obstacles"):
@@ -94,6 +98,21 @@ class ToyConfig:
             raise ValueError(f"No {self.x_name} values to sweep.")
         if not self.planners:
             raise ValueError("No planners to compare.")
+        if self.episode_horizon is not None and self.episode_horizon < 1:
+            raise ValueError(f"episode_horizon must be positive, got {self.episode_horizon}.")
+        planned = self.planner.planning_horizon
+        if self.mode == "open_loop" and self.horizon != planned:
+            raise ValueError(
+                f"open_loop executes its one plan whole: episode_horizon ({self.horizon}) must "
+                f"be the planning_horizon ({planned}); replanning over fewer steps is mode mpc."
+            )
+
+    @property
+    def horizon(self) -> int:
+        """The env's episode length H: :attr:`episode_horizon`, or the planner's horizon."""
+        return (
+            self.planner.planning_horizon if self.episode_horizon is None else self.episode_horizon
+        )
 
     @property
     def x_name(self) -> str:
@@ -135,7 +154,7 @@ class CellResult:
 
 def make_env(config: ToyConfig, x: int) -> PointMassEnv:
     """The environment at point ``x`` of the sweep (D, or the grid size N)."""
-    horizon = config.planner.planning_horizon
+    horizon = config.horizon
     if config.experiment == "dims":
         return PointMassEnv.single_obstacle(dims=x, variant=config.variant, horizon=horizon)
     return PointMassEnv.obstacle_grid(
