@@ -132,6 +132,32 @@ class _StandIn(gymnasium.Env):
         return self.observation_space.sample(), 0.0, False, False, {}
 
 
+class _Recording(_StandIn):
+    """:class:`_StandIn` that keeps the last action it was given."""
+
+    def step(self, action):
+        self.last_action = action
+        return super().step(action)
+
+
+def test_a_gymnasium_env_of_float64_actions_takes_float32_actions_in_minus_one_one():
+    from gradcem_torchrl.envs.gymnasium_envs import make_gymnasium_env
+
+    name = "GradCEMFloat64Actions-v0"
+    if name not in gymnasium.registry:
+        observation = gymnasium.spaces.Box(-1.0, 1.0, (3,), np.float32)
+        action = gymnasium.spaces.Box(-2.0, 2.0, (2,), np.float64)
+        gymnasium.register(name, entry_point=lambda: _Recording(observation, action))
+    env = make_gymnasium_env(name, action_repeat=1, max_episode_steps=5, from_pixels=False)
+    assert env.action_spec.dtype == torch.float32
+    assert env.action_spec.space.low.tolist() == [-1.0, -1.0]
+    env.reset()
+    env.step(env.reset().set("action", torch.tensor([0.5, -1.0])))
+    given = env._env.unwrapped.last_action
+    assert given.dtype == np.float64 and given.tolist() == [1.0, -2.0]  # rescaled onto [-2, 2]
+    env.close()
+
+
 @pytest.mark.parametrize(
     ("observation", "action", "message"),
     [
@@ -145,8 +171,13 @@ class _StandIn(gymnasium.Env):
             gymnasium.spaces.Box(-np.inf, np.inf, (2,), np.float32),
             "has unbounded actions",
         ),
+        (
+            gymnasium.spaces.Box(0, 10, (4,), np.int64),
+            gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32),
+            r"observes a Box of int64 \(4,\), not floats; the world model reads a float state",
+        ),
     ],
-    ids=["image-observations", "unbounded-actions"],
+    ids=["image-observations", "unbounded-actions", "integer-vector-observations"],
 )
 def test_gymnasium_envs_the_world_model_cannot_use_are_refused(observation, action, message):
     from gradcem_torchrl.envs.gymnasium_envs import make_gymnasium_env

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from gymnasium import spaces
-from gymnasium.wrappers import RescaleAction
+from gymnasium.wrappers import RescaleAction, TransformAction
 from torchrl.envs import GymWrapper
 from torchrl.envs.libs import utils as _torchrl_gym_utils
 
@@ -173,11 +173,15 @@ def _check_spaces(env: gymnasium.Env, env_id: str) -> None:
             f"{env_id} has {type(box).__name__} actions; the planners search continuous "
             "(Box) action spaces."
         )
-    image = isinstance(observed, spaces.Box) and (
-        len(observed.shape) >= 3 or not np.issubdtype(observed.dtype, np.floating)
-    )
-    if not isinstance(observed, spaces.Box) or image:
-        kind = f"images {observed.shape}" if image else f"a {type(observed).__name__}"
+    if not isinstance(observed, spaces.Box):
+        kind = f"a {type(observed).__name__}"
+    elif len(observed.shape) >= 3:
+        kind = f"images {observed.shape}"
+    elif not np.issubdtype(observed.dtype, np.floating):
+        kind = f"a Box of {observed.dtype} {observed.shape}, not floats"
+    else:
+        kind = None
+    if kind is not None:
         raise ValueError(
             f"{env_id} observes {kind}; the world model reads a float state vector (a Box "
             "observation space), and renders its own frames with from_pixels."
@@ -264,6 +268,9 @@ def make_gymnasium_env(
     if not (np.all(box.low == -1.0) and np.all(box.high == 1.0)):
         ones = np.ones(box.shape, dtype=box.dtype)
         env = RescaleAction(env, -ones, ones)
+    if box.dtype != np.float32:  # the planners' float32 actions, in the env's own dtype
+        unit = spaces.Box(-1.0, 1.0, box.shape, np.float32)
+        env = TransformAction(env, lambda action: np.asarray(action, dtype=box.dtype), unit)
     env = ActionRepeatPixels(
         env, repeat=action_repeat, from_pixels=from_pixels, image_size=image_size, seed=seed
     )
