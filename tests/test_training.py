@@ -1153,6 +1153,8 @@ def test_exporting_onto_an_existing_path_is_refused_and_keeps_it(tmp_path):
         ("collect", dict(episodes_per_iteration=0), "collect.episodes_per_iteration must be an"),
         ("collect", dict(total_episodes=-1), "collect.total_episodes must be an integer of at"),
         ("collect", dict(exploration_noise=-0.1), "collect.exploration_noise must be at least 0"),
+        # recorded, never read: the run seeds its envs from its own seed
+        ("env", dict(seed=5), "env.seed is 5, but a run seeds its environments from its own"),
     ],
 )
 def test_settings_that_would_fail_mid_run_are_refused_at_once(section, changes, message):
