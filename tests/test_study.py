@@ -243,8 +243,26 @@ def test_verdicts_follow_the_sign_and_the_paired_p_value():
     assert compare(one, one, "pendulum").verdict == "too few seeds"
 
 
+def test_the_verdicts_sign_comes_from_the_seeds_both_planners_have():
+    marks = (100.0,)
+    cem = {0: 10.0, 1: 12.0, 2: 14.0, 3: -1000.0}  # seed 3: CEM's only
+    gradcem = {0: 5.0, 1: 6.0, 2: 8.0, 4: 1000.0}  # seed 4: Grad+CEM's only
+    cem, gradcem = (
+        summarize({s: synthetic([v], steps=(100,)) for s, v in runs.items()}, marks)
+        for runs in (cem, gradcem)
+    )
+    comparison = compare(cem, gradcem, "cartpole-balance")  # claim: equal or better
+    assert comparison.paired[2] == 3 and comparison.paired[1] < 0.05  # behind on 0, 1, 2
+    assert comparison.verdict == "disagree"  # though its mean over its own seeds is ahead
+    # Identical runs (every paired difference 0, no t statistic): no difference.
+    same = summarize({s: synthetic([float(s)], steps=(100,)) for s in range(3)}, marks)
+    assert compare(same, same, "cartpole-balance").verdict == "agree"
+    assert compare(same, same, "pendulum").verdict == "disagree"  # claim: significantly better
+
+
 def test_a_verdict_on_fewer_seeds_than_the_grid_is_marked_preliminary(tmp_path):
-    grid = GRIDS["paper-state"]
+    # With a third planner, Grad, whose cells have not started.
+    grid = dataclasses.replace(GRIDS["paper-state"], planners=("cem", "gradcem", "grad"))
     for planner in ("cem", "gradcem"):
         for seed, rows in CEM_ROWS.items():
             if planner == "gradcem" and seed == 2:
@@ -256,6 +274,14 @@ def test_a_verdict_on_fewer_seeds_than_the_grid_is_marked_preliminary(tmp_path):
     row = next(line for line in table.splitlines() if line.startswith("| reacher-easy "))
     assert row.endswith("(preliminary: 2 of 3 seeds) |")
     assert "(n=2)" in row and "(n=3)" in row
+    # Grad+CEM's third seed in, the comparison is whole: a third planner still running
+    # (Grad, no seed yet) does not make it preliminary.
+    cell = grid.cell("reacher-easy/gradcem/seed-2")
+    shifted = [value + 20.0 for value in CEM_ROWS[2]]
+    write_curve(cell_curve(cell, shifted), CellPaths(cell, tmp_path, tmp_path).curve)
+    table = study_table(load_results(grid, tmp_path))
+    row = next(line for line in table.splitlines() if line.startswith("| reacher-easy "))
+    assert "preliminary" not in row
 
 
 def test_the_table_reports_cells_not_run_as_not_run(tmp_path):

@@ -197,19 +197,24 @@ def compare(cem: PlannerSummary | None, gradcem: PlannerSummary | None, task: st
             result = stats.ttest_ind(a, b, equal_var=False)
             welch = (float(result.statistic), float(result.pvalue))
         common = sorted(set(cem.finals) & set(gradcem.finals))
+        x, y = [gradcem.finals[s] for s in common], [cem.finals[s] for s in common]
         if len(common) >= 2:
-            x, y = [gradcem.finals[s] for s in common], [cem.finals[s] for s in common]
             result = stats.ttest_rel(x, y)
             paired = (float(result.statistic), float(result.pvalue), len(common))
-    return Comparison(welch, paired, _verdict(task, float(np.mean(a) - np.mean(b)), paired[1]))
+    # The sign of the paired test's own seeds (a seed only one planner has would tip it).
+    difference = float(np.mean(x) - np.mean(y)) if common else nan
+    return Comparison(welch, paired, _verdict(task, difference, *paired[1:]))
 
 
-def _verdict(task: str, difference: float, p: float) -> str:
-    """Against the paper's claim, on the paired test (the paper's pairwise t-test)."""
+def _verdict(task: str, difference: float, p: float, seeds: int) -> str:
+    """Against the paper's claim, on the paired test (the paper's pairwise t-test) over
+    ``seeds`` seeds both planners have."""
     if task not in PAPER_CLAIMS:
         return "no claim"
-    if math.isnan(p):
+    if seeds < 2:
         return "too few seeds"
+    if math.isnan(p):  # only when every seed's difference is 0: no difference at all
+        p = 1.0
     significant, _ = PAPER_CLAIMS[task]
     if significant:  # Grad+CEM significantly better
         return "agree" if difference > 0 and p < ALPHA else "disagree"
@@ -254,11 +259,13 @@ def study_table(results: StudyResults) -> str:
 def _with_seeds(
     comparison: Comparison, summaries: dict[str, PlannerSummary | None], results: StudyResults
 ) -> str:
-    """The verdict, marked preliminary while a planner has fewer finished seeds than the
-    grid's (the cells still to run can change it)."""
+    """The verdict, marked preliminary while CEM or Grad+CEM has fewer finished seeds than
+    the grid's (the cells still to run can change it)."""
     if comparison.verdict in ("not run", "no claim", "too few seeds"):
         return comparison.verdict
-    finished = min(len(s.seeds) if s else 0 for s in summaries.values())
+    # The two compared planners' cells only: another planner still running changes nothing.
+    compared = [summaries.get(p) for p in ("cem", "gradcem")]
+    finished = min(len(s.seeds) if s else 0 for s in compared)
     wanted = len(results.grid.seeds)
     if finished < wanted:
         return f"{comparison.verdict} (preliminary: {finished} of {wanted} seeds)"
