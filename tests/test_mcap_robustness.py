@@ -554,3 +554,28 @@ def test_a_file_cut_after_an_end_record_written_before_its_last_chunk_is_truncat
     cut.write_bytes(data[: last_chunk + 20])
     with pytest.warns(TruncatedEpisodeWarning, match="recovered 10 complete steps"):
         assert read_episode_log(cut).steps == 10
+
+
+def test_unchecked_crcs_let_no_bare_protobuf_error_out(tmp_path):
+    # validate_crcs=False lets a flipped byte reach the message decoder: a file's error
+    # (EpisodeLogError naming it), never protobuf's own DecodeError.
+    from gradcem_torchrl.logging.errors import EpisodeLogError
+
+    with EpisodeWriter(
+        tmp_path / "e.mcap", run=RUN, config=RecorderConfig(compression="none")
+    ) as writer:
+        writer.write(_plain_steps(4))
+    data = writer.path.read_bytes()
+    flipped = tmp_path / "flipped.mcap"
+    errors = set()
+    for offset in range(len(data) // 4, len(data) // 2):  # the messages
+        damaged = bytearray(data)
+        damaged[offset] ^= 0xFF
+        flipped.write_bytes(damaged)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                read_episode_log(flipped, validate_crcs=False)
+        except EpisodeLogError as error:
+            errors.add(type(error).__name__)
+    assert "EpisodeFormatError" in errors  # some flips break a message's payload

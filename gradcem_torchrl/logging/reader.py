@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from google.protobuf.message import DecodeError
 from mcap.records import Channel, Schema
 from tensordict import TensorDict
 
@@ -185,17 +186,21 @@ def _contiguous(messages: list[Message]) -> int:
 
 
 def _payloads(data: bytes, entries: _Entries) -> list[tuple[str, tuple, str, bytes]] | None:
-    """``(name, shape, dtype, bytes)`` per entry of one message, or ``None`` if malformed."""
-    if entries.schema == RAW_IMAGE:
-        image = RawImageMessage.FromString(data)
-        shape = (image.height, image.width, IMAGE_CHANNELS.get(image.encoding, 0))
-        if image.step != image.width * shape[2]:
-            return None
-        return [("", shape, "uint8", image.data)]
-    if entries.schema == TENSOR:
-        tensors = [TensorMessage.FromString(data)]
-    else:
-        tensors = TensorMapMessage.FromString(data).tensors
+    """``(name, shape, dtype, bytes)`` per entry of one message, or ``None`` if malformed
+    (a payload that does not parse: unchecked CRCs let damaged bytes reach here)."""
+    try:
+        if entries.schema == RAW_IMAGE:
+            image = RawImageMessage.FromString(data)
+            shape = (image.height, image.width, IMAGE_CHANNELS.get(image.encoding, 0))
+            if image.step != image.width * shape[2]:
+                return None
+            return [("", shape, "uint8", image.data)]
+        if entries.schema == TENSOR:
+            tensors = [TensorMessage.FromString(data)]
+        else:
+            tensors = TensorMapMessage.FromString(data).tensors
+    except DecodeError:
+        return None
     return [(t.name, tuple(t.shape), t.dtype, t.data) for t in tensors]
 
 
