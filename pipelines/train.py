@@ -273,7 +273,7 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 def _saved_config(folder: RunFolder) -> TrainConfig | None:
     """The configuration a run in ``folder`` goes on with: its last checkpoint's, else its
     ``config.json`` (a run stopped before its first checkpoint), else ``None`` (no run)."""
-    if folder.has_checkpoint():
+    if folder.has_complete_checkpoint():
         return load_config(folder.root)
     if not folder.config_file.is_file():
         return None

@@ -22,16 +22,25 @@ def _episodes(root, suffix=".mcap"):
     return sorted(p.name for p in (root / "episodes").glob(f"*/*{suffix}"))
 
 
-def test_a_run_killed_before_its_first_checkpoint_resumes_afresh_and_keeps_its_files(tmp_path):
+@pytest.mark.parametrize("killed", ["before", "while hashing"])
+def test_a_run_killed_before_its_first_checkpoint_resumes_afresh_and_keeps_its_files(
+    tmp_path, killed
+):
     run = tmp_path / "run"
     train(DEBUG, run)
-    shutil.rmtree(run / "checkpoints")  # as if killed before the first checkpoint
+    if killed == "before":
+        shutil.rmtree(run / "checkpoints")
+    else:  # its first checkpoint written, its checksums not: none to resume from
+        for checkpoint in sorted((run / "checkpoints").iterdir())[1:]:
+            shutil.rmtree(checkpoint)
+        (next((run / "checkpoints").iterdir()) / "checksums.json").unlink()
     old_losses = (run / "logs" / "scalars" / "train" / "loss.csv").read_text()
     with pytest.raises(FileExistsError, match="already holds a training run"):
         train(DEBUG, run)
-    with pytest.warns(UserWarning, match="no checkpoint yet .* starting it afresh"):
+    with pytest.warns(UserWarning, match="no complete checkpoint yet .* starting it afresh"):
         resumed = train(DEBUG, run, resume=True)
     assert resumed.state.episodes == 4 and resumed.state.updates == 9
+    assert all((c / "checksums.json").is_file() for c in (run / "checkpoints").iterdir())
     # The killed session's replay storage is gone: only this session's is left.
     assert len(list(RunFolder(run).buffers.glob("session-*"))) == 1
     # The new session's episodes are numbered from 0; the old ones are kept aside.
@@ -160,7 +169,7 @@ def test_an_offline_run_stopped_before_its_first_checkpoint_resumes_afresh(tmp_p
     offline = tmp_path / "offline"
     offline.mkdir()
     (offline / "config.json").write_text(DEBUG.to_json())  # as a run killed at start-up
-    with pytest.warns(UserWarning, match="no checkpoint yet .* starting it afresh"):
+    with pytest.warns(UserWarning, match="no complete checkpoint yet .* starting it afresh"):
         trainer = train_offline(
             DEBUG, tmp_path / "online" / "episodes", offline, updates=2, resume=True
         )

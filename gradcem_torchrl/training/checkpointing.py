@@ -210,12 +210,12 @@ class RunCheckpointer:
         self._refuse_unreadable_newer(found[-1] if found else None)
         if not found:
             raise FileNotFoundError(f"No checkpoint to resume from in {self.rotation.directory}.")
-        path = newest_complete(found, stacklevel=4)
+        path = newest_complete(found, stacklevel=3)
         if not has_checksums(path) and len(found) == 1:
             raise CheckpointCorruptError(
                 f"{path} has no {CHECKSUMS}: the run was stopped while saving its first "
-                "checkpoint, so it has none to resume from. Start it afresh (without --resume, "
-                "in a new run folder)."
+                "checkpoint, so it has none to resume from (train's --resume starts such a "
+                "run afresh in its folder)."
             )
         verify_checksums(path)
         saved: dict[str, Any] = {}

@@ -8,6 +8,8 @@ from pathlib import Path
 
 from torchrl.checkpoint import Checkpoint
 
+from gradcem_torchrl.training.checksums import has_checksums
+
 try:
     import fcntl
 except ImportError:  # not POSIX: run folders are not locked
@@ -81,6 +83,16 @@ class RunFolder:
         if not self.checkpoints.is_dir():
             return False
         return any(not path.name.startswith(".") for path in self.checkpoints.iterdir())
+
+    def has_complete_checkpoint(self) -> bool:
+        """The rotation holds a checkpoint with its checksums: one to resume from (a kill
+        while the first one was being hashed leaves none)."""
+        if not self.checkpoints.is_dir():
+            return False
+        return any(
+            not path.name.startswith(".") and has_checksums(path)
+            for path in self.checkpoints.iterdir()
+        )
 
     @property
     def lock_file(self) -> Path:

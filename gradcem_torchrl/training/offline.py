@@ -73,10 +73,11 @@ def _train_offline(
 ) -> Trainer:
     run_dir = folder.root
     folder.refuse_unless_free(resume)
-    if resume and not folder.has_checkpoint() and folder.config_file.exists():
+    if resume and not folder.has_complete_checkpoint() and folder.config_file.exists():
         warnings.warn(
-            f"{run_dir} has no checkpoint yet (its offline run was stopped before the first "
-            "one): starting it afresh; the earlier session's logs are moved aside.",
+            f"{run_dir} has no complete checkpoint yet (its offline run was stopped before "
+            "or while saving the first one): starting it afresh; the earlier session's logs "
+            "are moved aside.",
             stacklevel=2,
         )
         resume = False

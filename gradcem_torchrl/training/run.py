@@ -171,10 +171,11 @@ def _check_folder(folder: RunFolder, resume: bool) -> bool:
             f"No checkpoint to resume from: {folder.root} does not exist (a typo? without "
             "--resume / resume=True a fresh run starts there)."
         )
-    if resume and not folder.has_checkpoint() and folder.config_file.exists():
+    if resume and not folder.has_complete_checkpoint() and folder.config_file.exists():
         warnings.warn(
-            f"{folder.root} has no checkpoint yet (its run was stopped before the first "
-            "one): starting it afresh; the earlier session's logs and episodes are moved aside.",
+            f"{folder.root} has no complete checkpoint yet (its run was stopped before or "
+            "while saving the first one): starting it afresh; the earlier session's logs and "
+            "episodes are moved aside.",
             stacklevel=3,
         )
         return False
