@@ -1153,8 +1153,6 @@ def test_exporting_onto_an_existing_path_is_refused_and_keeps_it(tmp_path):
         ("collect", dict(episodes_per_iteration=0), "collect.episodes_per_iteration must be an"),
         ("collect", dict(total_episodes=-1), "collect.total_episodes must be an integer of at"),
         ("collect", dict(exploration_noise=-0.1), "collect.exploration_noise must be at least 0"),
-        # recorded, never read: the run seeds its envs from its own seed
-        ("env", dict(seed=5), "env.seed is 5, but a run seeds its environments from its own"),
     ],
 )
 def test_settings_that_would_fail_mid_run_are_refused_at_once(section, changes, message):
@@ -1198,3 +1196,15 @@ def test_a_rewind_sets_aside_recovered_episodes_and_a_recorder_numbers_after_the
     assert recorder._next_index == 4  # a file set aside takes no index
     moved = rewind_episode_files(tmp_path / "run", "episode", keep=2)
     assert [p.name for p in moved.files] == ["episode_000003.recovered.mcap.after-checkpoint"]
+
+
+def test_a_new_run_refuses_an_env_seed_it_would_not_read(tmp_path):
+    # The run seeds its envs from its own seed: env.seed would be recorded, never read.
+    # Configs saved with one still load (evaluation, --resume).
+    from gradcem_torchrl.training.config import config_from_dict
+
+    config = dataclasses.replace(DEBUG, env=dataclasses.replace(DEBUG.env, seed=5))
+    with pytest.raises(ValueError, match=r"env\.seed is 5, but a run seeds its environments"):
+        train(config, tmp_path / "run")
+    assert not (tmp_path / "run" / "config.json").exists()
+    assert config_from_dict(config.to_dict()).env.seed == 5

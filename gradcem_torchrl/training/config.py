@@ -232,7 +232,8 @@ class TrainConfig:
     """MCAP episode logs of every collected and evaluation episode (``folder`` is relative
     to the run folder; ``enabled=False`` switches them off)."""
     seed: int = 0
-    """Seeds torch, the environments (``env.seed`` stays 0) and the replay sampler."""
+    """Seeds torch, the environments and the replay sampler (``env.seed`` is not read: a
+    new run refuses one other than 0)."""
     device: str | None = None
     """``cpu``, ``cuda``, ...; ``None`` picks CUDA when available."""
 
@@ -276,12 +277,6 @@ class TrainConfig:
                 torch.device(self.device)
             except (RuntimeError, TypeError) as error:
                 raise ValueError(f"device {self.device!r} is not a device: {error}") from None
-        if self.env.seed != 0:  # it would be recorded, and never read
-            raise ValueError(
-                f"env.seed is {self.env.seed}, but a run seeds its environments from its own "
-                "seed (collection from seed, evaluation from seed + 10000): set seed instead "
-                "and leave env.seed at 0."
-            )
         if not 0 <= self.seed < MAX_SEED:
             raise ValueError(
                 f"seed must be in [0, 2**31) (the environments' NumPy seeds are offset from "

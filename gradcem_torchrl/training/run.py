@@ -72,6 +72,12 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
 def _train(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) -> Trainer:
     run_dir = folder.root
     resume = _check_folder(folder, resume)
+    if not resume and config.env.seed != 0:  # it would be recorded, and never read
+        raise ValueError(
+            f"env.seed is {config.env.seed}, but a run seeds its environments from its own "
+            "seed (collection from seed, evaluation from seed + 10000): set seed instead and "
+            "leave env.seed at 0."
+        )
     _check_recording_installed(config)
     torch.manual_seed(config.seed)
     agent = build_agent(config)  # first: an env that cannot be built leaves no folder
