@@ -85,7 +85,9 @@ class ToyConfig:
     episode_horizon: int | None = None
     """Steps of an episode, the env's H (``dt = 2.5/H``, the reward on its last step);
     ``None``: the planner's ``planning_horizon`` (the paper's 50 for both). Only ``mpc``
-    may plan over fewer steps than an episode has (open loop executes the one plan whole)."""
+    may plan over fewer steps than an episode has (open loop executes the one plan whole);
+    the reward is paid on the last step only, so until that step is within the planning
+    horizon every imagined return is 0 and the planners search without a signal."""
 
     def __post_init__(self) -> None:
         if self.experiment not in ("dims", "obstacles"):
