@@ -444,9 +444,16 @@ def test_episodes_with_other_entries_are_named_with_the_file(tmp_path):
     odd.unlink()
     write(folder / "episode_000001.mcap", wide)
     with pytest.raises(
-        EpisodeFormatError, match=r"\('action',\) is float32 \[4\], not float64 \[1\]"
-    ):
+        EpisodeFormatError, match=r"\('action',\) of shape \[4\], not \[1\]\)"
+    ) as error:
         read_episodes(folder)
+    assert "convert_to_buffer" not in str(error.value)  # it refuses other shapes too
+    # Another dtype only: concatenated, promoted (float32 actions after float64 ones).
+    narrow = steps(3)
+    narrow["action"] = narrow["action"].float()
+    (folder / "episode_000001.mcap").unlink()
+    write(folder / "episode_000001.mcap", narrow)
+    assert read_episodes(folder)["action"].dtype == torch.float64
     # Files, but no step in any: said so.
     for file in folder.iterdir():
         file.unlink()

@@ -11,7 +11,7 @@ from tensordict import NestedKey, TensorDict
 from tqdm import tqdm
 
 from gradcem_torchrl.logging.errors import EpisodeFormatError
-from gradcem_torchrl.logging.reader import EpisodeLog, data_entries, read_episode_log
+from gradcem_torchrl.logging.reader import EpisodeLog, Key, data_entries, read_episode_log
 from gradcem_torchrl.logging.writer import PART_SUFFIX
 
 __all__ = ["iter_episode_logs", "list_episode_files", "read_episodes"]
@@ -99,11 +99,12 @@ def read_episodes(
         files += 1
         if not log.steps:
             continue
-        entries = data_entries(log.data)
+        # Shapes per entry; dtypes may differ (concatenation promotes them, as torch.cat).
+        shapes = {key: shape for key, (shape, _) in data_entries(log.data).items()}
         if first is None:
-            first = (log.path, entries)
-        elif entries != first[1]:
-            raise EpisodeFormatError(log.path, _differs(entries, *first))
+            first = (log.path, shapes)
+        elif shapes != first[1]:
+            raise EpisodeFormatError(log.path, _differs(shapes, *first))
         data = log.data
         data.set(traj_key, torch.full((log.steps,), index, dtype=torch.int64))
         parts.append(data)
@@ -113,17 +114,24 @@ def read_episodes(
     return torch.cat(parts, 0)
 
 
-def _differs(entries: dict, first_path: Path, first: dict) -> str:
+def _differs(
+    shapes: dict[Key, tuple[int, ...]], first_path: Path, first: dict[Key, tuple[int, ...]]
+) -> str:
     """What an episode holds unlike the first one read, for :func:`read_episodes`' error."""
-    only = [f"{k} only here" for k in sorted(set(entries) - set(first))]
-    only += [f"no {k}" for k in sorted(set(first) - set(entries))]
+    only = [f"{k} only here" for k in sorted(set(shapes) - set(first))]
+    only += [f"no {k}" for k in sorted(set(first) - set(shapes))]
     only += [
-        f"{k} is {entries[k][1]} {list(entries[k][0])}, not {first[k][1]} {list(first[k][0])}"
-        for k in sorted(set(entries) & set(first))
-        if entries[k] != first[k]
+        f"{k} of shape {list(shapes[k])}, not {list(first[k])}"
+        for k in sorted(set(shapes) & set(first))
+        if shapes[k] != first[k]
     ]
+    hint = (
+        " convert_to_buffer keeps the entries every episode holds (a run's seed episodes "
+        "have no planner diagnostics)."
+        if set(shapes) != set(first)
+        else ""
+    )
     return (
         f"its entries differ from those of {first_path} ({'; '.join(only)}): one tensordict "
-        "cannot hold both. convert_to_buffer keeps the entries every episode holds (a run's "
-        "seed episodes have no planner diagnostics)."
+        f"cannot hold both.{hint}"
     )
