@@ -715,6 +715,8 @@ def test_a_batched_env_plans_each_row_within_its_own_bounds(cls):
     assert bool((sequence.abs() <= high.unsqueeze(-2)).all())
     assert bool((sequence[0, 0] > 0.2).all())  # row 0 is not held to row 1's bound
     assert bool((sequence[1] > 0.1).all())  # row 1 pushes towards the goal, inside its bound
+    with pytest.raises(ValueError, match=r"batch size \(2,\): its input's batch size \(3,\)"):
+        planner(TensorDict({"position": torch.zeros(3, 3)}, [3]))
 
 
 class _NestedDriftEnv(EnvBase):

@@ -9,7 +9,7 @@ from typing import Any, ClassVar, Literal
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import Tensor
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
@@ -267,6 +267,12 @@ class SequencePlanner(MPCPlannerBase):
 
     def _initial_distribution(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         """The Gaussian a call starts from, ``[*batch, H, A]``; warm start shifts the last mean."""
+        env_batch = tuple(self.env.batch_size)
+        if env_batch and tuple(tensordict.batch_size)[-len(env_batch) :] != env_batch:
+            raise ValueError(
+                f"{type(self).__name__} plans in an env of batch size {env_batch}: its input's "
+                f"batch size {tuple(tensordict.batch_size)} must end with it."
+            )
         shape = (*tensordict.batch_size, self.planning_horizon, self._action_dim)
         dtype = self.action_spec.dtype
         mean = self._centre.to(dtype).expand(shape)
@@ -299,13 +305,15 @@ class SequencePlanner(MPCPlannerBase):
         )
 
     def _bounds(self, mode: Bounds) -> tuple[Tensor | None, Tensor | None, Tensor]:
-        """``low``, ``high`` (``None`` for none) and the search's starting point, ``[A]``, or
-        ``[*env.batch_size, 1, A]`` when a batched env's rows have bounds of their own."""
+        """``low``, ``high`` (``None`` for none) and the search's starting point ``centre``:
+        ``[A]`` each, or, when a batched env's rows have bounds of their own, ``centre``
+        ``[*env.batch_size, 1, A]`` (against means ``[*batch, H, A]``) and ``low``/``high``
+        ``[*env.batch_size, 1, 1, A]`` (against candidates ``[*batch, G, H, A]``)."""
         spec = self.action_spec
         dtype, device = spec.dtype, spec.device
         if not isinstance(spec, Bounded):
             return None, None, torch.zeros(self._action_dim, dtype=dtype, device=device)
-        low, high = (per_row(b, self._action_dim) for b in (spec.space.low, spec.space.high))
+        low, high = (_per_row(b, self._action_dim) for b in (spec.space.low, spec.space.high))
         # The midpoint where both bounds are finite; else the point of [low, high] nearest 0.
         # A bound at half the dtype's range or beyond stands for "none" (TorchRL's Unbounded
         # shows ±finfo.max): the midpoint of [0, finfo.max] is no place to start a search.
@@ -330,7 +338,7 @@ def _check_env(planner: str, env: EnvBase) -> None:
         )
 
 
-def _action_dim(spec: Any, batch_size: torch.Size) -> int:
+def _action_dim(spec: TensorSpec, batch_size: torch.Size) -> int:
     """A, of an action spec ``[*env_batch, A]`` of floats; anything else is refused."""
     action_shape = spec.shape[len(batch_size) :]
     if len(action_shape) != 1:
@@ -346,7 +354,7 @@ def _action_dim(spec: Any, batch_size: torch.Size) -> int:
     return action_shape[0]
 
 
-def per_row(bound: Tensor, action_dim: int) -> Tensor:
+def _per_row(bound: Tensor, action_dim: int) -> Tensor:
     """A spec's bound of shape ``[*env_batch, A]`` as ``[A]`` when every row holds the same
     one, else as ``[*env_batch, 1, A]`` (a row per batch entry, broadcast over the horizon)."""
     rows = bound.reshape(-1, action_dim)
