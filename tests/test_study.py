@@ -258,6 +258,10 @@ def test_the_verdicts_sign_comes_from_the_seeds_both_planners_have():
     same = summarize({s: synthetic([float(s)], steps=(100,)) for s in range(3)}, marks)
     assert compare(same, same, "cartpole-balance").verdict == "agree"
     assert compare(same, same, "pendulum").verdict == "disagree"  # claim: significantly better
+    broken = summarize(
+        {s: synthetic([math.nan if s else 1.0], steps=(100,)) for s in range(3)}, marks
+    )
+    assert compare(same, broken, "cartpole-balance").verdict == "undefined (a final return is NaN)"
 
 
 def test_a_verdict_on_fewer_seeds_than_the_grid_is_marked_preliminary(tmp_path):

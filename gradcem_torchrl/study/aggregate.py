@@ -203,7 +203,10 @@ def compare(cem: PlannerSummary | None, gradcem: PlannerSummary | None, task: st
             paired = (float(result.statistic), float(result.pvalue), len(common))
     # The sign of the paired test's own seeds (a seed only one planner has would tip it).
     difference = float(np.mean(x) - np.mean(y)) if common else nan
-    return Comparison(welch, paired, _verdict(task, difference, *paired[1:]))
+    p, seeds = paired[1:]
+    if math.isnan(p) and seeds and all(u == v for u, v in zip(x, y, strict=True)):
+        p = 1.0  # identical finals: no t statistic, and no difference
+    return Comparison(welch, paired, _verdict(task, difference, p, seeds))
 
 
 def _verdict(task: str, difference: float, p: float, seeds: int) -> str:
@@ -213,8 +216,8 @@ def _verdict(task: str, difference: float, p: float, seeds: int) -> str:
         return "no claim"
     if seeds < 2:
         return "too few seeds"
-    if math.isnan(p):  # only when every seed's difference is 0: no difference at all
-        p = 1.0
+    if math.isnan(p):  # a final return that is not a number
+        return "undefined (a final return is NaN)"
     significant, _ = PAPER_CLAIMS[task]
     if significant:  # Grad+CEM significantly better
         return "agree" if difference > 0 and p < ALPHA else "disagree"
