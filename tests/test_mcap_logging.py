@@ -532,6 +532,18 @@ def test_recover_turns_an_aborted_episode_into_one_conversion_reads(tmp_path, ca
     assert read_episode(folder / "episode_000000.mcap").batch_size == (4,)
 
 
+def test_a_second_recovery_of_a_name_keeps_the_first_ones_source(tmp_path):
+    # The episode collected again after a resume, damaged again: its source goes beside
+    # the first one's, not over it.
+    for steps in (3, 4):
+        writer = EpisodeWriter(tmp_path / "episode_000000.mcap", run=RUN)
+        for step in make_steps(steps).unbind(0):
+            writer.write(step)
+        recover_episode(writer.abort("interrupted"), tmp_path / f"recovered-{steps}.mcap")
+    first, second = (tmp_path / f"episode_000000.mcap.part.orig{n}" for n in ("", "-2"))
+    assert read_episode(first).batch_size == (3,) and read_episode(second).batch_size == (4,)
+
+
 def test_recover_leaves_the_file_a_live_writer_has_open(episode_file, tmp_path, capsys):
     from gradcem_torchrl.logging import EpisodeInUseError
     from pipelines import replay

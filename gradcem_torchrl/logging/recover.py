@@ -9,6 +9,7 @@ from pathlib import Path
 from mcap.writer import Writer
 
 from gradcem_torchrl import __version__
+from gradcem_torchrl.files import free_name
 from gradcem_torchrl.logging.config import RecorderConfig, json_float, to_json
 from gradcem_torchrl.logging.errors import EpisodeInUseError
 from gradcem_torchrl.logging.layout import OBSERVATION, as_tuple
@@ -70,7 +71,8 @@ def recover_episode(
     The messages are copied byte for byte; start metadata and attachments are kept; the
     ``episode_end`` metadata is rewritten with the kept length and return, ``clean_close``
     false and ``recovered`` true. The output is written to a temporary file and renamed when
-    done. The source is then renamed to ``<name>.orig`` (nothing is deleted), so that a
+    done. The source is then renamed to ``<name>.orig`` (``.orig-2``... when an earlier
+    recovery's is there: nothing is deleted or replaced), so that a
     folder lists the episode once and a second recovery of the folder finds nothing to do.
 
     Args:
@@ -130,7 +132,7 @@ def recover_episode(
         temporary.unlink(missing_ok=True)
     retired = None
     if retire_source:
-        retired = source.with_name(source.name + RETIRED_SUFFIX)
+        retired = free_name(source, RETIRED_SUFFIX)  # an earlier recovery's is kept
         os.replace(source, retired)
     return RecoveryReport(source, out, log.steps, dropped, scan.complete, end["damage"], retired)
 
