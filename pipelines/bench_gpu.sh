@@ -11,7 +11,8 @@
 # training checks use Gymnasium's Pendulum, and the shipped DMC checkpoint is evaluated
 # only where the image has dm_control.
 #
-# `run` writes runs/gpu/ (or $OUT/gpu/ under the device tool), one step after another;
+# `run` writes runs/gpu/ (or $OUT/gpu/ under the device tool; a folder an earlier run
+# filled is refused), one step after another;
 # a failing step is reported (steps.tsv: name, exit status, seconds) and the next runs:
 #   1. placement: the debug preset trained on CUDA (also with bf16 autocast updates),
 #      resumed, evaluated (Pendulum);

@@ -36,6 +36,7 @@ from gradcem_torchrl.logging import (
     summarize,
 )
 from gradcem_torchrl.logging.scan import scan_file
+from gradcem_torchrl.logging.writer import PART_SUFFIX
 from pipelines.cli_types import figure_file, out_folder, positive_int
 
 
@@ -105,7 +106,7 @@ def _damaged(files: list[Path]) -> list[Path]:
     out = []
     for file in files:
         try:
-            if file.name.endswith(".part") or not scan_file(file).complete:
+            if file.name.endswith(PART_SUFFIX) or not scan_file(file).complete:
                 out.append(file)
         except EpisodeLogError:  # damaged, empty or not MCAP: recovery says which
             out.append(file)

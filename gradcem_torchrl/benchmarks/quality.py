@@ -322,7 +322,8 @@ def observed_latents(
     Each episode is observed by :meth:`PlaNetWorldModel.observe` on its own (from the zero
     latent, as in training: an episode shorter than ``steps`` is followed by another, never
     filtered on across the reset). The latents (posterior mean state, belief) are taken at
-    evenly spaced steps, past each episode's first ``steps // 10`` (the filter's warm-up).
+    evenly spaced steps, past each episode's first ``steps // 10`` (the filter's warm-up;
+    an episode shorter than that gives its last step's).
     """
     torch.manual_seed(seed)
     real_env.set_seed(seed)
