@@ -11,6 +11,7 @@ import collections
 import dataclasses
 import subprocess
 import sys
+from typing import ClassVar
 
 import gymnasium
 import numpy as np
@@ -133,7 +134,14 @@ class _StandIn(gymnasium.Env):
 
 
 class _Recording(_StandIn):
-    """:class:`_StandIn` that keeps the last action it was given."""
+    """:class:`_StandIn` that keeps the last action it was given; every one made is listed
+    in :attr:`made`."""
+
+    made: ClassVar[list[_Recording]] = []
+
+    def __init__(self, observation_space, action_space):
+        super().__init__(observation_space, action_space)
+        self.made.append(self)
 
     def step(self, action):
         self.last_action = action
@@ -153,7 +161,7 @@ def test_a_gymnasium_env_of_float64_actions_takes_float32_actions_in_minus_one_o
     assert env.action_spec.space.low.tolist() == [-1.0, -1.0]
     env.reset()
     env.step(env.reset().set("action", torch.tensor([0.5, -1.0])))
-    given = env._env.unwrapped.last_action
+    given = _Recording.made[-1].last_action
     assert given.dtype == np.float64 and given.tolist() == [1.0, -2.0]  # rescaled onto [-2, 2]
     env.close()
 
