@@ -167,6 +167,30 @@ def test_a_cuda_device_on_a_machine_without_one_is_a_clear_error(monkeypatch):
     assert resolve_device("cpu") == torch.device("cpu")
 
 
+def test_a_run_trained_on_a_gpu_exports_on_a_cpu_machine(tmp_path, monkeypatch):
+    # load_agent would take the run's device, cuda, which this machine lacks.
+    import json
+
+    from test_training import _as_if_written_on_cuda
+
+    from gradcem_torchrl.training.checkpointing import write_checksums
+    from gradcem_torchrl.training.inference import load_config
+    from pipelines import export
+
+    train(DEBUG, tmp_path / "run")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for checkpoint in (tmp_path / "run" / "checkpoints").iterdir():
+        _as_if_written_on_cuda(checkpoint)
+        for value in checkpoint.glob("components/*-config/value.json"):
+            config = json.loads(value.read_text())
+            value.write_text(json.dumps({**config, "device": "cuda"}))
+        write_checksums(checkpoint)
+    out = export.main([str(tmp_path / "run"), str(tmp_path / "shipped"), "--device", "cpu"])
+    assert load_config(out).device == "cuda"  # the run's, kept
+    _, agent = load_agent(out, device="cpu")
+    assert agent.model.device == torch.device("cpu")
+
+
 def test_a_ram_buffer_is_on_the_given_device_and_a_memmap_one_on_disk(tmp_path):
     ram = dataclasses.replace(DEBUG.replay, memmap=False)
     assert build_replay_buffer(ram, None, "meta").storage.device == torch.device("meta")

@@ -112,11 +112,13 @@ def read_agent_spec(checkpoint: Path) -> AgentSpec | None:
     return AgentSpec.from_dict(saved)
 
 
-def export_checkpoint(source: str | Path, out: str | Path) -> Path:
+def export_checkpoint(source: str | Path, out: str | Path, *, device: str = "cpu") -> Path:
     """Writes the world model, config and counters of a run's checkpoint to ``out``.
 
     No optimiser, replay buffer or RNG: a small checkpoint to ship and evaluate
-    (:func:`load_agent` reads it); resuming training needs the full one.
+    (:func:`load_agent` reads it); resuming training needs the full one. The model is
+    loaded on ``device`` to be written (a run trained on a GPU exports on a CPU machine);
+    the configuration keeps the run's own ``device``.
 
     Raises:
         FileExistsError: ``out`` exists (a checkpoint save would replace it, whatever it holds).
@@ -124,7 +126,8 @@ def export_checkpoint(source: str | Path, out: str | Path) -> Path:
     if Path(out).exists():
         raise FileExistsError(f"{out} exists: export to a new path (nothing was written).")
     source = find_checkpoint(source)
-    config, agent = load_agent(source)
+    config = load_config(source)
+    _, agent = load_agent(source, device=device, config=config)
     state: dict[str, Any] = {}
     Checkpoint(state=state).load(source, components=["state"])
     components = dict(model=agent.model, config=config.to_dict(), state=state)
