@@ -425,3 +425,36 @@ def test_ray_refuses_to_render_and_says_what_to_use():
     frames = dataclasses.replace(DEBUG.record, enabled=True, render_frames=True)
     with pytest.raises(ValueError, match="EGL context"):
         dataclasses.replace(DEBUG, record=frames, collect=collect)
+
+
+def test_a_workers_random_actions_follow_the_runs_seed():
+    # TorchRL seeds a worker process only in set_seed (which would reseed its envs too):
+    # without its own seeding, each run's seed episodes, noise and samples differed.
+    from torchrl.collectors import MultiSyncCollector
+
+    agent = build_agent(DEBUG)
+    env_config = dataclasses.replace(DEBUG.env, max_episode_steps=4)
+    record = RecorderConfig(enabled=False)
+
+    def actions(start_index: int) -> torch.Tensor:
+        recipe = WorkerEnvs(
+            env_config,
+            agent.policy.make_tensordict_primer(),
+            seed=3,
+            worker=0,
+            envs=1,
+            record=record,
+            run=RunInfo("run"),
+            start_index=start_index,
+        )
+        collector = MultiSyncCollector(
+            [recipe], None, frames_per_batch=4, total_frames=4, init_random_frames=4
+        )
+        try:
+            return torch.cat([batch["action"].reshape(-1) for batch in collector])
+        finally:
+            collector.shutdown()
+
+    first = actions(0)
+    assert torch.equal(actions(0), first)  # the same run again
+    assert not torch.equal(actions(4), first)  # a resumed worker goes on with its own stream

@@ -14,9 +14,10 @@ updates (:meth:`~torchrl.collectors.BaseCollector.update_policy_weights_`).
 
 from __future__ import annotations
 
+import os
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -35,7 +36,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from gradcem_torchrl.envs import EnvConfig
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
 from gradcem_torchrl.logging.transform import RecordSteps
-from gradcem_torchrl.training.builders import batched_env, build_env
+from gradcem_torchrl.training.builders import batched_env, build_env, env_seed
 from gradcem_torchrl.training.config import TrainConfig
 
 __all__ = [
@@ -133,8 +134,14 @@ class WorkerEnvs:
     run: RunInfo
     start_index: int = 0
     render: bool = False
+    creator: int = field(default_factory=os.getpid)
+    """The process that wrote the recipe: called in another one (a worker), it seeds that
+    process's torch RNG (the random seed episodes, exploration noise and the planner's
+    samples), which TorchRL seeds only in ``set_seed``, with the envs."""
 
     def __call__(self) -> TransformedEnv:
+        if os.getpid() != self.creator:  # the learner's own stream is left alone
+            torch.manual_seed(env_seed(self.seed, self.start_index))
         first = self.start_index // self.envs
         env = TransformedEnv(batched_env(self.env, self.seed, self.render, self.envs, first))
         env.append_transform(self.primer.clone())
