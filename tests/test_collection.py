@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import warnings
 
 import pytest
 import torch
@@ -458,3 +459,39 @@ def test_a_workers_random_actions_follow_the_runs_seed():
     first = actions(0)
     assert torch.equal(actions(0), first)  # the same run again
     assert not torch.equal(actions(4), first)  # a resumed worker goes on with its own stream
+
+
+class _Constant(torch.nn.Module):
+    """Acts 0.5 whatever it observes: its batches tell themselves from random ones."""
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.full((*observation.shape[:-1], 1), 0.5)
+
+
+@pytest.mark.parametrize(("random", "expected"), [(3, 3), (1, 2)])
+def test_asynchronous_workers_act_at_random_for_the_seed_episodes_asked(random, expected):
+    # TorchRL starts every asynchronous worker at random while its frame count is short
+    # of init_random_frames: R random batches asked of W workers gave R + W - 1.
+    from tensordict.nn import TensorDictModule
+
+    config = _multi("multiasync", total_episodes=6)
+    plan = CollectionPlan(episodes=6, random=random, steps=config.env.max_episode_steps)
+    record = dataclasses.replace(config.record, enabled=False)
+    primer = build_agent(config).policy.make_tensordict_primer()
+    envs = [
+        WorkerEnvs(config.env, primer, seed=w, worker=w, envs=1, record=record, run=RunInfo("r"))
+        for w in range(2)
+    ]
+    policy = TensorDictModule(_Constant(), in_keys=["observation"], out_keys=["action"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore" if random >= 2 else "error")
+        if random < 2:
+            with pytest.raises(UserWarning, match="each worker's first batch is random"):
+                build_collector(config, plan, policy, envs, device="cpu")
+            warnings.simplefilter("ignore")
+        collector_ = build_collector(config, plan, policy, envs, device="cpu")
+    try:
+        kinds = [bool((batch["action"] == 0.5).all()) for batch in collector_]
+    finally:
+        collector_.shutdown()
+    assert len(kinds) == 6 and kinds.count(False) == expected

@@ -37,7 +37,7 @@ from gradcem_torchrl.envs import EnvConfig
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
 from gradcem_torchrl.logging.transform import RecordSteps
 from gradcem_torchrl.training.builders import batched_env, build_env, env_seed
-from gradcem_torchrl.training.config import TrainConfig
+from gradcem_torchrl.training.config import CollectConfig, TrainConfig
 
 __all__ = [
     "WORKER_KEY",
@@ -245,7 +245,7 @@ def build_collector(
     common: dict[str, Any] = {
         "frames_per_batch": plan.steps * collect.episodes_per_iteration,
         "total_frames": plan.steps * plan.episodes,
-        "init_random_frames": plan.steps * plan.random,
+        "init_random_frames": _init_random_frames(collect, plan),
         "env_device": "cpu",
         "policy_device": device,
         "storing_device": "cpu",
@@ -267,3 +267,27 @@ def build_collector(
     if collect.collector == "multisync":
         return MultiSyncCollector(envs, policy, cat_results="stack", **workers, **common)
     return MultiAsyncCollector(envs, policy, **workers, **common)
+
+
+def _init_random_frames(collect: CollectConfig, plan: CollectionPlan) -> int:
+    """TorchRL's ``init_random_frames`` for ``plan.random`` random episodes.
+
+    A :class:`~torchrl.collectors.MultiAsyncCollector` starts every one of its W workers
+    at random while it has collected fewer frames than that, then decides each worker's
+    next batch as that worker's batch comes in: R random batches take ``(R - W + 1)``
+    batches' frames, and fewer than W cannot be asked (every worker's first batch is
+    random, with a warning)."""
+    frames = plan.steps * collect.episodes_per_iteration
+    batches = -(-plan.random // collect.episodes_per_iteration)
+    if collect.collector != "multiasync" or batches == 0:
+        return plan.steps * plan.random
+    if batches < collect.workers:
+        warnings.warn(
+            f"{batches} random batches asked of {collect.workers} asynchronous workers: each "
+            f"worker's first batch is random, so {collect.workers} will be. Give "
+            "collect.seed_episodes at least one batch per worker.",
+            stacklevel=3,
+        )
+        return frames
+    return (batches - collect.workers + 1) * frames
+
