@@ -290,4 +290,3 @@ def _init_random_frames(collect: CollectConfig, plan: CollectionPlan) -> int:
         )
         return frames
     return (batches - collect.workers + 1) * frames
-
