@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import re
 import warnings
 
@@ -495,3 +496,19 @@ def test_asynchronous_workers_act_at_random_for_the_seed_episodes_asked(random, 
     finally:
         collector_.shutdown()
     assert len(kinds) == 6 and kinds.count(False) == expected
+
+
+def test_the_policy_reports_its_mean_planning_time_since_the_last_look(monkeypatch):
+    # Two numbers, not a list of every call: a worker's copy, never asked, must not grow.
+    from gradcem_torchrl.world_model import policy as policy_module
+
+    agent = build_agent(DEBUG)
+    env = make_env(DEBUG.env)
+    env.append_transform(agent.policy.make_tensordict_primer())
+    ticks = iter([10.0, 10.002, 20.0, 20.004])  # calls of 2 ms and 4 ms
+    monkeypatch.setattr(policy_module.time, "perf_counter", lambda: next(ticks))
+    state = env.reset()
+    for _ in range(2):
+        state = env.step(agent.policy(state))["next"]
+    assert agent.policy.pop_planning_ms() == pytest.approx(3.0)
+    assert math.isnan(agent.policy.pop_planning_ms())  # nothing since

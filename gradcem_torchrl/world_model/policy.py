@@ -79,8 +79,9 @@ class PlaNetPolicy(TensorDictModuleBase):
         spec = planner.action_spec
         self.register_buffer("_low", spec.space.low.clone(), persistent=False)
         self.register_buffer("_high", spec.space.high.clone(), persistent=False)
-        self.planning_seconds: list[float] = []
-        """Wall time of each planner call since the last :meth:`pop_planning_ms`."""
+        # Planner calls since the last pop_planning_ms, and their wall time: two numbers,
+        # not a list (a worker's copy is never popped; its memory must not grow).
+        self._planning_calls, self._planning_seconds = 0, 0.0
         plan_spec = getattr(planner, "plan_spec", None)
         self._plan_keys: list[str] = (
             list(plan_spec().keys()) if diagnostics_key is not None and plan_spec else []
@@ -101,8 +102,9 @@ class PlaNetPolicy(TensorDictModuleBase):
 
     def pop_planning_ms(self) -> float:
         """Mean planning time per call (ms) since the last call of this method, and reset."""
-        seconds, self.planning_seconds = self.planning_seconds, []
-        return 1000.0 * sum(seconds) / len(seconds) if seconds else float("nan")
+        calls, seconds = self._planning_calls, self._planning_seconds
+        self._planning_calls, self._planning_seconds = 0, 0.0
+        return 1000.0 * seconds / calls if calls else float("nan")
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -128,7 +130,8 @@ class PlaNetPolicy(TensorDictModuleBase):
             latent.set("is_init", started)  # lets a warm-starting planner restart
         begin = time.perf_counter()
         action = self.planner(latent).get(self.planner.action_key)
-        self.planning_seconds.append(time.perf_counter() - begin)
+        self._planning_calls += 1
+        self._planning_seconds += time.perf_counter() - begin
         if exploration_type() == ExplorationType.RANDOM and self.exploration_noise > 0:
             action = action + self.exploration_noise * torch.randn_like(action)
         action = torch.maximum(torch.minimum(action, self._high), self._low)
