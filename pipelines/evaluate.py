@@ -23,6 +23,7 @@ from tensordict import TensorDictBase
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 from gradcem_torchrl.training import evaluate
 from gradcem_torchrl.training.builders import build_env, episode_steps
+from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.evaluation import EpisodeCallback
 from gradcem_torchrl.training.inference import find_checkpoint, load_agent, load_config
 from gradcem_torchrl.training.prediction import PredictionReport, prediction_report
@@ -46,6 +47,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def _warn_seen_start_states(seed: int, config: TrainConfig) -> None:
+    """Warns when the evaluation env's seed is one the run's own envs had: its episodes
+    then start where the run's collected (or evaluated) ones did."""
+    from gradcem_torchrl.training.run import EVAL_SEED_OFFSET  # the training run's module
+
+    seen = {config.seed: "collected", config.seed + EVAL_SEED_OFFSET: "evaluated during training"}
+    if seed in seen:
+        print(
+            f"evaluate: warning: --seed {seed} is the seed of the episodes the run "
+            f"{seen[seed]}: these episodes start from the same states. Give another --seed "
+            "for unseen ones.",
+            file=sys.stderr,
+        )
+
+
 FRAME_SUFFIXES = (".png", ".gif")
 """What ``--frames`` writes (:func:`~gradcem_torchrl.logging.views.save_frames`)."""
 
@@ -62,6 +78,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         env = build_env(env_config, agent.policy, seed=args.seed)
     except (ValueError, FileNotFoundError) as error:
         raise SystemExit(f"evaluate: error: {error}") from None
+    _warn_seen_start_states(args.seed, config)
     torch.manual_seed(args.seed)
     metrics, rollouts = evaluate(
         agent.policy,

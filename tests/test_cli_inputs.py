@@ -109,6 +109,14 @@ def test_evaluate_refuses_impossible_flags_with_a_message(flags, message, monkey
     assert str(error.value).startswith("evaluate: error: ") and message in str(error.value)
 
 
+def test_evaluate_warns_of_a_seed_whose_start_states_the_run_has_seen(capsys):
+    # The shipped checkpoint's run has seed 0: its evaluation env was seeded 10000.
+    evaluate.main(["checkpoints/cartpole-swingup", "--episodes", "1", "--seed", "10000"])
+    assert "the episodes the run evaluated during training" in capsys.readouterr().err
+    evaluate.main(["checkpoints/cartpole-swingup", "--episodes", "1", "--seed", "3"])
+    assert "warning" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     ("flags", "message"),
     [
