@@ -72,12 +72,8 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
 def _train(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) -> Trainer:
     run_dir = folder.root
     resume = _check_folder(folder, resume)
-    if not resume and config.env.seed != 0:  # it would be recorded, and never read
-        raise ValueError(
-            f"env.seed is {config.env.seed}, but a run seeds its environments from its own "
-            "seed (collection from seed, evaluation from seed + 10000): set seed instead and "
-            "leave env.seed at 0."
-        )
+    if not resume:
+        _check_env_seed(config)
     _check_recording_installed(config)
     torch.manual_seed(config.seed)
     agent = build_agent(config)  # first: an env that cannot be built leaves no folder
@@ -186,6 +182,16 @@ def _check_folder(folder: RunFolder, resume: bool) -> bool:
         )
         return False
     return resume
+
+
+def _check_env_seed(config: TrainConfig) -> None:
+    """Refuses a new run's ``env.seed`` other than 0: it would be recorded, and never read."""
+    if config.env.seed != 0:
+        raise ValueError(
+            f"env.seed is {config.env.seed}, but a run seeds its environments from its own "
+            "seed (collection from seed, evaluation from seed + 10000): set seed instead and "
+            "leave env.seed at 0."
+        )
 
 
 def _check_resumable(saved: SavedRun, config: TrainConfig, run_dir: Path) -> None:
