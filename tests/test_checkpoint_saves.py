@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+import warnings
+
 import pytest
 import torch
 
@@ -33,11 +36,16 @@ def test_a_kill_while_hashing_a_new_checkpoint_leaves_the_previous_one(tmp_path,
         checkpointer.save(TrainState(frames=2), agent.model, optimizer, None)
     assert first.is_dir() and (first / "checksums.json").is_file()  # not pruned yet
     monkeypatch.undo()
-    # A resume now starts from the previous one, naming the one it passes over.
-    with pytest.warns(UserWarning, match=r"000000000002: no checksums\.json yet .* using"):
+    # A resume now starts from the previous one, naming the one it passes over once: it
+    # reads the counters, then loads the same checkpoint without checking it again.
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         assert checkpointer.read_latest().state.frames == 1
-    with pytest.warns(UserWarning, match="000000000002"):
         assert checkpointer.load_latest(agent.model, optimizer, None).frames == 1
+    messages = [str(w.message) for w in caught if "checksums.json yet" in str(w.message)]
+    assert len(messages) == 1 and re.search(
+        r"000000000002: no checksums\.json yet .* using", messages[0]
+    )
     checkpointer.save(TrainState(frames=3), agent.model, optimizer, None)
     names = sorted(p.name for p in (tmp_path / "ckpt").iterdir())
     assert names == ["checkpoint-000000000003"]  # keep_last=1 once the checksums are in

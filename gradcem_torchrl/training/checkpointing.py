@@ -152,6 +152,9 @@ class RunCheckpointer:
         self.logs = logs
         self.config = json.loads(json.dumps(config))  # as it reads back (tuples → lists)
         self.include_buffer = include_buffer
+        # The checkpoint a resume reads and then loads, checked once (one warning about a
+        # passed-over checkpoint, one pass over its checksums) while the folder is unchanged.
+        self._checked: tuple[tuple[Path, ...], Path] | None = None
 
     def _checkpoint(
         self,
@@ -184,6 +187,7 @@ class RunCheckpointer:
     ) -> Path:
         """Writes a checkpoint at ``state.frames`` (or ``updates``, see ``step_by``) with its
         checksums, then prunes old ones; returns its path."""
+        self._checked = None
         counters = {**state.as_dict(), "log_sizes": log_sizes(self.logs)}
         checkpoint = self._checkpoint(model, optimizer, buffer, counters, self.config)
         if self.agent is not None:
@@ -207,6 +211,8 @@ class RunCheckpointer:
         them was killed while being saved (its step is collected again), and is passed
         over with a warning; it is replaced when the run saves that step again."""
         found = self.rotation.checkpoints()
+        if self._checked is not None and self._checked[0] == tuple(found):
+            return self._checked[1]
         self._refuse_unreadable_newer(found[-1] if found else None)
         if not found:
             raise FileNotFoundError(f"No checkpoint to resume from in {self.rotation.directory}.")
@@ -221,6 +227,7 @@ class RunCheckpointer:
         saved: dict[str, Any] = {}
         Checkpoint(config=saved).load(path, components=["config"])
         check_config(saved, self.config, path)
+        self._checked = (tuple(found), path)
         return path
 
     def _refuse_unreadable_newer(self, latest: Path | None) -> None:
