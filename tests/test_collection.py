@@ -252,6 +252,9 @@ def test_two_workers_train_checkpoint_and_resume(tmp_path, collector):
     assert sum(counts.values()) == 2 * per_batch
     if collector == "multisync":
         assert counts == {"0": 2, "1": 2}
+    # The planning time comes with the workers' steps (the learner's policy plans none).
+    planned = (run / "logs" / "scalars" / "collect" / "planning_ms.csv").read_text().split()
+    assert planned and all(float(line.split(",")[1]) > 0 for line in planned)
     # A file written after the last checkpoint (by a worker of a killed run) goes aside.
     folder = run / "episodes" / "run"
     stale = folder / f"{worker_prefix(0)}_{counts.get('0', 0):06d}.mcap"
@@ -512,3 +515,20 @@ def test_the_policy_reports_its_mean_planning_time_since_the_last_look(monkeypat
         state = env.step(agent.policy(state))["next"]
     assert agent.policy.pop_planning_ms() == pytest.approx(3.0)
     assert math.isnan(agent.policy.pop_planning_ms())  # nothing since
+
+
+def test_a_batch_carries_the_planning_time_of_its_planned_steps_only(monkeypatch):
+    from gradcem_torchrl.world_model import policy as policy_module
+
+    agent = build_agent(DEBUG)
+    env = make_env(DEBUG.env)
+    env.append_transform(agent.policy.make_tensordict_primer())
+    ticks = iter([10.0, 10.002])  # one call of 2 ms
+    monkeypatch.setattr(policy_module.time, "perf_counter", lambda: next(ticks))
+    planned = agent.policy(env.reset())
+    assert planned["planning_ms"].shape == () and planned["planning_ms"] == pytest.approx(2.0)
+    # A worker collector's random seed steps hold the zeros its buffers were laid out with.
+    batch = torch.stack([planned.select("planning_ms"), planned.select("planning_ms") * 0])
+    assert agent.policy.batch_planning_ms(batch) == pytest.approx(2.0)
+    assert math.isnan(agent.policy.batch_planning_ms(batch[1:]))
+    assert math.isnan(agent.policy.batch_planning_ms(planned.exclude("planning_ms")))

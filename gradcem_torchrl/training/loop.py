@@ -84,8 +84,9 @@ class Trainer:
         sync_weights (callable, optional): sends the model's weights to the collection
             workers; called after every round of updates (e.g. the collector's
             ``update_policy_weights_``).
-        collect_metrics (callable, optional): extra metrics logged with each batch (e.g. the
-            policy's planning latency).
+        collect_metrics (callable, optional): extra metrics logged with each batch, from
+            the batch (flattened to one dimension; e.g. the policy's planning latency, which
+            the steps carry from whichever process collected them).
 
     Episodes are recorded by the environment as its steps are made
     (:class:`~gradcem_torchrl.logging.RecordSteps`), not by the loop.
@@ -149,7 +150,7 @@ class Trainer:
         checkpointer: RunCheckpointer | None = None,
         evaluator: Evaluator | None = None,
         on_batch: Callable[[TensorDictBase, TrainState], None] | None = None,
-        collect_metrics: Callable[[], dict[str, float]] | None = None,
+        collect_metrics: Callable[[TensorDictBase], dict[str, float]] | None = None,
         sync_weights: Callable[[], None] | None = None,
     ) -> None:
         self.collector = collector
@@ -246,7 +247,7 @@ class Trainer:
             "collect/episodes": float(self.state.episodes),
         }
         if self.collect_metrics is not None:  # NaN: nothing measured (no planned step)
-            metrics.update({k: v for k, v in self.collect_metrics().items() if v == v})
+            metrics.update({k: v for k, v in self.collect_metrics(flat).items() if v == v})
         self.log(metrics)
 
     def run(self) -> TrainState:

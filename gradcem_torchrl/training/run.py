@@ -106,7 +106,6 @@ def _train(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) 
         )
         if isinstance(collector, BaseCollector):
             stack.callback(collector.shutdown)
-        agent.policy.pop_planning_ms()  # a call made to build the collector, not a step
         sync_weights = _weight_sync(collector, config)
         if resume:  # last: it restores the global RNG too
             state = checkpointer.load_latest(agent.model, optimizer, buffer)
@@ -125,7 +124,9 @@ def _train(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) 
             checkpointer=checkpointer,
             evaluator=lambda: _evaluate(agent, eval_env, config),
             on_batch=_progress(config, state),
-            collect_metrics=lambda: {"collect/planning_ms": agent.policy.pop_planning_ms()},
+            collect_metrics=lambda batch: {
+                "collect/planning_ms": agent.policy.batch_planning_ms(batch)
+            },
             sync_weights=sync_weights,
         )
         trainer.run()
@@ -329,7 +330,6 @@ def _evaluate(agent: Agent, env, config: TrainConfig) -> dict[str, float]:
     """Deterministic episodes in ``env`` (which records them, step by step)."""
     steps = builders.episode_steps(config.env)
     metrics, _ = evaluate(agent.policy, env, episodes=config.eval.episodes, max_steps=steps)
-    agent.policy.pop_planning_ms()  # evaluation's planning is reported as eval/planning_ms
     return metrics
 
 

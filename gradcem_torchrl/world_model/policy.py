@@ -42,6 +42,10 @@ class PlaNetPolicy(TensorDictModuleBase):
             ``action_sequence``, predicted ``return``, per-iteration best and mean returns),
             for the episode logs; ``None`` or a planner without a ``plan_spec`` (TorchRL's
             own): nothing. Defaults to ``"planner"``.
+        planning_ms_key (NestedKey or None): where the planner call's wall time (ms) goes,
+            one value per batch entry, so that a collector's batches carry it from any
+            worker process (the training logs their mean as ``collect/planning_ms``);
+            ``None``: nothing. Defaults to ``"planning_ms"``.
 
     Examples:
         >>> from gradcem_torchrl import CEMPlanner
@@ -65,6 +69,7 @@ class PlaNetPolicy(TensorDictModuleBase):
         exploration_noise: float = 0.3,
         action_key: NestedKey = "action",
         diagnostics_key: NestedKey | None = "planner",
+        planning_ms_key: NestedKey | None = "planning_ms",
     ) -> None:
         super().__init__()
         if not math.isfinite(exploration_noise) or exploration_noise < 0:
@@ -76,6 +81,7 @@ class PlaNetPolicy(TensorDictModuleBase):
         self.exploration_noise = exploration_noise
         self.action_key = action_key
         self.diagnostics_key = diagnostics_key
+        self.planning_ms_key = planning_ms_key
         spec = planner.action_spec
         self.register_buffer("_low", spec.space.low.clone(), persistent=False)
         self.register_buffer("_high", spec.space.high.clone(), persistent=False)
@@ -89,7 +95,8 @@ class PlaNetPolicy(TensorDictModuleBase):
         obs = model.config.observation_key
         self.in_keys = [obs, "belief", "is_init"]
         diagnostics = [unravel_key((diagnostics_key, key)) for key in self._plan_keys]
-        self.out_keys = ["state", action_key, ("next", "belief"), *diagnostics]
+        timing = [] if planning_ms_key is None else [planning_ms_key]
+        self.out_keys = ["state", action_key, ("next", "belief"), *diagnostics, *timing]
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The transform that gives the real env a zero ``belief`` at reset and carries it
@@ -105,6 +112,18 @@ class PlaNetPolicy(TensorDictModuleBase):
         calls, seconds = self._planning_calls, self._planning_seconds
         self._planning_calls, self._planning_seconds = 0, 0.0
         return 1000.0 * seconds / calls if calls else float("nan")
+
+    def batch_planning_ms(self, batch: TensorDictBase) -> float:
+        """Mean planning time per call (ms) of the steps of a collected batch, which carry it
+        under ``planning_ms_key`` from whichever process planned them; NaN for steps this
+        policy did not plan: a collector's random seed steps, which lack the entry or (in
+        worker collectors, whose buffers are laid out from the policy's outputs) hold 0."""
+        key = self.planning_ms_key
+        if key is None or key not in batch.keys(include_nested=True):
+            return float("nan")
+        values = batch.get(key).float()
+        planned = values[values > 0]
+        return planned.mean().item() if planned.numel() else float("nan")
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -130,8 +149,9 @@ class PlaNetPolicy(TensorDictModuleBase):
             latent.set("is_init", started)  # lets a warm-starting planner restart
         begin = time.perf_counter()
         action = self.planner(latent).get(self.planner.action_key)
+        seconds = time.perf_counter() - begin
         self._planning_calls += 1
-        self._planning_seconds += time.perf_counter() - begin
+        self._planning_seconds += seconds
         if exploration_type() == ExplorationType.RANDOM and self.exploration_noise > 0:
             action = action + self.exploration_noise * torch.randn_like(action)
         action = torch.maximum(torch.minimum(action, self._high), self._low)
@@ -141,4 +161,7 @@ class PlaNetPolicy(TensorDictModuleBase):
         tensordict.set(("next", "belief"), next_belief)
         if self._plan_keys:
             tensordict.set(self.diagnostics_key, self.planner.last_plan.select(*self._plan_keys))
+        if self.planning_ms_key is not None:
+            milliseconds = torch.full(batch, 1000.0 * seconds, device=action.device)
+            tensordict.set(self.planning_ms_key, milliseconds)
         return tensordict
