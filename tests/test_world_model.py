@@ -331,6 +331,27 @@ def test_balanced_kl_terms_each_keep_the_free_nats(monkeypatch):
     torch.testing.assert_close(step["next", "prior_mean"].grad, torch.tensor([[[0.0], [1.6]]]))
 
 
+def test_the_loss_terms_are_float32_from_bf16_network_outputs(monkeypatch):
+    # Under CPU autocast the heads give bf16: the KL's log and quotients, and the reward
+    # targets (7.3 is 7.3125 in bf16), must not be rounded to bf16 too.
+    model = vector_model(obs_dim=3, action_dim=1, free_nats=0.0)
+    target = torch.zeros(1, 2, 3)
+    observed = _observed("observation", target, target)
+    step = observed["next"]
+    step["prior_std"] = torch.full((1, 2, 1), 1.5)
+    step["reward"] = torch.tensor([[[7.3], [1.7]]])
+    for key in ("posterior_mean", "posterior_std", "prior_mean", "prior_std", "reward_prediction"):
+        step[key] = step[key].bfloat16()  # all exact in bf16: 0, 1, 3, 4, 1.5
+    monkeypatch.setattr(model, "observe", lambda batch: observed)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        losses = PlaNetLoss(model)(TensorDict({}, [1, 2]))
+    assert losses["loss_kl"].dtype == losses["loss_reward"].dtype == torch.float32
+    # KL(N(0, 1) ‖ N(μ, 1.5²)) = log 1.5 + (1 + μ²) / (2 · 1.5²) − 1/2, for μ = 3 and 4.
+    kl = [math.log(1.5) + (1 + mu**2) / 4.5 - 0.5 for mu in (3.0, 4.0)]
+    assert float(losses["loss_kl"]) == pytest.approx(sum(kl) / 2, rel=1e-6)
+    assert float(losses["loss_reward"]) == pytest.approx(((3 - 7.3) ** 2 + 1.7**2) / 2, rel=1e-6)
+
+
 def test_planet_loss_sums_a_pixel_error_over_channels_height_and_width(monkeypatch):
     model = PlaNetWorldModel(WorldModelConfig(action_dim=1, **SMALL))
     target = torch.rand(1, 2, 3, 2, 2)

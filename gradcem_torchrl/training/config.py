@@ -139,7 +139,8 @@ class OptimConfig:
     """Gradient updates after each collection round."""
     precision: Precision = "float32"
     """What the updates' forward pass computes in: ``float32``, ``bfloat16`` (under
-    ``torch.autocast``; weights, gradients and Adam's moments stay float32) or ``auto``
+    ``torch.autocast``; weights, gradients, Adam's moments and the loss terms computed
+    from the networks' outputs stay float32) or ``auto``
     (bf16 where the device has bf16 matrix units and the model gains from them: pixel
     models; vector models :data:`~gradcem_torchrl.precision.AUTO_MIN_WIDTH` wide)."""
 

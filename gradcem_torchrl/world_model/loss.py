@@ -65,7 +65,7 @@ class PlaNetLoss(nn.Module):
                 f"predicts {tuple(predicted.shape)} (one reward per step, a trailing 1 as "
                 "TorchRL's reward specs have)."
             )
-        reward = (predicted - observed.to(predicted.dtype)).pow(2).mean()
+        reward = (predicted.float() - observed.float()).pow(2).mean()
         total = config.kl_weight * kl + reconstruction + config.reward_weight * reward
         losses = {"loss": total, "loss_kl": kl, "loss_reconstruction": reconstruction}
         return TensorDict({**losses, "loss_reward": reward}, batch_size=[])
@@ -73,8 +73,8 @@ class PlaNetLoss(nn.Module):
     def _kl(self, step: TensorDictBase) -> Tensor:
         """Per-step KL summed over the state, clamped at the free nats, averaged: ``[]``."""
         config = self.model.config
-        posterior = (step["posterior_mean"], step["posterior_std"])
-        prior = (step["prior_mean"], step["prior_std"])
+        posterior = (step["posterior_mean"].float(), step["posterior_std"].float())
+        prior = (step["prior_mean"].float(), step["prior_std"].float())
         if config.kl_balance is None:
             return _clamped_kl(posterior, prior, config.free_nats)
         alpha = config.kl_balance
