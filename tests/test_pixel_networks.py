@@ -88,7 +88,7 @@ def test_pixel_model_is_torchrl_layout_in_its_state_dict_and_outputs():
 def test_pixel_preprocessing_equals_the_float_formula_for_every_value(bit_depth):
     pixels = torch.arange(256, dtype=torch.uint8).reshape(4, 64)
     expected = torch.floor(pixels.float() / 2 ** (8 - bit_depth)) / 2**bit_depth - 0.5
-    assert torch.equal(preprocess_pixels(pixels, bit_depth), expected)
+    assert torch.equal(preprocess_pixels(pixels, bit_depth), expected + 0.5 / 2**bit_depth)
     torch.manual_seed(3)
     noise = torch.rand(4, 64) / 2**bit_depth
     torch.manual_seed(3)

@@ -74,11 +74,16 @@ def test_pixel_model_shapes_and_keys():
 
 def test_pixel_preprocessing_quantises_and_dequantises():
     pixels = torch.arange(256, dtype=torch.uint8)
-    clean = preprocess_pixels(pixels, 5)
-    assert clean.min() == -0.5 and clean.max() == pytest.approx(0.5 - 1 / 32)
+    clean = preprocess_pixels(pixels, 5)  # the bins' centres
+    assert clean.min() == -0.5 + 1 / 64 and clean.max() == 0.5 - 1 / 64
     assert len(clean.unique()) == 32
     noisy = preprocess_pixels(pixels, 5, noise=True)
-    assert ((noisy - clean) >= 0).all() and ((noisy - clean) < 1 / 32).all()
+    offset = noisy - (clean - 1 / 64)  # from the bin's bottom: one step of uniform noise
+    assert (offset >= 0).all() and (offset < 1 / 32).all()
+    # Without noise, a pixel is fed the mean of what it trains on.
+    torch.manual_seed(0)
+    draws = torch.stack([preprocess_pixels(pixels, 5, noise=True) for _ in range(2000)])
+    torch.testing.assert_close(draws.mean(0), clean, atol=2e-3, rtol=0)
 
 
 def test_loss_is_finite_and_decreases_on_a_fixed_batch():
@@ -392,7 +397,7 @@ def test_the_state_dict_holds_each_tensor_once_and_old_ones_with_aliases_load():
 
 
 @pytest.mark.parametrize("planner", ["gradcem", "torchrl_cem"])
-def test_a_float64_action_spec_plans_with_a_float32_model(planner):
+def test_a_float64_action_spec_and_observation_plan_with_a_float32_model(planner):
     from tensordict import TensorDict
     from torchrl.data import Bounded
 
@@ -408,7 +413,7 @@ def test_a_float64_action_spec_plans_with_a_float32_model(planner):
     policy = PlaNetPolicy(model, make_planner(config, LatentImaginationEnv(model, spec)))
     td = TensorDict(
         {
-            "observation": torch.zeros(5, 3),
+            "observation": torch.rand(5, 3, dtype=torch.float64),  # float64 too
             "belief": torch.zeros(5, model.config.belief_size),
             "is_init": torch.ones(5, 1, dtype=torch.bool),
         },

@@ -24,8 +24,11 @@ def preprocess_pixels(pixels: Tensor, bit_depth: int = 5, *, noise: bool = False
     """PlaNet's observation preprocessing: ``uint8`` → ``bit_depth`` bits in ``[-0.5, 0.5)``.
 
     With ``noise`` (training), uniform dequantisation noise of one quantisation step is
-    added. Float inputs are taken as already preprocessed and returned as they are; float
-    pixels outside ``[-0.5, 0.5)`` (such as ``ToTensorImage``'s ``[0, 1]``) are refused.
+    added, as in PlaNet; without it (evaluation), half a step: the centre of the bin, the
+    mean of what the model trained on (the bin's bottom would feed every pixel half a step
+    darker than that). Float inputs are taken as already preprocessed and returned as they
+    are; float pixels outside ``[-0.5, 0.5)`` (such as ``ToTensorImage``'s ``[0, 1]``) are
+    refused.
     """
     if pixels.is_floating_point():
         if pixels.numel():
@@ -44,6 +47,8 @@ def preprocess_pixels(pixels: Tensor, bit_depth: int = 5, *, noise: bool = False
     quantised.mul_(1.0 / levels).sub_(0.5)
     if noise:
         quantised.add_(torch.rand_like(quantised), alpha=1.0 / levels)
+    else:
+        quantised.add_(0.5 / levels)
     return quantised
 
 
@@ -163,10 +168,14 @@ class PlaNetWorldModel(nn.Module):
         return self.transition(state, zeros(*batch, self.config.belief_size), action)[2]
 
     def preprocess(self, observation: Tensor) -> Tensor:
-        """Quantised float pixels (dequantisation noise in training mode); vectors as they are."""
-        if self.config.observation != "pixels":
-            return observation
-        return preprocess_pixels(observation, self.config.bit_depth, noise=self.training)
+        """Quantised float pixels (dequantisation noise in training mode, the bins' centres in
+        eval mode); vectors as they are; either in the model's dtype (a float64 observation
+        spec meets a float32 model)."""
+        if self.config.observation == "pixels":
+            observation = preprocess_pixels(observation, self.config.bit_depth, noise=self.training)
+        if observation.is_floating_point():
+            observation = observation.to(next(self.parameters()).dtype)
+        return observation
 
     def observe(self, batch: TensorDictBase) -> TensorDictBase:
         """Runs encoder, RSSM, decoder and reward head over sequences ``[B, T]``.
@@ -178,10 +187,7 @@ class PlaNetWorldModel(nn.Module):
         td = batch.copy()
         param = next(self.parameters())
         key = ("next", self.config.observation_key)
-        observation = self.preprocess(td.get(key))
-        if observation.is_floating_point():
-            observation = observation.to(param.dtype)
-        td.set(key, observation)
+        td.set(key, self.preprocess(td.get(key)))
         td.set("action", td.get("action").to(param.dtype))
         zeros = param.new_zeros
         td.set("state", zeros(*td.batch_size, self.config.state_size))
