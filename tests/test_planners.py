@@ -448,7 +448,10 @@ def test_the_planners_hold_no_state_dict_and_no_plan_before_the_first_call(direc
 
 
 def test_constructor_arguments_reach_the_planner(direct_env):
-    planner = GradCEMPlanner(direct_env, 1, 7, 10, 3, action_key=("agent", "action"))
+    # A key the env has not only names the output, as in TorchRL's planners: said, in
+    # case it is a typo.
+    with pytest.warns(UserWarning, match=r"\('agent', 'action'\) is not an action of the"):
+        planner = GradCEMPlanner(direct_env, 1, 7, 10, 3, action_key=("agent", "action"))
     assert (planner.planning_horizon, planner.optim_steps, planner.num_candidates) == (1, 7, 10)
     out = planner(direct_env.reset())
     assert out["agent", "action"].shape == (3,) and "action" not in out

@@ -357,6 +357,29 @@ def test_grad_top_may_be_one_or_the_whole_population():
         assert plan["action_sequence"].shape == (5, 4)
 
 
+def test_bounds_per_batch_entry_hold_each_row_and_other_shapes_are_refused():
+    objective = quadratic(torch.full((2,), 0.9))
+    mean, std = torch.zeros(3, 3, 2), torch.ones(3, 3, 2)  # [B=3, H=3, A=2]
+    high = torch.tensor([1.0, 0.1, 1.0]).reshape(3, 1, 1, 1).expand(3, 1, 1, 2)
+    torch.manual_seed(0)
+    plan = optimize_sequences(objective, mean, std, SearchConfig(16, 4, 3), low=-high, high=high)
+    assert plan["action_sequence"][1].abs().max() <= 0.1  # row 1's own bound, at every step
+    assert plan["action_sequence"][0].max() > 0.5
+    # [B, A] with B = H would hold the time steps, not the rows: refused, with the shapes.
+    for bad in (high[:, 0, 0], high[:, 0]):
+        with pytest.raises(ValueError, match=r"high has shape \[3, .*\[3, 1, 1, 2\]"):
+            optimize_sequences(objective, mean, std, SearchConfig(16, 4, 3), high=bad)
+    # Shared bounds, and per-entry ones with leading batch dims left to broadcasting, pass.
+    for good in (torch.tensor(1.0), torch.ones(2), torch.ones(1, 1, 2), torch.ones(3, 1, 1, 1)):
+        optimize_sequences(
+            objective,
+            torch.zeros(4, 3, 3, 2),
+            torch.ones(4, 3, 3, 2),
+            SearchConfig(8, 2, 1),
+            high=good,
+        )
+
+
 def test_one_bound_alone_is_enforced():
     recorder = Recorder(quadratic(torch.full((4,), -3.0)))
     low = torch.full((4,), -0.5)

@@ -74,9 +74,19 @@ class SequencePlanner(MPCPlannerBase):
         super().__init__(env=env, action_key=action_key)
         _check_env(type(self).__name__, env)
         # TorchRL's base keeps env.action_spec, a Composite when the env's action is not
-        # under "action": the spec of the planner's key, when the env has one.
-        if action_key in env.full_action_spec.keys(True, True):
+        # under "action": the spec of the planner's key, when the env has one. Otherwise the
+        # key only names the output (as in TorchRL's planners), which a typo also gives.
+        actions = list(env.full_action_spec.keys(True, True))
+        if action_key in actions:
             self.action_spec = env.full_action_spec[action_key]
+        else:
+            warnings.warn(
+                f"action_key {action_key!r} is not an action of the planning env "
+                f"{type(env).__name__} ({actions}): the planner plans the env's action and "
+                f"writes it under {action_key!r}.",
+                UserWarning,
+                stacklevel=2,
+            )
         self._action_dim = _action_dim(self.action_spec, env.batch_size)
         self.planning_horizon = planning_horizon
         self.search = search

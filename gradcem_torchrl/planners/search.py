@@ -69,6 +69,30 @@ class _Schedule:
         return cls("none", config.grad_steps)
 
 
+def _check_bounds(mean: Tensor, **named: Tensor | None) -> None:
+    """Bounds are a scalar, ``[A]`` (shared) or ``[*batch, 1, 1, A]`` (one per batch entry):
+    one of another shape would broadcast along the horizon or the candidates."""
+    batch, actions = tuple(mean.shape[:-2]), mean.shape[-1]
+    for name, bound in named.items():
+        if bound is None or bound.ndim == 0:
+            continue
+        shape = tuple(bound.shape)
+        lead = shape[:-3]  # aligned with the batch's last dims, as broadcasting aligns them
+        per_entry = (
+            bound.ndim >= 3
+            and shape[-3:-1] == (1, 1)
+            and len(lead) <= len(batch)
+            and all(b in (1, m) for b, m in zip(lead, batch[len(batch) - len(lead) :], strict=True))
+        )
+        if shape[-1] in (1, actions) and (bound.ndim == 1 or per_entry):
+            continue
+        raise ValueError(
+            f"{name} has shape {list(shape)}: bounds are [A] = [{actions}] (shared) or "
+            f"[*batch, 1, 1, A] = {[*batch, 1, 1, actions]} (one per batch entry), not a "
+            "shape that broadcasts along the horizon or the candidates."
+        )
+
+
 def optimize_sequences(
     objective: Objective,
     mean: Tensor,
@@ -127,6 +151,7 @@ def optimize_sequences(
         (torch.Size([3, 2]), True)
     """
     config.check(method)
+    _check_bounds(mean, low=low, high=high)
     schedule = _Schedule.of(method, config)
     with contextlib.ExitStack() as modes:
         if schedule.grad_steps and torch.is_inference_mode_enabled():
