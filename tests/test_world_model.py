@@ -495,3 +495,25 @@ def test_a_model_made_float64_still_plans_in_the_planning_precision():
         torch.testing.assert_close(returns, expected, rtol=1e-4, atol=1e-4)
     planner = GradCEMPlanner(env, 4, 2, 8, 2)
     assert planner(start)["action"].shape == (2, 2)
+
+
+def test_the_policy_reads_the_action_where_a_torchrl_planner_writes_it():
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+    from torchrl.modules.planners import CEMPlanner as TorchRLCEMPlanner
+
+    from gradcem_torchrl.world_model import LatentImaginationEnv, PlaNetPolicy
+
+    torch.manual_seed(0)
+    model = vector_model(obs_dim=3, action_dim=1)
+    env = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (1,)))
+    policy = PlaNetPolicy(model, TorchRLCEMPlanner(env, 3, 2, 8, 2, action_key="push"))
+    td = TensorDict(
+        {
+            "observation": torch.zeros(3),
+            "belief": torch.zeros(model.config.belief_size),
+            "is_init": torch.ones(1, dtype=torch.bool),
+        }
+    )
+    action = policy(td)["action"]  # the policy's key; the planner's is its own
+    assert action.shape == (1,) and action.abs().max() <= 1

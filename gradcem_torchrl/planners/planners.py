@@ -16,7 +16,8 @@ class GradCEMPlanner(SequencePlanner):
 
     Each of the ``optim_steps`` (T) iterations samples ``num_candidates`` (G) action
     sequences from a per-time-step diagonal Gaussian (first iteration: ``N(centre,
-    init_std²)``), takes ``grad_steps`` (J) gradient-ascent steps on the predicted return
+    init_std²)``, or with ``warm_start`` the previous call's mean shifted by one step and
+    ``init_std``), takes ``grad_steps`` (J) gradient-ascent steps on the predicted return
     of all of them through the differentiable environment, ranks them, refits the
     Gaussian to the ``top_k`` (K) best, and replaces only the bottom ``G - K`` with fresh
     samples: the elites stay in the population and keep being refined. The planner acts
@@ -101,7 +102,8 @@ class CEMPlanner(SequencePlanner):
     Keyword Args:
         init_std, min_std, keep_elites, act_on, warm_start: the search options, fields of
             ``SearchConfig``. ``keep_elites=True`` redraws only the bottom ``G - K``
-            (Grad+CEM with ``lr=0`` is exactly this); ``act_on="final"`` acts on the final
+            (Grad+CEM with ``lr=0`` and ``act_on="best"`` is exactly this);
+            ``act_on="final"`` acts on the final
             refitted mean, never evaluated, as TorchRL's ``CEMPlanner``, PlaNet and the
             authors' code do. The gradient options are not CEM's: passing one is an error.
         bounds, reset_key, compile, compile_mode: as in :class:`GradCEMPlanner`.
@@ -121,8 +123,8 @@ class CEMPlanner(SequencePlanner):
 class GradPlanner(SequencePlanner):
     """Grad: independent gradient ascents on ``num_candidates`` random action sequences.
 
-    The paper's gradient baseline: sample G sequences once from ``N(centre, init_std²)``,
-    take ``optim_steps × grad_steps`` gradient-ascent steps on each (no distribution
+    The paper's gradient baseline: sample G sequences once from ``N(centre, init_std²)``
+    (with ``warm_start``, centred on the previous call's mean shifted by one step), take ``optim_steps × grad_steps`` gradient-ascent steps on each (no distribution
     update, no resampling), and act on the best sequence whose return was evaluated.
 
     Reference: Bharadhwaj, Xie and Shkurti, L4DC 2020, Section 4 ("Grad").

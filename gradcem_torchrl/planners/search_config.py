@@ -60,7 +60,7 @@ class SearchConfig:
     """Lower bound of the refitted standard deviation (CEM and Grad+CEM)."""
     keep_elites: bool = False
     """CEM only: keep the top K in the population and redraw the bottom ``G - K`` (Grad+CEM
-    with ``lr=0`` is exactly this) instead of redrawing all G."""
+    with ``lr=0`` and ``act_on="best"`` is exactly this) instead of redrawing all G."""
     act_on: ActOn = "best"
     """``best``: the best sequence whose return was evaluated during the search (Algorithm
     1's "highest model return"). ``final``: what the authors' code acts on: for CEM the

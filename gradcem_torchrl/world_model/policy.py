@@ -148,7 +148,7 @@ class PlaNetPolicy(TensorDictModuleBase):
         if started is not None:
             latent.set("is_init", started)  # lets a warm-starting planner restart
         begin = time.perf_counter()
-        action = self.planner(latent).get(self.planner.action_key)
+        action = self.planner(latent).get(self.planner.out_keys[0])
         seconds = time.perf_counter() - begin
         self._planning_calls += 1
         self._planning_seconds += seconds
