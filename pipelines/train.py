@@ -54,7 +54,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--resume",
         action="store_true",
-        help="continue from the last checkpoint, with its configuration and the flags given",
+        help="continue from the last checkpoint, with its configuration and the flags given "
+        f"(its {', '.join(RESUME_SECTIONS)} settings must stay as they are; the planner, "
+        "episode budget, evaluation and logging may change)",
     )
     parser.add_argument(
         "--task",
@@ -253,7 +255,8 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
             ``config.json`` that cannot be read.
     """
     preset = PRESETS[args.preset or "cpu"]
-    saved = _saved_config(RunFolder(args.run_dir)) if args.resume else None
+    folder = RunFolder(args.run_dir)
+    saved = _saved_config(folder, preset_given=args.preset is not None) if args.resume else None
     if saved is None:
         return build_config(preset, args)
     config = build_config(saved, args)
@@ -270,9 +273,10 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
     return config
 
 
-def _saved_config(folder: RunFolder) -> TrainConfig | None:
+def _saved_config(folder: RunFolder, *, preset_given: bool) -> TrainConfig | None:
     """The configuration a run in ``folder`` goes on with: its last checkpoint's, else its
-    ``config.json`` (a run stopped before its first checkpoint), else ``None`` (no run)."""
+    ``config.json`` (a run stopped before its first checkpoint), else ``None`` (no run, or
+    a ``config.json`` that cannot be read while ``--preset`` says what to start afresh)."""
     if folder.has_complete_checkpoint():
         return load_config(folder.root)
     if not folder.config_file.is_file():
@@ -280,9 +284,12 @@ def _saved_config(folder: RunFolder) -> TrainConfig | None:
     try:
         return config_from_dict(json.loads(folder.config_file.read_text()))
     except (json.JSONDecodeError, UnicodeDecodeError, TypeError, ValueError) as error:
+        if preset_given:  # no checkpoint: the run starts afresh from the preset and flags
+            return None
         raise ValueError(
-            f"{folder.config_file} cannot be read as a run's configuration ({error}): resume "
-            "with --preset and the run's flags, or start the run in another folder."
+            f"{folder.config_file} cannot be read as a run's configuration ({error}): the "
+            "run has no checkpoint, so --resume starts it afresh; give --preset and the "
+            "run's flags to say with what, or start the run in another folder."
         ) from None
 
 

@@ -190,8 +190,11 @@ def test_the_cli_resumes_a_run_stopped_before_its_first_checkpoint_with_its_conf
     args = train_cli.parse_args(["--run-dir", str(run), "--resume", "--seed", "6"])
     assert train_cli.resolve_config(args) == dataclasses.replace(own, seed=6)
     (run / "config.json").write_text("{not json")
-    with pytest.raises(ValueError, match="cannot be read as a run's configuration"):
+    with pytest.raises(ValueError, match=r"cannot be read .* give --preset and the run's flags"):
         train_cli.resolve_config(args)
+    # As the message says: with --preset, the run (no checkpoint) starts afresh from it.
+    args = train_cli.parse_args(["--run-dir", str(run), "--resume", "--preset", "debug"])
+    assert train_cli.resolve_config(args) == DEBUG
 
 
 def test_the_cli_says_in_one_line_why_a_run_cannot_start(tmp_path, monkeypatch):
