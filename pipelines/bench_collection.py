@@ -54,7 +54,14 @@ def parse_case(text: str) -> CollectionCase:
         workers = int(parts[2])
     except ValueError:
         raise argparse.ArgumentTypeError(f"WORKERS must be an integer in {text!r}") from None
-    return CollectionCase(parts[1], workers, pixels=parts[0] == "pixels")
+    if workers < 1:
+        raise argparse.ArgumentTypeError(f"WORKERS must be at least 1 in {text!r}")
+    case = CollectionCase(parts[1], workers, pixels=parts[0] == "pixels")
+    try:  # a case the pipeline refuses (0 workers, single with 2) is a typo, not a result
+        case_config(_base(case.pixels), case)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"{text!r}: {error}") from None
+    return case
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

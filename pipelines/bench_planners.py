@@ -132,7 +132,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--runs", type=positive_int, help="quality: planning calls per point")
     parser.add_argument("--seed", type=int, default=0)
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    what = args.what or ["latency", "quality"]
+    for part, flags in PART_FLAGS.items():
+        given = [
+            flag for flag in flags if getattr(args, flag[2:].replace("-", "_")) not in (None, False)
+        ]
+        if given and part not in what:
+            parser.error(
+                f"{', '.join(given)}: {part} only, which --what {' '.join(what)} does not run"
+            )
+    return args
+
+
+PART_FLAGS = {
+    "latency": ("--repeats", "--horizons", "--action-dims", "--batches", "--no-memory"),
+    "quality": ("--checkpoint", "--optim-steps", "--toy-dims", "--runs"),
+}
+"""The flags only one part of the benchmark reads: refused when that part is not run."""
 
 
 def resolve(args: argparse.Namespace) -> BenchConfig:

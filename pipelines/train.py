@@ -1,7 +1,7 @@
 """Train a PlaNet world model and plan in it with Grad+CEM (or CEM, Grad, TorchRL's planners).
 
     python -m pipelines.train --preset debug --run-dir runs/debug
-    python -m pipelines.train --preset cpu --run-dir runs/cpu            # ~1 h on 2 cores
+    python -m pipelines.train --preset cpu --run-dir runs/cpu            # 8-20 min, one core
     python -m pipelines.train --preset cpu --run-dir runs/cpu --resume   # after a kill
     python -m pipelines.train --preset debug --run-dir runs/multi \
         --collector multisync --workers 2 --episodes-per-iteration 2     # 2 processes

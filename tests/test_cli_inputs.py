@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipelines import bench_control, bench_planners, evaluate, replay, toy
+from pipelines import bench_collection, bench_control, bench_planners, evaluate, replay, toy
 from pipelines import train as train_cli
 
 
@@ -16,6 +16,9 @@ from pipelines import train as train_cli
         (evaluate.parse_args, ["ckpt", "--frames", "f.jpg"], "--frames f.jpg: choose a .png"),
         (bench_planners.parse_args, ["--out", "o", "--repeats", "0"], "--repeats"),
         (bench_planners.parse_args, ["--out", "o", "--batches", "0"], "--batches"),
+        # were measured as "not run: refused by the pipeline", exiting 0
+        (bench_collection.parse_args, ["--cases", "state single 0"], "WORKERS must be at least 1"),
+        (bench_collection.parse_args, ["--cases", "state single 2"], "needs a multi-worker"),
         (bench_control.parse_args, ["ckpt", "--out", "o", "--episodes", "0"], "--episodes"),
         (bench_control.parse_args, ["ckpt", "--out", "o", "--specs", "cem@nope"], "nope"),
         (bench_control.parse_args, ["ckpt", "--out", "o", "--specs", "cem:colour=red"], "colour"),
@@ -115,6 +118,23 @@ def test_evaluate_warns_of_a_seed_whose_start_states_the_run_has_seen(capsys):
     assert "the episodes the run evaluated during training" in capsys.readouterr().err
     evaluate.main(["checkpoints/cartpole-swingup", "--episodes", "1", "--seed", "3"])
     assert "warning" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (
+            ["--what", "latency", "--checkpoint", "x", "--runs", "3"],
+            "--checkpoint, --runs: quality",
+        ),
+        (["--what", "quality", "--repeats", "2", "--no-memory"], "--repeats, --no-memory: latency"),
+    ],
+)
+def test_bench_planners_refuses_the_flags_of_a_part_it_does_not_run(flags, message, capsys):
+    # They used to be read by nobody, the run going on as if they had not been given.
+    with pytest.raises(SystemExit):
+        bench_planners.parse_args(["--out", "o", *flags])
+    assert message in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

@@ -341,6 +341,11 @@ def test_cli_rejects_bad_values_with_the_flag_name(capsys):
         parse(["--planner", "cem", "--lr", "0.5"])
     with pytest.warns(UserWarning, match="--init-std: not read by the torchrl_cem planner"):
         parse(["--planner", "torchrl_cem", "--init-std", "0.5"])
+    with pytest.warns(UserWarning, match="--settings authors: not read by the torchrl_cem"):
+        parse(["--planner", "torchrl_cem", "--settings", "authors"])
+    with pytest.warns(UserWarning, match="--mppi-temperature: not read by the cem planner"):
+        parse(["--planner", "cem", "--mppi-temperature", "2"])
+    assert parse(["--planner", "torchrl_mppi", "--mppi-temperature", "2"]).mppi_temperature == 2
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         parse(["--planner", "cem", "--keep-elites", "--settings", "authors"])

@@ -124,8 +124,9 @@ class GradPlanner(SequencePlanner):
     """Grad: independent gradient ascents on ``num_candidates`` random action sequences.
 
     The paper's gradient baseline: sample G sequences once from ``N(centre, init_std²)``
-    (with ``warm_start``, centred on the previous call's mean shifted by one step), take ``optim_steps × grad_steps`` gradient-ascent steps on each (no distribution
-    update, no resampling), and act on the best sequence whose return was evaluated.
+    (with ``warm_start``, centred on the previous call's mean shifted by one step), take
+    ``optim_steps × grad_steps`` gradient-ascent steps on each (no distribution update, no
+    resampling), and act on the best sequence whose return was evaluated.
 
     Reference: Bharadhwaj, Xie and Shkurti, L4DC 2020, Section 4 ("Grad").
 

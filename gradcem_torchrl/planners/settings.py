@@ -117,9 +117,9 @@ def with_settings(config: PlannerConfig, name: str) -> PlannerConfig:
     return dataclasses.replace(config, **planner_settings(name))
 
 
-WITHOUT_FLAGS = ("name", "compile", "compile_mode", "mppi_temperature")
+WITHOUT_FLAGS = ("name", "compile", "compile_mode")
 """The :class:`PlannerConfig` fields :func:`add_planner_arguments` gives no flag of their own
-(``name`` is ``--planner``; the others are set in code or by a benchmark's own flags)."""
+(``name`` is ``--planner``; compilation is a benchmark's ``NAME+compile`` planner spec)."""
 
 
 def add_planner_arguments(parser: argparse.ArgumentParser, *, name: bool = True) -> None:
@@ -173,6 +173,12 @@ def planner_from_args(base: PlannerConfig, args: argparse.Namespace) -> PlannerC
     config = dataclasses.replace(config, **changes)
     if hasattr(args, "planner"):  # one planner (without --planner, pipelines compare several)
         _warn_unread(config.name, changes)
+        if args.settings is not None and not METHOD_FIELDS.get(config.name):
+            warnings.warn(
+                f"--settings {args.settings}: not read by the {config.name} planner "
+                "(TorchRL's planners take the budget only), ignored.",
+                stacklevel=2,
+            )
     return config
 
 
@@ -186,6 +192,8 @@ def _warn_unread(planner: str, given: dict[str, Any]) -> None:
     CEM): they would be ignored without a word."""
     read = METHOD_FIELDS.get(planner, ())
     unread = sorted(name for name in given if name in _SEARCH_OPTIONS and name not in read)
+    if "mppi_temperature" in given and planner != "torchrl_mppi":
+        unread.append("mppi_temperature")
     if unread:
         flags = ", ".join("--" + name.replace("_", "-") for name in unread)
         warnings.warn(f"{flags}: not read by the {planner} planner, ignored.", stacklevel=3)
