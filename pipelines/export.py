@@ -10,13 +10,13 @@ import sys
 from pathlib import Path
 
 from gradcem_torchrl.training.inference import export_checkpoint
-from pipelines.cli_types import device_name
+from pipelines.cli_types import device_name, out_folder
 
 
 def main(argv: list[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("source", type=Path, help="run folder, checkpoints folder or checkpoint")
-    parser.add_argument("out", type=Path, help="the new checkpoint folder (must not exist)")
+    parser.add_argument("out", type=out_folder, help="the new checkpoint folder (must not exist)")
     parser.add_argument(
         "--device",
         type=device_name,

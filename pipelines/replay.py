@@ -37,7 +37,16 @@ from gradcem_torchrl.logging import (
 )
 from gradcem_torchrl.logging.scan import scan_file
 from gradcem_torchrl.logging.writer import PART_SUFFIX
-from pipelines.cli_types import figure_file, out_folder, positive_int
+from pipelines.cli_types import figure_file, out_file, out_folder, positive_int
+
+
+def _frames_file(text: str) -> Path:
+    """``view``'s output: a ``.png`` strip or a ``.gif``, checked before the episode is read."""
+    if Path(text).suffix.lower() not in (".png", ".gif"):
+        raise argparse.ArgumentTypeError(
+            f"{text}: choose a .png (frame strip) or .gif (animation) file"
+        )
+    return out_file(text, "frames file")
 
 
 def _episode_file(path: Path, index: int) -> Path:
@@ -172,7 +181,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.set_defaults(func=cmd_convert)
     p = sub.add_parser("view", help="frame strip (.png) or animation (.gif) of the pixels")
     p.add_argument("path", type=Path)
-    p.add_argument("--out", type=Path, required=True, help="*.png or *.gif")
+    p.add_argument("--out", type=_frames_file, required=True, help="*.png or *.gif")
     p.add_argument("--episode", type=int, default=0, help="which file of a folder")
     p.add_argument("--key", default="pixels", help="the pixels entry")
     p.add_argument("--count", type=positive_int, default=8, help="frames in the strip")
@@ -185,7 +194,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("recover", help="rewrite a crashed or damaged file as a valid one")
     p.add_argument("path", type=Path, help="a file, or a folder (every damaged file in it)")
-    p.add_argument("--out", type=Path, help="output file (default: X.mcap.part -> X.mcap)")
+    p.add_argument("--out", type=out_file, help="output file (default: X.mcap.part -> X.mcap)")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_recover)
     return parser.parse_args(argv)

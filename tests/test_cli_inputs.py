@@ -5,7 +5,15 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipelines import bench_collection, bench_control, bench_planners, evaluate, replay, toy
+from pipelines import (
+    bench_collection,
+    bench_control,
+    bench_planners,
+    evaluate,
+    export,
+    replay,
+    toy,
+)
 from pipelines import train as train_cli
 
 
@@ -88,6 +96,24 @@ def test_evaluate_refuses_output_paths_it_could_not_write_before_any_episode(tmp
             evaluate.parse_args(["ckpt", *flags])
         assert message in capsys.readouterr().err
     assert (tmp_path / "a-file").read_text() == "mine"
+
+
+def test_output_paths_it_could_not_write_are_refused_before_reading_anything(tmp_path, capsys):
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("kept")
+    missing = str(tmp_path / "no-such-episode.mcap")  # refused before it is looked for
+    for argv, message in (
+        (["view", missing, "--out", str(tmp_path / "strip.jpg")], "choose a .png"),
+        (["view", missing, "--out", f"{a_file}/strip.png"], "is a file, not a folder"),
+        (["recover", missing, "--out", f"{a_file}/x.mcap"], "is a file, not a folder"),
+    ):
+        with pytest.raises(SystemExit):
+            replay.main(argv)
+        assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        export.main(["checkpoints/cartpole-swingup", f"{a_file}/sub"])
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert a_file.read_text() == "kept"
 
 
 def test_replay_view_count_zero_is_named(tmp_path, capsys):
