@@ -110,13 +110,15 @@ class ReplayConfig:
     """The replay buffer of trajectories."""
 
     capacity: int = 1_000_000
-    """Transitions kept (oldest dropped first)."""
+    """Transitions kept (oldest dropped first). Online training only: offline training
+    (``--offline``) samples every step of the logs it converted."""
     batch_sequences: int = 50
     """Sequences per training batch."""
     sequence_length: int = 50
     """Steps per sequence; slices never cross episodes."""
     memmap: bool = True
-    """Store on disk with memory-mapped tensors (large buffers); else in RAM."""
+    """Store on disk with memory-mapped tensors (large buffers); else in RAM. Online
+    training only: offline training's converted logs are always memory-mapped."""
 
     def __post_init__(self) -> None:
         _check_at_least(
