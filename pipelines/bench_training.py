@@ -1,12 +1,12 @@
 """Training benchmark: where the time of an episode goes, per preset, measured on real runs.
 
     python -m pipelines.bench_training --presets debug cpu --episodes 4 --out runs/bench-train
-    python -m pipelines.bench_training --presets pixels-cpu --episodes 3 --updates 10
+    python -m pipelines.bench_training --presets pixels-cpu --episodes 3 --updates-per-iteration 10
 
 Each preset is trained from scratch for ``--episodes`` episodes (``--seed-episodes`` of them
 random, the others planned), evaluated once at the end and checkpointed on its own schedule,
-with ``--updates`` updates per episode (default: the preset's). The table gives, per
-episode, the seconds spent in the environment (stepping, rendering, and the collector,
+with ``--updates-per-iteration`` updates per episode (default: the preset's). The table
+gives, per episode, the seconds spent in the environment (stepping, rendering, and the collector,
 buffer and logging around it), planning (the policy's call), world-model updates, MCAP
 recording, checkpointing and evaluation, and the cost of one call of each. Names the CPU
 and thread count; asserts nothing.
@@ -37,7 +37,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=positive_int, default=4, help="episodes per preset")
     parser.add_argument("--seed-episodes", type=int, default=1, help="random episodes first")
     parser.add_argument(
-        "--updates", type=non_negative_int, help="updates per episode (default: preset's)"
+        "--updates-per-iteration",
+        "--updates",
+        dest="updates_per_iteration",
+        type=non_negative_int,
+        help="updates per episode, as train's flag (default: the preset's)",
     )
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     parser.add_argument("--device", type=device_name, help="cpu, cuda, ... (default: the preset's)")
@@ -50,8 +54,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def run_preset(name: str, args: argparse.Namespace, root: Path) -> dict[str, Any]:
     config = bench_config(PRESETS[name], episodes=args.episodes, seed_episodes=args.seed_episodes)
-    if args.updates is not None:
-        optim = dataclasses.replace(config.optim, updates_per_iteration=args.updates)
+    if args.updates_per_iteration is not None:
+        optim = dataclasses.replace(config.optim, updates_per_iteration=args.updates_per_iteration)
         config = dataclasses.replace(config, optim=optim)
     if args.device is not None:
         config = dataclasses.replace(config, device=args.device)

@@ -67,7 +67,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     parser.add_argument("--mode", choices=("open_loop", "mpc"), default="open_loop")
     parser.add_argument("--dims", type=int, nargs="+", help="D values (Fig. 3a)")
     parser.add_argument("--num-obstacles", type=int, nargs="+", help="grid sizes N (Fig. 3b)")
-    parser.add_argument("--seeds", type=positive_int, help="runs per point")
+    parser.add_argument(
+        "--runs", "--seeds", dest="runs", type=positive_int, help="runs (seeds) per point"
+    )
     parser.add_argument(
         "--planners",
         nargs="+",
@@ -94,7 +96,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     overrides = {
         "dims": tuple(args.dims) if args.dims else None,
         "grid_sizes": tuple(args.num_obstacles) if args.num_obstacles else None,
-        "runs": args.seeds,
+        "runs": args.runs,
         "planners": tuple(args.planners) if args.planners else None,
         "seed": args.seed,
         "layout": args.layout,

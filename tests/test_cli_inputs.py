@@ -31,7 +31,7 @@ from pipelines import train as train_cli
         (bench_control.parse_args, ["ckpt", "--out", "o", "--specs", "cem@nope"], "nope"),
         (bench_control.parse_args, ["ckpt", "--out", "o", "--specs", "cem:colour=red"], "colour"),
         (toy.parse_args, ["--out", "o", "--planners", "torchrl_cem"], "--planners"),
-        (toy.parse_args, ["--out", "o", "--seeds", "0"], "--seeds"),
+        (toy.parse_args, ["--out", "o", "--runs", "0"], "--runs"),
         # recorded in results.json though never read
         (
             toy.parse_args,

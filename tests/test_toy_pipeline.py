@@ -58,7 +58,7 @@ def test_an_interrupted_experiment_goes_on_from_its_finished_cells(tmp_path, mon
         toy.main(argv)
     assert len(list((out / "cells").glob("*.pt"))) == 5 and not (out / "results.json").exists()
     before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
-    with pytest.raises(SystemExit, match=r"another experiment \(differs in: runs \(--seeds\): 3 "):
+    with pytest.raises(SystemExit, match=r"another experiment \(differs in: runs \(--runs\): 3 "):
         toy.main([*argv, "--seeds", "4"])
     with pytest.raises(SystemExit, match=r"planner\.lr \(--lr\): 0\.1 here, 0\.3 asked"):
         toy.main([*argv, "--lr", "0.3"])

@@ -297,7 +297,7 @@ def _config_from_json(data: dict) -> ToyConfig:
     return ToyConfig(**fields_, planner=planner)
 
 
-_TOY_FLAGS = {"runs": "--seeds", "grid_sizes": "--num-obstacles", "obstacle_seed": None}
+_TOY_FLAGS = {"grid_sizes": "--num-obstacles", "obstacle_seed": None}
 """Fields whose flag is not ``--<the field, dashed>`` (None: no flag)."""
 
 
