@@ -12,7 +12,12 @@ __all__ = ["WorldModelConfig"]
 
 @dataclass(frozen=True)
 class WorldModelConfig:
-    """Sizes and loss settings of the PlaNet RSSM. Defaults are PlaNet's (Hafner et al., 2019)."""
+    """Sizes and loss settings of the PlaNet RSSM. Defaults are PlaNet's (Hafner et al., 2019).
+
+    The networks are TorchRL's (``RSSMPrior``, ``RSSMPosterior``, ``ObsEncoder``,
+    ``ObsDecoder``), with their layout where it differs from PlaNet's: the std bound below,
+    and a ReLU after the pixel decoder's first dense layer.
+    """
 
     observation: Literal["pixels", "vector"] = "pixels"
     """What the encoder reads: 64×64 RGB ``pixels`` or a state ``vector``."""
@@ -32,7 +37,9 @@ class WorldModelConfig:
     cnn_channels: int = 32
     """Channels of the first convolution (doubled per layer; 32 gives PlaNet's 1024)."""
     min_std: float = 0.1
-    """Lower bound of the prior and posterior standard deviations."""
+    """Lower bound of the prior and posterior standard deviations, as TorchRL's RSSM
+    applies it: ``max(softplus(x), min_std)`` (PlaNet adds it, ``softplus(x) + min_std``,
+    so an std at the bound still has a gradient there; here it has none)."""
     free_nats: float = 3.0
     """KL below this many nats per step is not penalised."""
     kl_weight: float = 1.0
