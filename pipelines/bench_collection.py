@@ -54,14 +54,13 @@ def parse_case(text: str) -> CollectionCase:
         workers = int(parts[2])
     except ValueError:
         raise argparse.ArgumentTypeError(f"WORKERS must be an integer in {text!r}") from None
+    # Typos, not results: a case the pipeline refuses for what it is (Ray rendering pixels)
+    # is measured as "not run", one it refuses for its numbers is an error here.
     if workers < 1:
         raise argparse.ArgumentTypeError(f"WORKERS must be at least 1 in {text!r}")
-    case = CollectionCase(parts[1], workers, pixels=parts[0] == "pixels")
-    try:  # a case the pipeline refuses (0 workers, single with 2) is a typo, not a result
-        case_config(_base(case.pixels), case)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"{text!r}: {error}") from None
-    return case
+    if parts[1] == "single" and workers != 1:
+        raise argparse.ArgumentTypeError(f"single collects with one worker, not {workers}")
+    return CollectionCase(parts[1], workers, pixels=parts[0] == "pixels")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -26,7 +26,7 @@ from pipelines import train as train_cli
         (bench_planners.parse_args, ["--out", "o", "--batches", "0"], "--batches"),
         # were measured as "not run: refused by the pipeline", exiting 0
         (bench_collection.parse_args, ["--cases", "state single 0"], "WORKERS must be at least 1"),
-        (bench_collection.parse_args, ["--cases", "state single 2"], "needs a multi-worker"),
+        (bench_collection.parse_args, ["--cases", "state single 2"], "with one worker, not 2"),
         (bench_control.parse_args, ["ckpt", "--out", "o", "--episodes", "0"], "--episodes"),
         (bench_control.parse_args, ["ckpt", "--out", "o", "--specs", "cem@nope"], "nope"),
         (bench_control.parse_args, ["ckpt", "--out", "o", "--specs", "cem:colour=red"], "colour"),
