@@ -85,7 +85,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
         help="steps of an episode (default: the planning horizon); --mode mpc may plan fewer",
     )
     parser.add_argument("--out", type=out_folder, required=True, help="output folder")
-    add_planner_arguments(parser, name=False)
+    add_planner_arguments(parser, name=False, leave_out=("mppi_temperature",))  # ours only
     args = parser.parse_args(argv)
     unused = {"obstacles": ["--dims"], "dims": ["--num-obstacles", "--layout"]}[args.experiment]
     other = "obstacles" if args.experiment == "dims" else "dims"

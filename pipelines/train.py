@@ -32,6 +32,7 @@ from gradcem_torchrl.training.config import COLLECTORS, config_from_dict
 from gradcem_torchrl.training.inference import load_config
 from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.loop import Trainer
+from gradcem_torchrl.training.run import LAYOUT_FIELDS
 from pipelines.cli_types import (
     OFF,
     keyword_value,
@@ -55,8 +56,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--resume",
         action="store_true",
         help="continue from the last checkpoint, with its configuration and the flags given "
-        f"(its {', '.join(RESUME_SECTIONS)} settings must stay as they are; the planner, "
-        "episode budget, evaluation and logging may change)",
+        f"(its {', '.join(RESUME_SECTIONS)} settings and "
+        f"{', '.join(f'{a}.{b}' for a, b in LAYOUT_FIELDS)} must stay as they are; the "
+        "planner, episode budget, evaluation schedule and logging may change)",
     )
     parser.add_argument(
         "--task",

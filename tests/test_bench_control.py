@@ -37,12 +37,18 @@ def test_specs_parse_to_the_planner_config_the_cli_builds():
         ("cem:optim_steps", "expected FIELD=VALUE"),
         ("cem:name=grad", "'name' is not a planner field"),
         ("cem:compile=true", "'compile' cannot be set in a spec"),
-        ("torchrl_mppi:mppi_temperature=2", "'mppi_temperature' cannot be set in a spec"),
+        ("cem:compile_mode=default", "'compile_mode' cannot be set in a spec"),
     ],
 )
 def test_bad_specs_are_named(text, message):
     with pytest.raises(ValueError, match=message):
         parse_control_spec(text)
+
+
+def test_a_spec_passes_mppi_temperature_to_evaluate():
+    spec = parse_control_spec("torchrl_mppi:mppi_temperature=2")
+    assert spec.cli() == ["--planner", "torchrl_mppi", "--mppi-temperature", "2"]
+    assert spec.planner_config(PlannerConfig()).mppi_temperature == 2.0
 
 
 def test_a_bad_value_is_refused_before_any_episode_runs():

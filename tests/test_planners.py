@@ -456,6 +456,9 @@ def test_constructor_arguments_reach_the_planner(direct_env):
     out = planner(direct_env.reset())
     assert out["agent", "action"].shape == (3,) and "action" not in out
     assert GradPlanner(direct_env, 5, 2, 10, 1).top_k == 1  # the smallest valid K
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # ("action",) is the env's "action": no warning
+        assert GradCEMPlanner(direct_env, 1, 7, 10, 3, action_key=("action",)).out_keys
 
 
 def test_a_batched_env_without_a_direct_rollout_is_refused_with_what_to_do():

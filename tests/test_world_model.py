@@ -424,6 +424,13 @@ def test_a_float64_action_spec_and_observation_plan_with_a_float32_model(planner
     assert out["next", "belief"].dtype == torch.float32
 
 
+def test_a_float64_model_keeps_its_loss_terms_in_float64():
+    model = vector_model().double()
+    batch = sequences(4, 6).apply(lambda x: x.double() if x.is_floating_point() else x)
+    losses = PlaNetLoss(model)(batch)
+    assert {value.dtype for value in losses.values()} == {torch.float64}
+
+
 def test_a_float64_replay_batch_trains_a_float32_model_as_its_float32_copy():
     # What a float64 action or observation spec (a DMC env without DoubleToFloat) stores.
     model = vector_model()

@@ -7,7 +7,7 @@ import warnings
 from typing import Any, ClassVar, Literal
 
 import torch
-from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from torch import Tensor
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
@@ -76,8 +76,8 @@ class SequencePlanner(MPCPlannerBase):
         # TorchRL's base keeps env.action_spec, a Composite when the env's action is not
         # under "action": the spec of the planner's key, when the env has one. Otherwise the
         # key only names the output (as in TorchRL's planners), which a typo also gives.
-        actions = list(env.full_action_spec.keys(True, True))
-        if action_key in actions:
+        actions = [unravel_key(key) for key in env.full_action_spec.keys(True, True)]
+        if unravel_key(action_key) in actions:
             self.action_spec = env.full_action_spec[action_key]
         else:
             warnings.warn(

@@ -88,8 +88,8 @@ def _check_bounds(mean: Tensor, **named: Tensor | None) -> None:
             continue
         raise ValueError(
             f"{name} has shape {list(shape)}: bounds are [A] = [{actions}] (shared) or "
-            f"[*batch, 1, 1, A] = {[*batch, 1, 1, actions]} (one per batch entry), not a "
-            "shape that broadcasts along the horizon or the candidates."
+            f"[*batch, 1, 1, A] = {[*batch, 1, 1, actions]} (one per batch entry); bounds per "
+            "time step or candidate are not taken ([B, A] would read as [H, A])."
         )
 
 

@@ -122,12 +122,15 @@ WITHOUT_FLAGS = ("name", "compile", "compile_mode")
 (``name`` is ``--planner``; compilation is a benchmark's ``NAME+compile`` planner spec)."""
 
 
-def add_planner_arguments(parser: argparse.ArgumentParser, *, name: bool = True) -> None:
+def add_planner_arguments(
+    parser: argparse.ArgumentParser, *, name: bool = True, leave_out: tuple[str, ...] = ()
+) -> None:
     """Adds ``--planner``, ``--settings`` and one flag per :class:`PlannerConfig` field.
 
     Flags are the field names (``--top-k`` for ``top_k``); ``none`` sets an optional field
     to ``None`` (``--max-grad-norm none``). Read them back with :func:`planner_from_args`.
-    ``name=False`` leaves out ``--planner`` (for pipelines that compare several planners).
+    ``name=False`` leaves out ``--planner`` (for pipelines that compare several planners);
+    ``leave_out`` the flags of fields no planner of the pipeline reads.
     """
     group = parser.add_argument_group("planner")
     if name:
@@ -139,7 +142,7 @@ def add_planner_arguments(parser: argparse.ArgumentParser, *, name: bool = True)
     )
     hints = typing.get_type_hints(PlannerConfig)
     for field in dataclasses.fields(PlannerConfig):
-        if field.name in WITHOUT_FLAGS:
+        if field.name in WITHOUT_FLAGS or field.name in leave_out:
             continue
         flag = "--" + field.name.replace("_", "-")
         kind = hints[field.name]

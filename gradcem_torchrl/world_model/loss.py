@@ -3,6 +3,7 @@ reward."""
 
 from __future__ import annotations
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 from torch.distributions import Normal, kl_divergence
@@ -65,7 +66,8 @@ class PlaNetLoss(nn.Module):
                 f"predicts {tuple(predicted.shape)} (one reward per step, a trailing 1 as "
                 "TorchRL's reward specs have)."
             )
-        reward = (predicted.float() - observed.float()).pow(2).mean()
+        predicted = _at_least_float32(predicted)  # the targets in its dtype, as the model's
+        reward = (predicted - observed.to(predicted.dtype)).pow(2).mean()
         total = config.kl_weight * kl + reconstruction + config.reward_weight * reward
         losses = {"loss": total, "loss_kl": kl, "loss_reconstruction": reconstruction}
         return TensorDict({**losses, "loss_reward": reward}, batch_size=[])
@@ -73,8 +75,11 @@ class PlaNetLoss(nn.Module):
     def _kl(self, step: TensorDictBase) -> Tensor:
         """Per-step KL summed over the state, clamped at the free nats, averaged: ``[]``."""
         config = self.model.config
-        posterior = (step["posterior_mean"].float(), step["posterior_std"].float())
-        prior = (step["prior_mean"].float(), step["prior_std"].float())
+        posterior = (
+            _at_least_float32(step["posterior_mean"]),
+            _at_least_float32(step["posterior_std"]),
+        )
+        prior = (_at_least_float32(step["prior_mean"]), _at_least_float32(step["prior_std"]))
         if config.kl_balance is None:
             return _clamped_kl(posterior, prior, config.free_nats)
         alpha = config.kl_balance
@@ -95,3 +100,8 @@ def _clamped_kl(
 def _detached(parameters: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
     """A Gaussian's (mean, std) cut from the graph: the stop-gradient ``sg``."""
     return parameters[0].detach(), parameters[1].detach()
+
+
+def _at_least_float32(tensor: Tensor) -> Tensor:
+    """``tensor`` in float32, or its own dtype if wider (a float64 model keeps float64)."""
+    return tensor.to(torch.promote_types(tensor.dtype, torch.float32))
