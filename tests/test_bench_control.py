@@ -152,6 +152,16 @@ def test_a_cached_result_of_another_checkpoint_at_the_same_path_is_evaluated_aga
         Path("model"), [spec], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])
     )
     assert seen == [False, True, True]
+    # Measured from this folder with a relative path, then read from another one.
+    other = parse_control_spec("cem:optim_steps=1,num_candidates=12,top_k=2")
+    run_episodes(Path("model"), [other], tmp_path, episodes=1, seed=0)
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    run_episodes(
+        checkpoint, [other], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])
+    )
+    assert seen == [False, True, True, True]
+    seen.pop()
     monkeypatch.setattr(checkpointing, "checkpoint_digest", lambda folder: "retrained")
     run_episodes(
         checkpoint, [spec], tmp_path, episodes=1, seed=0, on_result=lambda *a: seen.append(a[2])

@@ -145,7 +145,9 @@ def run_episodes(
     runs.mkdir(parents=True, exist_ok=True)
 
     # What a cached result must have been measured with to stand for this run.
-    measured = {"episodes": episodes, "seed": seed, "source": str(checkpoint), "device": device}
+    # The source as an absolute path: a cache made from one folder is read from any other.
+    source = str(Path(checkpoint).resolve())
+    measured = {"episodes": episodes, "seed": seed, "source": source, "device": device}
     measured["checkpoint_digest"] = digest
 
     # Each cached file read once: checked against this run, then kept or measured again.
