@@ -252,9 +252,10 @@ def test_two_workers_train_checkpoint_and_resume(tmp_path, collector):
     assert sum(counts.values()) == 2 * per_batch
     if collector == "multisync":
         assert counts == {"0": 2, "1": 2}
-    # The planning time comes with the workers' steps (the learner's policy plans none).
-    planned = (run / "logs" / "scalars" / "collect" / "planning_ms.csv").read_text().split()
-    assert planned and all(float(line.split(",")[1]) > 0 for line in planned)
+        # The planning time comes with the workers' steps (the learner's policy plans none).
+        # Only here is a batch planned: asynchronous workers each start at random.
+        planned = (run / "logs" / "scalars" / "collect" / "planning_ms.csv").read_text().split()
+        assert planned and all(float(line.split(",")[1]) > 0 for line in planned)
     # A file written after the last checkpoint (by a worker of a killed run) goes aside.
     folder = run / "episodes" / "run"
     stale = folder / f"{worker_prefix(0)}_{counts.get('0', 0):06d}.mcap"
