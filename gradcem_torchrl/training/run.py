@@ -16,13 +16,14 @@ from uuid import uuid4
 
 import torch
 from torchrl.collectors import BaseCollector
+from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
 from tqdm import tqdm
 
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
-from gradcem_torchrl.training.checkpointing import SavedRun, TrainState
+from gradcem_torchrl.training.checkpointing import RunCheckpointer, SavedRun, TrainState
 from gradcem_torchrl.training.collection import (
     CollectionPlan,
     build_collector,
@@ -69,7 +70,69 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         return _train(config, folder, resume, lock)
 
 
+@dataclasses.dataclass
+class _OpenedRun:
+    """A run once its folder is locked and checked: the collaborators the loop trains with,
+    the state it goes on from, and whether it resumes (a resume of a run killed before its
+    first checkpoint starts afresh)."""
+
+    agent: Agent
+    buffer: ReplayBuffer
+    optimizer: torch.optim.Optimizer
+    checkpointer: RunCheckpointer
+    state: TrainState
+    resume: bool
+
+
 def _train(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) -> Trainer:
+    run = _open_run(config, folder, resume, lock)
+    run_dir, agent, checkpointer, state = folder.root, run.agent, run.checkpointer, run.state
+    record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
+    _rewind(run_dir, record, state, config)
+    starts = _recorder_starts(state, config)
+    with contextlib.ExitStack() as stack:
+        # Steps are recorded by the env as they are made (a crash keeps the flushed ones).
+        episodes = stack.enter_context(CollectorRecorder(record, info, start_index=starts[0]))
+        evaluations = stack.enter_context(
+            CollectorRecorder(record, info, prefix="eval", start_index=starts[1])
+        )
+        eval_env = _eval_env(config, agent, evaluations, first_episode=starts[1])
+        collector = _collector(
+            dataclasses.replace(config, record=record), agent, state, episodes, info
+        )
+        if isinstance(collector, BaseCollector):
+            stack.callback(collector.shutdown)
+        sync_weights = _weight_sync(collector, config)
+        if run.resume:  # last: it restores the global RNG too
+            state = checkpointer.load_latest(agent.model, run.optimizer, run.buffer)
+            if sync_weights is not None:  # the workers copied the weights before the load
+                sync_weights()
+        trainer = Trainer(
+            collector=collector,
+            buffer=run.buffer,
+            model=agent.model,
+            loss=PlaNetLoss(agent.model),
+            optimizer=run.optimizer,
+            loggers=builders.build_loggers(config.log, run_dir),
+            settings=loop_settings(config),
+            state=state,
+            store_keys=builders.replay_keys(agent.model.config),
+            checkpointer=checkpointer,
+            evaluator=lambda: _evaluate(agent, eval_env, config),
+            on_batch=_progress(config, state),
+            collect_metrics=lambda batch: {
+                "collect/planning_ms": agent.policy.batch_planning_ms(batch)
+            },
+            sync_weights=sync_weights,
+        )
+        trainer.run()
+    folder.state_file.write_text(json.dumps(trainer.state.as_dict()))
+    return trainer
+
+
+def _open_run(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) -> _OpenedRun:
+    """Checks the folder and the config, builds the agent, takes the lock, reads the saved
+    state of a resume, and only then changes the folder (stale buffers, ``config.json``)."""
     run_dir = folder.root
     resume = _check_folder(folder, resume)
     if not resume:
@@ -91,47 +154,7 @@ def _train(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLock) 
     _check_budget(state, config, run_dir)
     _remove_stale_buffers(buffers, keep=session)  # once every refusal has had its say
     folder.config_file.write_text(config.to_json())
-    record, info = builders.recorder_config(config, run_dir), _run_info(config, run_dir)
-    _rewind(run_dir, record, state, config)
-    starts = _recorder_starts(state, config)
-    with contextlib.ExitStack() as stack:
-        # Steps are recorded by the env as they are made (a crash keeps the flushed ones).
-        episodes = stack.enter_context(CollectorRecorder(record, info, start_index=starts[0]))
-        evaluations = stack.enter_context(
-            CollectorRecorder(record, info, prefix="eval", start_index=starts[1])
-        )
-        eval_env = _eval_env(config, agent, evaluations, first_episode=starts[1])
-        collector = _collector(
-            dataclasses.replace(config, record=record), agent, state, episodes, info
-        )
-        if isinstance(collector, BaseCollector):
-            stack.callback(collector.shutdown)
-        sync_weights = _weight_sync(collector, config)
-        if resume:  # last: it restores the global RNG too
-            state = checkpointer.load_latest(agent.model, optimizer, buffer)
-            if sync_weights is not None:  # the workers copied the weights before the load
-                sync_weights()
-        trainer = Trainer(
-            collector=collector,
-            buffer=buffer,
-            model=agent.model,
-            loss=PlaNetLoss(agent.model),
-            optimizer=optimizer,
-            loggers=builders.build_loggers(config.log, run_dir),
-            settings=loop_settings(config),
-            state=state,
-            store_keys=builders.replay_keys(agent.model.config),
-            checkpointer=checkpointer,
-            evaluator=lambda: _evaluate(agent, eval_env, config),
-            on_batch=_progress(config, state),
-            collect_metrics=lambda batch: {
-                "collect/planning_ms": agent.policy.batch_planning_ms(batch)
-            },
-            sync_weights=sync_weights,
-        )
-        trainer.run()
-    folder.state_file.write_text(json.dumps(trainer.state.as_dict()))
-    return trainer
+    return _OpenedRun(agent, buffer, optimizer, checkpointer, state, resume)
 
 
 def _eval_env(
