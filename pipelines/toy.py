@@ -31,6 +31,7 @@ from gradcem_torchrl import __version__
 from gradcem_torchrl.envs.point_mass_config import LAYOUTS
 from gradcem_torchrl.experiments.plots import plot_sweep, plot_trajectories
 from gradcem_torchrl.experiments.toy import (
+    OPEN_LOOP_PLANNERS,
     CellResult,
     ToyConfig,
     ToyFolderError,
@@ -42,7 +43,6 @@ from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
 from pipelines.cli_types import out_folder, positive_int
 
-TOY_PLANNERS = ("cem", "grad", "gradcem")
 PAPER = ToyConfig()
 PRESETS: dict[str, ToyConfig] = {
     "paper": PAPER,
@@ -73,7 +73,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     parser.add_argument(
         "--planners",
         nargs="+",
-        choices=TOY_PLANNERS,
+        choices=OPEN_LOOP_PLANNERS,
         help="our planners only: open-loop runs execute the planned sequence, which TorchRL's "
         "planners do not expose",
     )

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+import re
 import statistics
+from dataclasses import replace
 
 import pytest
 from tensordict import TensorDict
 
 from gradcem_torchrl import PlannerConfig, PointMassEnv, make_planner
-from gradcem_torchrl.experiments.toy import ToyConfig, run_cell
+from gradcem_torchrl.experiments.toy import ToyConfig, check_cells, run_cell
 from pipelines import toy
 
 
@@ -153,6 +155,38 @@ def test_bad_experiment_configs():
         toy.parse_args(["--experiment", "dims"])  # --out is required
 
 
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--dims", "2", "3", "2"], r"dims repeats 2: give each value once"),
+        (["--planners", "cem", "cem"], r"planners repeats cem: give each value once"),
+        (["--seed", str(2**64)], r"seed must be in \[0, 2\*\*32\), got 18446744073709551616"),
+        (["--seed", "-1"], r"seed must be in \[0, 2\*\*32\), got -1"),
+    ],
+)
+def test_cli_refuses_repeated_values_and_seeds_out_of_range_before_writing(
+    tmp_path, capsys, flags, message
+):
+    # A repeated value would be run and reported twice; a seed out of range crashed in
+    # torch.manual_seed after the folder was written, which then refused the corrected seed.
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit):
+        toy.main(["--preset", "debug", *flags, "--out", str(out)])
+    assert re.search(message, capsys.readouterr().err)
+    assert not out.exists()
+
+
+def test_open_loop_refuses_a_planner_that_returns_no_plan_mpc_takes_it():
+    budget = PlannerConfig(planning_horizon=5, num_candidates=6, top_k=2, optim_steps=1)
+    config = ToyConfig(dims=(2,), runs=2, planners=("torchrl_cem",), planner=budget)
+    with pytest.raises(ValueError, match=r"'torchrl_cem' \(CEMPlanner\) returns one action"):
+        check_cells(config)
+    check_cells(replace(config, mode="mpc"))
+    assert len(run_cell(replace(config, mode="mpc"), "torchrl_cem", 2).returns) == 2
+    with pytest.raises(ValueError, match=r"obstacle_seed must be in \[0, 2\*\*32\)"):
+        ToyConfig(obstacle_seed=2**32)
+
+
 def test_factory_builds_each_planner_and_rejects_unknown_names():
     env = PointMassEnv.single_obstacle(dims=2)
     names = {n: type(make_planner(PlannerConfig(name=n), env)).__name__ for n in ("cem", "grad")}
@@ -162,8 +196,6 @@ def test_factory_builds_each_planner_and_rejects_unknown_names():
 
 
 def test_mpc_warm_starts_unless_the_planner_says_not_to(monkeypatch):
-    from dataclasses import replace
-
     from gradcem_torchrl.experiments import toy as experiment
 
     built = []

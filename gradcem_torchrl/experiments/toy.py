@@ -33,12 +33,15 @@ from tensordict import TensorDict, TensorDictBase
 
 from gradcem_torchrl.envs import PointMassEnv
 from gradcem_torchrl.files import write_atomic
-from gradcem_torchrl.planners import PlannerConfig, make_planner
+from gradcem_torchrl.planners import PlannerConfig, SequencePlanner, make_planner
 
 __all__ = [
+    "MAX_SEED",
+    "OPEN_LOOP_PLANNERS",
     "CellResult",
     "ToyConfig",
     "ToyFolderError",
+    "check_cells",
     "execute",
     "make_env",
     "run_cell",
@@ -48,6 +51,11 @@ __all__ = [
 
 Experiment = Literal["dims", "obstacles"]
 Mode = Literal["open_loop", "mpc"]
+
+OPEN_LOOP_PLANNERS: tuple[str, ...] = ("cem", "grad", "gradcem")
+"""The planners whose whole plan open loop can execute (ours; TorchRL's return one action)."""
+MAX_SEED = 2**32
+"""Seeds are in ``[0, MAX_SEED)``: NumPy's generator (the authors' layout) takes 32 bits."""
 Variant = Literal["paper", "reference"]
 
 
@@ -100,6 +108,14 @@ class ToyConfig:
             raise ValueError(f"No {self.x_name} values to sweep.")
         if not self.planners:
             raise ValueError("No planners to compare.")
+        for name, values in ((self.x_name, self.x_values), ("planners", self.planners)):
+            repeated = sorted({str(v) for v in values if values.count(v) > 1})
+            if repeated:  # each would be run and reported twice, in the table and the plot
+                raise ValueError(f"{name} repeats {', '.join(repeated)}: give each value once.")
+        for name in ("seed", "obstacle_seed"):
+            value = getattr(self, name)
+            if not 0 <= value < MAX_SEED:  # NumPy's seeds (the authors' layout) are 32-bit
+                raise ValueError(f"{name} must be in [0, 2**32), got {value}.")
         if self.episode_horizon is not None and self.episode_horizon < 1:
             raise ValueError(f"episode_horizon must be positive, got {self.episode_horizon}.")
         planned = self.planner.planning_horizon
@@ -205,9 +221,16 @@ def sweep(config: ToyConfig) -> Iterator[tuple[str, int]]:
 
 def check_cells(config: ToyConfig) -> None:
     """Builds every cell's environment and planner (cheap), so that a value either refuses
-    (:class:`ValueError`) does so before any cell runs."""
+    (:class:`ValueError`) does so before any cell runs. Open loop executes the planner's
+    whole plan, which only our planners keep (:attr:`SequencePlanner.last_plan`)."""
     for name, x in sweep(config):
-        make_planner(replace(config.planner, name=name), make_env(config, x))
+        planner = make_planner(replace(config.planner, name=name), make_env(config, x))
+        if config.mode == "open_loop" and not isinstance(planner, SequencePlanner):
+            raise ValueError(
+                f"Planner {name!r} ({type(planner).__name__}) returns one action, not the "
+                "plan that open_loop executes whole: use mode 'mpc' for it, or one of "
+                f"{', '.join(OPEN_LOOP_PLANNERS)}."
+            )
 
 
 class ToyFolderError(ValueError):
