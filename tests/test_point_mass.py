@@ -305,6 +305,18 @@ def test_bad_action_shapes_raise() -> None:
         render_point_mass(env, torch.zeros(3, 4, 5, 6))
 
 
+@pytest.mark.parametrize(("batch", "shape"), [((), (4, 3)), ((3,), (3, 1, 3)), ((3,), (3, 2))])
+def test_a_step_refuses_an_action_of_another_shape_than_batch_and_dims(batch, shape) -> None:
+    # Extra leading dims used to broadcast into the state, and TorchRL failed further on.
+    env = PointMassEnv.single_obstacle(3)
+    state = env.reset(TensorDict(batch_size=batch))
+    state["action"] = torch.zeros(shape)
+    with pytest.raises(ValueError, match=rf"shape \[{', '.join(map(str, (*batch, 3)))}\]"):
+        env.step(state)
+    state["action"] = torch.zeros(*batch, 3)
+    assert env.step(state)["next", "position"].shape == (*batch, 3)
+
+
 @pytest.mark.parametrize("dims", [2, 5])
 def test_render_writes_png(tmp_path, dims: int) -> None:
     env = (

@@ -236,9 +236,11 @@ class PointMassEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         position, velocity, step_count = self._state(tensordict)
         action = tensordict.get("action", None)
-        if action is None or action.shape[-1:] != (self.dims,):
+        expected = [*tensordict.batch_size, self.dims]
+        if action is None or list(action.shape) != expected:  # never a broadcast, as the state
             raise ValueError(
-                f"PointMassEnv needs an 'action' of last dim {self.dims}, got "
+                f"PointMassEnv needs an 'action' of shape {expected} for batch "
+                f"{list(tensordict.batch_size)}, got "
                 f"{None if action is None else list(action.shape)}."
             )
         position, velocity, step_count, reward = self.step_dynamics(
