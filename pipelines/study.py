@@ -74,7 +74,7 @@ def aggregate(args: argparse.Namespace) -> str:
     from gradcem_torchrl.study.aggregate import load_results, study_table
     from gradcem_torchrl.study.plots import plot_study
 
-    results = load_results(GRIDS[args.grid], args.out)
+    results = load_results(GRIDS[args.grid], args.out, args.runs)
     if args.aggregate_only and not results.curves:  # a typo in --out, most likely
         raise SystemExit(
             f"study: error: {args.out} holds no finished cell of the grid {args.grid!r}: "

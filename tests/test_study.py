@@ -7,6 +7,8 @@ import json
 import math
 import re
 import shutil
+import warnings
+from pathlib import Path
 
 import pytest
 from killing import run_until_killed_after_checkpoint
@@ -21,7 +23,13 @@ from gradcem_torchrl.study.aggregate import (
     study_table,
     summarize,
 )
-from gradcem_torchrl.study.cells import CellPaths, cell_status, read_log, run_cell
+from gradcem_torchrl.study.cells import (
+    CellPaths,
+    LegacyCurveWarning,
+    cell_status,
+    read_log,
+    run_cell,
+)
 from gradcem_torchrl.study.curves import (
     Curve,
     CurvePoint,
@@ -161,6 +169,73 @@ def test_a_corrupt_curve_file_is_an_error_naming_it(debug_study, tmp_path, monke
     with pytest.raises(SystemExit, match=re.escape(str(paths.curve))):
         study_cli.main(argv)
     assert calls == [] and paths.curve.read_text() == text  # neither recomputed nor rewritten
+
+
+def _changed_preset(monkeypatch, name: str = "debug") -> None:
+    """The grid's preset with settings the curve header's summary does not show."""
+    from gradcem_torchrl.training import presets
+
+    preset = presets.PRESETS[name]
+    changed = dataclasses.replace(
+        preset,
+        optim=dataclasses.replace(preset.optim, lr=0.5),
+        replay=dataclasses.replace(preset.replay, batch_sequences=1),
+        model=dataclasses.replace(preset.model, free_nats=0.0),
+    )
+    monkeypatch.setitem(presets.PRESETS, name, changed)
+
+
+def test_a_finished_cell_of_another_training_configuration_is_refused(debug_study, monkeypatch):
+    # The header's summary (budget, model sizes, planner) used to be all that was compared:
+    # curves trained with another learning rate or batch counted as finished cells.
+    out, runs, _ = debug_study
+    paths = CellPaths(CELL, out, runs)
+    assert cell_status(paths) == "finished"
+    _changed_preset(monkeypatch, DEBUG.preset)
+    with pytest.raises(ResultFileError, match=re.escape(str(paths.curve))) as error:
+        cell_status(paths)
+    assert re.search(
+        r"training\.model\.free_nats, training\.optim\.lr, "
+        r"training\.replay\.batch_sequences differ",
+        error.value.problem,
+    )
+    with pytest.raises(ResultFileError, match=r"training\.optim\.lr"):
+        load_results(DEBUG, out, runs)
+
+
+def _without_training(path) -> None:
+    """Rewrites a curve file's header as it was before it recorded the training sections."""
+    lines = path.read_text().splitlines(keepends=True)
+    config = json.loads(lines[2].removeprefix("# config: "))
+    del config["training"]
+    lines[2] = f"# config: {json.dumps(config, sort_keys=True)}\n"
+    path.write_text("".join(lines))
+
+
+def test_an_older_curve_is_checked_against_its_run_folders_config(
+    debug_study, tmp_path, monkeypatch
+):
+    out, runs, _ = debug_study
+    shutil.copytree(out, tmp_path / "out")
+    paths = CellPaths(CELL, tmp_path / "out", runs)
+    _without_training(paths.curve)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # its run folder says what it trained with: no warning
+        assert cell_status(paths) == "finished"
+    without_runs = CellPaths(CELL, tmp_path / "out", tmp_path / "no-runs")
+    with pytest.warns(LegacyCurveWarning, match=r"only their summaries .* are checked"):
+        assert cell_status(without_runs) == "finished"
+    _changed_preset(monkeypatch, DEBUG.preset)
+    with pytest.raises(ResultFileError, match=r"training\.optim\.lr"):
+        cell_status(paths)
+
+
+def test_the_committed_paper_state_curves_still_load():
+    # They predate the whole configuration in the header, and their run folders are not kept.
+    root = Path(__file__).parents[1] / "results" / "study" / "paper-state"
+    with pytest.warns(LegacyCurveWarning):
+        results = load_results(GRIDS["paper-state"], root)
+    assert sum(len(seeds) for seeds in results.curves.values()) == len(GRIDS["paper-state"].cells())
 
 
 # Synthetic curves at env steps 100, 200, 300 (known answers below).

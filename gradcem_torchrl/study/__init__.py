@@ -22,6 +22,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
         "CellPaths": "gradcem_torchrl.study.cells",
         "run_cell": "gradcem_torchrl.study.cells",
         "run_cells": "gradcem_torchrl.study.runner",
+        "LegacyCurveWarning": "gradcem_torchrl.study.cells",
         "ResultFileError": "gradcem_torchrl.study.curves",
         "load_results": "gradcem_torchrl.study.aggregate",
         "study_table": "gradcem_torchrl.study.aggregate",

@@ -132,14 +132,15 @@ class StudyResults:
     """``(task, trained with) -> seed -> planned with -> result``."""
 
 
-def load_results(grid: StudyGrid, results: Path) -> StudyResults:
+def load_results(grid: StudyGrid, results: Path, runs: Path | None = None) -> StudyResults:
     """Reads every finished cell of ``grid`` under ``results``: a curve file that is corrupt,
     of another cell or configuration, or short of the budget's evaluations raises
-    (:func:`~gradcem_torchrl.study.cells.finished_curve`)."""
+    (:func:`~gradcem_torchrl.study.cells.finished_curve`). ``runs``, the grid's runs
+    folder, tells the configuration of curve files that do not record all of it."""
     curves: dict[tuple[str, str], dict[int, Curve]] = {}
     cross: dict[tuple[str, str], dict[int, dict[str, dict[str, Any]]]] = {}
     for cell in grid.cells():
-        paths = CellPaths(cell, results, Path("unused"))
+        paths = CellPaths(cell, results, Path("unused") if runs is None else runs)
         key = (cell.task, cell.planner)
         if paths.curve.exists():
             curves.setdefault(key, {})[cell.seed] = finished_curve(paths)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,16 +32,23 @@ from gradcem_torchrl.study.curves import (
     write_cross,
     write_curve,
 )
-from gradcem_torchrl.study.grid import Cell
+from gradcem_torchrl.study.grid import TRAINING_KEY, Cell, training_sections
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
-from gradcem_torchrl.training.config import TrainConfig
+from gradcem_torchrl.training.config import TrainConfig, config_from_dict
 from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.inference import load_agent
 from gradcem_torchrl.training.layout import RunFolder
 from gradcem_torchrl.training.run import train
 
-__all__ = ["CROSS_EVAL_SEED", "CellError", "CellPaths", "cell_status", "run_cell"]
+__all__ = [
+    "CROSS_EVAL_SEED",
+    "CellError",
+    "CellPaths",
+    "LegacyCurveWarning",
+    "cell_status",
+    "run_cell",
+]
 
 CROSS_EVAL_SEED = 12345
 """Seed of the cross-evaluation env: every model of a task meets the same start states."""
@@ -48,6 +56,11 @@ CROSS_EVAL_SEED = 12345
 
 class CellError(RuntimeError):
     """A cell that cannot be finished from what its run folder holds (the message says why)."""
+
+
+class LegacyCurveWarning(UserWarning):
+    """A finished cell's curve file predates the whole configuration in its header, and no
+    run folder says what it trained with: it is checked on the header's summary only."""
 
 
 @dataclass(frozen=True)
@@ -112,9 +125,11 @@ def finished_curve(paths: CellPaths) -> Curve:
     if curve.cell != cell_header(paths.cell):
         raise ResultFileError(paths.curve, f"it is the curve of another cell ({curve.cell})")
     expected = json.loads(json.dumps(paths.cell.summary()))
-    if curve.config != expected:
-        keys = expected.keys() | curve.config.keys()
-        differ = sorted(k for k in keys if curve.config.get(k) != expected.get(k))
+    recorded = curve.config
+    if TRAINING_KEY not in recorded:  # written before the header held the whole configuration
+        recorded = {**recorded, TRAINING_KEY: _legacy_training(paths, expected[TRAINING_KEY])}
+    differ = _differing(recorded, expected)
+    if differ:
         raise ResultFileError(
             paths.curve, f"it was computed with another configuration ({', '.join(differ)} differ)"
         )
@@ -124,6 +139,50 @@ def finished_curve(paths: CellPaths) -> Curve:
             paths.curve, f"{len(curve.points)} evaluations, the budget makes {evaluations}"
         )
     return curve
+
+
+def _differing(recorded: dict[str, Any], expected: dict[str, Any]) -> list[str]:
+    """The header entries that differ, the training sections' fields by name
+    (``training.optim.lr``)."""
+    differ = []
+    for key in sorted(expected.keys() | recorded.keys()):
+        if recorded.get(key) == expected.get(key):
+            continue
+        if key != TRAINING_KEY or not isinstance(recorded.get(key), dict):
+            differ.append(key)
+            continue
+        for section in sorted(expected[key].keys() | recorded[key].keys()):
+            ours, theirs = recorded[key].get(section), expected[key].get(section)
+            if ours == theirs:
+                continue
+            if isinstance(ours, dict) and isinstance(theirs, dict):
+                fields = sorted(
+                    f for f in ours.keys() | theirs.keys() if ours.get(f) != theirs.get(f)
+                )
+                differ += [f"{key}.{section}.{name}" for name in fields]
+            else:
+                differ.append(f"{key}.{section}")
+    return differ
+
+
+def _legacy_training(paths: CellPaths, expected: dict[str, Any]) -> dict[str, Any]:
+    """The training sections of a curve file that does not record them: its run folder's
+    ``config.json`` where the run folder is kept, else taken as ``expected`` with a
+    :class:`LegacyCurveWarning` (only the header's summary fields were compared)."""
+    saved = RunFolder(paths.run_dir).config_file
+    if saved.is_file():
+        return json.loads(
+            json.dumps(training_sections(config_from_dict(json.loads(saved.read_text()))))
+        )
+    warnings.warn(
+        f"Curve files in {paths.results} were written before curve headers recorded the whole "
+        "training configuration, and their run folders are gone: only their summaries "
+        "(budget, model sizes, planner) are checked against the grid, not the other model, "
+        "optimiser and replay settings.",
+        LegacyCurveWarning,
+        stacklevel=3,
+    )
+    return expected
 
 
 def run_cell(paths: CellPaths) -> tuple[Curve, bool]:

@@ -224,7 +224,21 @@ class Cell:
             "action_repeat": config.env.resolved().action_repeat,
             "model": [model.belief_size, model.state_size, model.hidden_size, model.embedding_size],
             "planner": dataclasses.asdict(config.planner),
+            TRAINING_KEY: training_sections(config),
         }
+
+
+RESULT_SECTIONS = ("env", "model", "planner", "collect", "replay", "optim", "eval", "seed")
+"""The :class:`TrainConfig` sections a cell's results depend on (not its checkpoints, logs,
+recording or device)."""
+TRAINING_KEY = "training"
+"""The curve header's entry of the whole training configuration (:data:`RESULT_SECTIONS`)."""
+
+
+def training_sections(config: TrainConfig) -> dict[str, Any]:
+    """The :data:`RESULT_SECTIONS` of ``config``, as :meth:`TrainConfig.to_dict` gives them."""
+    data = config.to_dict()
+    return {name: data[name] for name in RESULT_SECTIONS}
 
 
 # The paper-state budgets were sized before any cell ran, for at most ~30 min a cell on one
