@@ -6,10 +6,12 @@
 Each preset is trained from scratch for ``--episodes`` episodes (``--seed-episodes`` of them
 random, the others planned), evaluated once at the end and checkpointed on its own schedule,
 with ``--updates-per-iteration`` updates per episode (default: the preset's). The table
-gives, per episode, the seconds spent in the environment (stepping, rendering, and the collector,
-buffer and logging around it), planning (the policy's call), world-model updates, MCAP
-recording, checkpointing and evaluation, and the cost of one call of each. Names the CPU
-and thread count; asserts nothing.
+gives the seconds a run spends before and after its loop (setup: the run folder, agent,
+envs and collector built), then, per episode, the seconds spent in the environment (stepping,
+rendering, and the collector, buffer and logging around it), planning (the policy's call),
+world-model updates, MCAP recording, checkpointing and evaluation, and the cost of one call
+of each; the total is per episode, setup left out. Names the device the runs trained on (the
+CPU or GPU) and the thread count; asserts nothing.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import torch
 from gradcem_torchrl.benchmarks.timing import machine_info
 from gradcem_torchrl.benchmarks.training import PHASES, bench_config, measure_training
 from gradcem_torchrl.training import PRESETS
+from gradcem_torchrl.training.builders import resolve_device
 from pipelines.cli_types import device_name, non_negative_int, out_folder, positive_int
 from pipelines.outputs import write_results
 
@@ -66,17 +69,17 @@ def run_preset(name: str, args: argparse.Namespace, root: Path) -> dict[str, Any
 
 def table(rows: list[dict[str, Any]]) -> str:
     """Seconds per episode by phase, and ms per call (per step for env and recording)."""
-    head = "| preset | episodes | updates/ep | " + " | ".join(PHASES) + " | total |"
-    lines = [head, "|" + "---|" * (len(PHASES) + 4)]
+    phases = [p for p in PHASES if p != "setup"]
+    head = "| preset | episodes | updates/ep | setup (once) | " + " | ".join(phases)
+    lines = [head + " | total per episode |", "|" + "---|" * (len(phases) + 5)]
     for row in rows:
-        per_episode = [row["seconds"][p] / row["episodes"] for p in PHASES]
-        cells = [
-            f"{s:.2f} s ({_per_call(row, p)})" for s, p in zip(per_episode, PHASES, strict=True)
-        ]
+        seconds, episodes = row["seconds"], row["episodes"]
+        cells = [f"{seconds[p] / episodes:.2f} s ({_per_call(row, p)})" for p in phases]
         lines.append(
-            f"| {row['preset']} | {row['episodes']} | {row['updates_per_episode']} | "
+            f"| {row['preset']} | {episodes} | {row['updates_per_episode']} | "
+            f"{seconds['setup']:.2f} s | "
             + " | ".join(cells)
-            + f" | {row['wall_s'] / row['episodes']:.2f} s |"
+            + f" | {(row['wall_s'] - seconds['setup']) / episodes:.2f} s |"
         )
     return "\n".join(lines)
 
@@ -92,7 +95,7 @@ def _per_call(row: dict[str, Any], phase: str) -> str:
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
-    info = machine_info(torch.device(args.device or "cpu"))
+    info = machine_info(resolve_device(args.device))  # the presets' None: CUDA where present
     with tempfile.TemporaryDirectory() as scratch:
         rows = [run_preset(name, args, Path(scratch)) for name in args.presets]
     text = table(rows)

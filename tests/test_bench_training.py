@@ -45,7 +45,6 @@ def test_a_debug_run_splits_its_wall_time_into_the_phases(tmp_path):
     rows = bench_training.main(["--presets", "debug", "--episodes", "3", "--out", str(tmp_path)])
     (row,) = rows
     assert row["episodes"] == 3 and row["evaluations"] == 1  # evaluated once, at the end
-    assert sum(row["seconds"].values()) == pytest.approx(row["wall_s"])
     assert all(row["seconds"][phase] > 0 for phase in PHASES)
     debug = PRESETS["debug"]
     assert row["calls"]["checkpoint"] == 3 // debug.checkpoint.every_episodes + 1  # + final
@@ -53,6 +52,36 @@ def test_a_debug_run_splits_its_wall_time_into_the_phases(tmp_path):
     assert row["updates"] == 3 * debug.optim.updates_per_iteration  # from the seed episode on
     table = (tmp_path / "table.md").read_text()
     assert table.splitlines()[2].startswith("| debug | 3 | 3 |")
+
+
+def test_start_up_is_setup_and_the_loop_s_untimed_rest_is_env(tmp_path, monkeypatch):
+    # On a fake clock that only building the agent (before the loop) and each collected
+    # batch (in the loop, outside every timed call) move on: the env phase used to hold
+    # the start-up too, as wall time less the timed phases.
+    from types import SimpleNamespace
+
+    from gradcem_torchrl.benchmarks import training as bench_module
+    from gradcem_torchrl.training import run as training_run
+
+    now = [0.0]
+    monkeypatch.setattr(bench_module, "time", SimpleNamespace(perf_counter=lambda: now[0]))
+    real_build = training_run.build_agent
+
+    def slow_build(config):
+        now[0] += 100.0
+        return real_build(config)
+
+    def on_batch(config, state):
+        return lambda batch, state: now.__setitem__(0, now[0] + 10.0)
+
+    monkeypatch.setattr(training_run, "build_agent", slow_build)
+    monkeypatch.setattr(training_run, "_progress", on_batch)
+    config = bench_config(PRESETS["debug"], episodes=3, seed_episodes=1)
+    row = bench_module.measure_training(config, tmp_path / "run")
+    batches = row["episodes"] // config.collect.episodes_per_iteration
+    assert row["seconds"]["setup"] == 100.0
+    assert row["seconds"]["env"] == 10.0 * batches > 0
+    assert row["wall_s"] == 100.0 + 10.0 * batches
 
 
 def test_bad_benchmark_inputs_are_refused():

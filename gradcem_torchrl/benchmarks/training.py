@@ -3,8 +3,9 @@ evaluation, measured on a real run of a preset.
 
 :class:`PhaseClock` times the run's own methods while :func:`~gradcem_torchrl.training.train`
 runs (the policy's call, the loop's updates, the recorder's writes, the checkpointer's saves,
-the evaluation); the rest of the wall time is the environment (stepping, rendering) and the
-collector, buffer and logging around it.
+the evaluation); the rest of the loop's wall time is the environment (stepping, rendering)
+and the collector, buffer and logging around it. What comes before the loop (the run folder,
+the agent, the envs and the collector built) and after it is ``setup``, once a run.
 """
 
 from __future__ import annotations
@@ -25,8 +26,13 @@ from gradcem_torchrl.world_model import PlaNetPolicy
 
 __all__ = ["PHASES", "PhaseClock", "bench_config", "measure_training"]
 
-PHASES = ("env", "plan", "update", "record", "checkpoint", "evaluate")
-"""The phases, in the table's order; ``env`` is what the others leave of the wall time."""
+PHASES = ("setup", "env", "plan", "update", "record", "checkpoint", "evaluate")
+"""The phases, in the table's order: ``setup`` is the wall time outside the loop
+(:meth:`Trainer.run <gradcem_torchrl.training.loop.Trainer.run>`), ``env`` what the timed
+phases leave of the loop's."""
+
+_DERIVED = ("setup", "env")
+"""The phases that are not timed calls, but what the others leave of the wall time."""
 
 _ABSORBING = ("evaluate", "checkpoint")
 """Phases that keep the time of what they call (evaluation's planning is evaluation's)."""
@@ -46,8 +52,9 @@ class PhaseClock:
     """
 
     def __init__(self) -> None:
-        self.seconds = dict.fromkeys(PHASES[1:], 0.0)
-        self.calls = dict.fromkeys(PHASES[1:], 0)
+        timed = [name for name in PHASES if name not in _DERIVED]
+        self.seconds = dict.fromkeys(timed, 0.0)
+        self.calls = dict.fromkeys(timed, 0)
         self._stack: list[str] = []
         self._since = 0.0
 
@@ -115,11 +122,26 @@ def measure_training(config: TrainConfig, run_dir: Path) -> dict[str, Any]:
         ("checkpoint", RunCheckpointer, "save"),
         ("evaluate", training_run, "_evaluate"),
     ]
+    loop: list[float] = []  # the loop's start and end
+    original_run = Trainer.run
+
+    def timed_run(self: Trainer):
+        loop.append(time.perf_counter())
+        try:
+            return original_run(self)
+        finally:
+            loop.append(time.perf_counter())
+
     begin = time.perf_counter()
-    with clock.timing(targets):
+    with clock.timing(targets), _replaced(Trainer, "run", timed_run):
         trainer = training_run.train(config, run_dir)
     wall = time.perf_counter() - begin
-    seconds = {"env": wall - sum(clock.seconds.values()), **clock.seconds}
+    in_loop = loop[1] - loop[0]
+    seconds = {
+        "setup": wall - in_loop,
+        "env": in_loop - sum(clock.seconds.values()),
+        **clock.seconds,
+    }
     state = trainer.state
     return {
         "wall_s": wall,
@@ -130,3 +152,13 @@ def measure_training(config: TrainConfig, run_dir: Path) -> dict[str, Any]:
         "updates": state.updates,
         "evaluations": state.evaluations,
     }
+
+
+@contextlib.contextmanager
+def _replaced(owner: object, name: str, value: object) -> Iterator[None]:
+    original = getattr(owner, name)
+    setattr(owner, name, value)
+    try:
+        yield
+    finally:
+        setattr(owner, name, original)
