@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import warnings
 
@@ -14,6 +15,7 @@ from gradcem_torchrl.training import (
     TrainState,
     build_agent,
     checkpointing,
+    train,
 )
 from gradcem_torchrl.training.checksums import verify_checksums
 from gradcem_torchrl.training.layout import RunFolder
@@ -107,3 +109,45 @@ def test_a_kill_while_the_final_save_replaces_its_steps_checkpoint_keeps_that_on
     assert checkpointer.load_latest(agent.model, optimizer, None).updates == 9
     assert all(torch.equal(v, after[k]) for k, v in agent.model.state_dict().items())
     assert not all(torch.equal(v, before[k]) for k, v in after.items())
+
+
+def test_a_resume_loads_the_checkpoints_buffer_whatever_include_buffer_says_now(tmp_path):
+    # The checkpoint section may change between sessions; the buffer used to be loaded only
+    # when the session's include_buffer asked for it, so the run trained on new episodes only.
+    run = tmp_path / "run"
+    first = train(DEBUG, run)
+    assert len(first.buffer) == first.state.frames > 0
+    later = dataclasses.replace(
+        DEBUG,
+        collect=dataclasses.replace(DEBUG.collect, total_episodes=DEBUG.collect.total_episodes + 1),
+        checkpoint=dataclasses.replace(DEBUG.checkpoint, include_buffer=False),
+    )
+    resumed = train(later, run, resume=True)
+    assert resumed.state.episodes == DEBUG.collect.total_episodes + 1
+    assert len(resumed.buffer) == resumed.state.frames  # every episode, not the new one only
+
+
+def test_a_save_removes_a_killed_sessions_newer_checkpoint_and_staging_folders(
+    tmp_path, monkeypatch
+):
+    # A resumed session that saves at a lower step (a shorter schedule) used to keep the
+    # killed session's unhashed checkpoint as the newest of keep_last=1 and prune its own.
+    agent = build_agent(DEBUG)
+    optimizer = torch.optim.Adam(agent.model.parameters())
+    checkpointer = RunCheckpointer(tmp_path / "ckpt", DEBUG.to_dict(), keep_last=1)
+    checkpointer.save(TrainState(frames=40), agent.model, optimizer, None)
+    monkeypatch.setattr(checkpointing, "write_checksums", _killed)
+    with pytest.raises(KeyboardInterrupt):
+        checkpointer.save(TrainState(frames=80), agent.model, optimizer, None)
+    monkeypatch.undo()
+    stage = tmp_path / "ckpt" / ".checkpoint-000000000100.stage-0123abcd"
+    stage.mkdir()
+    backup = tmp_path / "ckpt" / ".checkpoint-000000000040.backup-0123abcd"
+    backup.mkdir()  # may be the only copy of a checkpoint: kept
+    with pytest.warns(UserWarning, match="000000000080: no checksums"):
+        assert checkpointer.read_latest().state.frames == 40
+    saved = checkpointer.save(TrainState(frames=60), agent.model, optimizer, None)
+    names = sorted(p.name for p in (tmp_path / "ckpt").iterdir())
+    assert names == [backup.name, saved.name] and saved.name == "checkpoint-000000000060"
+    verify_checksums(saved)
+    assert checkpointer.read_latest().state.frames == 60

@@ -165,7 +165,8 @@ class RunCheckpointer:
         config: dict[str, Any] | None,
     ) -> Checkpoint:
         """The components of a checkpoint, under the names every checkpoint was written
-        with; ``config=None`` leaves the configuration out (loading: it was checked)."""
+        with; ``config=None`` leaves the configuration out (loading: it was checked).
+        ``buffer`` is one of them when given (the caller applies ``include_buffer``)."""
         components: dict[str, Any] = {
             "model": model,
             "optimizer": optimizer,
@@ -174,7 +175,7 @@ class RunCheckpointer:
         }
         if config is not None:
             components["config"] = config
-        if buffer is not None and self.include_buffer:
+        if buffer is not None:
             components["buffer"] = buffer
         return Checkpoint(**components)
 
@@ -186,10 +187,16 @@ class RunCheckpointer:
         buffer: ReplayBuffer | None,
     ) -> Path:
         """Writes a checkpoint at ``state.frames`` (or ``updates``, see ``step_by``) with its
-        checksums, then prunes old ones; returns its path."""
+        checksums, then prunes old ones; returns its path.
+
+        Once it has its checksums, what a killed session left is removed too: newer
+        checkpoints without checksums (the resume passed them over, and this one
+        supersedes them; kept, they would count among the ``keep_last`` and prune it) and
+        TorchRL's hidden staging and deletion folders."""
         self._checked = None
         counters = {**state.as_dict(), "log_sizes": log_sizes(self.logs)}
-        checkpoint = self._checkpoint(model, optimizer, buffer, counters, self.config)
+        kept = buffer if self.include_buffer else None
+        checkpoint = self._checkpoint(model, optimizer, kept, counters, self.config)
         if self.agent is not None:
             checkpoint.register(AGENT_COMPONENT, self.agent)
         step = getattr(state, self.step_by)
@@ -200,8 +207,21 @@ class RunCheckpointer:
         else:
             path = self._saving.save(checkpoint, step=step)
             write_checksums(path)
+        self._remove_leftovers(step)
         self.rotation.prune()
         return path
+
+    def _remove_leftovers(self, step: int) -> None:
+        """Removes checkpoints after ``step`` that have no checksums, and the ``.stage-`` and
+        ``.delete-`` folders of saves and prunes that a kill interrupted (not ``.backup-`` or
+        ``.replaced-`` ones, which may hold the only copy of a checkpoint)."""
+        prefix, directory = f"{self.rotation.prefix}-", self.rotation.directory
+        for path in self.rotation.checkpoints():
+            if _step(path, prefix) > step and not has_checksums(path):
+                _remove(path)
+        for pattern in (f".{prefix}*.stage-*", f".{prefix}*.delete-*"):
+            for leftover in directory.glob(pattern):
+                _remove(leftover)
 
     def latest(self) -> Path | None:
         return self.rotation.latest()
@@ -270,6 +290,10 @@ class RunCheckpointer:
         """
         path = self._latest_checked()
         state: dict[str, Any] = {}
+        # The buffer a checkpoint holds is loaded whatever include_buffer says now (the
+        # checkpoint section may change between sessions): it is the data the run trained on.
+        if "buffer" not in Checkpoint.manifest(path)["components"]:
+            buffer = None
         # Parameters and moments go to the model's device, wherever they were saved from (a
         # run may resume on another machine); the RNG states are set from CPU copies and
         # the buffer loads into its own storage, whatever the map.
@@ -329,6 +353,13 @@ def _replace(existing: Path, checkpoint: Checkpoint) -> Path:
     os.replace(staged, existing)
     shutil.rmtree(replaced)
     return existing
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink()
 
 
 def _step(path: Path, prefix: str) -> int:
