@@ -31,11 +31,11 @@ from gradcem_torchrl.logging import (
     format_summary,
     list_episode_files,
     plot_episode,
+    read_episode_log,
     recover_episode,
     save_frames,
     summarize,
 )
-from gradcem_torchrl.logging.scan import scan_file
 from gradcem_torchrl.logging.writer import PART_SUFFIX
 from pipelines.cli_types import figure_file, out_file, out_folder, positive_int
 
@@ -110,13 +110,17 @@ def _said(error: Exception) -> str:
 
 
 def _damaged(files: list[Path]) -> list[Path]:
-    """The files to recover: without footer, failing validation, or aborted (a ``.part``
-    whole file, which conversion and offline training leave out until it is recovered)."""
+    """The files to recover: without footer, failing the validating read that conversion
+    makes (CRCs, and an end record whose length is that of the decoded steps), or aborted
+    (a ``.part`` whole file, which conversion and offline training leave out until it is
+    recovered)."""
     out = []
     for file in files:
         try:
-            if file.name.endswith(PART_SUFFIX) or not scan_file(file).complete:
-                out.append(file)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", TruncatedEpisodeWarning)
+                if file.name.endswith(PART_SUFFIX) or not read_episode_log(file).complete:
+                    out.append(file)
         except EpisodeLogError:  # damaged, empty or not MCAP: recovery says which
             out.append(file)
     return out

@@ -472,3 +472,74 @@ def test_payloads_of_the_wrong_size_are_named_even_when_their_total_is_right(epi
     bad = rewrite(path, tmp_path / "bad.mcap", message=shifted)
     with pytest.raises(EpisodeFormatError, match=r"message 2 of \[\('action',\)\] holds \d+ byt"):
         read_episode_log(bad)
+
+
+@pytest.mark.parametrize(
+    "end",
+    [
+        lambda m: {**m, "length": "1x"},  # a damaged digit: no longer JSON, read as a string
+        lambda m: {**m, "length": "null"},
+        lambda m: {**m, "return": '"a"'},
+        lambda m: {k: v for k, v in m.items() if k != "length"},
+    ],
+    ids=["string", "null", "return", "missing"],
+)
+def test_a_summary_reads_an_end_record_with_unreadable_values_the_validating_way(tmp_path, end):
+    # The summary's fast path used to crash on them (one bad file stopped the folder's
+    # summary, and offline training, with a bare ValueError), or say "ok" with 0 steps.
+    from gradcem_torchrl.logging import summarize
+
+    folder = tmp_path / "logs"
+    write(folder / "episode_000000.mcap", steps(6))
+    source = write(tmp_path / "src" / "episode_000000.mcap", steps(5))
+    rewrite(
+        source,
+        folder / "episode_000001.mcap",
+        metadata=lambda n, m: end(m) if n == "episode_end" else m,
+    )
+    good, bad = summarize(folder)
+    assert (good.status, good.steps) == ("ok", 6)
+    checked = summarize(folder, check=True)[1]  # the validating read of every file
+    assert (bad.status, bad.steps, bad.error) == (checked.status, checked.steps, checked.error)
+    assert bad.status == "damaged" or bad.steps == 5  # the damage named, or the steps counted
+
+
+def test_recovery_keeps_the_steps_after_a_damaged_config_attachment(tmp_path):
+    # The attachment comes before the steps: its CRC stopped the scan, so recovery kept none.
+    from gradcem_torchrl.logging import recover_episode
+
+    path = tmp_path / "episode_000000.mcap"
+    run = RunInfo("run-r", env="drift", planner="cem", config={"lr": 0.001})
+    with EpisodeWriter(
+        path, run=run, config=RecorderConfig(observation_keys=("observation",))
+    ) as w:
+        w.write(steps(6))
+    data = bytearray(path.read_bytes())
+    at = data.find(b'"lr"')
+    data[at + 1] ^= 0x20  # "lr" -> "Lr": the attachment's CRC no longer matches
+    path.write_bytes(bytes(data))
+    with pytest.raises(CorruptLogError, match="attachment CRC mismatch"):
+        read_episode_log(path)
+    report = recover_episode(path)
+    assert report.steps == 6
+    assert "attachment CRC mismatch (attachment left out)" in report.damage
+    recovered = read_episode(report.path)
+    assert recovered.batch_size == (6,)
+    assert torch.equal(recovered["observation"], steps(6)["observation"])
+
+
+def test_replay_recover_repairs_an_end_record_that_conversion_calls_damaged(tmp_path, capsys):
+    # Conversion said "damaged: recover it", and recover answered "nothing to recover".
+    from pipelines import replay
+
+    folder = tmp_path / "logs"
+    source = write(tmp_path / "src" / "episode_000000.mcap", steps(6))
+    longer = lambda n, m: {**m, "length": json.dumps(7)} if n == "episode_end" else m  # noqa: E731
+    path = rewrite(source, folder / "episode_000000.mcap", metadata=longer)
+    with pytest.raises(CorruptLogError, match="7 steps, but 6 were decoded"):
+        read_episode_log(path)
+    assert replay.main(["recover", str(folder)]) == 0
+    assert "6 complete steps kept" in capsys.readouterr().out
+    assert read_episode(folder / "episode_000000.recovered.mcap").batch_size == (6,)
+    assert replay.main(["recover", str(folder)]) == 0  # the recovered file is whole
+    assert "nothing to recover" in capsys.readouterr().out

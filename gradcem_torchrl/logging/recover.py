@@ -38,7 +38,8 @@ class RecoveryReport:
     had_footer: bool
     """The source had its footer (so it was not a crashed file)."""
     damage: str
-    """The first damaged record of the source ("" if none); everything after it is lost."""
+    """The source's damage ("" if none): damaged attachments, left out, and the first
+    damaged record of the rest, after which everything is lost."""
     retired: Path | None = None
     """Where the source was moved (``<name>.orig``), or ``None`` if it was left in place."""
 
@@ -117,7 +118,8 @@ def recover_episode(
         )
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists (pass overwrite=True to replace it)")
-    scan = scan_file(source, on_corrupt="stop")
+    # A damaged attachment (the run's config) is left out, not the steps after it.
+    scan = scan_file(source, on_corrupt="stop", skip_damaged_attachments=True)
     log, dropped = log_from_scan(scan)
     end = _recovered_end(log, scan, dropped, source)
     # Not ``out + ".part"``: for ``X.mcap.part`` that is the source itself.
@@ -149,7 +151,10 @@ def _recovered_end(log, scan: ScanResult, dropped: int, source: Path) -> dict:
         "recovered": True,
         "recovered_from": source.name,
         "dropped_messages": dropped,
-        "damage": str(scan.damage or ""),
+        "damage": "; ".join(
+            [f"{error} (attachment left out)" for error in scan.dropped_attachments]
+            + ([str(scan.damage)] if scan.damage else [])
+        ),
     }
 
 

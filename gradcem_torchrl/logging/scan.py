@@ -57,6 +57,8 @@ class ScanResult:
     """Bytes from ``stopped_at`` to the end of the file."""
     damage: CorruptLogError | None = None
     """The first damaged record, when scanned with ``on_corrupt="stop"``."""
+    dropped_attachments: list[CorruptLogError] = field(default_factory=list)
+    """Damaged attachments passed over (``skip_damaged_attachments``)."""
 
     def metadata_record(self, name: str) -> dict[str, str] | None:
         """The last metadata record called ``name``, or ``None``."""
@@ -77,6 +79,7 @@ def scan_file(
     *,
     validate_crcs: bool = True,
     on_corrupt: Literal["raise", "stop"] = "raise",
+    skip_damaged_attachments: bool = False,
 ) -> ScanResult:
     """Reads every record of the data section.
 
@@ -85,6 +88,9 @@ def scan_file(
         validate_crcs (bool): check chunk, attachment and data-section CRCs.
         on_corrupt (str): ``"raise"`` a :class:`CorruptLogError` at the first damaged record,
             or ``"stop"`` there and keep what came before (in ``result.damage``).
+        skip_damaged_attachments (bool): pass over an attachment whose CRC or fields are
+            damaged (in ``result.dropped_attachments``) and read on: an attachment is one
+            record of known length, and the steps come after it.
 
     Raises:
         NotAnMcapFileError: empty, too short, or not starting with the MCAP magic.
@@ -106,7 +112,13 @@ def scan_file(
         raise NotAnMcapFileError(path, "not an MCAP file (it does not start with the MCAP magic)")
     result = ScanResult(path)
     try:
-        _scan(data, result, validate_crcs=validate_crcs, footer=_has_footer(data))
+        _scan(
+            data,
+            result,
+            validate_crcs=validate_crcs,
+            footer=_has_footer(data),
+            skip_attachments=skip_damaged_attachments,
+        )
     except CorruptLogError as err:
         if on_corrupt == "raise":
             raise
@@ -116,7 +128,9 @@ def scan_file(
     return result
 
 
-def _scan(data: bytes, result: ScanResult, *, validate_crcs: bool, footer: bool) -> None:
+def _scan(
+    data: bytes, result: ScanResult, *, validate_crcs: bool, footer: bool, skip_attachments: bool
+) -> None:
     path, view, end, pos = result.path, memoryview(data), len(data), len(MAGIC)
     while True:
         if pos + _RECORD.size > end:
@@ -140,7 +154,12 @@ def _scan(data: bytes, result: ScanResult, *, validate_crcs: bool, footer: bool)
             return
         if opcode == Opcode.FOOTER or (opcode == Opcode.HEADER and pos != len(MAGIC)):
             raise CorruptLogError(path, _misplaced(opcode, body_end, end), offset=pos)
-        _record(opcode, body, pos, result, validate_crcs)
+        try:
+            _record(opcode, body, pos, result, validate_crcs)
+        except CorruptLogError as err:
+            if not (skip_attachments and opcode == Opcode.ATTACHMENT):
+                raise
+            result.dropped_attachments.append(err)
         pos = body_end
     if footer:
         raise CorruptLogError(path, "the data section has no DataEnd record", offset=pos)

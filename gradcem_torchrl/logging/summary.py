@@ -61,6 +61,9 @@ def _fast(path: Path) -> EpisodeSummary | None:
         return None  # bad channel metadata: the full read names it
     start = from_json(metadata.get("episode_start", {}))
     end = from_json(metadata["episode_end"])
+    length, total = end.get("length"), end.get("return")
+    if not _is_count(length) or not (total is None or _is_number(total)):
+        return None  # an end record with unreadable values: the full read names the damage
     counts = summary.statistics.channel_message_counts
     topics = {
         channel.topic: (summary.schemas[channel.schema_id].name, counts.get(channel_id, 0))
@@ -70,8 +73,8 @@ def _fast(path: Path) -> EpisodeSummary | None:
     return EpisodeSummary(
         path,
         _status(end, path),
-        steps=int(end.get("length", 0)),
-        episode_return=None if end.get("return") is None else float(end["return"]),
+        steps=length,
+        episode_return=None if total is None else float(total),
         run_id=str(start.get("run_id", "")),
         episode=start.get("episode"),
         env=str(start.get("env") or ""),
@@ -79,6 +82,14 @@ def _fast(path: Path) -> EpisodeSummary | None:
         topics=topics,
         entries=entries,
     )
+
+
+def _is_count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _status(end: dict, path: Path) -> str:
