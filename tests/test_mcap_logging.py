@@ -655,3 +655,43 @@ def test_cli_exit_statuses_and_output_paths(episode_file, tmp_path, capsys):
     cut.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
     out = tmp_path / "new" / "folder" / "recovered.mcap"  # its folders are made
     assert replay.main(["recover", str(cut), "--out", str(out)]) == 0 and out.exists()
+
+
+def test_a_run_config_that_cannot_be_written_leaves_no_file_and_is_named(tmp_path):
+    # The start records were encoded after the .part file was opened and locked: the error
+    # left a locked, stray file behind, and a retry of the name failed with FileExistsError.
+    import dataclasses
+    import threading
+
+    @dataclasses.dataclass
+    class WithLock:
+        lock: object = dataclasses.field(default_factory=threading.Lock)
+
+    path = tmp_path / "episode_000000.mcap"
+    with pytest.raises(TypeError, match=r"RunInfo\.config \(WithLock\) cannot be written"):
+        EpisodeWriter(path, run=RunInfo("run", config=WithLock()))
+    assert list(tmp_path.iterdir()) == []
+    with EpisodeWriter(path, run=RUN) as writer:  # the name is free
+        writer.write(make_steps(3))
+    assert read_episode(path).batch_size == (3,)
+
+
+@pytest.mark.parametrize("asked", [("pixels", "obs"), ("camera", "obs")])
+def test_an_observation_asked_for_by_name_must_be_there_pixels_too(asked):
+    # The pixels key was dropped without a word when steps had no pixels, though every
+    # other observation asked for by name is an error when missing.
+    from gradcem_torchrl.logging.layout import StepLayout
+
+    obs = torch.randn(4, 2)
+    data = TensorDict(
+        {
+            "obs": obs[:-1],
+            "action": torch.randn(3, 1),
+            "next": {"obs": obs[1:], "reward": torch.ones(3, 1)},
+        },
+        [3],
+    )
+    with pytest.raises(KeyError, match=rf"observation \('{asked[0]}',\) is missing"):
+        StepLayout(RecorderConfig(observation_keys=asked), data, 1)
+    layout = StepLayout(RecorderConfig(observation_keys=("obs",)), data, 1)  # pixels_key unmet
+    assert [stream.topic for stream in layout.streams] == ["/observation/obs", "/action", "/reward"]

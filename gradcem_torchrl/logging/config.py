@@ -127,7 +127,14 @@ class RunInfo:
             return "config.txt", "text/plain", self.config
         if isinstance(self.config, str):
             return "config.txt", "text/plain", self.config.encode()
-        text = json.dumps(_plain(self.config), indent=2, sort_keys=True, default=str)
+        try:
+            text = json.dumps(_plain(self.config), indent=2, sort_keys=True, default=str)
+        except (TypeError, ValueError, RecursionError) as error:
+            raise TypeError(
+                f"RunInfo.config ({type(self.config).__name__}) cannot be written as the "
+                f"episode's config attachment: {error}. Give a dataclass or mapping of plain "
+                "values, or the config as a str."
+            ) from error
         return "config.json", "application/json", text.encode()
 
 

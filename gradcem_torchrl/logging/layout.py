@@ -241,6 +241,10 @@ class StepLayout:
                 and k[-1] not in _NOT_OBSERVATIONS
                 and not any(k[: len(s)] == s for s in skip)
             )
+        if pixels is not None and pixels in chosen and pixels not in keys:
+            # Asked for by name (observation_keys), not only as pixels_key, which a run
+            # without frames leaves unrecorded: missing, as any other observation asked for.
+            raise KeyError(f"observation {pixels} is missing; have {sorted(keys)}")
         chosen = [k for k in chosen if k != pixels]
         if pixels is not None and pixels in keys:
             chosen.insert(0, pixels)

@@ -107,16 +107,7 @@ class EpisodeWriter(CloseOrAbort):
         self._channel_ids: dict[str, int] = {}  # per file: a layout may serve several files
         self._closed = False
         self._wall = time.perf_counter()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.part_path, "xb")  # noqa: SIM115 (closed by close/abort)
-        hold_write_lock(self._file)  # recover refuses the file while this writer has it
-        self._writer = Writer(
-            self._file,
-            chunk_size=_CHUNK_LIMIT,
-            compression=_COMPRESSION[self.config.compression],
-            enable_data_crcs=True,
-        )
-        self._writer.start(library=f"gradcem_torchrl/{__version__}")
+        # Encoded before the file exists: a run config that cannot be written leaves no file.
         start = run.start_metadata(
             episode=episode,
             format=FORMAT,
@@ -124,12 +115,29 @@ class EpisodeWriter(CloseOrAbort):
             control_period_s=self.config.control_period,
             **dict(extra or {}),
         )
-        self._writer.add_metadata("episode_start", start)
         attachment = run.config_attachment()
-        if attachment is not None:
-            name, media_type, data = attachment
-            self._writer.add_attachment(self.start_time, self.start_time, name, media_type, data)
-        self._writer.flush()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.part_path, "xb")  # noqa: SIM115 (closed by close/abort)
+        try:
+            hold_write_lock(self._file)  # recover refuses the file while this writer has it
+            self._writer = Writer(
+                self._file,
+                chunk_size=_CHUNK_LIMIT,
+                compression=_COMPRESSION[self.config.compression],
+                enable_data_crcs=True,
+            )
+            self._writer.start(library=f"gradcem_torchrl/{__version__}")
+            self._writer.add_metadata("episode_start", start)
+            if attachment is not None:
+                name, media_type, data = attachment
+                self._writer.add_attachment(
+                    self.start_time, self.start_time, name, media_type, data
+                )
+            self._writer.flush()
+        except BaseException:  # no step written yet: nothing to keep, and the name stays free
+            self._file.close()
+            self.part_path.unlink(missing_ok=True)
+            raise
 
     @property
     def steps(self) -> int:
