@@ -254,6 +254,9 @@ def test_offline_logs_of_another_observation_or_task_are_named(tmp_path):
     reacher = dataclasses.replace(DEBUG, env=dataclasses.replace(DEBUG.env, task="reacher-easy"))
     with pytest.raises(ValueError, match=r"recorded on cartpole-swingup \(dmc\); this run trains"):
         train_offline(reacher, logs, tmp_path / "reacher", updates=2)
+    # 20-step episodes, 32-step sequences: named, not TorchRL's sampler failing mid-loop.
+    with pytest.raises(ValueError, match=r"at most 20 steps long, .*sequence_length 32\)"):
+        train_offline(PRESETS["cpu"], logs, tmp_path / "short", updates=2)
 
 
 def test_a_run_whose_checkpoints_hold_no_buffer_is_refused_on_resume(tmp_path):
@@ -285,8 +288,11 @@ def test_offline_resume_refuses_other_logs_than_those_it_converted(tmp_path):
         train(dataclasses.replace(three, seed=len(name) + ord(name)), tmp_path / name)
     offline = tmp_path / "offline"
     train_offline(DEBUG, tmp_path / "a" / "episodes", offline, updates=2)
-    with pytest.raises(ValueError, match="holds a conversion of other episode files"):
+    with pytest.raises(ValueError, match="holds a conversion of other episode files") as error:
         train_offline(DEBUG, tmp_path / "b" / "episodes", offline, updates=4, resume=True)
+    # The way on that offline training can take (it always converts into RUN/buffer):
+    b_logs, buffer = tmp_path / "b" / "episodes", offline / "buffer"
+    assert f"replay convert {b_logs} --out {buffer} --overwrite" in str(error.value)
     more = train_offline(DEBUG, tmp_path / "a" / "episodes", offline, updates=4, resume=True)
     assert more.state.updates == 4
 

@@ -21,6 +21,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
         "convert_to_buffer": "gradcem_torchrl.logging.buffer",
+        "converted_episodes": "gradcem_torchrl.logging.buffer_load",
         "episodes_to_replay_buffer": "gradcem_torchrl.logging.buffer_load",
         "load_replay_buffer": "gradcem_torchrl.logging.buffer_load",
         "RecorderConfig": "gradcem_torchrl.logging.config",

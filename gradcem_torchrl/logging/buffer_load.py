@@ -16,7 +16,7 @@ from gradcem_torchrl.logging.buffer import CONVERTING, MANIFEST, convert_to_buff
 from gradcem_torchrl.logging.errors import EpisodeFormatError
 from gradcem_torchrl.logging.folder import list_episode_files
 
-__all__ = ["episodes_to_replay_buffer", "load_replay_buffer"]
+__all__ = ["converted_episodes", "episodes_to_replay_buffer", "load_replay_buffer"]
 
 
 def load_replay_buffer(
@@ -119,9 +119,16 @@ def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
         raise ValueError(
             f"{buffer_dir} holds a conversion of other episode files than those under {path} "
             f"({len(converted - listed)} converted files are not there, {len(listed - converted)}"
-            " there were not converted): pass the episodes it was converted from, or convert "
-            "them into another folder."
+            " there were not converted): pass the episodes it was converted from, convert "
+            "them into another folder, or convert them again over this one (python -m "
+            f"pipelines.replay convert {path} --out {buffer_dir} --overwrite)."
         )
+
+
+def converted_episodes(buffer_dir: str | Path) -> list[dict[str, Any]]:
+    """The episodes of a converted folder, from its manifest: each one's ``file``, first
+    ``row`` in the storage and ``steps`` (and the run and episode ids its log records)."""
+    return list(_read_manifest(Path(buffer_dir))["episodes"])
 
 
 def _read_manifest(buffer_dir: Path) -> dict[str, Any]:

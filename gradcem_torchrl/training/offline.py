@@ -12,6 +12,7 @@ from torchrl.data import ReplayBuffer, SliceSampler
 from gradcem_torchrl.envs import canonical_task
 from gradcem_torchrl.logging import (
     LeftOutEntriesWarning,
+    converted_episodes,
     episodes_to_replay_buffer,
     list_episode_files,
     summarize,
@@ -97,6 +98,7 @@ def _train_offline(
     folder.config_file.write_text(config.to_json())
     buffer = _logged_buffer(config, episodes, folder)
     _check_logs_fit(buffer, agent, config, episodes)
+    _check_logs_long_enough(config, episodes, folder)
     optimizer = builders.build_optimizer(config.optim, agent.model)
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
     # The rows a killed run logged after its checkpoint.
@@ -160,6 +162,20 @@ def _check_logs_task(config: TrainConfig, logs: Path) -> None:
         raise ValueError(
             f"The episode logs in {logs} were recorded on {named}; this run trains "
             f"{wanted[1]} ({wanted[0]}): give that --task, or logs of {wanted[1]}."
+        )
+
+
+def _check_logs_long_enough(config: TrainConfig, logs: Path, folder: RunFolder) -> None:
+    """Refuses logs without an episode as long as ``replay.sequence_length``: the sampler
+    draws whole sequences inside episodes, and would fail at the first update."""
+    longest = max((episode["steps"] for episode in converted_episodes(folder.buffers)), default=0)
+    wanted = config.replay.sequence_length
+    if longest < wanted:
+        raise ValueError(
+            f"The episode logs in {logs} are at most {longest} steps long, shorter than the "
+            f"sequences an update samples (replay.sequence_length {wanted}): train on logs "
+            f"of longer episodes, or with a config whose replay.sequence_length is at most "
+            f"{longest}."
         )
 
 
