@@ -91,7 +91,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             print(f"  not run: {error}", flush=True)
             rows.append({"case": case.name, "not_run": str(error)})
             continue
-        rows.append({"case": case.name, **measure_case(config, args.episodes)})
+        try:
+            rows.append({"case": case.name, **measure_case(config, args.episodes)})
+        except ImportError as error:  # an optional extra (Ray): the other cases still run
+            print(f"  not run: {error}", flush=True)
+            rows.append({"case": case.name, "not_run": str(error), "why": "not installed"})
+            continue
         print(f"  {rows[-1]}", flush=True)
     updates, threads = {}, {}
     for pixels in sorted({case.pixels for case in args.cases}):
@@ -123,7 +128,8 @@ def table(result: dict[str, Any]) -> str:
     }
     for row in result["rows"]:
         if "not_run" in row:
-            lines.append(f"| {row['case']} | not run: refused by the pipeline | | | |")
+            why = row.get("why", "refused by the pipeline")
+            lines.append(f"| {row['case']} | not run: {why} | | | |")
             continue
         base = single.get(row["case"].split()[0])
         ratio = f"{row['steps_per_s'] / base['steps_per_s']:.2f}" if base else "not run"

@@ -32,6 +32,7 @@ from gradcem_torchrl.benchmarks.mcap import (
     bench_write,
     make_episode,
 )
+from gradcem_torchrl.benchmarks.timing import machine_info
 from pipelines.cli_types import non_negative_int, out_folder, positive_int
 
 
@@ -83,7 +84,12 @@ def main(argv: list[str] | None = None) -> dict:
     if args.out is not None and args.out.is_dir() and any(args.out.iterdir()):
         # episode logs are never overwritten: a second run would fail partway through
         raise SystemExit(f"bench_mcap: error: --out {args.out} is not empty: give a new folder")
-    results: dict = {}
+    results: dict = {"machine": machine_info("cpu")}
+    machine = results["machine"]
+    print(
+        f"{machine['device_name']} ({machine['cpu_count']} cores), torch {machine['torch']}, "
+        f"{machine['torch_threads']} thread(s)"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
         for scene in args.scenes:

@@ -30,13 +30,25 @@ def test_case_config_fills_a_batch_with_one_episode_per_worker():
     assert not asynchronous.record.enabled
 
 
-def test_measure_case_times_episodes_after_the_warm_up():
+def test_measure_case_times_episodes_after_the_warm_up(monkeypatch):
+    # On a clock that reads 0 before the collector is built, then 100, 110 and 130 as the
+    # warm-up batch and two measured episodes arrive: start-up is the 100, and the two
+    # episodes take the 30 after it.
+    from types import SimpleNamespace
+
+    from gradcem_torchrl.benchmarks import collection
+
+    clock = iter([0.0, 100.0, 110.0, 130.0])
+    monkeypatch.setattr(collection, "time", SimpleNamespace(perf_counter=lambda: next(clock)))
     config = case_config(PRESETS["debug"], CollectionCase("single", 1, pixels=False))
     result = measure_case(config, episodes=2)
     steps = config.env.max_episode_steps
-    assert result["episodes"] == 2
-    assert result["steps_per_s"] == pytest.approx(steps / result["s_per_episode"])
-    assert result["startup_s"] > 0
+    assert result == {
+        "startup_s": 100.0,
+        "steps_per_s": 2 * steps / 30.0,
+        "s_per_episode": 15.0,
+        "episodes": 2,
+    }
 
 
 def test_table_compares_with_single_and_marks_what_did_not_run():
@@ -70,3 +82,20 @@ def test_plot_writes_a_figure(tmp_path):
     }
     bench_collection.plot(result, tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 1000
+
+
+def test_a_case_whose_extra_is_not_installed_is_not_run_and_the_others_are(tmp_path, monkeypatch):
+    # Ray is an optional extra: its ImportError ended the whole benchmark, losing the cases
+    # measured before it.
+    def measure(config, episodes):
+        if config.collect.collector == "ray":
+            raise ImportError("collect.collector='ray' needs Ray: pip install -e \".[ray]\"")
+        return {"startup_s": 1.0, "steps_per_s": 10.0, "s_per_episode": 12.5, "episodes": 1}
+
+    monkeypatch.setattr(bench_collection, "measure_case", measure)
+    monkeypatch.setattr(bench_collection, "time_updates", lambda config, updates: 50.0)
+    argv = ["--cases", "state single 1", "state ray 2", "--out", str(tmp_path)]
+    bench_collection.main(argv)
+    table = (tmp_path / "table.md").read_text()
+    assert "| state single x1 | 1.0 | 10.0 | 12.5 | 1.00 |" in table
+    assert "| state ray x2 | not run: not installed |" in table

@@ -196,10 +196,14 @@ def test_the_checkpoint_digest_tells_checkpoints_apart(tmp_path):
     assert checkpoint_digest(archive) != before
 
 
-def test_every_spec_is_timed_on_the_same_latents(monkeypatch):
+def test_every_spec_is_timed_on_the_same_latents_on_one_thread(monkeypatch):
+    import torch
+
     from gradcem_torchrl.training import builders
 
     seen: dict[int, list[float]] = {}
+    threads_seen: list[int] = []
+    threads = torch.get_num_threads()
     build = builders.build_planner
 
     class Recording:
@@ -213,6 +217,7 @@ def test_every_spec_is_timed_on_the_same_latents(monkeypatch):
 
         def __call__(self, td):
             seen.setdefault(id(self), []).append(float(td["belief"].sum()))
+            threads_seen.append(torch.get_num_threads())
             return self.planner(td)
 
     monkeypatch.setattr(builders, "build_planner", lambda *a, **k: Recording(build(*a, **k)))
@@ -220,7 +225,13 @@ def test_every_spec_is_timed_on_the_same_latents(monkeypatch):
         parse_control_spec("cem:optim_steps=1,num_candidates=10,top_k=2"),
         parse_control_spec("grad:optim_steps=1,num_candidates=10,top_k=2"),
     ]
-    time_specs(SHIPPED, specs, starts=3, repeats=4)
+    torch.set_num_threads(2)
+    try:
+        time_specs(SHIPPED, specs, starts=3, repeats=4)
+        assert torch.get_num_threads() == 2  # given back
+    finally:
+        torch.set_num_threads(threads)
+    assert set(threads_seen) == {1}  # the figures are labelled "one thread"
     calls = [c for c in seen.values() if len(c) >= 4]  # the timed planners
     assert len(calls) == 2
     assert calls[0] == calls[1]  # each planner from latent 0, 1, 2, 0, ...

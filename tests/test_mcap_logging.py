@@ -588,6 +588,11 @@ def test_bench_script_runs_in_a_tiny_configuration(tmp_path, capsys):
     results = bench_mcap.main([*argv, "--scenes", "static", "--out", str(tmp_path)])
     out = capsys.readouterr().out
     assert "write" in out and "read" in out and "MB/1000 steps" in out and "overhead" in out
+    from gradcem_torchrl.benchmarks.timing import machine_info
+
+    machine = machine_info("cpu")  # the CPU it measured on, named (README quotes its figures)
+    assert results["machine"]["device_name"] == machine["device_name"]
+    assert out.startswith(f"{machine['device_name']} ({machine['cpu_count']} cores)")
     assert results["static"]["bytes_per_step"] > 0 and results["static"]["read_steps_per_s"] > 0
     assert results["overhead"]["steps"] == 6
     assert "RecordSteps" in out and results["overhead"]["step_cpu_on"] > 0

@@ -230,7 +230,8 @@ def time_specs(
     seed: int = 0,
     device: str = "cpu",
 ) -> dict[str, float]:
-    """Median ms per planning call of each spec in this process, round-robin, same latents.
+    """Median ms per planning call of each spec in this process, round-robin, same latents,
+    on one torch thread (as the one-thread evaluations, whatever the process was given).
 
     All planners plan over one loaded world model from the same ``starts`` latents (filtered
     from a random episode of the real env), one latent per call.
@@ -266,10 +267,15 @@ def time_specs(
         return run
 
     torch.manual_seed(seed)
-    with torch.no_grad():
-        seconds = time_interleaved(
-            {name: call(planner) for name, planner in planners.items()},
-            repeats=repeats,
-            device=device,
-        )
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            seconds = time_interleaved(
+                {name: call(planner) for name, planner in planners.items()},
+                repeats=repeats,
+                device=device,
+            )
+    finally:
+        torch.set_num_threads(threads)
     return {name: median_ms(values) for name, values in seconds.items()}
