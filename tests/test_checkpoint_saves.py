@@ -151,3 +151,34 @@ def test_a_save_removes_a_killed_sessions_newer_checkpoint_and_staging_folders(
     assert names == [backup.name, saved.name] and saved.name == "checkpoint-000000000060"
     verify_checksums(saved)
     assert checkpointer.read_latest().state.frames == 60
+
+
+def test_checksums_are_written_once_every_file_and_folder_is_on_disk(tmp_path, monkeypatch):
+    # The previous checkpoint is pruned once these are written: a power cut after that must
+    # not find the new checkpoint's files still in the page cache only.
+    import os
+
+    from gradcem_torchrl.training.checksums import write_checksums
+
+    folder = tmp_path / "checkpoint"
+    (folder / "components").mkdir(parents=True)
+    for name in ("manifest.json", "components/a.bin"):
+        (folder / name).write_bytes(b"data")
+    synced: list[str] = []
+    real_fsync = os.fsync
+
+    def fsync(descriptor):
+        target = os.readlink(f"/proc/self/fd/{descriptor}")
+        synced.append(target)
+        if target.endswith("checksums.json") or "checksums.json.tmp" in target:
+            assert {str(folder / "manifest.json"), str(folder / "components" / "a.bin")} <= set(
+                synced
+            ), "checksums written before the files were synced"
+        return real_fsync(descriptor)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    write_checksums(folder)
+    for path in (folder / "manifest.json", folder / "components" / "a.bin"):
+        assert str(path) in synced
+    for path in (folder, folder / "components", folder.parent):
+        assert str(path) in synced

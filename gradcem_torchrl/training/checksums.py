@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,12 +29,29 @@ class CheckpointCorruptError(ValueError):
     """A checkpoint's files are missing, truncated or changed since it was written."""
 
 
-def _digest(path: Path) -> str:
+def _digest(path: Path, *, sync: bool = False) -> str:
+    """The file's SHA-256; with ``sync``, its data flushed to the disk too (``fsync``)."""
     digest = hashlib.sha256()
     with open(path, "rb") as stream:
         for block in iter(lambda: stream.read(1 << 20), b""):
             digest.update(block)
+        if sync:
+            os.fsync(stream.fileno())
     return digest.hexdigest()
+
+
+def _sync_folder(folder: Path) -> None:
+    """Makes the entries of ``folder`` (names, renames) durable, where the OS allows it."""
+    try:
+        descriptor = os.open(folder, os.O_RDONLY)
+    except OSError:  # not openable as a file (Windows): nothing to sync
+        return
+    try:
+        os.fsync(descriptor)
+    except OSError:
+        pass  # a file system that cannot sync a folder
+    finally:
+        os.close(descriptor)
 
 
 def _files(folder: Path) -> list[Path]:
@@ -57,9 +75,19 @@ def checkpoint_digest(folder: Path) -> str:
 
 
 def write_checksums(folder: Path) -> Path:
-    """Writes ``folder/checksums.json`` (atomically) for every other file of ``folder``."""
-    sums = {str(p.relative_to(folder)): _digest(p) for p in _files(folder)}
-    return write_atomic(folder / CHECKSUMS, json.dumps(sums, indent=1, sort_keys=True))
+    """Writes ``folder/checksums.json`` (atomically) for every other file of ``folder``.
+
+    Every file is synced to the disk as it is hashed, and so are the folders, before the
+    checksums are written: the rotation prunes the previous checkpoint once they are, so
+    a power cut after that must not find this one's files unwritten.
+    """
+    files = _files(folder)
+    sums = {str(p.relative_to(folder)): _digest(p, sync=True) for p in files}
+    for parent in sorted({p.parent for p in files} | {folder, folder.parent}):
+        _sync_folder(parent)
+    path = write_atomic(folder / CHECKSUMS, json.dumps(sums, indent=1, sort_keys=True))
+    _sync_folder(folder)
+    return path
 
 
 def has_checksums(checkpoint: Path) -> bool:
