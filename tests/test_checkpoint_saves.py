@@ -140,15 +140,31 @@ def test_a_save_removes_a_killed_sessions_newer_checkpoint_and_staging_folders(
     with pytest.raises(KeyboardInterrupt):
         checkpointer.save(TrainState(frames=80), agent.model, optimizer, None)
     monkeypatch.undo()
-    stage = tmp_path / "ckpt" / ".checkpoint-000000000100.stage-0123abcd"
-    stage.mkdir()
-    backup = tmp_path / "ckpt" / ".checkpoint-000000000040.backup-0123abcd"
-    backup.mkdir()  # may be the only copy of a checkpoint: kept
+    folder = tmp_path / "ckpt"
+    stages = [
+        folder / ".checkpoint-000000000100.stage-0123abcd",
+        folder / "..checkpoint-000000000040.replacement-01234567.stage-89abcdef",  # _replace's
+    ]
+    kept = [  # may hold the only copy of a checkpoint
+        folder / ".checkpoint-000000000040.backup-0123abcd",
+        folder / ".checkpoint-000000000040.replacement-01234567",
+    ]
+    for path in stages + kept:
+        path.mkdir()
     with pytest.warns(UserWarning, match="000000000080: no checksums"):
         assert checkpointer.read_latest().state.frames == 40
+    # Killed again while hashing at 60: TorchRL's rotation prunes inside its save, and with
+    # the unhashed 80 still there it pruned 40, leaving no checkpoint to resume from.
+    monkeypatch.setattr(checkpointing, "write_checksums", _killed)
+    with pytest.raises(KeyboardInterrupt):
+        checkpointer.save(TrainState(frames=60), agent.model, optimizer, None)
+    monkeypatch.undo()
+    with pytest.warns(UserWarning, match="000000000060: no checksums"):
+        assert checkpointer.read_latest().state.frames == 40
     saved = checkpointer.save(TrainState(frames=60), agent.model, optimizer, None)
-    names = sorted(p.name for p in (tmp_path / "ckpt").iterdir())
-    assert names == [backup.name, saved.name] and saved.name == "checkpoint-000000000060"
+    names = sorted(p.name for p in folder.iterdir())
+    assert names == sorted([*(p.name for p in kept), saved.name])
+    assert saved.name == "checkpoint-000000000060"
     verify_checksums(saved)
     assert checkpointer.read_latest().state.frames == 60
 

@@ -189,11 +189,13 @@ class RunCheckpointer:
         """Writes a checkpoint at ``state.frames`` (or ``updates``, see ``step_by``) with its
         checksums, then prunes old ones; returns its path.
 
-        Once it has its checksums, what a killed session left is removed too: newer
-        checkpoints without checksums (the resume passed them over, and this one
-        supersedes them; kept, they would count among the ``keep_last`` and prune it) and
-        TorchRL's hidden staging and deletion folders."""
+        First, what a killed session left is removed: checkpoints without checksums newer
+        than the newest with them (a resume passes them over; kept, they would count among
+        the ``keep_last`` of the rotation's prune, before and after this save, and could
+        prune the only checkpoint with checksums) and TorchRL's hidden staging and deletion
+        folders."""
         self._checked = None
+        self._remove_leftovers()
         counters = {**state.as_dict(), "log_sizes": log_sizes(self.logs)}
         kept = buffer if self.include_buffer else None
         checkpoint = self._checkpoint(model, optimizer, kept, counters, self.config)
@@ -207,21 +209,26 @@ class RunCheckpointer:
         else:
             path = self._saving.save(checkpoint, step=step)
             write_checksums(path)
-        self._remove_leftovers(step)
         self.rotation.prune()
         return path
 
-    def _remove_leftovers(self, step: int) -> None:
-        """Removes checkpoints after ``step`` that have no checksums, and the ``.stage-`` and
-        ``.delete-`` folders of saves and prunes that a kill interrupted (not ``.backup-`` or
-        ``.replaced-`` ones, which may hold the only copy of a checkpoint)."""
+    def _remove_leftovers(self) -> None:
+        """Removes the checkpoints without checksums after the newest with them (all of
+        them when none has), which no resume can load, and the ``.stage-`` and ``.delete-``
+        folders of saves and prunes that a kill interrupted, a replacement's included (not
+        ``.backup-``, ``.replacement-`` or ``.replaced-`` ones, which may hold the only copy
+        of a checkpoint)."""
         prefix, directory = f"{self.rotation.prefix}-", self.rotation.directory
-        for path in self.rotation.checkpoints():
-            if _step(path, prefix) > step and not has_checksums(path):
+        found = self.rotation.checkpoints()
+        hashed = [_step(path, prefix) for path in found if has_checksums(path)]
+        newest = max(hashed, default=-1)
+        for path in found:
+            if _step(path, prefix) > newest and not has_checksums(path):
                 _remove(path)
-        for pattern in (f".{prefix}*.stage-*", f".{prefix}*.delete-*"):
-            for leftover in directory.glob(pattern):
-                _remove(leftover)
+        for dots in (".", ".."):  # ``..NAME.replacement-*.stage-*``: _replace's staging
+            for kind in ("stage", "delete"):
+                for leftover in directory.glob(f"{dots}{prefix}*.{kind}-*"):
+                    _remove(leftover)
 
     def latest(self) -> Path | None:
         return self.rotation.latest()
