@@ -79,6 +79,11 @@ def test_start_up_is_setup_and_the_loop_s_untimed_rest_is_env(tmp_path, monkeypa
     config = bench_config(PRESETS["debug"], episodes=3, seed_episodes=1)
     row = bench_module.measure_training(config, tmp_path / "run")
     batches = row["episodes"] // config.collect.episodes_per_iteration
+    # One policy call a planned step, the collector's own call at construction left out.
+    planned = (config.collect.total_episodes - config.collect.seed_episodes) * (
+        config.env.resolved().max_episode_steps
+    )
+    assert row["calls"]["plan"] == planned
     assert row["seconds"]["setup"] == 100.0
     assert row["seconds"]["env"] == 10.0 * batches > 0
     assert row["wall_s"] == 100.0 + 10.0 * batches

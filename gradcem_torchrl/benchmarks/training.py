@@ -55,12 +55,14 @@ class PhaseClock:
         timed = [name for name in PHASES if name not in _DERIVED]
         self.seconds = dict.fromkeys(timed, 0.0)
         self.calls = dict.fromkeys(timed, 0)
+        self.active = True
+        """Whether calls are charged (off: they are another phase's, such as setup's)."""
         self._stack: list[str] = []
         self._since = 0.0
 
     @contextlib.contextmanager
     def phase(self, name: str) -> Iterator[None]:
-        if any(outer in _ABSORBING for outer in self._stack):
+        if not self.active or any(outer in _ABSORBING for outer in self._stack):
             yield
             return
         self._switch()
@@ -127,11 +129,16 @@ def measure_training(config: TrainConfig, run_dir: Path) -> dict[str, Any]:
 
     def timed_run(self: Trainer):
         loop.append(time.perf_counter())
+        clock.active = True
         try:
             return original_run(self)
         finally:
+            clock.active = False
             loop.append(time.perf_counter())
 
+    # Calls before the loop (TorchRL's collector calls the policy once as it is built)
+    # are setup's, not the phase of the method they call.
+    clock.active = False
     begin = time.perf_counter()
     with clock.timing(targets), _replaced(Trainer, "run", timed_run):
         trainer = training_run.train(config, run_dir)
