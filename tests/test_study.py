@@ -230,6 +230,21 @@ def test_an_older_curve_is_checked_against_its_run_folders_config(
         cell_status(paths)
 
 
+def test_an_older_curve_whose_run_config_is_unreadable_is_a_result_file_error(
+    debug_study, tmp_path
+):
+    out, runs, _ = debug_study
+    shutil.copytree(out, tmp_path / "out")
+    shutil.copytree(runs / CELL.name, tmp_path / "runs" / CELL.name)
+    paths = CellPaths(CELL, tmp_path / "out", tmp_path / "runs")
+    _without_training(paths.curve)
+    config = paths.run_dir / "config.json"
+    config.write_text(config.read_text()[:40])  # cut short
+    with pytest.raises(ResultFileError, match=re.escape(str(paths.curve))) as error:
+        cell_status(paths)
+    assert re.search(r"config\.json that would tell the rest is unreadable", error.value.problem)
+
+
 def test_the_committed_paper_state_curves_still_load():
     # They predate the whole configuration in the header, and their run folders are not kept.
     root = Path(__file__).parents[1] / "results" / "study" / "paper-state"

@@ -171,9 +171,15 @@ def _legacy_training(paths: CellPaths, expected: dict[str, Any]) -> dict[str, An
     :class:`LegacyCurveWarning` (only the header's summary fields were compared)."""
     saved = RunFolder(paths.run_dir).config_file
     if saved.is_file():
-        return json.loads(
-            json.dumps(training_sections(config_from_dict(json.loads(saved.read_text()))))
-        )
+        try:
+            config = config_from_dict(json.loads(saved.read_text()))
+        except (json.JSONDecodeError, UnicodeDecodeError, ValueError, TypeError) as error:
+            raise ResultFileError(
+                paths.curve,
+                f"its header records part of its configuration, and its run folder's {saved} "
+                f"that would tell the rest is unreadable ({error})",
+            ) from None
+        return json.loads(json.dumps(training_sections(config)))
     warnings.warn(
         f"Curve files in {paths.results} were written before curve headers recorded the whole "
         "training configuration, and their run folders are gone: only their summaries "
