@@ -160,8 +160,8 @@ def test_bad_experiment_configs():
     [
         (["--dims", "2", "3", "2"], r"dims repeats 2: give each value once"),
         (["--planners", "cem", "cem"], r"planners repeats cem: give each value once"),
-        (["--seed", str(2**64)], r"seed must be in \[0, 2\*\*32\), got 18446744073709551616"),
-        (["--seed", "-1"], r"seed must be in \[0, 2\*\*32\), got -1"),
+        (["--seed", str(2**64)], r"seed must be in \[0, 2\*\*64\), got 18446744073709551616"),
+        (["--seed", "-1"], r"seed must be in \[0, 2\*\*64\), got -1"),
     ],
 )
 def test_cli_refuses_repeated_values_and_seeds_out_of_range_before_writing(
@@ -184,7 +184,8 @@ def test_open_loop_refuses_a_planner_that_returns_no_plan_mpc_takes_it():
     check_cells(replace(config, mode="mpc"))
     assert len(run_cell(replace(config, mode="mpc"), "torchrl_cem", 2).returns) == 2
     with pytest.raises(ValueError, match=r"obstacle_seed must be in \[0, 2\*\*32\)"):
-        ToyConfig(obstacle_seed=2**32)
+        ToyConfig(experiment="obstacles", layout="authors", obstacle_seed=2**32)  # NumPy's
+    assert ToyConfig(experiment="obstacles", obstacle_seed=2**40, seed=2**40).seed == 2**40
 
 
 def test_factory_builds_each_planner_and_rejects_unknown_names():

@@ -36,7 +36,6 @@ from gradcem_torchrl.files import write_atomic
 from gradcem_torchrl.planners import PlannerConfig, SequencePlanner, make_planner
 
 __all__ = [
-    "MAX_SEED",
     "OPEN_LOOP_PLANNERS",
     "CellResult",
     "ToyConfig",
@@ -54,8 +53,6 @@ Mode = Literal["open_loop", "mpc"]
 
 OPEN_LOOP_PLANNERS: tuple[str, ...] = ("cem", "grad", "gradcem")
 """The planners whose whole plan open loop can execute (ours; TorchRL's return one action)."""
-MAX_SEED = 2**32
-"""Seeds are in ``[0, MAX_SEED)``: NumPy's generator (the authors' layout) takes 32 bits."""
 Variant = Literal["paper", "reference"]
 
 
@@ -84,12 +81,14 @@ class ToyConfig:
     )
     """Shared budget and gradient settings; its ``name`` is replaced per planner."""
     obstacle_seed: int = 0
-    """Seed of the obstacle-grid jitter."""
+    """Seed of the obstacle-grid jitter: in ``[0, 2**64)``; the ``authors`` layout seeds
+    NumPy's generator with it, which takes ``[0, 2**32)``."""
     layout: str = "seeded"
     """Obstacle-grid jitter: ``seeded`` (per centre, torch generator) or ``authors`` (the
     released code's accumulating jitter from NumPy's RNG seeded with ``obstacle_seed``)."""
     seed: int = 0
-    """Seed of the planners' sampling; each (point, planner) starts from it."""
+    """Seed of the planners' sampling; each (point, planner) starts from it. In
+    ``[0, 2**64)``, what :func:`torch.manual_seed` takes."""
     episode_horizon: int | None = None
     """Steps of an episode, the env's H (``dt = 2.5/H``, the reward on its last step);
     ``None``: the planner's ``planning_horizon`` (the paper's 50 for both). Only ``mpc``
@@ -112,10 +111,11 @@ class ToyConfig:
             repeated = sorted({str(v) for v in values if values.count(v) > 1})
             if repeated:  # each would be run and reported twice, in the table and the plot
                 raise ValueError(f"{name} repeats {', '.join(repeated)}: give each value once.")
-        for name in ("seed", "obstacle_seed"):
+        numpy_seeded = self.experiment == "obstacles" and self.layout == "authors"
+        for name, bits in (("seed", 64), ("obstacle_seed", 32 if numpy_seeded else 64)):
             value = getattr(self, name)
-            if not 0 <= value < MAX_SEED:  # NumPy's seeds (the authors' layout) are 32-bit
-                raise ValueError(f"{name} must be in [0, 2**32), got {value}.")
+            if not 0 <= value < 2**bits:  # a traceback in the first cell, after the folder
+                raise ValueError(f"{name} must be in [0, 2**{bits}), got {value}.")
         if self.episode_horizon is not None and self.episode_horizon < 1:
             raise ValueError(f"episode_horizon must be positive, got {self.episode_horizon}.")
         planned = self.planner.planning_horizon
