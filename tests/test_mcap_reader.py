@@ -543,3 +543,17 @@ def test_replay_recover_repairs_an_end_record_that_conversion_calls_damaged(tmp_
     assert read_episode(folder / "episode_000000.recovered.mcap").batch_size == (6,)
     assert replay.main(["recover", str(folder)]) == 0  # the recovered file is whole
     assert "nothing to recover" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("reward", [float("nan"), float("inf")])
+def test_a_clean_file_with_a_non_finite_return_is_summarised_from_its_footer(tmp_path, reward):
+    # The writer stores a non-finite return as "nan" / "inf" (strict JSON): the fast path
+    # must read those, not send every such file to the full, decoding read.
+    from gradcem_torchrl.logging import summary
+
+    data = steps(4)
+    data["next", "reward"] = torch.full((4, 1), reward)
+    path = write(tmp_path / "episode_000000.mcap", data)
+    fast = summary._fast(path)
+    assert fast is not None and (fast.status, fast.steps) == ("ok", 4)
+    assert str(fast.episode_return) == str(reward)

@@ -61,8 +61,8 @@ def _fast(path: Path) -> EpisodeSummary | None:
         return None  # bad channel metadata: the full read names it
     start = from_json(metadata.get("episode_start", {}))
     end = from_json(metadata["episode_end"])
-    length, total = end.get("length"), end.get("return")
-    if not _is_count(length) or not (total is None or _is_number(total)):
+    length, total = end.get("length"), _episode_return(end.get("return"))
+    if not _is_count(length) or total is _UNREADABLE:
         return None  # an end record with unreadable values: the full read names the damage
     counts = summary.statistics.channel_message_counts
     topics = {
@@ -74,7 +74,7 @@ def _fast(path: Path) -> EpisodeSummary | None:
         path,
         _status(end, path),
         steps=length,
-        episode_return=None if total is None else float(total),
+        episode_return=total,
         run_id=str(start.get("run_id", "")),
         episode=start.get("episode"),
         env=str(start.get("env") or ""),
@@ -88,8 +88,19 @@ def _is_count(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
-def _is_number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
+_UNREADABLE = object()
+_NON_FINITE = ("nan", "inf", "-inf")  # how the writer stores them in strict JSON (json_float)
+
+
+def _episode_return(value: object) -> float | object | None:
+    """The end record's return as a float (``None`` when not recorded), or ``_UNREADABLE``."""
+    if value is None:
+        return None
+    if isinstance(value, str) and value in _NON_FINITE:
+        return float(value)
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    return _UNREADABLE
 
 
 def _status(end: dict, path: Path) -> str:
