@@ -198,3 +198,28 @@ def test_checksums_are_written_once_every_file_and_folder_is_on_disk(tmp_path, m
         assert str(path) in synced
     for path in (folder, folder / "components", folder.parent):
         assert str(path) in synced
+
+
+def test_a_resume_of_checkpoints_that_predate_checksums_is_refused_not_started_afresh(tmp_path):
+    # It warned "no complete checkpoint yet", started afresh and its first save deleted
+    # the checkpoints: the trained model, optimiser and buffer were lost.
+    from gradcem_torchrl.training.checksums import CHECKSUMS, write_checksums
+
+    run = tmp_path / "run"
+    train(DEBUG, run)
+    folder = RunFolder(run)
+    checkpoints = sorted(p for p in folder.checkpoints.iterdir() if not p.name.startswith("."))
+    assert len(checkpoints) == 2
+    for checkpoint in checkpoints:
+        (checkpoint / CHECKSUMS).unlink()
+    before = sorted(str(p) for p in run.rglob("*") if ".lock" not in p.name)
+    longer = dataclasses.replace(
+        DEBUG,
+        collect=dataclasses.replace(DEBUG.collect, total_episodes=DEBUG.collect.total_episodes + 1),
+    )
+    with pytest.raises(ValueError, match=r"2 checkpoints .* have no checksums\.json"):
+        train(longer, run, resume=True)
+    assert sorted(str(p) for p in run.rglob("*") if ".lock" not in p.name) == before
+    write_checksums(checkpoints[-1])  # what the message says resumes from the newest
+    resumed = train(longer, run, resume=True)
+    assert resumed.state.episodes == DEBUG.collect.total_episodes + 1

@@ -213,18 +213,20 @@ class RunCheckpointer:
         return path
 
     def _remove_leftovers(self) -> None:
-        """Removes the checkpoints without checksums after the newest with them (all of
-        them when none has), which no resume can load, and the ``.stage-`` and ``.delete-``
-        folders of saves and prunes that a kill interrupted, a replacement's included (not
+        """Removes the checkpoints without checksums after the newest with them, which no
+        resume loads (without one that has them: only a lone one, a kill's first save, not
+        several, which predate checksums), and the ``.stage-`` and ``.delete-`` folders of
+        saves and prunes that a kill interrupted, a replacement's included (not
         ``.backup-``, ``.replacement-`` or ``.replaced-`` ones, which may hold the only copy
         of a checkpoint)."""
         prefix, directory = f"{self.rotation.prefix}-", self.rotation.directory
         found = self.rotation.checkpoints()
         hashed = [_step(path, prefix) for path in found if has_checksums(path)]
-        newest = max(hashed, default=-1)
-        for path in found:
-            if _step(path, prefix) > newest and not has_checksums(path):
-                _remove(path)
+        unhashed = [path for path in found if not has_checksums(path)]
+        if hashed or len(unhashed) == 1:
+            for path in unhashed:
+                if _step(path, prefix) > max(hashed, default=-1):
+                    _remove(path)
         for dots in (".", ".."):  # ``..NAME.replacement-*.stage-*``: _replace's staging
             for kind in ("stage", "delete"):
                 for leftover in directory.glob(f"{dots}{prefix}*.{kind}-*"):

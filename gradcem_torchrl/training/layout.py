@@ -94,6 +94,17 @@ class RunFolder:
             for path in self.checkpoints.iterdir()
         )
 
+    def checkpoints_without_checksums(self) -> list[Path]:
+        """The rotation's checkpoint folders that have no checksums (a kill while one was
+        hashed, or checkpoints written before checksums)."""
+        if not self.checkpoints.is_dir():
+            return []
+        return sorted(
+            path
+            for path in self.checkpoints.iterdir()
+            if not path.name.startswith(".") and path.is_dir() and not has_checksums(path)
+        )
+
     @property
     def lock_file(self) -> Path:
         """Locked by the session training in the folder (:meth:`lock`)."""

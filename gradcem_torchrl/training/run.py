@@ -197,6 +197,16 @@ def _check_folder(folder: RunFolder, resume: bool) -> bool:
             f"No checkpoint to resume from: {folder.root} does not exist (a typo? without "
             "--resume / resume=True a fresh run starts there)."
         )
+    unverified = folder.checkpoints_without_checksums()
+    if resume and not folder.has_complete_checkpoint() and len(unverified) > 1:
+        # A kill while saving the first checkpoint leaves one: these predate checksums.
+        raise ValueError(
+            f"The {len(unverified)} checkpoints in {folder.checkpoints} have no checksums.json "
+            "(written before checkpoints had them), so a resume cannot verify them; it "
+            "refuses rather than start afresh over them. To resume from the newest, write "
+            "its checksums (gradcem_torchrl.training.checksums.write_checksums(FOLDER)); to "
+            "start afresh, move the run folder aside."
+        )
     if resume and not folder.has_complete_checkpoint() and folder.config_file.exists():
         warnings.warn(
             f"{folder.root} has no complete checkpoint yet (its run was stopped before or "
