@@ -48,11 +48,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def _warn_seen_start_states(seed: int, config: TrainConfig) -> None:
-    """Warns when the evaluation env's seed is one the run's own envs had: its episodes
-    then start where the run's collected (or evaluated) ones did."""
+    """Warns when the evaluation env's seed is one the run's own envs had (every worker's
+    and every env's of a batch, :func:`~gradcem_torchrl.training.collection.collection_seeds`):
+    its episodes then start where the run's collected (or evaluated) ones did."""
+    from gradcem_torchrl.training.collection import collection_seeds
     from gradcem_torchrl.training.run import EVAL_SEED_OFFSET  # the training run's module
 
-    seen = {config.seed: "collected", config.seed + EVAL_SEED_OFFSET: "evaluated during training"}
+    seen = dict.fromkeys(collection_seeds(config), "collected")
+    seen[config.seed + EVAL_SEED_OFFSET] = "evaluated during training"
     if seed in seen:
         print(
             f"evaluate: warning: --seed {seed} is the seed of the episodes the run "

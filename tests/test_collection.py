@@ -271,9 +271,11 @@ def test_two_workers_train_checkpoint_and_resume(tmp_path, collector):
         names = sorted(p.name for p in folder.glob(f"{worker_prefix(int(worker))}_*.mcap"))
         stored = [f"{worker_prefix(int(worker))}_{i:06d}.mcap" for i in range(count)]
         # An asynchronous worker runs ahead: the episode it was collecting when the learner
-        # had enough is logged too (a whole episode, after those the buffer holds).
+        # had enough is logged too (a whole episode, after those the buffer holds). How far
+        # is timing: one episode on 2 cores; with both workers on one core a worker was
+        # seen 2 ahead (a CI run pinned to one core), so the bound is 2, not 1.
         assert names[:count] == stored
-        assert len(names) - count <= (0 if collector == "multisync" else 1)
+        assert len(names) - count <= (0 if collector == "multisync" else 2)
     ids = resumed.buffer.storage[:].get(TRAJ_KEY)
     changes = int((ids[1:] != ids[:-1]).sum()) + 1
     assert changes == 3 * per_batch == len(set(ids.tolist()))  # unique over the run
@@ -533,3 +535,75 @@ def test_a_batch_carries_the_planning_time_of_its_planned_steps_only(monkeypatch
     assert agent.policy.batch_planning_ms(batch) == pytest.approx(2.0)
     assert math.isnan(agent.policy.batch_planning_ms(batch[1:]))
     assert math.isnan(agent.policy.batch_planning_ms(planned.exclude("planning_ms")))
+
+
+@pytest.mark.parametrize(
+    ("random", "workers", "frames_per_actor", "warns"),
+    [(5, 2, 3, True), (4, 2, 2, False), (5, 4, 2, True)],
+)
+def test_ray_actors_each_take_an_equal_share_of_the_random_batches_and_say_when_it_is_more(
+    random, workers, frames_per_actor, warns
+):
+    # TorchRL gives each Ray actor init_random_frames // W and rounds up to whole batches
+    # per actor: 5 seed episodes on 2 actors were 6, without a word.
+    from gradcem_torchrl.training.collection import _init_random_frames
+
+    config = _multi("ray", workers=workers, total_episodes=8)
+    steps = config.env.max_episode_steps
+    plan = CollectionPlan(episodes=8, random=random, steps=steps)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        frames = _init_random_frames(config.collect, plan)
+    per_actor = frames // workers
+    assert -(-per_actor // steps) == frames_per_actor  # whole batches an actor acts at random
+    said = [str(w.message) for w in caught if "Ray actors" in str(w.message)]
+    assert bool(said) == warns
+    if warns:
+        assert f"so {frames_per_actor * workers} will be" in said[0]
+
+
+def test_planning_time_waits_for_the_device_before_and_after_the_planner(monkeypatch):
+    # CUDA runs kernels asynchronously: without a sync the clock read the launch time only.
+    from gradcem_torchrl.training import evaluation
+    from gradcem_torchrl.world_model import policy as policy_module
+
+    events: list[str] = []
+    agent = build_agent(DEBUG)
+    planner = agent.policy.planner
+    real_forward = type(planner).forward
+    monkeypatch.setattr(
+        type(planner),
+        "forward",
+        lambda self, td: events.append("plan") or real_forward(self, td),
+    )
+    for module in (policy_module, evaluation):
+        monkeypatch.setattr(
+            module, "synchronize", lambda device: events.append(f"sync {torch.device(device)}")
+        )
+    env = make_env(DEBUG.env)
+    env.append_transform(agent.policy.make_tensordict_primer())
+    agent.policy(env.reset())
+    device = f"sync {agent.model.device}"
+    assert events == [device, "plan", device]
+    events.clear()
+    evaluation.TimedPolicy(agent.policy)(env.reset())
+    assert events == [device, device, "plan", device, device]  # the timed call, the planner's
+
+
+def test_evaluate_warns_for_the_seed_of_any_env_the_run_collected_from(capsys):
+    # Only the run's seed and its evaluation seed were checked: worker 1's seed, or the
+    # second env of a batch, replayed collected start states without a word.
+    from gradcem_torchrl.training.builders import env_seed
+    from gradcem_torchrl.training.collection import WORKER_SEED_STRIDE, collection_seeds
+    from gradcem_torchrl.training.run import EVAL_SEED_OFFSET
+    from pipelines.evaluate import _warn_seen_start_states
+
+    config = dataclasses.replace(_multi("multisync", workers=2, envs=2), seed=7)
+    seeds = collection_seeds(config)
+    assert seeds == [env_seed(7 + w * WORKER_SEED_STRIDE, i) for w in (0, 1) for i in (0, 1)]
+    assert len(set(seeds)) == 4
+    for seed in [*seeds, 7 + EVAL_SEED_OFFSET]:
+        _warn_seen_start_states(seed, config)
+        assert f"--seed {seed} is the seed of the episodes the run" in capsys.readouterr().err
+    _warn_seen_start_states(12345, config)
+    assert capsys.readouterr().err == ""

@@ -15,6 +15,8 @@ from typing import Any
 import torch
 from torch.profiler import ProfilerActivity, profile
 
+from gradcem_torchrl.devices import synchronize
+
 __all__ = [
     "MATMUL_OPS",
     "machine_info",
@@ -30,12 +32,6 @@ MEMORY_METHOD = {
     "allocated and freed by torch during one call, relative to its start",
     "cuda": "torch.cuda.max_memory_allocated during one call, minus the memory allocated before it",
 }
-
-
-def synchronize(device: torch.device) -> None:
-    """Waits for the device's queued work (a no-op on CPU)."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def time_interleaved(

@@ -45,6 +45,7 @@ __all__ = [
     "WorkerEnvs",
     "WorkerStamp",
     "build_collector",
+    "collection_seeds",
     "env_makers",
     "worker_prefix",
 ]
@@ -153,6 +154,25 @@ class WorkerEnvs:
             )
             env.append_transform(RecordSteps(recorder, owns_recorder=True))
         return env
+
+
+def collection_seeds(config: TrainConfig) -> list[int]:
+    """The seeds of every env a run of ``config`` collects from (its episodes start from
+    these seeds' states): ``env_seed(seed + w * WORKER_SEED_STRIDE, i)`` for worker ``w``
+    (one, the learner's, with ``single``) and its env ``i``, as :func:`env_makers` seeds them.
+
+    Examples:
+        >>> from gradcem_torchrl.training import PRESETS
+        >>> collection_seeds(PRESETS["debug"])
+        [0]
+    """
+    collect = config.collect
+    workers = 1 if collect.collector == "single" else collect.workers
+    return [
+        env_seed(config.seed + worker * WORKER_SEED_STRIDE, index)
+        for worker in range(workers)
+        for index in range(collect.envs_per_worker)
+    ]
 
 
 def env_makers(
@@ -276,9 +296,23 @@ def _init_random_frames(collect: CollectConfig, plan: CollectionPlan) -> int:
     at random while it has collected fewer frames than that, then decides each worker's
     next batch as that worker's batch comes in: R random batches take ``(R - W + 1)``
     batches' frames, and fewer than W cannot be asked (every worker's first batch is
-    random, with a warning)."""
+    random, with a warning). TorchRL's ``RayCollector`` gives each of its W actors
+    ``init_random_frames // W``, and each acts at random for whole batches while short of
+    it: every actor collects ``ceil(R / W)`` random batches, ``W * ceil(R / W)`` in all,
+    with a warning when that is more than R."""
     frames = plan.steps * collect.episodes_per_iteration
     batches = -(-plan.random // collect.episodes_per_iteration)
+    if collect.collector == "ray" and batches % collect.workers:
+        each = -(-batches // collect.workers)
+        warnings.warn(
+            f"{batches} random batches asked of {collect.workers} Ray actors: each actor "
+            f"collects the same number at random, so {each * collect.workers} will be "
+            f"({(each * collect.workers - batches) * collect.episodes_per_iteration} more "
+            f"random episodes than collect.seed_episodes). Give seed_episodes a multiple of "
+            f"{collect.workers * collect.episodes_per_iteration}.",
+            stacklevel=3,
+        )
+        return each * collect.workers * frames
     if collect.collector != "multiasync" or batches == 0:
         return plan.steps * plan.random
     if batches < collect.workers:

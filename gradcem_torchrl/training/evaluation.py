@@ -13,6 +13,8 @@ from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from gradcem_torchrl.devices import synchronize
+
 __all__ = ["EpisodeCallback", "TimedPolicy", "evaluate"]
 
 
@@ -28,10 +30,14 @@ class TimedPolicy(TensorDictModuleBase):
         self.policy = policy
         self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
         self.seconds: list[float] = []
+        # Where the policy computes: a GPU's work is waited for before the clock is read.
+        self._device = next((p.device for p in policy.parameters()), torch.device("cpu"))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        synchronize(self._device)
         begin = time.perf_counter()
         out = self.policy(tensordict)
+        synchronize(self._device)
         self.seconds.append(time.perf_counter() - begin)
         return out
 

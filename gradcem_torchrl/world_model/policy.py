@@ -13,6 +13,7 @@ from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
+from gradcem_torchrl.devices import synchronize
 from gradcem_torchrl.world_model.model import PlaNetWorldModel
 
 __all__ = ["PlaNetPolicy"]
@@ -147,8 +148,10 @@ class PlaNetPolicy(TensorDictModuleBase):
         )
         if started is not None:
             latent.set("is_init", started)  # lets a warm-starting planner restart
+        synchronize(state.device)  # the encoding's queued work is not planning
         begin = time.perf_counter()
         action = self.planner(latent).get(self.planner.out_keys[0])
+        synchronize(state.device)  # a GPU's planning ends when its kernels have run
         seconds = time.perf_counter() - begin
         self._planning_calls += 1
         self._planning_seconds += seconds
