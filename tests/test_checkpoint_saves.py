@@ -15,6 +15,7 @@ from gradcem_torchrl.training import (
     TrainState,
     build_agent,
     checkpointing,
+    rotation,
     train,
 )
 from gradcem_torchrl.training.checksums import verify_checksums
@@ -88,7 +89,7 @@ def test_a_kill_while_the_final_save_replaces_its_steps_checkpoint_keeps_that_on
     with torch.no_grad():
         for param in agent.model.parameters():
             param.add_(1.0)
-    monkeypatch.setattr(checkpointing, "write_checksums", _killed)
+    monkeypatch.setattr(rotation, "write_checksums", _killed)  # the replacement's hashing
     with pytest.raises(KeyboardInterrupt):
         checkpointer.save(TrainState(frames=80, updates=9), agent.model, optimizer, None)
     monkeypatch.undo()

@@ -1050,7 +1050,8 @@ def test_checksums_refuse_a_damaged_or_missing_manifest(tmp_path):
 def test_log_sizes_and_rotation_steps():
     from pathlib import Path
 
-    from gradcem_torchrl.training.checkpointing import _step, log_sizes
+    from gradcem_torchrl.training.checkpointing import log_sizes
+    from gradcem_torchrl.training.rotation import checkpoint_step as _step
 
     assert log_sizes(None) == {} and log_sizes(Path("/nonexistent")) == {}
     assert _step(Path("checkpoint-000000000080"), "checkpoint-") == 80

@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
-import uuid
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -28,6 +25,11 @@ from gradcem_torchrl.training.checksums import (
     write_checksums,
 )
 from gradcem_torchrl.training.config import section_from_dict
+from gradcem_torchrl.training.rotation import (
+    checkpoint_step,
+    remove_leftovers,
+    replace_checkpoint,
+)
 
 __all__ = [
     "CHECKSUMS",
@@ -189,13 +191,12 @@ class RunCheckpointer:
         """Writes a checkpoint at ``state.frames`` (or ``updates``, see ``step_by``) with its
         checksums, then prunes old ones; returns its path.
 
-        First, what a killed session left is removed: checkpoints without checksums newer
-        than the newest with them (a resume passes them over; kept, they would count among
-        the ``keep_last`` of the rotation's prune, before and after this save, and could
-        prune the only checkpoint with checksums) and TorchRL's hidden staging and deletion
-        folders."""
+        First, what a killed session left is removed
+        (:func:`~gradcem_torchrl.training.rotation.remove_leftovers`): TorchRL's rotation
+        prunes inside its save, so leftovers counted there could prune the only checkpoint
+        with checksums."""
         self._checked = None
-        self._remove_leftovers()
+        remove_leftovers(self.rotation)
         counters = {**state.as_dict(), "log_sizes": log_sizes(self.logs)}
         kept = buffer if self.include_buffer else None
         checkpoint = self._checkpoint(model, optimizer, kept, counters, self.config)
@@ -203,34 +204,14 @@ class RunCheckpointer:
             checkpoint.register(AGENT_COMPONENT, self.agent)
         step = getattr(state, self.step_by)
         prefix = f"{self.rotation.prefix}-"
-        same_step = [p for p in self.rotation.checkpoints() if _step(p, prefix) == step]
+        same_step = [p for p in self.rotation.checkpoints() if checkpoint_step(p, prefix) == step]
         if same_step:  # the end-of-run save after a checkpoint batch's updates
-            path = _replace(same_step[-1], checkpoint)
+            path = replace_checkpoint(same_step[-1], checkpoint)
         else:
             path = self._saving.save(checkpoint, step=step)
             write_checksums(path)
         self.rotation.prune()
         return path
-
-    def _remove_leftovers(self) -> None:
-        """Removes the checkpoints without checksums after the newest with them, which no
-        resume loads (without one that has them: only a lone one, a kill's first save, not
-        several, which predate checksums), and the ``.stage-`` and ``.delete-`` folders of
-        saves and prunes that a kill interrupted, a replacement's included (not
-        ``.backup-``, ``.replacement-`` or ``.replaced-`` ones, which may hold the only copy
-        of a checkpoint)."""
-        prefix, directory = f"{self.rotation.prefix}-", self.rotation.directory
-        found = self.rotation.checkpoints()
-        hashed = [_step(path, prefix) for path in found if has_checksums(path)]
-        unhashed = [path for path in found if not has_checksums(path)]
-        if hashed or len(unhashed) == 1:
-            for path in unhashed:
-                if _step(path, prefix) > max(hashed, default=-1):
-                    _remove(path)
-        for dots in (".", ".."):  # ``..NAME.replacement-*.stage-*``: _replace's staging
-            for kind in ("stage", "delete"):
-                for leftover in directory.glob(f"{dots}{prefix}*.{kind}-*"):
-                    _remove(leftover)
 
     def latest(self) -> Path | None:
         return self.rotation.latest()
@@ -264,9 +245,9 @@ class RunCheckpointer:
         directory, prefix = self.rotation.directory, f"{self.rotation.prefix}-"
         if not directory.is_dir():
             return
-        newest = _step(latest, prefix) if latest is not None else -1
+        newest = checkpoint_step(latest, prefix) if latest is not None else -1
         for folder in directory.iterdir():
-            step = _step(folder, prefix)
+            step = checkpoint_step(folder, prefix)
             if step > newest and folder.is_dir():
                 raise CheckpointCorruptError(
                     f"{folder} (step {step}) is newer than the last readable checkpoint "
@@ -343,39 +324,6 @@ def log_sizes(folder: Path | None) -> dict[str, int]:
     if folder is None or not folder.is_dir():
         return {}
     return {str(p.relative_to(folder)): p.stat().st_size for p in sorted(folder.rglob("*.csv"))}
-
-
-def _replace(existing: Path, checkpoint: Checkpoint) -> Path:
-    """Saves ``checkpoint`` over the checkpoint folder ``existing``, which stays whole until
-    its replacement has its checksums: written beside it under a hidden name (which no
-    rotation lists), then swapped in by two renames. Only a kill between the two renames
-    (microseconds, against the seconds a save and its hashing take) leaves the step's old
-    checkpoint hidden, as ``.NAME.replaced-*``: rename it back to resume from it."""
-    for leftover in existing.parent.glob(f".{existing.name}.replacement-*"):  # a kill's
-        shutil.rmtree(leftover)
-    tag = uuid.uuid4().hex[:8]
-    staged = existing.with_name(f".{existing.name}.replacement-{tag}")
-    checkpoint.save(staged)
-    write_checksums(staged)
-    replaced = existing.with_name(f".{existing.name}.replaced-{tag}")
-    os.replace(existing, replaced)
-    os.replace(staged, existing)
-    shutil.rmtree(replaced)
-    return existing
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    else:
-        path.unlink()
-
-
-def _step(path: Path, prefix: str) -> int:
-    """The step in a rotation entry's name, or -1 for other names."""
-    name = path.name.removesuffix(".torchrl")
-    text = name[len(prefix) :] if name.startswith(prefix) else ""
-    return int(text) if text.isdigit() else -1
 
 
 RESUME_SECTIONS = ("env", "model", "replay", "optim", "seed")

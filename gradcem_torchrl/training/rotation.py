@@ -1,0 +1,74 @@
+"""The checkpoint folders of a :class:`~torchrl.checkpoint.CheckpointRotation`: their steps,
+what a killed save leaves in the rotation folder, and a save over an existing step."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+from torchrl.checkpoint import Checkpoint, CheckpointRotation
+
+from gradcem_torchrl.training.checksums import has_checksums, write_checksums
+
+__all__ = ["checkpoint_step", "remove_leftovers", "replace_checkpoint"]
+
+
+def checkpoint_step(path: Path, prefix: str) -> int:
+    """The step in a rotation entry's name (``prefix`` ends with ``-``), or -1 for other
+    names (hidden staging folders, other prefixes, ``checkpoint-latest``)."""
+    name = path.name.removesuffix(".torchrl")
+    text = name[len(prefix) :] if name.startswith(prefix) else ""
+    return int(text) if text.isdigit() else -1
+
+
+def remove_leftovers(rotation: CheckpointRotation) -> None:
+    """Removes what a killed session left in ``rotation``'s folder.
+
+    - The checkpoints without checksums after the newest with them, which no resume loads
+      (where none has them: only a lone one, a kill's first save, not several, which predate
+      checksums). Kept, they would count among the ``keep_last`` of the rotation's prune
+      and could prune the only checkpoint with checksums.
+    - The ``.stage-`` and ``.delete-`` folders of saves and prunes that a kill interrupted,
+      :func:`replace_checkpoint`'s included; not ``.backup-``, ``.replacement-`` or
+      ``.replaced-`` ones, which may hold the only copy of a checkpoint.
+    """
+    prefix, directory = f"{rotation.prefix}-", rotation.directory
+    found = rotation.checkpoints()
+    hashed = [checkpoint_step(path, prefix) for path in found if has_checksums(path)]
+    unhashed = [path for path in found if not has_checksums(path)]
+    if hashed or len(unhashed) == 1:
+        for path in unhashed:
+            if checkpoint_step(path, prefix) > max(hashed, default=-1):
+                _remove(path)
+    for dots in (".", ".."):  # ``..NAME.replacement-*.stage-*``: replace_checkpoint's staging
+        for kind in ("stage", "delete"):
+            for leftover in directory.glob(f"{dots}{prefix}*.{kind}-*"):
+                _remove(leftover)
+
+
+def replace_checkpoint(existing: Path, checkpoint: Checkpoint) -> Path:
+    """Saves ``checkpoint`` over the checkpoint folder ``existing``, which stays whole until
+    its replacement has its checksums: written beside it under a hidden name (which no
+    rotation lists), then swapped in by two renames. Only a kill between the two renames
+    (microseconds, against the seconds a save and its hashing take) leaves the step's old
+    checkpoint hidden, as ``.NAME.replaced-*``: rename it back to resume from it."""
+    for leftover in existing.parent.glob(f".{existing.name}.replacement-*"):  # a kill's
+        shutil.rmtree(leftover)
+    tag = uuid.uuid4().hex[:8]
+    staged = existing.with_name(f".{existing.name}.replacement-{tag}")
+    checkpoint.save(staged)
+    write_checksums(staged)
+    replaced = existing.with_name(f".{existing.name}.replaced-{tag}")
+    os.replace(existing, replaced)
+    os.replace(staged, existing)
+    shutil.rmtree(replaced)
+    return existing
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink()
