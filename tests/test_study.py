@@ -27,6 +27,7 @@ from gradcem_torchrl.study.cells import (
     CellPaths,
     LegacyCurveWarning,
     cell_status,
+    finished_curve,
     read_log,
     run_cell,
 )
@@ -225,6 +226,11 @@ def test_an_older_curve_is_checked_against_its_run_folders_config(
     without_runs = CellPaths(CELL, tmp_path / "out", tmp_path / "no-runs")
     with pytest.warns(LegacyCurveWarning, match=r"only their summaries .* are checked"):
         assert cell_status(without_runs) == "finished"
+    results_only = CellPaths(CELL, tmp_path / "out")  # no runs folder: nothing looked up
+    with pytest.warns(LegacyCurveWarning, match=r"only their summaries .* are checked"):
+        finished_curve(results_only)
+    with pytest.raises(ValueError, match=r"No runs folder was given for the cell"):
+        _ = results_only.run_dir
     _changed_preset(monkeypatch, DEBUG.preset)
     with pytest.raises(ResultFileError, match=r"training\.optim\.lr"):
         cell_status(paths)

@@ -140,7 +140,7 @@ def load_results(grid: StudyGrid, results: Path, runs: Path | None = None) -> St
     curves: dict[tuple[str, str], dict[int, Curve]] = {}
     cross: dict[tuple[str, str], dict[int, dict[str, dict[str, Any]]]] = {}
     for cell in grid.cells():
-        paths = CellPaths(cell, results, Path("unused") if runs is None else runs)
+        paths = CellPaths(cell, results, runs)
         key = (cell.task, cell.planner)
         if paths.curve.exists():
             curves.setdefault(key, {})[cell.seed] = finished_curve(paths)

@@ -70,7 +70,8 @@ class CellPaths:
     Args:
         cell: the cell.
         results: the grid's results folder (small files, for git).
-        runs: the grid's runs folder (run folders: checkpoints, buffers, logs).
+        runs: the grid's runs folder (run folders: checkpoints, buffers, logs); ``None``
+            where only results are read (then :attr:`run_dir` is refused).
 
     Examples:
         >>> from gradcem_torchrl.study.grid import GRIDS
@@ -83,7 +84,7 @@ class CellPaths:
     """The cell."""
     results: Path
     """The grid's results folder."""
-    runs: Path
+    runs: Path | None = None
     """The grid's runs folder."""
 
     @property
@@ -99,6 +100,8 @@ class CellPaths:
     @property
     def run_dir(self) -> Path:
         """The training run's folder."""
+        if self.runs is None:
+            raise ValueError(f"No runs folder was given for the cell {self.cell.name}.")
         return self.runs / self.cell.name
 
 
@@ -167,10 +170,11 @@ def _differing(recorded: dict[str, Any], expected: dict[str, Any]) -> list[str]:
 
 def _legacy_training(paths: CellPaths, expected: dict[str, Any]) -> dict[str, Any]:
     """The training sections of a curve file that does not record them: its run folder's
-    ``config.json`` where the run folder is kept, else taken as ``expected`` with a
-    :class:`LegacyCurveWarning` (only the header's summary fields were compared)."""
-    saved = RunFolder(paths.run_dir).config_file
-    if saved.is_file():
+    ``config.json`` where a runs folder is given and the run folder is kept, else taken as
+    ``expected`` with a :class:`LegacyCurveWarning` (only the header's summary fields were
+    compared)."""
+    saved = None if paths.runs is None else RunFolder(paths.run_dir).config_file
+    if saved is not None and saved.is_file():
         try:
             config = config_from_dict(json.loads(saved.read_text()))
         except (json.JSONDecodeError, UnicodeDecodeError, ValueError, TypeError) as error:
