@@ -14,7 +14,14 @@ from typing import Literal
 
 import torch
 
-__all__ = ["PRECISIONS", "Precision", "has_fast_bfloat16", "planning_dtype", "update_autocast"]
+__all__ = [
+    "PRECISIONS",
+    "Precision",
+    "has_fast_bfloat16",
+    "planning_dtype",
+    "sum_dtype",
+    "update_autocast",
+]
 
 Precision = Literal["float32", "bfloat16", "auto"]
 """``auto``: bfloat16 where the device has bf16 matrix units and the model is wide enough
@@ -51,6 +58,20 @@ def planning_dtype(
         fast = wide and has_fast_bfloat16(torch.device(device))
         return torch.bfloat16 if fast else torch.float32
     raise ValueError(f"Unknown precision {precision!r}: choose one of {PRECISIONS}.")
+
+
+def sum_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype a sum of ``dtype`` values accumulates in: float32 at least.
+
+    A bf16 return is coarse (8 significant bits: a step of 0.25 at 38), so summed in bf16
+    the returns of a converged population, which differ by hundredths, collapse onto a few
+    values and their ranking is close to random; summed in float32 they stay apart.
+
+    Examples:
+        >>> sum_dtype(torch.bfloat16), sum_dtype(torch.float64)
+        (torch.float32, torch.float64)
+    """
+    return torch.promote_types(dtype, torch.float32)
 
 
 def has_fast_bfloat16(device: torch.device) -> bool:

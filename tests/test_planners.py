@@ -624,6 +624,42 @@ def test_a_planner_reads_the_reward_and_writes_the_action_under_its_keys():
     torch.testing.assert_close(out["push"], expected)
 
 
+@pytest.mark.parametrize("name", PLANNERS)
+def test_an_output_key_that_is_not_an_env_action_plans_the_envs_action(name):
+    # As TorchRL's CEMPlanner does: the imagined rollouts step the env's own action, and
+    # the plan is written under the planner's key (the generic env.rollout path here).
+    start = TensorDict({"position": torch.zeros(3)}, [])
+    torch.manual_seed(0)
+    expected = PLANNERS[name](DriftEnv())(start.clone())["action"]
+    with pytest.warns(UserWarning, match=r"'my_action' is not an action of the planning env"):
+        planner = PLANNERS[name](DriftEnv(), action_key="my_action")
+    torch.manual_seed(0)
+    out = planner(start.clone())
+    torch.testing.assert_close(out["my_action"], expected)
+    assert "action" not in out
+
+
+def test_an_input_without_the_planning_envs_state_is_refused_by_name(drift_env):
+    observation = TensorDict({"pixels": torch.zeros(3, 8, 8)}, [])  # the real env's, say
+    with pytest.raises(KeyError, match=r"input lacks position, which the planning env Drift"):
+        GradCEMPlanner(drift_env, 5, 3, 12, 3)(observation)
+
+
+def test_a_reward_key_the_env_has_not_is_refused(drift_env, direct_env):
+    # On a direct rollout the key would be ignored, on env.rollout it would read nothing.
+    for env in (drift_env, direct_env):
+        with pytest.raises(ValueError, match=r"reward_key \('next', 'rewrd'\) is not a reward"):
+            CEMPlanner(env, 5, 3, 12, 3, reward_key=("next", "rewrd"))
+
+
+def test_an_episode_start_flag_of_another_batch_is_refused(direct_env):
+    planner = GradCEMPlanner(direct_env, 5, 3, 12, 3)
+    start = direct_env.reset()
+    planner(start.clone().set("is_init", torch.ones(1, dtype=torch.bool)))  # [*batch, 1]
+    with pytest.raises(ValueError, match=r"'is_init' has shape \[2, 1\]: it holds one flag"):
+        planner(start.clone().set("is_init", torch.ones(2, 1, dtype=torch.bool)))
+
+
 def test_bad_gradients_are_counted_over_every_gradient_step():
     from gradcem_torchrl.planners.scoring import Scorer
 

@@ -380,6 +380,17 @@ def test_bounds_per_batch_entry_hold_each_row_and_other_shapes_are_refused():
         )
 
 
+def test_a_mean_and_std_of_other_shapes_are_refused_by_name():
+    objective, config = quadratic(torch.zeros(2)), SearchConfig(8, 2, 1)
+    mean = torch.zeros(5, 2)  # [H, A]
+    with pytest.raises(ValueError, match=r"std has shape \[3, 5, 2\] and mean \[5, 2\]"):
+        optimize_sequences(objective, mean, torch.ones(3, 5, 2), config)
+    with pytest.raises(ValueError, match=r"std has shape \[5\] and mean \[5, 2\]"):
+        optimize_sequences(objective, mean, torch.ones(5), config)
+    with pytest.raises(ValueError, match=r"mean has shape \[5\]: it is \[\*batch, H, A\]"):
+        optimize_sequences(objective, torch.zeros(5), torch.ones(5), config)
+
+
 def test_one_bound_alone_is_enforced():
     recorder = Recorder(quadratic(torch.full((4,), -3.0)))
     low = torch.full((4,), -0.5)

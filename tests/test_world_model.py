@@ -126,6 +126,15 @@ def test_direct_rollout_agrees_with_env_rollout_and_carries_gradients():
     assert env_objective(env, start)(actions.detach()).shape == (2, 5)
 
 
+def test_planning_from_an_observation_instead_of_a_latent_is_refused_by_name():
+    env = LatentImaginationEnv(vector_model(), Bounded(-1.0, 1.0, (3,)))
+    observation = TensorDict({"observation": torch.randn(4), "belief": torch.randn(16)}, [])
+    with pytest.raises(ValueError, match=r"plans from a latent 'state' and 'belief'; the input "):
+        GradCEMPlanner(env, 5, 3, 10, 2)(observation)
+    with pytest.raises(ValueError, match=r"lacks 'state' and 'belief' \(its entries: \[\]\)"):
+        env.rollout_returns(TensorDict({}, []), torch.zeros(5, 4, 3))
+
+
 def test_planning_gives_model_parameters_no_grad():
     model = vector_model()
     planner = GradCEMPlanner(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,))), 5, 3, 10, 2)

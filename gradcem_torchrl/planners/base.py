@@ -77,9 +77,12 @@ class SequencePlanner(MPCPlannerBase):
         # under "action": the spec of the planner's key, when the env has one. Otherwise the
         # key only names the output (as in TorchRL's planners), which a typo also gives.
         actions = [unravel_key(key) for key in env.full_action_spec.keys(True, True)]
+        # Where the imagined rollouts write the planned actions: the env's own key.
+        self._env_action_key: NestedKey = action_key
         if unravel_key(action_key) in actions:
             self.action_spec = env.full_action_spec[action_key]
         else:
+            self._env_action_key = actions[0] if len(actions) == 1 else action_key
             warnings.warn(
                 f"action_key {action_key!r} is not an action of the planning env "
                 f"{type(env).__name__} ({actions}): the planner plans the env's action and "
@@ -90,6 +93,7 @@ class SequencePlanner(MPCPlannerBase):
         self._action_dim = _action_dim(self.action_spec, env.batch_size)
         self.planning_horizon = planning_horizon
         self.search = search
+        _check_reward_key(type(self).__name__, env, reward_key)
         self.reward_key = reward_key
         self.reset_key = reset_key
         low, high, centre = self._bounds(bounds)
@@ -254,7 +258,7 @@ class SequencePlanner(MPCPlannerBase):
             self.env,
             tensordict,
             reward_key=self.reward_key,
-            action_key=self.action_key,
+            action_key=self._env_action_key,
             rollout=self._rollout,
         )
         plan = optimize_sequences(
@@ -296,6 +300,12 @@ class SequencePlanner(MPCPlannerBase):
         if started is None:
             self._warn_no_reset()
             return shifted, std
+        if started.numel() != tensordict.batch_size.numel():
+            raise ValueError(
+                f"{self.reset_key!r} has shape {list(started.shape)}: it holds one flag per "
+                f"entry of the input's batch {list(tensordict.batch_size)} (shape [*batch] or "
+                "[*batch, 1], as InitTracker writes it)."
+            )
         started = started.reshape(*tensordict.batch_size, 1, 1)
         return torch.where(started, mean, shifted), std
 
@@ -345,6 +355,19 @@ def _check_env(planner: str, env: EnvBase) -> None:
             f"inputs of the env's batch size {tuple(env.batch_size)}, not the "
             "[*batch, candidates] the search needs: give the env batch_size [] (it is "
             "batch-unlocked), or a rollout_returns(tensordict, actions) method."
+        )
+
+
+def _check_reward_key(planner: str, env: EnvBase, reward_key: NestedKey) -> None:
+    """Refuses a ``reward_key`` that is not one of ``env``'s rewards (under ``"next"``): a
+    typo would otherwise plan on nothing (``env.rollout``) or be ignored (a direct rollout,
+    which scores the env's own reward)."""
+    key = unravel_key(reward_key)
+    rewards = [unravel_key(("next", reward)) for reward in env.reward_keys]
+    if key not in rewards:
+        raise ValueError(
+            f"{planner}'s reward_key {reward_key!r} is not a reward of the planning env "
+            f"{type(env).__name__}, whose rewards are {rewards}."
         )
 
 

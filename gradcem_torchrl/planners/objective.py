@@ -13,7 +13,7 @@ from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDictBase, unravel_key
 from torch import Tensor, nn
 from torchrl.envs import EnvBase
 
@@ -168,6 +168,14 @@ class _RolloutObjective:
         }
         # Only the planning env's own keys are expanded over candidates (never pixels).
         self._start = tensordict.select(*keys, strict=False)
+        # The declared state the input lacks (an observation of the real env, not a state
+        # of the planning env, say), named if the rollout then fails for want of it.
+        present = set(map(unravel_key, self._start.keys(True, True)))
+        self._missing = sorted(
+            str(key)
+            for key in map(unravel_key, env.state_spec.keys(True, True))
+            if key not in present
+        )
         self._env = env
         self._reward_key = reward_key
         self._action_key = action_key
@@ -187,6 +195,14 @@ class _RolloutObjective:
                 break_when_any_done=False,
             )
         except KeyError as error:
+            if self._missing:
+                raise UndeclaredEntryError(
+                    f"The planner's input lacks {', '.join(self._missing)}, which the "
+                    f"planning env {type(self._env).__name__} declares in its state_spec "
+                    f"and its rollout reads ({error.args[0] if error.args else error}): plan "
+                    "from a tensordict of the planning env's state (its reset(), or the "
+                    "entries a policy sets before planning)."
+                ) from error
             raise UndeclaredEntryError(
                 f"The planning env's rollout read an entry the planner did not pass "
                 f"({error.args[0] if error.args else error}): "

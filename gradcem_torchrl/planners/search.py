@@ -69,6 +69,19 @@ class _Schedule:
         return cls("none", config.grad_steps)
 
 
+def _check_distribution(mean: Tensor, std: Tensor) -> None:
+    """The Gaussian's mean and std are both ``[*batch, H, A]``."""
+    if mean.ndim < 2:
+        raise ValueError(
+            f"mean has shape {list(mean.shape)}: it is [*batch, H, A], a horizon of action "
+            "vectors (a one-step plan of one action is [1, 1])."
+        )
+    if std.shape != mean.shape:
+        raise ValueError(
+            f"std has shape {list(std.shape)} and mean {list(mean.shape)}: both are [*batch, H, A]."
+        )
+
+
 def _check_bounds(mean: Tensor, **named: Tensor | None) -> None:
     """Bounds are a scalar, ``[A]`` (shared) or ``[*batch, 1, 1, A]`` (one per batch entry):
     one of another shape would broadcast along the horizon or the candidates."""
@@ -151,6 +164,7 @@ def optimize_sequences(
         (torch.Size([3, 2]), True)
     """
     config.check(method)
+    _check_distribution(mean, std)
     _check_bounds(mean, low=low, high=high)
     schedule = _Schedule.of(method, config)
     with contextlib.ExitStack() as modes:

@@ -113,6 +113,15 @@ class LatentImaginationEnv(ModelBasedEnvBase):
 
     def rollout_returns(self, tensordict: TensorDictBase, actions: Tensor) -> Tensor:
         """Returns ``[*batch, G]`` of ``actions [*batch, G, H, A]`` from ``tensordict``'s latent."""
+        entries = tensordict.keys()
+        missing = [key for key in ("state", "belief") if key not in entries]
+        if missing:
+            raise ValueError(
+                f"{type(self).__name__} plans from a latent 'state' and 'belief'; the input "
+                f"lacks {' and '.join(map(repr, missing))} (its entries: "
+                f"{sorted(map(str, tensordict.keys(True, True)))}). Encode the observation "
+                "first (PlaNetPolicy does), or start from env.reset()."
+            )
         state, belief = tensordict.get("state"), tensordict.get("belief")
         dtype = self.planning_dtype
         own = next(self.model.parameters()).dtype == dtype

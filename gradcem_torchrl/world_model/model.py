@@ -8,6 +8,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import Tensor, nn
 from torchrl.modules import RSSMPosterior, RSSMRollout, WorldModelWrapper
 
+from gradcem_torchrl.precision import sum_dtype
 from gradcem_torchrl.world_model.config import WorldModelConfig
 from gradcem_torchrl.world_model.networks import (
     LatentHead,
@@ -222,11 +223,11 @@ class PlaNetWorldModel(nn.Module):
         candidates = actions.shape[-3]
         state = state.unsqueeze(-2).expand(*state.shape[:-1], candidates, state.shape[-1])
         belief = belief.unsqueeze(-2).expand(*belief.shape[:-1], candidates, belief.shape[-1])
-        total = actions.new_zeros(actions.shape[:-2])
+        total = actions.new_zeros(actions.shape[:-2], dtype=sum_dtype(actions.dtype))
         for action in actions.unbind(-2):  # H × [*batch, G, A]
             mean, std, belief = self.transition(state, belief, action)
             state = mean + torch.randn_like(std) * std
-            total = total + self.reward(state, belief).squeeze(-1)
+            total = total + self.reward(state, belief).squeeze(-1).to(total.dtype)
         return total
 
 

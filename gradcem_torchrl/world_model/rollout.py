@@ -26,6 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gradcem_torchrl.precision import sum_dtype
+
 if TYPE_CHECKING:
     from gradcem_torchrl.world_model.model import PlaNetWorldModel
 
@@ -147,7 +149,7 @@ def latent_returns(
     action_in = torch.addmm(w.embed_bias, steps, w.embed_action.T).view(horizon, rows, -1)
     action_in = action_in.unbind(0)
     belief = _first_belief(w, state, belief, action_in[0], (*batch, candidates))
-    rewards = _RewardSum(w, actions.new_zeros(rows))
+    rewards = _RewardSum(w, actions.new_zeros(rows, dtype=sum_dtype(actions.dtype)))
     for step in range(horizon):
         if step:
             belief = _next_belief(w, state, belief, action_in[step])
@@ -181,6 +183,15 @@ def _next_belief(w: _Weights, state: Tensor, belief: Tensor, action_in: Tensor) 
     return torch.lerp(new, belief, update)
 
 
+def _linear_in(layer: nn.Module, x: Tensor, dtype: torch.dtype) -> Tensor:
+    """``layer(x)`` computed in ``dtype`` when the layer is a :class:`~torch.nn.Linear`
+    (its weights cast for the call; a gradient still reaches the layer's parameters)."""
+    if not isinstance(layer, nn.Linear) or x.dtype == dtype:
+        return layer(x).to(dtype)
+    bias = None if layer.bias is None else layer.bias.to(dtype)
+    return F.linear(x.to(dtype), layer.weight.to(dtype), bias)
+
+
 class _RewardSum:
     """Sums the reward head over imagined steps, running it on several steps at once.
 
@@ -211,7 +222,11 @@ class _RewardSum:
         if not self._waiting:
             return
         rewards = torch.stack(self._waiting)  # [steps, rows, hidden]
-        for layer in self._w.reward_rest:
-            rewards = layer(rewards)  # ... → [steps, rows, 1]
+        *hidden, last = self._w.reward_rest
+        for layer in hidden:
+            rewards = layer(rewards)
+        # The last layer (hidden → 1) in the sum's dtype: in bf16 each reward would be
+        # rounded to 8 significant bits before it is summed.
+        rewards = _linear_in(last, rewards, self._total.dtype)  # [steps, rows, 1]
         self._total = self._total + rewards.squeeze(-1).sum(0)
         self._waiting = []
