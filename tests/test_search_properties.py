@@ -12,21 +12,25 @@ from gradcem_torchrl.planners import SearchConfig, optimize_sequences
 BATCHES = [(), (2,), (2, 3)]
 
 
+KINDS = ("gradcem", "cem", "cem_elites", "grad")
+
+
 @st.composite
-def problems(draw):
+def problems(draw, kinds=KINDS, min_steps=1, ranks=("rescore", "stale")):
+    """A search problem; ``kinds``, ``min_steps`` and ``ranks`` narrow what is drawn."""
     batch = draw(st.sampled_from(BATCHES))
     horizon, dims = draw(st.integers(1, 4)), draw(st.integers(1, 3))
     candidates = draw(st.integers(2, 12))
-    kind = draw(st.sampled_from(["gradcem", "cem", "cem_elites", "grad"]))
+    kind = draw(st.sampled_from(kinds))
     base = dict(
         num_candidates=candidates,
         top_k=draw(st.integers(1, candidates - 1)),
-        optim_steps=draw(st.integers(1, 4)),
+        optim_steps=draw(st.integers(min_steps, 4)),
     )
     if kind == "gradcem":
         base |= dict(
             optimizer=draw(st.sampled_from(["sgd", "rmsprop", "adam"])),
-            rank=draw(st.sampled_from(["rescore", "stale"])),
+            rank=draw(st.sampled_from(ranks)),
             lr=draw(st.sampled_from([0.0, 0.01, 0.3])),
         )
     elif kind == "grad":
@@ -78,14 +82,12 @@ def test_the_returned_plan_is_the_best_evaluated_and_in_bounds(problem):
         assert bool((sequence.abs() <= 0.8 + 1e-6).all())
 
 
+# The searches that keep their elites, over two iterations or more; not the stale ranking,
+# which ranks a population it never scored.
 @settings(max_examples=30, deadline=None)
-@given(problems())
+@given(problems(kinds=("gradcem", "cem_elites"), min_steps=2, ranks=("rescore",)))
 def test_the_k_elites_of_one_iteration_are_in_the_next(problem):
-    _, horizon, dims, config, method, seed, _ = problem
-    stale = method == "gradcem" and config.rank == "stale"  # ranks a population never scored
-    keeps_elites = method == "gradcem" or (method == "cem" and config.keep_elites)
-    if not keeps_elites or config.optim_steps < 2 or stale:
-        return
+    _, horizon, dims, config, _, seed, _ = problem
     objective = objective_for(seed, dims)
     seen: list[torch.Tensor] = []
 
