@@ -115,7 +115,10 @@ class EpisodeWriter(CloseOrAbort):
             control_period_s=self.config.control_period,
             **dict(extra or {}),
         )
-        attachment = run.config_attachment()
+        self._open(start, run.config_attachment())
+
+    def _open(self, start: dict[str, str], attachment: tuple[str, str, bytes] | None) -> None:
+        """Creates the ``.part`` file, locked, with its start record and config attachment."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.part_path, "xb")  # noqa: SIM115 (closed by close/abort)
         try:
