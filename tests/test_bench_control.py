@@ -38,6 +38,8 @@ def test_specs_parse_to_the_planner_config_the_cli_builds():
         ("cem:name=grad", "'name' is not a planner field"),
         ("cem:compile=true", "'compile' cannot be set in a spec"),
         ("cem:compile_mode=default", "'compile_mode' cannot be set in a spec"),
+        ("cem:lr=0.1", "the cem planner does not read lr"),
+        ("torchrl_cem:init_std=0.5,optimizer=adam", "does not read init_std, optimizer"),
     ],
 )
 def test_bad_specs_are_named(text, message):

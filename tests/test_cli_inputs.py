@@ -39,7 +39,18 @@ from pipelines import train as train_cli
             "--dims applies to --experiment dims only",
         ),
         (toy.parse_args, ["--out", "o", "--layout", "authors"], "--layout applies to --experiment"),
-        (toy.parse_args, ["--out", "o", "--dims", "2", "1"], "dims must be >= 2"),
+        (toy.parse_args, ["--out", "o", "--dims", "2", "1"], "--dims: expected a dimension of"),
+        # was a traceback once the latency part (minutes) had run
+        (
+            bench_planners.parse_args,
+            ["--out", "o", "--toy-dims", "1"],
+            "--toy-dims: expected a dimension of at least 2",
+        ),
+        (
+            train_cli.parse_args,
+            ["--run-dir", "r", "--no-record", "--record-frames"],
+            "--record-frames records camera frames into the episode logs, which --no-record",
+        ),
         (toy.parse_args, ["--out", "o", "--planning-horizon", "1"], "horizon must be >= 2"),
         (toy.parse_args, ["--out", "o", "--top-k", "2", "--num-candidates", "2"], "top_k (2)"),
         (

@@ -52,6 +52,34 @@ def test_training_without_recording_needs_no_mcap(tmp_path):
     assert "--no-record" in done.stderr and not (tmp_path / "logged").exists()
 
 
+def test_training_without_tensorboard_is_refused_before_anything_is_made(tmp_path):
+    # [control] without [tensorboard]: the presets log to TensorBoard; the refusal names the
+    # extra and the flag that trains without it, and leaves no folder.
+    block = "import sys; sys.modules['tensorboard'] = None; from pipelines import train"
+    argv = ["--preset", "debug", "--no-record", "--run-dir", str(tmp_path / "run")]
+    done = subprocess.run(
+        [sys.executable, "-c", f"{block}; train.main({argv!r})"], capture_output=True, text=True
+    )
+    assert done.returncode != 0 and "gradcem-torchrl[tensorboard]" in done.stderr
+    assert "--no-tensorboard" in done.stderr and not (tmp_path / "run").exists()
+
+
+def test_replay_summary_needs_no_plotting_packages(tmp_path):
+    # [logs] without [plots]: summary, convert and recover load neither matplotlib nor PIL.
+    block = "import sys; sys.modules['matplotlib'] = sys.modules['PIL'] = None"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            f"{block}; from pipelines import replay; replay.main(['summary', {str(tmp_path)!r}])",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert "matplotlib" not in done.stderr and "PIL" not in done.stderr, done.stderr[-2000:]
+    assert "no episode files" in done.stdout + done.stderr
+
+
 @pytest.mark.parametrize(
     "statement",
     [

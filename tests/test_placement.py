@@ -165,6 +165,19 @@ def test_a_cuda_device_on_a_machine_without_one_is_a_clear_error(monkeypatch):
         resolve_device("cuda")
     assert resolve_device(None) == torch.device("cpu")
     assert resolve_device("cpu") == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(ValueError, match=r"'cuda:7' was asked for, but this machine has 1 CUDA"):
+        resolve_device("cuda:7")
+
+
+def test_a_device_whose_backend_is_missing_is_a_clear_error(monkeypatch):
+    def missing(*args, device=None, **kwargs):
+        raise AssertionError("Torch not compiled with XPU enabled")
+
+    monkeypatch.setattr(torch, "empty", missing)
+    with pytest.raises(ValueError, match=r"'xpu' is not usable on this machine \(Torch not comp"):
+        resolve_device("xpu")
 
 
 def test_a_run_trained_on_a_gpu_exports_on_a_cpu_machine(tmp_path, monkeypatch):

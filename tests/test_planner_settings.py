@@ -350,6 +350,15 @@ def test_cli_rejects_bad_values_with_the_flag_name(capsys):
         warnings.simplefilter("error")
         parse(["--planner", "cem", "--keep-elites", "--settings", "authors"])
         parse(["--keep-elites"], name=False)  # several planners: each reads its own
+    # A pipeline comparing planners (toy's --planners) names an option none of them reads.
+    compared = argparse.Namespace(planners=["cem", "torchrl_cem"], lr=0.5, settings=None)
+    with pytest.warns(UserWarning, match=r"--lr: not read by the cem or torchrl_cem planner"):
+        planner_from_args(PlannerConfig(), compared)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        planner_from_args(
+            PlannerConfig(), argparse.Namespace(planners=["cem", "grad"], lr=0.5, settings=None)
+        )
     # Without --planner (pipelines that compare planners), the base's name is kept.
     assert parse([], PlannerConfig(name="cem"), name=False).name == "cem"
     assert parse(["--planner", "cem", "--no-warm-start", "--keep-elites"]).warm_start is False

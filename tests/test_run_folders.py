@@ -110,6 +110,15 @@ def test_training_into_a_checkpoint_is_refused(tmp_path):
     checkpoint = sorted(RunFolder(run).checkpoints.iterdir())[-1]
     with pytest.raises(FileExistsError, match="is a checkpoint, not a run folder"):
         train(DEBUG, checkpoint)
+    assert not (checkpoint / ".lock").exists()  # refused before the lock: nothing written
+    # The checkpoints folder (a rotation) is no run folder either.
+    with pytest.raises(FileExistsError, match=r"holds checkpoints \(a run's checkpoints folder"):
+        train(DEBUG, RunFolder(run).checkpoints)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(FileNotFoundError, match=r"No checkpoint to resume from: .* holds no run"):
+        train(DEBUG, empty, resume=True)
+    assert list(empty.iterdir()) == []
 
 
 def test_the_cli_resumes_with_the_runs_own_flags_not_the_presets(tmp_path, capsys):
@@ -251,12 +260,20 @@ def test_offline_logs_of_another_observation_or_task_are_named(tmp_path):
     pixels = dataclasses.replace(DEBUG, env=dataclasses.replace(DEBUG.env, from_pixels=True))
     with pytest.raises(KeyError, match=r"no \('next', 'pixels'\) entry"):
         train_offline(pixels, logs, tmp_path / "pixels", updates=2)
+    assert not (tmp_path / "pixels").exists()  # refused once converted: nothing is left
+    (tmp_path / "kept").mkdir()
+    (tmp_path / "kept" / "notes.txt").write_text("mine")
+    with pytest.raises(KeyError, match=r"no \('next', 'pixels'\) entry"):
+        train_offline(pixels, logs, tmp_path / "kept", updates=2)
+    kept = sorted(p.name for p in (tmp_path / "kept").iterdir())
+    assert kept == [".lock", "notes.txt"]  # the user's file kept, the conversion taken away
     reacher = dataclasses.replace(DEBUG, env=dataclasses.replace(DEBUG.env, task="reacher-easy"))
     with pytest.raises(ValueError, match=r"recorded on cartpole-swingup \(dmc\); this run trains"):
         train_offline(reacher, logs, tmp_path / "reacher", updates=2)
     # 20-step episodes, 32-step sequences: named, not TorchRL's sampler failing mid-loop.
     with pytest.raises(ValueError, match=r"at most 20 steps long, .*sequence_length 32\)"):
         train_offline(PRESETS["cpu"], logs, tmp_path / "short", updates=2)
+    assert not (tmp_path / "short").exists()
 
 
 def test_a_run_whose_checkpoints_hold_no_buffer_is_refused_on_resume(tmp_path):
