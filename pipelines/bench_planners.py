@@ -53,7 +53,7 @@ from gradcem_torchrl.benchmarks import (
     time_to_target,
 )
 from gradcem_torchrl.envs import PointMassEnv
-from pipelines.cli_types import device_name, out_folder, positive_int
+from pipelines.cli_types import device_name, out_folder, point_mass_dims, positive_int
 
 
 @dataclass(frozen=True)
@@ -128,7 +128,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--no-memory", action="store_true", help="skip peak memory")
     parser.add_argument("--checkpoint", type=Path, help="world model for the quality sweep")
     parser.add_argument(
-        "--toy-dims", type=positive_int, nargs="*", help="quality: toy env D values (none: skip)"
+        "--toy-dims", type=point_mass_dims, nargs="*", help="quality: toy env D values (none: skip)"
     )
     parser.add_argument("--runs", type=positive_int, help="quality: planning calls per point")
     parser.add_argument("--seed", type=int, default=0)

@@ -46,6 +46,21 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def point_mass_dims(text: str) -> int:
+    """The point mass's ``D``: an ``int`` of at least 2 (its obstacles act on dims 0-1).
+
+    Examples:
+        >>> point_mass_dims("5")
+        5
+    """
+    value = _int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(
+            f"expected a dimension of at least 2 (the obstacles act on dims 0-1), got {text}"
+        )
+    return value
+
+
 OFF = "none"
 """What :func:`optional_float` returns for ``none``: set the field to ``None``, which an
 argument left out (``None`` too) could not say."""

@@ -30,10 +30,8 @@ from gradcem_torchrl.logging import (
     convert_to_buffer,
     format_summary,
     list_episode_files,
-    plot_episode,
     read_episode_log,
     recover_episode,
-    save_frames,
     summarize,
 )
 from gradcem_torchrl.logging.writer import PART_SUFFIX
@@ -90,13 +88,18 @@ def cmd_convert(args: argparse.Namespace) -> None:
     print(f"replay buffer in {out}")
 
 
+# view and plot load matplotlib and pillow ([plots]) when run: the others need [logs] only.
 def cmd_view(args: argparse.Namespace) -> None:
+    from gradcem_torchrl.logging.views import save_frames
+
     file = _episode_file(args.path, args.episode)
     out = save_frames(file, args.out, key=args.key, count=args.count, scale=args.scale)
     print(f"{file} -> {out}")
 
 
 def cmd_plot(args: argparse.Namespace) -> None:
+    from gradcem_torchrl.logging.views import plot_episode
+
     file = _episode_file(args.path, args.episode)
     plot_episode(file, args.out)
     print(f"{file} -> {args.out}")

@@ -41,7 +41,7 @@ from gradcem_torchrl.experiments.toy import (
 )
 from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.planners.settings import add_planner_arguments, planner_from_args
-from pipelines.cli_types import out_folder, positive_int
+from pipelines.cli_types import out_folder, point_mass_dims, positive_int
 
 PAPER = ToyConfig()
 PRESETS: dict[str, ToyConfig] = {
@@ -65,7 +65,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     parser.add_argument("--experiment", choices=("dims", "obstacles"), default="dims")
     parser.add_argument("--variant", choices=("reference", "paper"), default="reference")
     parser.add_argument("--mode", choices=("open_loop", "mpc"), default="open_loop")
-    parser.add_argument("--dims", type=int, nargs="+", help="D values (Fig. 3a)")
+    parser.add_argument("--dims", type=point_mass_dims, nargs="+", help="D values (Fig. 3a)")
     parser.add_argument("--num-obstacles", type=int, nargs="+", help="grid sizes N (Fig. 3b)")
     parser.add_argument(
         "--runs", "--seeds", dest="runs", type=positive_int, help="runs (seeds) per point"

@@ -58,7 +58,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="continue from the last checkpoint, with its configuration and the flags given "
         f"(its {', '.join(RESUME_SECTIONS)} settings and "
         f"{', '.join(f'{a}.{b}' for a, b in LAYOUT_FIELDS)} must stay as they are; the "
-        "planner, episode budget, evaluation schedule and logging may change)",
+        "planner flags, --episodes, --device, --tensorboard and --record may change)",
     )
     parser.add_argument(
         "--task",
@@ -105,6 +105,11 @@ def _refuse_flags_of_the_other_mode(
     parser: argparse.ArgumentParser, args: argparse.Namespace
 ) -> None:
     """An offline flag given online, or a collection flag given offline: it would be ignored."""
+    if args.record is False and args.record_frames:
+        parser.error(
+            "--record-frames records camera frames into the episode logs, which "
+            "--no-record turns off"
+        )
     if args.offline is None and (args.updates is not None or args.checkpoint_every is not None):
         parser.error("--updates and --checkpoint-every apply to --offline training only")
     if args.offline is not None:

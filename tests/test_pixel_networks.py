@@ -96,6 +96,16 @@ def test_pixel_preprocessing_equals_the_float_formula_for_every_value(bit_depth)
     assert torch.equal(pixels, torch.arange(256, dtype=torch.uint8).reshape(4, 64))
 
 
+def test_noisy_preprocessing_stays_below_one_half_and_reads_back(monkeypatch):
+    # A white pixel's bin (31/32 - 0.5) plus a draw within 2^-21 of 1 rounded to 0.5 in
+    # float32, which the float-input check then refused as out of range.
+    largest = torch.tensor(1.0 - 2**-24)  # the largest float32 torch.rand can draw
+    monkeypatch.setattr(torch, "rand_like", lambda x: torch.full_like(x, float(largest)))
+    out = preprocess_pixels(torch.full((2, 3), 255, dtype=torch.uint8), 5, noise=True)
+    assert float(out.max()) < 0.5
+    assert torch.equal(preprocess_pixels(out, 5), out)  # a preprocessed frame reads back
+
+
 def test_measure_updates_times_both_layouts_at_each_dtype():
     torch.manual_seed(0)
     model = PlaNetWorldModel(WorldModelConfig(action_dim=1, **SMALL_PIXELS))

@@ -117,6 +117,8 @@ def test_auto_picks_bf16_for_pixel_models_on_fast_bf16_hardware(monkeypatch):
         optim = dataclasses.replace(config.optim, precision=precision)
         return dataclasses.replace(config, optim=optim)
 
+    # On the CPU, whatever GPU the machine has (the presets' device is CUDA where there is one).
+    pixels, state = (dataclasses.replace(c, device="cpu") for c in (pixels, state))
     monkeypatch.setattr(precision_module, "_cpu_flags", lambda: frozenset({"amx_bf16"}))
     assert update_dtype(with_precision(pixels, "auto")) == torch.bfloat16
     assert update_dtype(with_precision(state, "auto")) == torch.float32  # 64 units: too narrow

@@ -161,9 +161,56 @@ def test_policy_runs_inside_a_collector_and_carries_the_belief(planner_cls):
     collector.shutdown()
     assert batch["action"].shape == (5, 3) and (batch["action"].abs() <= 1).all()
     assert batch["state"].shape == (5, 6)
-    # The belief of step t + 1 is the one the policy predicted at step t.
+    # The belief of step t + 1 is the one the policy predicted at step t ...
     torch.testing.assert_close(batch["belief"][1:], batch["next", "belief"][:-1])
-    torch.testing.assert_close(batch["belief"][0], torch.zeros(16))
+    # ... which is the model's filter: the posterior on o_t from b_t (the initial belief at
+    # the episode's start), then the transition with a_t.
+    assert batch["is_init"][0].item() and not batch["is_init"][1:].any()
+    with torch.no_grad():
+        belief = torch.where(batch["is_init"], model.initial_belief([5]), batch["belief"])
+        state, _ = model.posterior(belief, model.encode(model.preprocess(batch["observation"])))
+        expected = model.transition(state, belief, batch["action"])[2]
+    torch.testing.assert_close(batch["next", "belief"], expected)
+    torch.testing.assert_close(batch["state"], state)
+    assert not torch.allclose(batch["next", "belief"], belief)  # the belief moves
+
+
+def test_training_pairs_each_action_with_the_observation_it_leads_to():
+    # What the policy filters at act time, training's RSSM rollout computes: from the latent
+    # (s_t, b_t) the policy held, the action a_t gives b_{t+1}, and o_{t+1} the posterior.
+    model = vector_model()
+    planner = CEMPlanner(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,))), 4, 2, 8, 2)
+    policy = PlaNetPolicy(model, planner)
+    env = real_env()
+    env.append_transform(policy.make_tensordict_primer())
+    collector = Collector(env, policy, frames_per_batch=5, total_frames=5)
+    batch = next(iter(collector))
+    collector.shutdown()
+    start = torch.where(batch["is_init"], model.initial_belief([5]), batch["belief"])
+    steps = TensorDict(
+        {
+            "action": batch["action"][:-1],
+            ("next", "observation"): batch["next", "observation"][:-1],
+            "state": batch["state"][:-1],
+            "belief": start[:-1],
+        },
+        [4],
+    ).unsqueeze(-1)  # four one-step sequences [4, 1], each from the policy's latent
+    with torch.no_grad():
+        out = model.sequence_model(steps)
+    torch.testing.assert_close(out["next", "belief"][:, 0], batch["next", "belief"][:-1])
+    torch.testing.assert_close(out["next", "posterior_mean"][:, 0], batch["state"][1:])
+    # observe runs that rollout on the recorded steps as they are, from the zero latent.
+    sequence = batch.select("action", ("next", "observation")).unsqueeze(0)  # [1, 5]
+    zeros = sequence.clone()
+    zeros["state"], zeros["belief"] = torch.zeros(1, 5, 6), torch.zeros(1, 5, 16)
+    with torch.no_grad():
+        torch.manual_seed(3)
+        observed = model.observe(sequence)
+        torch.manual_seed(3)
+        direct = model.sequence_model(zeros)
+    for key in (("next", "belief"), ("next", "posterior_mean"), ("next", "reward_prediction")):
+        torch.testing.assert_close(observed[key], direct[key])
 
 
 def test_exploration_noise_only_under_random_exploration():
@@ -331,6 +378,21 @@ def test_kl_balancing_keeps_the_value_and_splits_the_gradient(monkeypatch, kl_ba
     to_prior, to_posterior = (1.0, 1.0) if kl_balance is None else (kl_balance, 1 - kl_balance)
     torch.testing.assert_close(step["prior_mean"].grad, to_prior * full)
     torch.testing.assert_close(step["posterior_mean"].grad, -to_posterior * full)
+
+
+def test_the_free_nats_floor_each_time_step_not_the_mean(monkeypatch):
+    # PlaNet's rule: a step whose KL is under the free nats gives no gradient, the others
+    # keep theirs. KLs of 4.5 and 8 nats floored at 6 a step average to 7; flooring their
+    # mean (6.25) instead, Dreamer's rule, would give 6.25 and move both steps.
+    model = vector_model(obs_dim=3, action_dim=1, free_nats=6.0)
+    target = torch.zeros(1, 2, 3)
+    step = _observed("observation", target, target)
+    step["next", "prior_mean"] = step["next", "prior_mean"].clone().requires_grad_()
+    monkeypatch.setattr(model, "observe", lambda batch: step)
+    kl = PlaNetLoss(model)(TensorDict({}, [1, 2]))["loss_kl"]
+    assert float(kl.detach()) == pytest.approx((6.0 + 8.0) / 2)
+    kl.backward()  # d/dμ of μ²/2 = μ = 4, averaged over 2 steps: 2; the floored step: 0
+    torch.testing.assert_close(step["next", "prior_mean"].grad, torch.tensor([[[0.0], [2.0]]]))
 
 
 def test_balanced_kl_terms_each_keep_the_free_nats(monkeypatch):

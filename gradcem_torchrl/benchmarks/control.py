@@ -84,7 +84,7 @@ def parse_control_spec(text: str) -> ControlSpec:
          '--warm-start']
     """
     from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig
-    from gradcem_torchrl.planners.settings import SETTINGS, WITHOUT_FLAGS
+    from gradcem_torchrl.planners.settings import SETTINGS, WITHOUT_FLAGS, unread_options
 
     head, _, tail = text.partition(":")
     planner, _, settings = head.partition("@")
@@ -105,6 +105,9 @@ def parse_control_spec(text: str) -> ControlSpec:
                 "runs it, has no flag for it)."
             )
         fields.append((name, value))
+    unread = unread_options([planner], [name for name, _ in fields])
+    if unread:
+        raise ValueError(f"Spec {text!r}: the {planner} planner does not read {', '.join(unread)}.")
     spec = ControlSpec(text, planner, settings or None, tuple(fields))
     spec.planner_config(PlannerConfig())  # rejects bad values now, not in a worker
     return spec

@@ -15,6 +15,7 @@ import dataclasses
 import math
 import typing
 import warnings
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 from gradcem_torchrl.planners.factory import PLANNER_NAMES, PlannerConfig
@@ -27,6 +28,7 @@ __all__ = [
     "add_planner_arguments",
     "planner_from_args",
     "planner_settings",
+    "unread_options",
     "with_settings",
 ]
 
@@ -174,14 +176,16 @@ def planner_from_args(base: PlannerConfig, args: argparse.Namespace) -> PlannerC
         if field.name not in WITHOUT_FLAGS and value is not None:
             changes[field.name] = None if value == _NONE else value
     config = dataclasses.replace(config, **changes)
-    if hasattr(args, "planner"):  # one planner (without --planner, pipelines compare several)
-        _warn_unread(config.name, changes)
+    if hasattr(args, "planner"):  # one planner
+        _warn_unread([config.name], changes)
         if args.settings is not None and not METHOD_FIELDS.get(config.name):
             warnings.warn(
                 f"--settings {args.settings}: not read by the {config.name} planner "
                 "(TorchRL's planners take the budget only), ignored.",
                 stacklevel=2,
             )
+    elif getattr(args, "planners", None):  # the several a pipeline compares (toy)
+        _warn_unread(list(args.planners), changes)
     return config
 
 
@@ -190,16 +194,31 @@ _SEARCH_OPTIONS = frozenset(name for fields in METHOD_FIELDS.values() for name i
 TorchRL's planners none (only the budget)."""
 
 
-def _warn_unread(planner: str, given: dict[str, Any]) -> None:
-    """Warns of the search options given that ``planner`` does not read (e.g. ``--lr`` for
-    CEM): they would be ignored without a word."""
-    read = METHOD_FIELDS.get(planner, ())
+def unread_options(planners: Sequence[str], given: Iterable[str]) -> list[str]:
+    """The search options among ``given`` that none of ``planners`` reads (``lr`` for CEM).
+
+    Examples:
+        >>> unread_options(["cem"], ["lr", "num_candidates"])
+        ['lr']
+        >>> unread_options(["cem", "gradcem"], ["lr"])
+        []
+    """
+    given = set(given)
+    read = {name for planner in planners for name in METHOD_FIELDS.get(planner, ())}
     unread = sorted(name for name in given if name in _SEARCH_OPTIONS and name not in read)
-    if "mppi_temperature" in given and planner != "torchrl_mppi":
+    if "mppi_temperature" in given and "torchrl_mppi" not in planners:
         unread.append("mppi_temperature")
+    return unread
+
+
+def _warn_unread(planners: Sequence[str], given: dict[str, Any]) -> None:
+    """Warns of the search options given that no planner of ``planners`` reads (e.g.
+    ``--lr`` for CEM): they would be ignored without a word."""
+    unread = unread_options(planners, given)
     if unread:
         flags = ", ".join("--" + name.replace("_", "-") for name in unread)
-        warnings.warn(f"{flags}: not read by the {planner} planner, ignored.", stacklevel=3)
+        named = " or ".join(planners)
+        warnings.warn(f"{flags}: not read by the {named} planner, ignored.", stacklevel=3)
 
 
 _NONE = "none"

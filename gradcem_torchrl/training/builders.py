@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import importlib.util
 from pathlib import Path
 from typing import Any, Literal
 
@@ -73,6 +74,20 @@ def resolve_device(name: str | None) -> torch.device:
             f"device {name!r} was asked for, but this machine has no CUDA device: pass "
             "--device cpu (or device='cpu')."
         )
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise ValueError(
+            f"device {name!r} was asked for, but this machine has "
+            f"{torch.cuda.device_count()} CUDA device(s), numbered from 0."
+        )
+    if device.type not in ("cpu", "cuda", "meta"):  # meta: the tests' stand-in device
+        try:
+            torch.empty(0, device=device)
+        except (RuntimeError, AssertionError) as error:  # torch's words for a missing backend
+            first = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
+            raise ValueError(
+                f"device {name!r} is not usable on this machine ({first}): pass --device "
+                "cpu (or device='cpu')."
+            ) from None
     return device
 
 
@@ -214,6 +229,18 @@ def build_replay_buffer(
     )
 
 
+def check_loggers_installed(config: LogConfig) -> None:
+    """Refuses, before a run makes anything, TensorBoard logging without its package."""
+    if config.tensorboard and importlib.util.find_spec("tensorboard") is None:
+        raise ImportError(_NO_TENSORBOARD)
+
+
+_NO_TENSORBOARD = (
+    "log.tensorboard=True needs the 'tensorboard' package: pip install "
+    "'gradcem-torchrl[tensorboard]', or train with log.tensorboard=False (--no-tensorboard)."
+)
+
+
 def build_loggers(config: LogConfig, run_dir: Path) -> list[Logger]:
     """CSV always; TensorBoard when asked (with a clear error if it is not installed)."""
     loggers: list[Logger] = [CSVLogger(RunFolder.LOGS, log_dir=str(run_dir))]
@@ -221,9 +248,7 @@ def build_loggers(config: LogConfig, run_dir: Path) -> list[Logger]:
         try:
             loggers.append(TensorboardLogger(RunFolder.TENSORBOARD, log_dir=str(run_dir)))
         except ImportError as error:
-            raise ImportError(
-                "log.tensorboard=True needs the 'tensorboard' package: pip install tensorboard"
-            ) from error
+            raise ImportError(_NO_TENSORBOARD) from error
     return loggers
 
 

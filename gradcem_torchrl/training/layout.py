@@ -122,8 +122,10 @@ class RunFolder:
 
     def refuse_unless_free(self, resume: bool) -> None:
         """Raises :class:`FileExistsError` when a run cannot go here: the folder is a
-        checkpoint, or (a fresh run, no ``resume``) it holds a run already, and
-        :class:`NotADirectoryError` when it is a file."""
+        checkpoint or holds checkpoints, or (a fresh run, no ``resume``) it holds a run
+        already; :class:`FileNotFoundError` for a ``resume`` of a folder without a run (no
+        checkpoint, no ``config.json``); and :class:`NotADirectoryError` when it is a file.
+        Nothing is read but names, so it is called before the folder's lock is taken."""
         if self.root.exists() and not self.root.is_dir():
             raise NotADirectoryError(
                 f"{self.root} is a file, not a run folder: give a folder (it is created)."
@@ -132,6 +134,17 @@ class RunFolder:
             raise FileExistsError(
                 f"{self.root} is a checkpoint, not a run folder: train in another folder (to "
                 "evaluate the checkpoint, pass it to pipelines.evaluate)."
+            )
+        if self.root.is_dir() and any(Checkpoint.is_checkpoint(p) for p in self.root.iterdir()):
+            raise FileExistsError(
+                f"{self.root} holds checkpoints (a run's checkpoints folder, say), so it is not "
+                "a run folder: train in another folder, or in the run folder above it."
+            )
+        if resume and not (self.has_checkpoint() or self.config_file.exists()):
+            where = "holds no run" if self.root.exists() else "does not exist"
+            raise FileNotFoundError(
+                f"No checkpoint to resume from: {self.root} {where} (a typo? without "
+                "--resume / resume=True a fresh run starts there)."
             )
         if not resume and self.holds_a_run():
             raise FileExistsError(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import warnings
 from pathlib import Path
 
@@ -59,6 +60,8 @@ def train_offline(
     if updates < 1:
         raise ValueError(f"updates must be positive, got {updates}.")
     folder = RunFolder(run_dir)
+    folder.refuse_unless_free(resume)  # before the lock: a refused folder gets no .lock
+    builders.check_loggers_installed(config.log)
     with folder.lock() as lock:
         return _train_offline(config, episodes, folder, updates, checkpoint_every, resume, lock)
 
@@ -93,12 +96,18 @@ def _train_offline(
     )
     if resume:
         _check_resumable(checkpointer.read_state(), run_dir, updates)
+    made = [path for path in (run_dir, folder.buffers) if not path.exists()]
     run_dir.mkdir(parents=True, exist_ok=True)
     lock.acquire()  # before anything in the folder changes
+    try:  # the logs are checked once converted: a refusal takes away what it made
+        buffer = _logged_buffer(config, episodes, folder)
+        _check_logs_fit(buffer, agent, config, episodes)
+        _check_logs_long_enough(config, episodes, folder)
+    except BaseException:
+        if made:
+            shutil.rmtree(made[0], ignore_errors=True)  # the outermost folder it made
+        raise
     folder.config_file.write_text(config.to_json())
-    buffer = _logged_buffer(config, episodes, folder)
-    _check_logs_fit(buffer, agent, config, episodes)
-    _check_logs_long_enough(config, episodes, folder)
     optimizer = builders.build_optimizer(config.optim, agent.model)
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
     # The rows a killed run logged after its checkpoint.

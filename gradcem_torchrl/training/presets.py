@@ -29,7 +29,7 @@ _PLANET = TrainConfig(
 PRESETS: dict[str, TrainConfig] = {
     # The paper's pixel setup (PlaNet sizes and budget).
     "planet": _PLANET,
-    # Proprioceptive cartpole-swingup sized to learn on 2 CPU cores in about an hour.
+    # Proprioceptive cartpole-swingup sized to learn on one CPU core in 8-20 min (README).
     "cpu": dataclasses.replace(
         _PLANET,
         env=EnvConfig(task="cartpole-swingup", from_pixels=False),

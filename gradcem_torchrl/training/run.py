@@ -66,6 +66,8 @@ def train(config: TrainConfig, run_dir: Path, *, resume: bool = False) -> Traine
         RunFolderBusyError: another session is training in ``run_dir``.
     """
     folder = RunFolder(run_dir)
+    folder.refuse_unless_free(resume)  # before the lock: a refused folder gets no .lock
+    builders.check_loggers_installed(config.log)
     with folder.lock() as lock:
         return _train(config, folder, resume, lock)
 
@@ -192,11 +194,6 @@ def _session_dir(buffers: Path) -> Path:
 def _check_folder(folder: RunFolder, resume: bool) -> bool:
     """Refuses a folder a run cannot go in; returns whether there is a checkpoint to resume."""
     folder.refuse_unless_free(resume)
-    if resume and not folder.root.exists():  # refused before anything is created
-        raise FileNotFoundError(
-            f"No checkpoint to resume from: {folder.root} does not exist (a typo? without "
-            "--resume / resume=True a fresh run starts there)."
-        )
     unverified = folder.checkpoints_without_checksums()
     if resume and not folder.has_complete_checkpoint() and len(unverified) > 1:
         # A kill while saving the first checkpoint leaves one: these predate checksums.

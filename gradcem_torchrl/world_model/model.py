@@ -48,6 +48,8 @@ def preprocess_pixels(pixels: Tensor, bit_depth: int = 5, *, noise: bool = False
     quantised.mul_(1.0 / levels).sub_(0.5)
     if noise:
         quantised.add_(torch.rand_like(quantised), alpha=1.0 / levels)
+        # The top bin plus a draw within 2^-21 of 1 rounds to 0.5 in float32: kept below it.
+        quantised.clamp_(max=0.5 - 2**-25)
     else:
         quantised.add_(0.5 / levels)
     return quantised
