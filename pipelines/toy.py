@@ -68,7 +68,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
     parser.add_argument("--dims", type=point_mass_dims, nargs="+", help="D values (Fig. 3a)")
     parser.add_argument("--num-obstacles", type=int, nargs="+", help="grid sizes N (Fig. 3b)")
     parser.add_argument(
-        "--runs", "--seeds", dest="runs", type=positive_int, help="runs (seeds) per point"
+        "--runs",
+        type=positive_int,
+        help="independent runs per point (the paper's seeds), planned as one batch",
     )
     parser.add_argument(
         "--planners",
@@ -78,7 +80,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[ToyConfig, Path]:
         "planners do not expose",
     )
     parser.add_argument("--layout", choices=LAYOUTS, help="obstacle-grid jitter (Fig. 3b)")
-    parser.add_argument("--seed", type=int)
+    parser.add_argument("--seed", type=int, help="seed of the planners' sampling (each point's)")
     parser.add_argument(
         "--episode-horizon",
         type=positive_int,

@@ -61,7 +61,7 @@ def test_an_interrupted_experiment_goes_on_from_its_finished_cells(tmp_path, mon
     assert len(list((out / "cells").glob("*.pt"))) == 5 and not (out / "results.json").exists()
     before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
     with pytest.raises(SystemExit, match=r"another experiment \(differs in: runs \(--runs\): 3 "):
-        toy.main([*argv, "--seeds", "4"])
+        toy.main([*argv, "--runs", "4"])
     with pytest.raises(SystemExit, match=r"planner\.lr \(--lr\): 0\.1 here, 0\.3 asked"):
         toy.main([*argv, "--lr", "0.3"])
     assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
@@ -81,7 +81,7 @@ def test_an_interrupted_experiment_goes_on_from_its_finished_cells(tmp_path, mon
     assert len(ran) == 6  # a finished experiment run again runs again
     finished = (out / "results.json").read_bytes()
     with pytest.raises(SystemExit, match=r"finished experiment of another configuration .*runs"):
-        toy.main([*argv, "--seeds", "2"])  # would replace it and its figures
+        toy.main([*argv, "--runs", "2"])  # would replace it and its figures
     assert (out / "results.json").read_bytes() == finished
 
 
@@ -114,7 +114,7 @@ def test_cells_of_another_version_or_unreadable_ones_are_refused(tmp_path, monke
 
 def test_cli_overrides_the_preset_without_touching_it():
     config, out = toy.parse_args(
-        ["--preset", "debug", "--dims", "4", "7", "--seeds", "2", "--lr", "0.3", "--out", "x"]
+        ["--preset", "debug", "--dims", "4", "7", "--runs", "2", "--lr", "0.3", "--out", "x"]
     )
     assert config.dims == (4, 7) and config.runs == 2 and config.planner.lr == 0.3
     assert str(out) == "x"
