@@ -438,3 +438,20 @@ def test_an_objective_of_parameters_only_is_not_differentiable_in_the_actions():
 
     with pytest.raises(NonDifferentiableObjectiveError, match="do not depend on the actions"):
         search_with(parameters_only, SearchConfig(10, 3, 2))
+
+
+def test_every_planner_flag_has_its_fields_docstring_as_help():
+    from gradcem_torchrl.planners.settings import WITHOUT_FLAGS, field_docs
+
+    parser = argparse.ArgumentParser()
+    add_planner_arguments(parser)
+    docs = field_docs(PlannerConfig)
+    flags = [
+        a for a in parser._actions if a.dest in {f.name for f in dataclasses.fields(PlannerConfig)}
+    ]
+    flagged = len(dataclasses.fields(PlannerConfig)) - len(WITHOUT_FLAGS)
+    assert len(flags) == flagged  # (the name is --planner's)
+    for action in flags:
+        assert action.help == docs[action.dest] and action.help.endswith("."), action.dest
+    assert docs["lr"] == "Gradient-ascent learning rate."
+    assert "%" not in parser.format_help().replace("%%", "")  # argparse formatted every help

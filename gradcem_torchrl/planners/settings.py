@@ -11,8 +11,13 @@ planners' Python API (:func:`planner_settings`), in :class:`PlannerConfig`
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
+import inspect
+import itertools
 import math
+import re
+import textwrap
 import typing
 import warnings
 from collections.abc import Iterable, Sequence
@@ -143,26 +148,47 @@ def add_planner_arguments(
         help="named planner settings, applied before the flags below",
     )
     hints = typing.get_type_hints(PlannerConfig)
+    docs = field_docs(PlannerConfig)
     for field in dataclasses.fields(PlannerConfig):
         if field.name in WITHOUT_FLAGS or field.name in leave_out:
             continue
         flag = "--" + field.name.replace("_", "-")
         kind = hints[field.name]
         choices = typing.get_args(kind) if typing.get_origin(kind) is typing.Literal else None
+        named = {"dest": field.name, "help": docs.get(field.name)}
         if kind is bool:
-            group.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction)
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, **named)
         elif choices:
-            group.add_argument(flag, dest=field.name, choices=choices)
+            group.add_argument(flag, choices=choices, **named)
         elif kind in (int, float):
-            group.add_argument(flag, dest=field.name, type=_finite if kind is float else int)
+            group.add_argument(flag, type=_finite if kind is float else int, **named)
         else:  # int | None, float | None
             (inner,) = (arg for arg in typing.get_args(kind) if arg is not type(None))
-            group.add_argument(
-                flag,
-                dest=field.name,
-                type=_optional(inner),
-                metavar=f"{inner.__name__.upper()}|none",
-            )
+            metavar = f"{inner.__name__.upper()}|none"
+            group.add_argument(flag, type=_optional(inner), metavar=metavar, **named)
+
+
+def field_docs(config: type) -> dict[str, str]:
+    """The first sentence of each field's docstring in the dataclass ``config`` and its bases
+    (the string under the field), as a command-line help text.
+
+    Examples:
+        >>> field_docs(PlannerConfig)["planning_horizon"]
+        'H: planned steps.'
+    """
+    docs: dict[str, str] = {}
+    for klass in reversed(config.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        for field, doc in itertools.pairwise(body):
+            if not (isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)):
+                continue
+            if isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
+                text = " ".join(str(doc.value.value).split()).replace("``", "")
+                first = re.split(r"(?<=\.)\s", text, maxsplit=1)[0]
+                docs[field.target.id] = first.replace("%", "%%")  # argparse formats help
+    return docs
 
 
 def planner_from_args(base: PlannerConfig, args: argparse.Namespace) -> PlannerConfig:
