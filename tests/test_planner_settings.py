@@ -455,3 +455,18 @@ def test_every_planner_flag_has_its_fields_docstring_as_help():
         assert action.help == docs[action.dest] and action.help.endswith("."), action.dest
     assert docs["lr"] == "Gradient-ascent learning rate."
     assert "%" not in parser.format_help().replace("%%", "")  # argparse formatted every help
+
+
+def test_planner_flags_still_parse_without_the_sources(monkeypatch):
+    # An install without .py files (only .pyc) has no docstrings to read: no help, no crash.
+    import inspect
+
+    from gradcem_torchrl.planners.settings import field_docs
+
+    def no_source(obj):
+        raise OSError("could not get source code")
+
+    monkeypatch.setattr(inspect, "getsource", no_source)
+    assert field_docs(PlannerConfig) == {}
+    assert parse(["--lr", "0.5"]).lr == 0.5
+

@@ -170,7 +170,8 @@ def add_planner_arguments(
 
 def field_docs(config: type) -> dict[str, str]:
     """The first sentence of each field's docstring in the dataclass ``config`` and its bases
-    (the string under the field), as a command-line help text.
+    (the string under the field), as a command-line help text; none where the source is not
+    installed.
 
     Examples:
         >>> field_docs(PlannerConfig)["planning_horizon"]
@@ -180,7 +181,11 @@ def field_docs(config: type) -> dict[str, str]:
     for klass in reversed(config.__mro__):
         if not dataclasses.is_dataclass(klass):
             continue
-        body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        try:
+            source = inspect.getsource(klass)
+        except (OSError, TypeError):  # installed without sources (.pyc only): no help texts
+            continue
+        body = ast.parse(textwrap.dedent(source)).body[0].body
         for field, doc in itertools.pairwise(body):
             if not (isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)):
                 continue
