@@ -99,14 +99,7 @@ def _train_offline(
     made = [path for path in (run_dir, folder.buffers) if not path.exists()]
     run_dir.mkdir(parents=True, exist_ok=True)
     lock.acquire()  # before anything in the folder changes
-    try:  # the logs are checked once converted: a refusal takes away what it made
-        buffer = _logged_buffer(config, episodes, folder)
-        _check_logs_fit(buffer, agent, config, episodes)
-        _check_logs_long_enough(config, episodes, folder)
-    except BaseException:
-        if made:
-            shutil.rmtree(made[0], ignore_errors=True)  # the outermost folder it made
-        raise
+    buffer = _checked_logs(config, episodes, folder, agent, made)
     folder.config_file.write_text(config.to_json())
     optimizer = builders.build_optimizer(config.optim, agent.model)
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
@@ -143,6 +136,22 @@ def _check_resumable(done: TrainState, run_dir: Path, updates: int) -> None:
             f"{run_dir} has made {done.updates} updates already: --updates is the run's "
             f"total, so give more than {done.updates} to go on."
         )
+
+
+def _checked_logs(
+    config: TrainConfig, episodes: Path, folder: RunFolder, agent: Agent, made: list[Path]
+) -> ReplayBuffer:
+    """The logs converted (:func:`_logged_buffer`), then checked: a refusal takes away the
+    folders this session ``made`` (the outermost first), and only those."""
+    try:
+        buffer = _logged_buffer(config, episodes, folder)
+        _check_logs_fit(buffer, agent, config, episodes)
+        _check_logs_long_enough(config, episodes, folder)
+    except BaseException:
+        if made:
+            shutil.rmtree(made[0], ignore_errors=True)
+        raise
+    return buffer
 
 
 def _logged_buffer(config: TrainConfig, episodes: Path, folder: RunFolder) -> ReplayBuffer:
