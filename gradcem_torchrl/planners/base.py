@@ -73,23 +73,8 @@ class SequencePlanner(MPCPlannerBase):
             raise ValueError(f"Unknown bounds mode {bounds!r}: use 'clamp' or 'none'.")
         super().__init__(env=env, action_key=action_key)
         _check_env(type(self).__name__, env)
-        # TorchRL's base keeps env.action_spec, a Composite when the env's action is not
-        # under "action": the spec of the planner's key, when the env has one. Otherwise the
-        # key only names the output (as in TorchRL's planners), which a typo also gives.
-        actions = [unravel_key(key) for key in env.full_action_spec.keys(True, True)]
         # Where the imagined rollouts write the planned actions: the env's own key.
-        self._env_action_key: NestedKey = action_key
-        if unravel_key(action_key) in actions:
-            self.action_spec = env.full_action_spec[action_key]
-        else:
-            self._env_action_key = actions[0] if len(actions) == 1 else action_key
-            warnings.warn(
-                f"action_key {action_key!r} is not an action of the planning env "
-                f"{type(env).__name__} ({actions}): the planner plans the env's action and "
-                f"writes it under {action_key!r}.",
-                UserWarning,
-                stacklevel=2,
-            )
+        self._env_action_key = self._env_action(env, action_key)
         self._action_dim = _action_dim(self.action_spec, env.batch_size)
         self.planning_horizon = planning_horizon
         self.search = search
@@ -114,6 +99,24 @@ class SequencePlanner(MPCPlannerBase):
         self.last_plan: TensorDict | None = None
         """The last call's plan: ``action_sequence``, ``return``, ``mean``, ``std``, and the
         per-iteration ``iteration_best_return`` / ``iteration_mean_return``."""
+
+    def _env_action(self, env: EnvBase, action_key: NestedKey) -> NestedKey:
+        """The env's action the planner plans: ``action_key`` when the env has it (its spec
+        then replaces TorchRL's ``env.action_spec``, a Composite when the env's action is
+        not under ``"action"``), else the env's one action, with a warning (the key only
+        names the output, as in TorchRL's planners, which a typo also gives)."""
+        actions = [unravel_key(key) for key in env.full_action_spec.keys(True, True)]
+        if unravel_key(action_key) in actions:
+            self.action_spec = env.full_action_spec[action_key]
+            return action_key
+        warnings.warn(
+            f"action_key {action_key!r} is not an action of the planning env "
+            f"{type(env).__name__} ({actions}): the planner plans the env's action and "
+            f"writes it under {action_key!r}.",
+            UserWarning,
+            stacklevel=3,
+        )
+        return actions[0] if len(actions) == 1 else action_key
 
     @classmethod
     def _search_config(
