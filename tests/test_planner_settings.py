@@ -469,4 +469,3 @@ def test_planner_flags_still_parse_without_the_sources(monkeypatch):
     monkeypatch.setattr(inspect, "getsource", no_source)
     assert field_docs(PlannerConfig) == {}
     assert parse(["--lr", "0.5"]).lr == 0.5
-

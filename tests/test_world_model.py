@@ -149,9 +149,8 @@ def real_env() -> TransformedEnv:
     return env
 
 
-@pytest.mark.parametrize("planner_cls", [GradCEMPlanner, CEMPlanner])
-def test_policy_runs_inside_a_collector_and_carries_the_belief(planner_cls):
-    model = vector_model()
+def _collected(model: PlaNetWorldModel, planner_cls: type) -> TensorDict:
+    """Five steps of ``real_env`` collected by a :class:`PlaNetPolicy` over ``model``."""
     planner = planner_cls(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,))), 4, 2, 8, 2)
     policy = PlaNetPolicy(model, planner)
     env = real_env()
@@ -159,6 +158,13 @@ def test_policy_runs_inside_a_collector_and_carries_the_belief(planner_cls):
     collector = Collector(env, policy, frames_per_batch=5, total_frames=5)
     batch = next(iter(collector))
     collector.shutdown()
+    return batch
+
+
+@pytest.mark.parametrize("planner_cls", [GradCEMPlanner, CEMPlanner])
+def test_policy_runs_inside_a_collector_and_carries_the_belief(planner_cls):
+    model = vector_model()
+    batch = _collected(model, planner_cls)
     assert batch["action"].shape == (5, 3) and (batch["action"].abs() <= 1).all()
     assert batch["state"].shape == (5, 6)
     # The belief of step t + 1 is the one the policy predicted at step t ...
@@ -179,13 +185,7 @@ def test_training_pairs_each_action_with_the_observation_it_leads_to():
     # What the policy filters at act time, training's RSSM rollout computes: from the latent
     # (s_t, b_t) the policy held, the action a_t gives b_{t+1}, and o_{t+1} the posterior.
     model = vector_model()
-    planner = CEMPlanner(LatentImaginationEnv(model, Bounded(-1.0, 1.0, (3,))), 4, 2, 8, 2)
-    policy = PlaNetPolicy(model, planner)
-    env = real_env()
-    env.append_transform(policy.make_tensordict_primer())
-    collector = Collector(env, policy, frames_per_batch=5, total_frames=5)
-    batch = next(iter(collector))
-    collector.shutdown()
+    batch = _collected(model, CEMPlanner)
     start = torch.where(batch["is_init"], model.initial_belief([5]), batch["belief"])
     steps = TensorDict(
         {
