@@ -179,6 +179,13 @@ def test_a_device_whose_backend_is_missing_is_a_clear_error(monkeypatch):
     with pytest.raises(ValueError, match=r"'xpu' is not usable on this machine \(Torch not comp"):
         resolve_device("xpu")
 
+    def no_module(*args, device=None, **kwargs):
+        raise ModuleNotFoundError("No module named 'torch.hpu'")  # torch's word for hpu
+
+    monkeypatch.setattr(torch, "empty", no_module)
+    with pytest.raises(ValueError, match=r"'hpu' is not usable on this machine \(No module"):
+        resolve_device("hpu")
+
 
 def test_a_run_trained_on_a_gpu_exports_on_a_cpu_machine(tmp_path, monkeypatch):
     # load_agent would take the run's device, cuda, which this machine lacks.

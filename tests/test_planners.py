@@ -646,10 +646,15 @@ def test_an_input_without_the_planning_envs_state_is_refused_by_name(drift_env):
 
 
 def test_a_reward_key_the_env_has_not_is_refused(drift_env, direct_env):
-    # On a direct rollout the key would be ignored, on env.rollout it would read nothing.
-    for env in (drift_env, direct_env):
-        with pytest.raises(ValueError, match=r"reward_key \('next', 'rewrd'\) is not a reward"):
-            CEMPlanner(env, 5, 3, 12, 3, reward_key=("next", "rewrd"))
+    # A direct rollout scores the env's reward only: another key would be ignored.
+    with pytest.raises(ValueError, match=r"reward_key \('next', 'rewrd'\) is not the reward"):
+        CEMPlanner(direct_env, 5, 3, 12, 3, reward_key=("next", "rewrd"))
+    # Through env.rollout any entry of the rollout is an objective; a missing one is named.
+    typo = CEMPlanner(drift_env, 5, 3, 12, 3, reward_key=("next", "rewrd"))
+    with pytest.raises(ValueError, match=r"reward_key \('next', 'rewrd'\) is not an entry"):
+        typo(drift_env.reset())
+    nearest = CEMPlanner(drift_env, 5, 3, 12, 3, reward_key=("next", "position"))
+    assert nearest(drift_env.reset())["action"].shape == (3,)  # an observation as objective
 
 
 def test_an_episode_start_flag_of_another_batch_is_refused(direct_env):

@@ -79,18 +79,22 @@ def test_the_bf16_copy_follows_the_model_after_every_update():
     torch.testing.assert_close(after - before, torch.full_like(before, 6.0), rtol=0, atol=0.1)
 
 
-def test_bf16_returns_keep_the_ranking_of_a_converged_population_whatever_their_size():
+@pytest.mark.parametrize("sample", [False, True])
+def test_bf16_returns_keep_the_ranking_of_a_converged_population_whatever_their_size(sample):
     # A converged population's returns differ by far less than bf16's step at their size
     # (0.25 at 38): summed in bf16 they collapse onto a few values, and the ranking the
     # refit reads is noise. Summed in float32, adding a constant reward keeps the ranking.
     model = _model()
-    fast = LatentImaginationEnv(model, Bounded(-1.0, 1.0, (2,)), precision="bfloat16")
+    spec = Bounded(-1.0, 1.0, (2,))
+    fast = LatentImaginationEnv(model, spec, precision="bfloat16", sample=sample)
     start = _start(model, batch=1)
     generator = torch.Generator().manual_seed(2)
     actions = 0.3 + 0.1 * torch.randn(1, 200, 6, 2, generator=generator)  # [1, G, H, A]
+    torch.manual_seed(0)  # the same sampled prior states in both calls (sample=True)
     small = fast.rollout_returns(start, actions)[0]
     with torch.no_grad():
         model.reward_head.mlp[-1].bias.add_(30.0)  # every step's reward up by 30
+    torch.manual_seed(0)
     large = fast.rollout_returns(start, actions)[0]
     assert small.unique().numel() > 150  # apart (bf16 sums: 58 of 1000 seen)
     shift = large - small  # the same for every candidate: 6 steps of the bias change

@@ -114,6 +114,12 @@ def test_training_into_a_checkpoint_is_refused(tmp_path):
     # The checkpoints folder (a rotation) is no run folder either.
     with pytest.raises(FileExistsError, match=r"holds checkpoints \(a run's checkpoints folder"):
         train(DEBUG, RunFolder(run).checkpoints)
+    # A run folder holding a checkpoint under another name (an export) is still one.
+    shutil.copytree(checkpoint, run / "exported")
+    RunFolder(run).refuse_unless_free(resume=True)
+    shutil.copytree(checkpoint, tmp_path / "other" / checkpoint.name)  # a rotation, no run
+    with pytest.raises(FileExistsError, match=r"holds checkpoints"):
+        RunFolder(tmp_path / "other").refuse_unless_free(resume=True)
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(FileNotFoundError, match=r"No checkpoint to resume from: .* holds no run"):
@@ -259,8 +265,8 @@ def test_offline_logs_of_another_observation_or_task_are_named(tmp_path):
     logs = tmp_path / "online" / "episodes"
     pixels = dataclasses.replace(DEBUG, env=dataclasses.replace(DEBUG.env, from_pixels=True))
     with pytest.raises(KeyError, match=r"no \('next', 'pixels'\) entry"):
-        train_offline(pixels, logs, tmp_path / "pixels", updates=2)
-    assert not (tmp_path / "pixels").exists()  # refused once converted: nothing is left
+        train_offline(pixels, logs, tmp_path / "new" / "deep" / "pixels", updates=2)
+    assert not (tmp_path / "new").exists()  # refused once converted: nothing is left
     (tmp_path / "kept").mkdir()
     (tmp_path / "kept" / "notes.txt").write_text("mine")
     with pytest.raises(KeyError, match=r"no \('next', 'pixels'\) entry"):
@@ -274,6 +280,26 @@ def test_offline_logs_of_another_observation_or_task_are_named(tmp_path):
     with pytest.raises(ValueError, match=r"at most 20 steps long, .*sequence_length 32\)"):
         train_offline(PRESETS["cpu"], logs, tmp_path / "short", updates=2)
     assert not (tmp_path / "short").exists()
+
+
+def test_an_offline_run_killed_while_converting_its_logs_resumes_afresh(tmp_path, monkeypatch):
+    from gradcem_torchrl.training import offline
+
+    three = dataclasses.replace(DEBUG, collect=dataclasses.replace(DEBUG.collect, total_episodes=3))
+    train(three, tmp_path / "online")
+    logs, run = tmp_path / "online" / "episodes", tmp_path / "offline"
+
+    def killed(*args):
+        raise KeyboardInterrupt  # as a kill: no refusal's cleanup
+
+    with monkeypatch.context() as patch:
+        patch.setattr(offline, "_check_logs_fit", killed)
+        with pytest.raises(KeyboardInterrupt):
+            offline.train_offline(DEBUG, logs, run, updates=2)
+    assert (run / "config.json").exists()  # a run to resume, though it has no checkpoint
+    with pytest.warns(UserWarning, match="no complete checkpoint yet .* starting it afresh"):
+        trainer = offline.train_offline(DEBUG, logs, run, updates=2, resume=True)
+    assert trainer.state.updates == 2
 
 
 def test_a_run_whose_checkpoints_hold_no_buffer_is_refused_on_resume(tmp_path):

@@ -82,7 +82,7 @@ GROUPS: dict[str, Group] = {
         ),
     ),
     "checkpointing": Group(
-        ("gradcem_torchrl/training/checkpointing.py",),
+        ("gradcem_torchrl/training/checkpointing.py", "gradcem_torchrl/training/rotation.py"),
         tuple(
             f"tests/test_training.py::{name}"
             for name in (
@@ -99,7 +99,8 @@ GROUPS: dict[str, Group] = {
                 "test_log_sizes_and_rotation_steps",
                 "test_log_sizes_are_the_bytes_of_every_csv",
             )
-        ),
+        )
+        + ("tests/test_checkpoint_saves.py",),  # the rotation's leftovers and replacements
     ),
 }
 

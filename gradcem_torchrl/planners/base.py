@@ -362,15 +362,18 @@ def _check_env(planner: str, env: EnvBase) -> None:
 
 
 def _check_reward_key(planner: str, env: EnvBase, reward_key: NestedKey) -> None:
-    """Refuses a ``reward_key`` that is not one of ``env``'s rewards (under ``"next"``): a
-    typo would otherwise plan on nothing (``env.rollout``) or be ignored (a direct rollout,
-    which scores the env's own reward)."""
-    key = unravel_key(reward_key)
+    """Refuses, for an env with a direct rollout, a ``reward_key`` other than its reward:
+    the direct rollout scores the env's own reward, so the key would be ignored. Through
+    ``env.rollout`` any entry of the rollout may be the objective (a transform's
+    ``episode_reward``, an observation), and a missing one is named at the first call."""
+    if not has_direct_rollout(env):
+        return
     rewards = [unravel_key(("next", reward)) for reward in env.reward_keys]
-    if key not in rewards:
+    if unravel_key(reward_key) not in rewards:
         raise ValueError(
-            f"{planner}'s reward_key {reward_key!r} is not a reward of the planning env "
-            f"{type(env).__name__}, whose rewards are {rewards}."
+            f"{planner}'s reward_key {reward_key!r} is not the reward of the planning env "
+            f"{type(env).__name__} ({rewards}), whose direct rollout (rollout_returns) "
+            "scores that reward only."
         )
 
 

@@ -195,7 +195,8 @@ class _RolloutObjective:
                 break_when_any_done=False,
             )
         except KeyError as error:
-            if self._missing:
+            said = str(error.args[0]) if error.args else ""
+            if any(f'"{key}"' in said or repr(key) in said for key in self._missing):
                 raise UndeclaredEntryError(
                     f"The planner's input lacks {', '.join(self._missing)}, which the "
                     f"planning env {type(self._env).__name__} declares in its state_spec "
@@ -212,6 +213,11 @@ class _RolloutObjective:
                 "are not copied once per candidate). Declare the entry in the env's "
                 "state_spec."
             ) from error
+        if unravel_key(self._reward_key) not in rollout.keys(True, True):
+            raise ValueError(
+                f"reward_key {self._reward_key!r} is not an entry of the planning env's "
+                f"rollout (its entries: {sorted(map(str, rollout.keys(True, True)))})."
+            )
         reward = rollout.get(self._reward_key)  # [*batch, G, H, *r]
         flags = [rollout.get(key, None) for key in self._done_keys]  # each [*batch, G, H, *d]
         flags = [flag for flag in flags if flag is not None]

@@ -16,7 +16,6 @@ import dataclasses
 import inspect
 import itertools
 import math
-import re
 import textwrap
 import typing
 import warnings
@@ -169,9 +168,8 @@ def add_planner_arguments(
 
 
 def field_docs(config: type) -> dict[str, str]:
-    """The first sentence of each field's docstring in the dataclass ``config`` and its bases
-    (the string under the field), as a command-line help text; none where the source is not
-    installed.
+    """Each field's docstring in the dataclass ``config`` and its bases (the string under
+    the field), as a command-line help text; none where the source is not installed.
 
     Examples:
         >>> field_docs(PlannerConfig)["planning_horizon"]
@@ -191,8 +189,7 @@ def field_docs(config: type) -> dict[str, str]:
                 continue
             if isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
                 text = " ".join(str(doc.value.value).split()).replace("``", "")
-                first = re.split(r"(?<=\.)\s", text, maxsplit=1)[0]
-                docs[field.target.id] = first.replace("%", "%%")  # argparse formats help
+                docs[field.target.id] = text.replace("%", "%%")  # argparse formats help
     return docs
 
 

@@ -82,7 +82,7 @@ def resolve_device(name: str | None) -> torch.device:
     if device.type not in ("cpu", "cuda", "meta"):  # meta: the tests' stand-in device
         try:
             torch.empty(0, device=device)
-        except (RuntimeError, AssertionError) as error:  # torch's words for a missing backend
+        except (RuntimeError, AssertionError, ImportError) as error:  # a missing backend
             first = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
             raise ValueError(
                 f"device {name!r} is not usable on this machine ({first}): pass --device "

@@ -9,6 +9,7 @@ from pathlib import Path
 from torchrl.checkpoint import Checkpoint
 
 from gradcem_torchrl.training.checksums import has_checksums
+from gradcem_torchrl.training.rotation import CHECKPOINT_PREFIX, checkpoint_step
 
 try:
     import fcntl
@@ -120,12 +121,24 @@ class RunFolder:
         whose run died before writing either does not count: training there is safe."""
         return self.has_checkpoint() or (self.logs.is_dir() and any(self.logs.rglob("*.csv")))
 
+    def is_checkpoint_rotation(self) -> bool:
+        """The folder holds rotation entries (``checkpoint-NNN`` checkpoints) and no run's
+        ``config.json``: a run's ``checkpoints`` folder, not a run folder. A run folder may
+        hold an exported checkpoint under another name."""
+        if not self.root.is_dir() or self.config_file.exists():
+            return False
+        return any(
+            checkpoint_step(path, CHECKPOINT_PREFIX) >= 0 and Checkpoint.is_checkpoint(path)
+            for path in self.root.iterdir()
+        )
+
     def refuse_unless_free(self, resume: bool) -> None:
         """Raises :class:`FileExistsError` when a run cannot go here: the folder is a
-        checkpoint or holds checkpoints, or (a fresh run, no ``resume``) it holds a run
-        already; :class:`FileNotFoundError` for a ``resume`` of a folder without a run (no
-        checkpoint, no ``config.json``); and :class:`NotADirectoryError` when it is a file.
-        Nothing is read but names, so it is called before the folder's lock is taken."""
+        checkpoint or a rotation of them (a run's ``checkpoints`` folder), or (a fresh run, no
+        ``resume``) it holds a run already; :class:`FileNotFoundError` for a ``resume`` of a
+        folder without a run (no checkpoint, no ``config.json``); and
+        :class:`NotADirectoryError` when it is a file. It reads names and manifests, nothing
+        a session writes, so it is called before the folder's lock is taken."""
         if self.root.exists() and not self.root.is_dir():
             raise NotADirectoryError(
                 f"{self.root} is a file, not a run folder: give a folder (it is created)."
@@ -135,7 +148,7 @@ class RunFolder:
                 f"{self.root} is a checkpoint, not a run folder: train in another folder (to "
                 "evaluate the checkpoint, pass it to pipelines.evaluate)."
             )
-        if self.root.is_dir() and any(Checkpoint.is_checkpoint(p) for p in self.root.iterdir()):
+        if self.is_checkpoint_rotation():
             raise FileExistsError(
                 f"{self.root} holds checkpoints (a run's checkpoints folder, say), so it is not "
                 "a run folder: train in another folder, or in the run folder above it."

@@ -96,11 +96,13 @@ def _train_offline(
     )
     if resume:
         _check_resumable(checkpointer.read_state(), run_dir, updates)
-    made = [path for path in (run_dir, folder.buffers) if not path.exists()]
+    made = _new_paths(folder)
     run_dir.mkdir(parents=True, exist_ok=True)
     lock.acquire()  # before anything in the folder changes
-    buffer = _checked_logs(config, episodes, folder, agent, made)
+    # Before the conversion (minutes): a session killed during it leaves a run --resume
+    # starts afresh, as one killed before its first checkpoint.
     folder.config_file.write_text(config.to_json())
+    buffer = _checked_logs(config, episodes, folder, agent, made)
     optimizer = builders.build_optimizer(config.optim, agent.model)
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
     # The rows a killed run logged after its checkpoint.
@@ -138,18 +140,31 @@ def _check_resumable(done: TrainState, run_dir: Path, updates: int) -> None:
         )
 
 
+def _new_paths(folder: RunFolder) -> list[Path]:
+    """What a session is about to make, outermost first: the first missing folder on the
+    way to the run folder (its parents included), else the buffer folder and config file
+    that do not exist yet."""
+    missing = [p for p in (folder.root, *folder.root.parents) if not p.exists()]
+    if missing:
+        return [missing[-1]]
+    return [p for p in (folder.buffers, folder.config_file) if not p.exists()]
+
+
 def _checked_logs(
     config: TrainConfig, episodes: Path, folder: RunFolder, agent: Agent, made: list[Path]
 ) -> ReplayBuffer:
-    """The logs converted (:func:`_logged_buffer`), then checked: a refusal takes away the
-    folders this session ``made`` (the outermost first), and only those."""
+    """The logs converted (:func:`_logged_buffer`), then checked: a refusal takes away what
+    this session ``made`` (:func:`_new_paths`), and only that."""
     try:
         buffer = _logged_buffer(config, episodes, folder)
         _check_logs_fit(buffer, agent, config, episodes)
         _check_logs_long_enough(config, episodes, folder)
-    except BaseException:
-        if made:
-            shutil.rmtree(made[0], ignore_errors=True)
+    except Exception:  # a refusal; a kill leaves the folder to --resume (afresh)
+        for path in made:
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
         raise
     return buffer
 

@@ -12,7 +12,10 @@ from torchrl.checkpoint import Checkpoint, CheckpointRotation
 
 from gradcem_torchrl.training.checksums import has_checksums, write_checksums
 
-__all__ = ["checkpoint_step", "remove_leftovers", "replace_checkpoint"]
+__all__ = ["CHECKPOINT_PREFIX", "checkpoint_step", "remove_leftovers", "replace_checkpoint"]
+
+CHECKPOINT_PREFIX = "checkpoint-"
+"""The names of a rotation's entries before their step (TorchRL's default prefix)."""
 
 
 def checkpoint_step(path: Path, prefix: str) -> int:

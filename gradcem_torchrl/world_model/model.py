@@ -229,7 +229,7 @@ class PlaNetWorldModel(nn.Module):
         for action in actions.unbind(-2):  # H × [*batch, G, A]
             mean, std, belief = self.transition(state, belief, action)
             state = mean + torch.randn_like(std) * std
-            total = total + self.reward(state, belief).squeeze(-1).to(total.dtype)
+            total = total + self.reward_head.forward_in(state, belief, total.dtype).squeeze(-1)
         return total
 
 

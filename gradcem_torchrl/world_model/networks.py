@@ -17,6 +17,7 @@ update, the product takes a few). Parameters and state-dict keys are TorchRL's.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from tensordict.nn.distributions import NormalParamExtractor
 from torch import Tensor, nn
 from torchrl.modules import MLP, ObsDecoder, ObsEncoder
@@ -27,6 +28,7 @@ __all__ = [
     "LatentConvTranspose2d",
     "LatentHead",
     "TransitionPrior",
+    "linear_in",
     "make_decoder",
     "make_encoder",
 ]
@@ -99,6 +101,31 @@ class LatentHead(nn.Module):
 
     def forward(self, state: Tensor, belief: Tensor) -> Tensor:
         return self.mlp(torch.cat([state, belief], dim=-1))
+
+    def forward_in(self, state: Tensor, belief: Tensor, dtype: torch.dtype) -> Tensor:
+        """:meth:`forward` with its last layer computed in ``dtype`` (:func:`linear_in`): a
+        bf16 model's outputs, such as the rewards a return sums, not rounded to bf16."""
+        *hidden, last = self.mlp
+        x = torch.cat([state, belief], dim=-1)
+        for layer in hidden:
+            x = layer(x)
+        return linear_in(last, x, dtype)
+
+
+def linear_in(layer: nn.Module, x: Tensor, dtype: torch.dtype) -> Tensor:
+    """``layer(x)`` computed in ``dtype`` when the layer is a :class:`~torch.nn.Linear` (its
+    weights cast for the call; a gradient still reaches the layer's parameters), else
+    ``layer(x)`` cast to ``dtype``.
+
+    Examples:
+        >>> layer = nn.Linear(4, 1).to(torch.bfloat16)
+        >>> linear_in(layer, torch.ones(2, 4, dtype=torch.bfloat16), torch.float32).dtype
+        torch.float32
+    """
+    if not isinstance(layer, nn.Linear) or x.dtype == dtype:
+        return layer(x).to(dtype)
+    bias = None if layer.bias is None else layer.bias.to(dtype)
+    return F.linear(x.to(dtype), layer.weight.to(dtype), bias)
 
 
 class LatentConvTranspose2d(nn.ConvTranspose2d):

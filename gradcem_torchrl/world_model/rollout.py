@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gradcem_torchrl.precision import sum_dtype
+from gradcem_torchrl.world_model.networks import linear_in
 
 if TYPE_CHECKING:
     from gradcem_torchrl.world_model.model import PlaNetWorldModel
@@ -183,15 +184,6 @@ def _next_belief(w: _Weights, state: Tensor, belief: Tensor, action_in: Tensor) 
     return torch.lerp(new, belief, update)
 
 
-def _linear_in(layer: nn.Module, x: Tensor, dtype: torch.dtype) -> Tensor:
-    """``layer(x)`` computed in ``dtype`` when the layer is a :class:`~torch.nn.Linear`
-    (its weights cast for the call; a gradient still reaches the layer's parameters)."""
-    if not isinstance(layer, nn.Linear) or x.dtype == dtype:
-        return layer(x).to(dtype)
-    bias = None if layer.bias is None else layer.bias.to(dtype)
-    return F.linear(x.to(dtype), layer.weight.to(dtype), bias)
-
-
 class _RewardSum:
     """Sums the reward head over imagined steps, running it on several steps at once.
 
@@ -227,6 +219,6 @@ class _RewardSum:
             rewards = layer(rewards)
         # The last layer (hidden → 1) in the sum's dtype: in bf16 each reward would be
         # rounded to 8 significant bits before it is summed.
-        rewards = _linear_in(last, rewards, self._total.dtype)  # [steps, rows, 1]
+        rewards = linear_in(last, rewards, self._total.dtype)  # [steps, rows, 1]
         self._total = self._total + rewards.squeeze(-1).sum(0)
         self._waiting = []
