@@ -83,24 +83,26 @@ GROUPS: dict[str, Group] = {
     ),
     "checkpointing": Group(
         ("gradcem_torchrl/training/checkpointing.py", "gradcem_torchrl/training/rotation.py"),
-        tuple(
-            f"tests/test_training.py::{name}"
-            for name in (
-                "test_checkpoint_round_trip_restores_parameters",
-                "test_checkpoint_of_another_config_is_refused_and_changes_nothing",
-                "test_resume_refuses_a_checkpoint_that_differs_in_each_section",
-                "test_resume_without_checkpoint_is_a_clear_error",
-                "test_resume_refuses_a_damaged_checkpoint_and_an_unreadable_newer_one",
-                "test_a_checkpoint_write_that_dies_midway_leaves_the_previous_one_latest",
-                "test_a_checkpoint_loads_without_building_an_env_and_an_older_one_probes",
-                "test_a_kill_between_checkpoints_leaves_no_duplicate_and_no_skipped_work",
-                "test_resumed_run_makes_the_same_next_updates",
-                "test_checksums_name_every_missing_and_changed_file",
-                "test_log_sizes_and_rotation_steps",
-                "test_log_sizes_are_the_bytes_of_every_csv",
-            )
-        )
-        + ("tests/test_checkpoint_saves.py",),  # the rotation's leftovers and replacements
+        (
+            *(
+                f"tests/test_training.py::{name}"
+                for name in (
+                    "test_checkpoint_round_trip_restores_parameters",
+                    "test_checkpoint_of_another_config_is_refused_and_changes_nothing",
+                    "test_resume_refuses_a_checkpoint_that_differs_in_each_section",
+                    "test_resume_without_checkpoint_is_a_clear_error",
+                    "test_resume_refuses_a_damaged_checkpoint_and_an_unreadable_newer_one",
+                    "test_a_checkpoint_write_that_dies_midway_leaves_the_previous_one_latest",
+                    "test_a_checkpoint_loads_without_building_an_env_and_an_older_one_probes",
+                    "test_a_kill_between_checkpoints_leaves_no_duplicate_and_no_skipped_work",
+                    "test_resumed_run_makes_the_same_next_updates",
+                    "test_checksums_name_every_missing_and_changed_file",
+                    "test_log_sizes_and_rotation_steps",
+                    "test_log_sizes_are_the_bytes_of_every_csv",
+                )
+            ),
+            "tests/test_checkpoint_saves.py",  # the rotation's leftovers and replacements
+        ),
     ),
 }
 
