@@ -645,6 +645,45 @@ def test_an_input_without_the_planning_envs_state_is_refused_by_name(drift_env):
         GradCEMPlanner(drift_env, 5, 3, 12, 3)(observation)
 
 
+class _NestedStateDriftEnv(DriftEnv):
+    """:class:`DriftEnv` with its state under ``("robot", "position")``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        from torchrl.data import Composite, Unbounded
+
+        self.observation_spec = Composite(robot=Composite(position=Unbounded((3,))))
+        self.state_spec = Composite(robot=Composite(position=Unbounded((3,))))
+
+    def _reset(self, tensordict):
+        return TensorDict({("robot", "position"): torch.zeros(3)}, [])
+
+    def _step(self, tensordict):
+        out = super()._step(tensordict.set("position", tensordict["robot", "position"]))
+        out["robot", "position"] = out.pop("position")
+        return out
+
+
+def test_a_missing_nested_state_and_an_undeclared_entry_are_told_apart():
+    env = _NestedStateDriftEnv()
+    assert GradCEMPlanner(env, 5, 3, 12, 3)(env.reset())["action"].shape == (3,)
+    for observation in (
+        TensorDict({"pixels": torch.zeros(3, 8, 8)}, []),
+        TensorDict({"robot": {"speed": torch.zeros(3)}}, []),
+    ):
+        with pytest.raises(KeyError, match=r"input lacks \('robot', 'position'\), which the"):
+            GradCEMPlanner(env, 5, 3, 12, 3)(observation)
+
+    class ReadsMore(DriftEnv):  # its step reads an entry no spec declares
+        def _step(self, tensordict):
+            tensordict["undeclared"]
+            return super()._step(tensordict)
+
+    # The state is missing too, but the entry the step failed on is another one.
+    with pytest.raises(KeyError, match=r"key \"undeclared\" not found.*Declare the entry in"):
+        GradCEMPlanner(ReadsMore(), 5, 3, 12, 3)(TensorDict({"pixels": torch.zeros(3)}, []))
+
+
 def test_a_reward_key_the_env_has_not_is_refused(drift_env, direct_env):
     # A direct rollout scores the env's reward only: another key would be ignored.
     with pytest.raises(ValueError, match=r"reward_key \('next', 'rewrd'\) is not the reward"):

@@ -282,6 +282,44 @@ def test_offline_logs_of_another_observation_or_task_are_named(tmp_path):
     assert not (tmp_path / "short").exists()
 
 
+def test_a_refused_offline_run_takes_away_only_what_it_made(tmp_path, monkeypatch):
+    from gradcem_torchrl.training import offline
+
+    three = dataclasses.replace(DEBUG, collect=dataclasses.replace(DEBUG.collect, total_episodes=3))
+    train(three, tmp_path / "online")
+    logs, sweep = tmp_path / "online" / "episodes", tmp_path / "sweep"
+
+    def refused(*args):
+        raise ValueError("refused")
+
+    def refused_beside_a_sibling(*args):
+        (sweep / "sibling").mkdir()  # another session's run, started during the conversion
+        refused()
+
+    with monkeypatch.context() as patch:
+        patch.setattr(offline, "_check_logs_fit", refused_beside_a_sibling)
+        with pytest.raises(ValueError, match="refused"):
+            offline.train_offline(DEBUG, logs, sweep / "run", updates=2)
+    assert [p.name for p in sweep.iterdir()] == ["sibling"]  # its run gone, the sibling kept
+    # "a/../b" is b: nothing is left of either.
+    with pytest.raises(KeyError, match=r"no \('next', 'pixels'\) entry"):
+        pixels = dataclasses.replace(DEBUG, env=dataclasses.replace(DEBUG.env, from_pixels=True))
+        offline.train_offline(pixels, logs, tmp_path / "a" / ".." / "b", updates=2)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    # A refused resume leaves the run's configuration as it was.
+    run = tmp_path / "offline"
+    offline.train_offline(DEBUG, logs, run, updates=2)
+    saved = (run / "config.json").read_text()
+    log = dataclasses.replace(DEBUG.log, every_updates=7)
+    with monkeypatch.context() as patch:
+        patch.setattr(offline, "_check_logs_fit", refused)
+        with pytest.raises(ValueError, match="refused"):
+            offline.train_offline(
+                dataclasses.replace(DEBUG, log=log), logs, run, updates=4, resume=True
+            )
+    assert (run / "config.json").read_text() == saved
+
+
 def test_an_offline_run_killed_while_converting_its_logs_resumes_afresh(tmp_path, monkeypatch):
     from gradcem_torchrl.training import offline
 

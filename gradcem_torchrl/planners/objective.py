@@ -171,11 +171,9 @@ class _RolloutObjective:
         # The declared state the input lacks (an observation of the real env, not a state
         # of the planning env, say), named if the rollout then fails for want of it.
         present = set(map(unravel_key, self._start.keys(True, True)))
-        self._missing = sorted(
-            str(key)
-            for key in map(unravel_key, env.state_spec.keys(True, True))
-            if key not in present
-        )
+        self._missing = [
+            key for key in map(unravel_key, env.state_spec.keys(True, True)) if key not in present
+        ]
         self._env = env
         self._reward_key = reward_key
         self._action_key = action_key
@@ -196,9 +194,11 @@ class _RolloutObjective:
             )
         except KeyError as error:
             said = str(error.args[0]) if error.args else ""
-            if any(f'"{key}"' in said or repr(key) in said for key in self._missing):
+            # TensorDict names one part of a nested key: 'key "robot" not found'.
+            parts = {part for key in self._missing for part in _as_tuple(key)}
+            if any(f'"{part}"' in said or repr(part) in said for part in parts):
                 raise UndeclaredEntryError(
-                    f"The planner's input lacks {', '.join(self._missing)}, which the "
+                    f"The planner's input lacks {', '.join(map(str, self._missing))}, which the "
                     f"planning env {type(self._env).__name__} declares in its state_spec "
                     f"and its rollout reads ({error.args[0] if error.args else error}): plan "
                     "from a tensordict of the planning env's state (its reset(), or the "

@@ -74,7 +74,11 @@ def resolve_device(name: str | None) -> torch.device:
             f"device {name!r} was asked for, but this machine has no CUDA device: pass "
             "--device cpu (or device='cpu')."
         )
-    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+    if (
+        device.type == "cuda"
+        and (device.index or 0) > 0
+        and device.index >= torch.cuda.device_count()
+    ):
         raise ValueError(
             f"device {name!r} was asked for, but this machine has "
             f"{torch.cuda.device_count()} CUDA device(s), numbered from 0."

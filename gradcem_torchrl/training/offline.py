@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
 import warnings
 from pathlib import Path
@@ -59,7 +60,8 @@ def train_offline(
     """
     if updates < 1:
         raise ValueError(f"updates must be positive, got {updates}.")
-    folder = RunFolder(run_dir)
+    # Normalised ("a/../b" is "b"), so that a refusal takes away exactly the folders made.
+    folder = RunFolder(Path(os.path.abspath(run_dir)))
     folder.refuse_unless_free(resume)  # before the lock: a refused folder gets no .lock
     builders.check_loggers_installed(config.log)
     with folder.lock() as lock:
@@ -99,10 +101,10 @@ def _train_offline(
     made = _new_paths(folder)
     run_dir.mkdir(parents=True, exist_ok=True)
     lock.acquire()  # before anything in the folder changes
-    # Before the conversion (minutes): a session killed during it leaves a run --resume
-    # starts afresh, as one killed before its first checkpoint.
-    folder.config_file.write_text(config.to_json())
+    if not folder.config_file.exists():  # a kill while converting (minutes) leaves a run
+        folder.config_file.write_text(config.to_json())  # that --resume starts afresh
     buffer = _checked_logs(config, episodes, folder, agent, made)
+    folder.config_file.write_text(config.to_json())  # a resume's, once it is not refused
     optimizer = builders.build_optimizer(config.optim, agent.model)
     state = checkpointer.load_latest(agent.model, optimizer, None) if resume else TrainState()
     # The rows a killed run logged after its checkpoint.
@@ -141,13 +143,26 @@ def _check_resumable(done: TrainState, run_dir: Path, updates: int) -> None:
 
 
 def _new_paths(folder: RunFolder) -> list[Path]:
-    """What a session is about to make, outermost first: the first missing folder on the
-    way to the run folder (its parents included), else the buffer folder and config file
-    that do not exist yet."""
+    """What a session is about to make, innermost first: the run folder and its missing
+    parents, else the buffer folder and config file that do not exist yet."""
     missing = [p for p in (folder.root, *folder.root.parents) if not p.exists()]
-    if missing:
-        return [missing[-1]]
-    return [p for p in (folder.buffers, folder.config_file) if not p.exists()]
+    return missing or [p for p in (folder.buffers, folder.config_file) if not p.exists()]
+
+
+def _remove_made(made: list[Path]) -> None:
+    """Takes away what :func:`_new_paths` listed: files, and the first folder (the run
+    folder, or its buffer folder) whole; a parent only while empty (another session may have
+    started a run beside this one)."""
+    for index, path in enumerate(made):
+        if path.is_file():
+            path.unlink()
+        elif index == 0:
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            try:
+                path.rmdir()
+            except OSError:  # not empty: another session's, or gone
+                return
 
 
 def _checked_logs(
@@ -160,11 +175,7 @@ def _checked_logs(
         _check_logs_fit(buffer, agent, config, episodes)
         _check_logs_long_enough(config, episodes, folder)
     except Exception:  # a refusal; a kill leaves the folder to --resume (afresh)
-        for path in made:
-            if path.is_dir():
-                shutil.rmtree(path, ignore_errors=True)
-            else:
-                path.unlink(missing_ok=True)
+        _remove_made(made)
         raise
     return buffer
 
