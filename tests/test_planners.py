@@ -688,6 +688,15 @@ def test_a_reward_key_the_env_has_not_is_refused(drift_env, direct_env):
     # A direct rollout scores the env's reward only: another key would be ignored.
     with pytest.raises(ValueError, match=r"reward_key \('next', 'rewrd'\) is not the reward"):
         CEMPlanner(direct_env, 5, 3, 12, 3, reward_key=("next", "rewrd"))
+
+    # The default names no choice: a direct env whose reward is called otherwise plans.
+    class DirectKeyed(_KeyedDriftEnv):
+        rollout_returns = DirectDriftEnv.rollout_returns
+
+    assert CEMPlanner(DirectKeyed(), 5, 3, 12, 3, action_key="push").reward_key == (
+        "next",
+        "reward",
+    )
     # Through env.rollout any entry of the rollout is an objective; a missing one is named.
     typo = CEMPlanner(drift_env, 5, 3, 12, 3, reward_key=("next", "rewrd"))
     with pytest.raises(ValueError, match=r"reward_key \('next', 'rewrd'\) is not an entry"):

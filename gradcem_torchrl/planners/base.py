@@ -362,12 +362,13 @@ def _check_env(planner: str, env: EnvBase) -> None:
 
 
 def _check_reward_key(planner: str, env: EnvBase, reward_key: NestedKey) -> None:
-    """Refuses, for an env with a direct rollout, a ``reward_key`` other than its reward:
-    the direct rollout scores the env's own reward, so the key would be ignored. Through
+    """Refuses, for an env with a direct rollout, a ``reward_key`` given other than its
+    reward: the direct rollout scores the env's own reward, so the key would be ignored (the
+    default is taken as no choice, whatever the env's reward is called). Through
     ``env.rollout`` any entry of the rollout may be the objective (a transform's
     ``episode_reward``, an observation), and a missing one is named at the first call."""
-    if not has_direct_rollout(env):
-        return
+    if not has_direct_rollout(env) or unravel_key(reward_key) == ("next", "reward"):
+        return  # the default names no choice: the direct rollout's reward is the env's
     rewards = [unravel_key(("next", reward)) for reward in env.reward_keys]
     if unravel_key(reward_key) not in rewards:
         raise ValueError(
