@@ -41,10 +41,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed-episodes", type=int, default=1, help="random episodes first")
     parser.add_argument(
         "--updates-per-iteration",
-        "--updates",
         dest="updates_per_iteration",
         type=non_negative_int,
-        help="updates per episode, as train's flag (default: the preset's)",
+        help="updates per episode, as train's flag (default: the preset's); 0, which train "
+        "refuses, times a run without updates",
     )
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     parser.add_argument("--device", type=device_name, help="cpu, cuda, ... (default: the preset's)")
