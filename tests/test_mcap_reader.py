@@ -475,16 +475,20 @@ def test_payloads_of_the_wrong_size_are_named_even_when_their_total_is_right(epi
 
 
 @pytest.mark.parametrize(
-    "end",
+    ("end", "verdict"),
     [
-        lambda m: {**m, "length": "1x"},  # a damaged digit: no longer JSON, read as a string
-        lambda m: {**m, "length": "null"},
-        lambda m: {**m, "return": '"a"'},
-        lambda m: {k: v for k, v in m.items() if k != "length"},
+        # a damaged digit: no longer JSON, a length that disagrees with the steps
+        (lambda m: {**m, "length": "1x"}, ("damaged", 0)),
+        # no length, or a return that is no number: the steps are counted, the return summed
+        (lambda m: {**m, "length": "null"}, ("ok", 5)),
+        (lambda m: {**m, "return": '"a"'}, ("ok", 5)),
+        (lambda m: {k: v for k, v in m.items() if k != "length"}, ("ok", 5)),
     ],
     ids=["string", "null", "return", "missing"],
 )
-def test_a_summary_reads_an_end_record_with_unreadable_values_the_validating_way(tmp_path, end):
+def test_a_summary_reads_an_end_record_with_unreadable_values_the_validating_way(
+    tmp_path, end, verdict
+):
     # The summary's fast path used to crash on them (one bad file stopped the folder's
     # summary, and offline training, with a bare ValueError), or say "ok" with 0 steps.
     from gradcem_torchrl.logging import summarize
@@ -501,7 +505,11 @@ def test_a_summary_reads_an_end_record_with_unreadable_values_the_validating_way
     assert (good.status, good.steps) == ("ok", 6)
     checked = summarize(folder, check=True)[1]  # the validating read of every file
     assert (bad.status, bad.steps, bad.error) == (checked.status, checked.steps, checked.error)
-    assert bad.status == "damaged" or bad.steps == 5  # the damage named, or the steps counted
+    assert (bad.status, bad.steps) == verdict
+    if bad.status == "damaged":
+        assert "its episode_end record says" in bad.error
+    else:
+        assert bad.episode_return == pytest.approx(float(steps(5)["next", "reward"].sum()))
 
 
 def test_recovery_keeps_the_steps_after_a_damaged_config_attachment(tmp_path):
