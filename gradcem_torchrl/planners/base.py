@@ -1,18 +1,20 @@
-"""What the three planners share: the TorchRL contract, bounds and the warm start."""
+"""What the three planners share: the TorchRL contract and the warm start (the action
+space and its bounds: :mod:`~gradcem_torchrl.planners.action_space`)."""
 
 from __future__ import annotations
 
 import dataclasses
 import warnings
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from torch import Tensor
-from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
+from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
+from gradcem_torchrl.planners.action_space import Bounds, action_dim, search_bounds
 from gradcem_torchrl.planners.objective import (
     RolloutReturns,
     compiled_rollout,
@@ -33,9 +35,6 @@ __all__ = ["SequencePlanner", "WarmStartWithoutResetWarning"]
 class WarmStartWithoutResetWarning(UserWarning):
     """A warm-starting planner got no episode-start flag and was never :meth:`reset`: a new
     episode would start from the previous episode's plan."""
-
-
-Bounds = Literal["clamp", "none"]
 
 
 class SequencePlanner(MPCPlannerBase):
@@ -75,13 +74,13 @@ class SequencePlanner(MPCPlannerBase):
         _check_env(type(self).__name__, env)
         # Where the imagined rollouts write the planned actions: the env's own key.
         self._env_action_key = self._env_action(env, action_key)
-        self._action_dim = _action_dim(self.action_spec, env.batch_size)
+        self._action_dim = action_dim(self.action_spec, env.batch_size)
         self.planning_horizon = planning_horizon
         self.search = search
         _check_reward_key(type(self).__name__, env, reward_key)
         self.reward_key = reward_key
         self.reset_key = reset_key
-        low, high, centre = self._bounds(bounds)
+        low, high, centre = search_bounds(self.action_spec, self._action_dim, bounds)
         self.register_buffer("_low", low, persistent=False)
         self.register_buffer("_high", high, persistent=False)
         self.register_buffer("_centre", centre, persistent=False)
@@ -327,28 +326,6 @@ class SequencePlanner(MPCPlannerBase):
             stacklevel=2,
         )
 
-    def _bounds(self, mode: Bounds) -> tuple[Tensor | None, Tensor | None, Tensor]:
-        """``low``, ``high`` (``None`` for none) and the search's starting point ``centre``:
-        ``[A]`` each, or, when a batched env's rows have bounds of their own, ``centre``
-        ``[*env.batch_size, 1, A]`` (against means ``[*batch, H, A]``) and ``low``/``high``
-        ``[*env.batch_size, 1, 1, A]`` (against candidates ``[*batch, G, H, A]``)."""
-        spec = self.action_spec
-        dtype, device = spec.dtype, spec.device
-        if not isinstance(spec, Bounded):
-            return None, None, torch.zeros(self._action_dim, dtype=dtype, device=device)
-        low, high = (_per_row(b, self._action_dim) for b in (spec.space.low, spec.space.high))
-        # The midpoint where both bounds are finite; else the point of [low, high] nearest 0.
-        # A bound at half the dtype's range or beyond stands for "none" (TorchRL's Unbounded
-        # shows ±finfo.max): the midpoint of [0, finfo.max] is no place to start a search.
-        limit = torch.finfo(dtype).max / 2
-        finite = (low.abs() < limit) & (high.abs() < limit)
-        centre = torch.where(finite, (low + high) / 2, torch.zeros_like(low).clamp(low, high))
-        if mode == "none":
-            return None, None, centre
-        if low.dim() > 1:  # [*env_batch, 1, 1, A], against candidates [*env_batch, G, H, A]
-            low, high = low.unsqueeze(-2), high.unsqueeze(-2)
-        return low, high, centre
-
 
 def _check_env(planner: str, env: EnvBase) -> None:
     """Refuses a batched env the search cannot score ``[*batch, G]`` candidates in."""
@@ -376,28 +353,3 @@ def _check_reward_key(planner: str, env: EnvBase, reward_key: NestedKey) -> None
             f"{type(env).__name__} ({rewards}), whose direct rollout (rollout_returns) "
             "scores that reward only."
         )
-
-
-def _action_dim(spec: TensorSpec, batch_size: torch.Size) -> int:
-    """A, of an action spec ``[*env_batch, A]`` of floats; anything else is refused."""
-    action_shape = spec.shape[len(batch_size) :]
-    if len(action_shape) != 1:
-        raise ValueError(
-            f"Planners expect a flat action vector, got an action spec of shape "
-            f"{tuple(spec.shape)} for env batch size {tuple(batch_size)}."
-        )
-    if not spec.dtype.is_floating_point:
-        raise ValueError(
-            f"Planners search continuous actions; the action spec "
-            f"{type(spec).__name__} has dtype {spec.dtype} (a discrete action space)."
-        )
-    return action_shape[0]
-
-
-def _per_row(bound: Tensor, action_dim: int) -> Tensor:
-    """A spec's bound of shape ``[*env_batch, A]`` as ``[A]`` when every row holds the same
-    one, else as ``[*env_batch, 1, A]`` (a row per batch entry, broadcast over the horizon)."""
-    rows = bound.reshape(-1, action_dim)
-    if bool((rows == rows[0]).all()):
-        return rows[0]
-    return bound.unsqueeze(-2)
