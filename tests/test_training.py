@@ -141,6 +141,24 @@ def test_a_resumed_run_is_the_uninterrupted_run(tmp_path, monkeypatch, killed_at
     assert _values(again) == _values(first)
 
 
+def test_two_runs_of_one_seed_save_the_same_generator_states(tmp_path):
+    # Whatever the process drew before, a run seeds torch, NumPy and Python alike, so the
+    # RNG states its checkpoints save are the seed's (not the process's history).
+    import random
+
+    import numpy as np
+
+    saved = []
+    for name, draws in (("first", 1), ("second", 7)):
+        np.random.rand(draws), random.random(), torch.rand(draws)
+        train(DEBUG, tmp_path / name)
+        latest = sorted((tmp_path / name / "checkpoints").glob("checkpoint-*"))[-1]
+        sums = json.loads((latest / "checksums.json").read_text())
+        saved.append({k: v for k, v in sums.items() if "-rng/" in k})
+    assert len(saved[0]) >= 3  # the generators' states: Python's (json), torch's, NumPy's
+    assert saved[1] == saved[0]
+
+
 def test_checkpoint_round_trip_restores_parameters(tmp_path, monkeypatch):
     agent = build_agent(DEBUG)
     optimizer = torch.optim.Adam(agent.model.parameters())

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import random
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import torch
 from torch import nn, optim
 from torchrl.checkpoint import Checkpoint, CheckpointRotation, GlobalRNGState
@@ -39,6 +41,7 @@ __all__ = [
     "RunCheckpointer",
     "TrainState",
     "checkpoint_digest",
+    "seed_generators",
     "verify_checksums",
     "write_checksums",
 ]
@@ -106,6 +109,16 @@ class PortableRNGState(GlobalRNGState):
             )
             state_dict = {**state_dict, "torch_cuda": list(state_dict["torch_cuda"])[:count]}
         super().load_state_dict(state_dict)
+
+
+def seed_generators(seed: int) -> None:
+    """Seeds the generators a checkpoint saves (:class:`PortableRNGState`): torch's (the CPU's
+    and every CUDA device's), NumPy's global one (with ``seed`` modulo 2**32, what it takes)
+    and Python's, so that two runs of one seed save the same states, as TorchRL's trainers
+    seed them."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
 
 
 class RunCheckpointer:

@@ -37,6 +37,7 @@ from gradcem_torchrl.envs import EnvConfig
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
 from gradcem_torchrl.logging.transform import RecordSteps
 from gradcem_torchrl.training.builders import batched_env, build_env, env_seed
+from gradcem_torchrl.training.checkpointing import seed_generators
 from gradcem_torchrl.training.config import CollectConfig, TrainConfig
 
 __all__ = [
@@ -142,7 +143,7 @@ class WorkerEnvs:
 
     def __call__(self) -> TransformedEnv:
         if os.getpid() != self.creator:  # the learner's own stream is left alone
-            torch.manual_seed(env_seed(self.seed, self.start_index))
+            seed_generators(env_seed(self.seed, self.start_index))
         first = self.start_index // self.envs
         env = TransformedEnv(batched_env(self.env, self.seed, self.render, self.envs, first))
         env.append_transform(self.primer.clone())

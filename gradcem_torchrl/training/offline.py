@@ -8,7 +8,6 @@ import shutil
 import warnings
 from pathlib import Path
 
-import torch
 from torchrl.data import ReplayBuffer, SliceSampler
 
 from gradcem_torchrl.envs import canonical_task
@@ -21,7 +20,7 @@ from gradcem_torchrl.logging import (
 )
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
-from gradcem_torchrl.training.checkpointing import TrainState
+from gradcem_torchrl.training.checkpointing import TrainState, seed_generators
 from gradcem_torchrl.training.config import TrainConfig
 from gradcem_torchrl.training.layout import RunFolder, RunLock
 from gradcem_torchrl.training.loop import Trainer
@@ -90,7 +89,7 @@ def _train_offline(
     if not list_episode_files(episodes):  # before the run folder is made
         raise FileNotFoundError(f"{episodes}: no episode files (.mcap) to train on")
     _check_logs_task(config, episodes)
-    torch.manual_seed(config.seed)
+    seed_generators(config.seed)
     agent = build_agent(config)
     # No buffer in the checkpoints: the buffer is the logs, converted again at will.
     checkpointer = builders.build_checkpointer(

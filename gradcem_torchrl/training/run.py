@@ -23,7 +23,12 @@ from tqdm import tqdm
 from gradcem_torchrl.logging import CollectorRecorder, RecorderConfig, RunInfo
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.agent import Agent, build_agent, loop_settings
-from gradcem_torchrl.training.checkpointing import RunCheckpointer, SavedRun, TrainState
+from gradcem_torchrl.training.checkpointing import (
+    RunCheckpointer,
+    SavedRun,
+    TrainState,
+    seed_generators,
+)
 from gradcem_torchrl.training.collection import (
     CollectionPlan,
     build_collector,
@@ -140,7 +145,7 @@ def _open_run(config: TrainConfig, folder: RunFolder, resume: bool, lock: RunLoc
     if not resume:
         _check_env_seed(config)
     _check_recording_installed(config)
-    torch.manual_seed(config.seed)
+    seed_generators(config.seed)
     agent = build_agent(config)  # first: an env that cannot be built leaves no folder
     run_dir.mkdir(parents=True, exist_ok=True)
     lock.acquire()  # before anything in the folder changes
