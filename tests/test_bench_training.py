@@ -95,3 +95,31 @@ def test_bad_benchmark_inputs_are_refused():
     config = bench_config(PRESETS["cpu"], episodes=4, seed_episodes=1)
     assert config.collect.total_episodes == 4 and config.eval.every_episodes == 4
     assert not config.log.tensorboard
+
+
+def test_bench_checkpoint_saves_both_ways_and_the_runs_hold_only_the_steps_written():
+    from gradcem_torchrl.benchmarks.timing import machine_info
+    from pipelines import bench_checkpoint
+
+    args = bench_checkpoint.parse_args(
+        ["--preset", "debug", "--steps", "40", "1000", "--repeats", "1"]
+    )
+    result = bench_checkpoint.run(args)
+    part, full = result["rows"]
+    assert (part["steps"], full["steps"], full["capacity"]) == (40, 1000, 1000)
+    # A part-filled buffer's checkpoint is smaller; a full one is the same either way.
+    assert part["written_mb"] < part["torchrl_mb"]
+    assert full["written_mb"] == pytest.approx(full["torchrl_mb"], rel=1e-3)
+    assert part["size_ratio"] == pytest.approx(part["written_mb"] / part["torchrl_mb"])
+    assert result["machine"]["torch_threads"] == 1
+    text = bench_checkpoint.table(result)
+    assert machine_info()["device_name"] in text
+    assert "| 40 / 1000 |" in text and "| 1000 / 1000 |" in text
+
+
+def test_bench_checkpoint_refuses_more_steps_than_the_capacity(capsys):
+    from pipelines import bench_checkpoint
+
+    with pytest.raises(SystemExit):
+        bench_checkpoint.parse_args(["--preset", "debug", "--steps", "1001"])
+    assert "--steps 1001 is past debug's capacity (1000)" in capsys.readouterr().err

@@ -27,28 +27,30 @@ from gradcem_torchrl.world_model.networks import LatentConvTranspose2d
 __all__ = ["measure_updates", "synthetic_batch", "torchrl_layout", "update_step"]
 
 
-def synthetic_batch(config: TrainConfig, model: PlaNetWorldModel) -> TensorDict:
-    """A replay sample of ``config``'s shape ``[B, T]`` (random frames or vectors): an
-    update's cost does not depend on the data."""
-    batch, length = config.replay.batch_sequences, config.replay.sequence_length
+def synthetic_batch(
+    config: TrainConfig, model: PlaNetWorldModel, shape: tuple[int, ...] | None = None
+) -> TensorDict:
+    """A replay sample of ``config``'s shape ``[B, T]``, or of ``shape`` (random frames or
+    vectors): an update's cost does not depend on the data."""
+    if shape is None:
+        shape = (config.replay.batch_sequences, config.replay.sequence_length)
     model_config = model.config
     device = model.device
     if model_config.observation == "pixels":
         size = config.env.resolved().image_size
-        shape = (batch, length, 3, size, size)
-        obs = torch.randint(0, 256, shape, dtype=torch.uint8, device=device)
+        obs = torch.randint(0, 256, (*shape, 3, size, size), dtype=torch.uint8, device=device)
     else:
-        obs = torch.randn(batch, length, model_config.observation_dim, device=device)
+        obs = torch.randn(*shape, model_config.observation_dim, device=device)
     return TensorDict(
         {
-            "action": torch.rand(batch, length, model_config.action_dim, device=device) * 2 - 1,
+            "action": torch.rand(*shape, model_config.action_dim, device=device) * 2 - 1,
             "next": {
                 model_config.observation_key: obs,
-                "reward": torch.randn(batch, length, 1, device=device),
-                "done": torch.zeros(batch, length, 1, dtype=torch.bool, device=device),
+                "reward": torch.randn(*shape, 1, device=device),
+                "done": torch.zeros(*shape, 1, dtype=torch.bool, device=device),
             },
         },
-        [batch, length],
+        list(shape),
         device=device,
     )
 

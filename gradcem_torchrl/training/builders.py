@@ -29,6 +29,7 @@ from gradcem_torchrl.planners import PlannerConfig, make_planner
 from gradcem_torchrl.training.checkpointing import RunCheckpointer
 from gradcem_torchrl.training.config import LogConfig, OptimConfig, ReplayConfig, TrainConfig
 from gradcem_torchrl.training.layout import RunFolder
+from gradcem_torchrl.training.replay_storage import WrittenStepsCheckpointer
 from gradcem_torchrl.training.trajectories import TRAJ_KEY
 from gradcem_torchrl.world_model import (
     LatentImaginationEnv,
@@ -219,7 +220,8 @@ def build_replay_buffer(
     """Trajectory slices of ``sequence_length`` that never cross episodes.
 
     A RAM storage lives on ``device`` (the model's), so samples need no copy; a memory-mapped
-    one is on the CPU's disk, and the training loop moves its samples to the model.
+    one is on the CPU's disk, and the training loop moves its samples to the model. Either
+    is checkpointed by :class:`WrittenStepsCheckpointer`: the steps written, not the capacity.
     """
     if config.memmap:
         storage = LazyMemmapStorage(config.capacity, scratch_dir=scratch_dir, device="cpu")
@@ -230,6 +232,7 @@ def build_replay_buffer(
         storage=storage,
         sampler=sampler,
         batch_size=config.batch_sequences * config.sequence_length,
+        checkpointer=WrittenStepsCheckpointer(),
     )
 
 
