@@ -133,13 +133,20 @@ def test_an_interrupted_cell_resumes_from_its_checkpoint(debug_study, tmp_path, 
     assert cell_status(paths) == "finished" and paths.cross.exists()
 
 
-def test_a_cell_killed_before_its_last_updates_finishes_them(tmp_path, monkeypatch):
+def test_a_cell_killed_before_its_last_updates_finishes_them(debug_study, tmp_path, monkeypatch):
+    from gradcem_torchrl.study.cells import model_record
+
     paths = CellPaths(CELL, tmp_path / "out", tmp_path / "runs")
     kill_after_checkpoint(monkeypatch, paths, episodes=4)  # the last episode's checkpoint
     assert cell_status(paths) == "interrupted" and not paths.curve.exists()
     curve, was_finished = run_cell(paths)
     assert not was_finished and len(curve.points) == CELL.grid.budget(CELL.task).evaluations
     assert cell_status(paths) == "finished"
+    # The owed updates were made: the uninterrupted run's count, and its last evaluation.
+    out, runs, _ = debug_study
+    assert model_record(CELL.config(), paths.run_dir)["updates"] == 9
+    uninterrupted = read_curve(CellPaths(CELL, out, runs).curve)
+    assert curve.points[-1].eval_return == pytest.approx(uninterrupted.points[-1].eval_return)
 
 
 CORRUPTIONS = {
@@ -150,6 +157,7 @@ CORRUPTIONS = {
     "infinite": (lambda text: re.sub(r"\n40,2,[^,]+", "\n40,2,inf", text), r"not a finite"),
     "marker": (lambda text: text.rsplit("# complete", 1)[0], r"no completion marker"),
     "config": (lambda text: text.replace('"episodes": 4', '"episodes": 6'), r"episodes differ"),
+    "order": (lambda text: text.replace("\n40,2,", "\n80,2,"), r"line 7: .* training order"),
 }
 
 
@@ -460,6 +468,95 @@ def test_an_interrupt_starts_no_further_cell(tmp_path, monkeypatch):
     assert len(started) <= 3 < len(cells)
 
 
+def _cells_of(pid: int) -> list[int]:
+    """The live (not zombie) cell processes whose parent is ``pid``, from ``/proc`` (the
+    study has other children: multiprocessing's resource tracker)."""
+    children = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            command = (stat.parent / "cmdline").read_bytes()
+        except OSError:  # ended while read
+            continue
+        cell = b"gradcem_torchrl.study.runner" in command
+        if cell and fields[0] != "Z" and int(fields[1]) == pid:
+            children.append(int(stat.parent.name))
+    return children
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _wait_for(condition, timeout: float) -> bool:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.2)
+    return condition()
+
+
+def test_a_killed_study_leaves_no_cell_process_training(tmp_path):
+    # SIGTERM (kill, a scheduler) stops the cells' processes before the study ends: they
+    # used to train on as orphans, beside the next session's.
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    argv = ["--grid", "debug", "--jobs", "2", "--out", str(tmp_path / "out")]
+    study = subprocess.Popen(
+        [sys.executable, "-m", "pipelines.study", *argv, "--runs", str(tmp_path / "runs")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        assert _wait_for(lambda: len(_cells_of(study.pid)) == 2, timeout=120)
+        cells = _cells_of(study.pid)
+        os.kill(study.pid, signal.SIGTERM)
+        study.wait(timeout=60)
+        assert not any(_alive(pid) for pid in cells), cells  # stopped before the study ended
+    finally:
+        study.kill()
+        study.wait()
+    assert study.returncode == 128 + signal.SIGTERM, study.stderr.read().decode()[-2000:]
+
+
+def test_a_cell_process_ends_when_its_study_is_killed_outright():
+    # SIGKILL cannot be caught: each cell's process watches for its study's end itself.
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    child = (
+        "import os, time; from gradcem_torchrl.study import runner; "
+        "runner._exit_with_parent(int(os.environ[runner.PARENT]), period=0.1); time.sleep(60)"
+    )
+    parent = (
+        "import os, subprocess, sys, time; from gradcem_torchrl.study import runner; "
+        f"env = {{**os.environ, runner.PARENT: str(os.getpid())}}; "
+        f"c = subprocess.Popen([sys.executable, '-c', {child!r}], env=env); "
+        "print(c.pid, flush=True); time.sleep(60)"
+    )
+    study = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True)
+    try:
+        cell = int(study.stdout.readline())
+        assert _wait_for(lambda: _alive(cell), timeout=10)
+        os.kill(study.pid, signal.SIGKILL)
+        study.wait(timeout=10)
+        assert _wait_for(lambda: not _alive(cell), timeout=20), "the cell trains on, orphaned"
+    finally:
+        study.kill()
+        study.wait()
+
+
 def test_an_interrupted_study_says_how_to_go_on(tmp_path, monkeypatch, capsys):
     def interrupted(args):
         raise KeyboardInterrupt
@@ -539,9 +636,13 @@ def _finished_copy(debug_study, tmp_path) -> CellPaths:
 def test_a_cross_evaluation_of_another_model_or_budget_is_refused(debug_study, tmp_path):
     paths = _finished_copy(debug_study, tmp_path)
     document = json.loads(paths.cross.read_text())
+    digest = document["model"].pop("checkpoint")
     assert document["model"] == {"episodes": 4, "frames": 80, "updates": 9}
+    assert re.fullmatch("[0-9a-f]{64}", digest)
+    document["model"]["checkpoint"] = digest
     changes = {
         "of another model": lambda d: d["model"].update(episodes=2),
+        "of another model.*'checkpoint': '0+'": lambda d: d["model"].update(checkpoint="0" * 64),
         "model \\(not recorded": lambda d: d.pop("model"),
         "holds the planners": lambda d: d["results"].pop("cem"),
         "its planners ran \\[3\\] episodes": lambda d: [
@@ -558,6 +659,37 @@ def test_a_cross_evaluation_of_another_model_or_budget_is_refused(debug_study, t
     paths.cross.write_text(json.dumps(document))  # the current one is kept, the curve written
     run_cell(paths)
     assert paths.curve.exists() and json.loads(paths.cross.read_text()) == document
+
+
+def test_a_run_folder_trained_with_other_settings_is_refused_not_recorded_under_them(
+    debug_study, tmp_path, monkeypatch
+):
+    # A resume checks only what the model and buffer need, so a cell's run folder trained
+    # with another planner would have its logs written under the new settings' header.
+    from gradcem_torchrl.study.cells import CellError
+    from gradcem_torchrl.training import presets
+
+    paths = _finished_copy(debug_study, tmp_path)
+    preset = presets.PRESETS[DEBUG.preset]
+    planner = dataclasses.replace(preset.planner, num_candidates=preset.planner.num_candidates + 1)
+    monkeypatch.setitem(presets.PRESETS, DEBUG.preset, dataclasses.replace(preset, planner=planner))
+    calls = count_trainings(monkeypatch)
+    with pytest.raises(CellError, match=r"training\.planner\.num_candidates differ.*aside"):
+        run_cell(paths)
+    assert calls == [] and not paths.curve.exists()
+
+
+def test_a_cross_evaluation_of_an_earlier_model_is_refused_after_retraining(
+    debug_study, tmp_path, monkeypatch
+):
+    # Same budget, same checkpoint counters, another model: the cross file names the
+    # checkpoint it evaluated, so the new run's is not taken for it.
+    paths = _finished_copy(debug_study, tmp_path)
+    shutil.rmtree(paths.run_dir)
+    _changed_preset(monkeypatch, DEBUG.preset)
+    with pytest.raises(ResultFileError, match=r"of another model"):
+        run_cell(paths)
+    assert not paths.curve.exists()
 
 
 def test_a_cross_evaluation_does_not_depend_on_the_global_generator(debug_study, tmp_path):

@@ -5,8 +5,9 @@ completion marker). Its run folder (checkpoints, buffers, logs) lives under a se
 git-ignored runs folder; an interrupted cell resumes from its checkpoints. A curve file
 that cannot be read, or that records another configuration, is a
 :class:`~gradcem_torchrl.study.curves.ResultFileError`: never recomputed or overwritten; so is
-a cross-evaluation file of another model (checkpoint counters), planners or episode count.
-A cell whose run folder another session trains in is refused (the run's lock).
+a cross-evaluation file of another model (checkpoint counters and digest), planners or
+episode count. A cell whose run folder another session trains in is refused (the run's
+lock), and so is one whose run folder was trained with other settings than the cell's.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from gradcem_torchrl.study.curves import (
 from gradcem_torchrl.study.grid import TRAINING_KEY, Cell, training_sections
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
+from gradcem_torchrl.training.checksums import checkpoint_digest
 from gradcem_torchrl.training.config import TrainConfig, config_from_dict
 from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.inference import load_agent
@@ -224,11 +226,18 @@ def run_cell(paths: CellPaths) -> tuple[Curve, bool]:
     return read_curve(paths.curve), False
 
 
-def model_record(config: TrainConfig, run_dir: Path) -> dict[str, int]:
+def model_record(config: TrainConfig, run_dir: Path) -> dict[str, int | str]:
     """What a cross-evaluation records of the model it evaluated: the counters of the run's
-    newest checkpoint (a run trained further makes another model)."""
-    state = RunCheckpointer(RunFolder(run_dir).checkpoints, config.to_dict()).read_state()
-    return {"episodes": state.episodes, "frames": state.frames, "updates": state.updates}
+    newest checkpoint (a run trained further makes another model) and the checkpoint's
+    digest (a run trained again, to the same counters, makes another one too)."""
+    checkpointer = RunCheckpointer(RunFolder(run_dir).checkpoints, config.to_dict())
+    state = checkpointer.read_state()
+    return {
+        "episodes": state.episodes,
+        "frames": state.frames,
+        "updates": state.updates,
+        "checkpoint": checkpoint_digest(checkpointer.latest()),
+    }
 
 
 def _check_cross(paths: CellPaths, model: dict[str, int], episodes: int) -> None:
@@ -257,7 +266,35 @@ def _checkpoint_state(config: TrainConfig, run_dir: Path) -> TrainState | None:
         aside = free_name(run_dir, ".no-checkpoint")
         run_dir.rename(aside)
         return None
-    return checkpointer.read_state()
+    saved = checkpointer.read_latest()
+    _check_trained_as(config, saved.config, run_dir)
+    return saved.state
+
+
+def _check_trained_as(config: TrainConfig, saved: dict[str, Any], run_dir: Path) -> None:
+    """Refuses a run folder whose newest checkpoint was trained with other settings than the
+    cell's (a resume checks only what the model and buffer need; the planner, collection
+    and evaluation may change there, not in a cell whose curve records them). Only the
+    budget, ``collect.total_episodes``, may differ: a run trains on to a larger one."""
+    try:
+        recorded = training_sections(config_from_dict(saved))
+    except (ValueError, TypeError, KeyError) as error:
+        raise CellError(
+            f"{run_dir}: its checkpoint's configuration is unreadable ({error})."
+        ) from None
+    expected = training_sections(config)
+    for sections in (recorded, expected):
+        sections["collect"] = {**sections["collect"], "total_episodes": None}
+    differ = _differing(
+        json.loads(json.dumps({TRAINING_KEY: recorded})),
+        json.loads(json.dumps({TRAINING_KEY: expected})),
+    )
+    if differ:
+        raise CellError(
+            f"{run_dir} holds a run trained with other settings than the cell's "
+            f"({', '.join(differ)} differ): its results would be recorded under settings "
+            "they were not computed with. Move the run folder aside to train the cell afresh."
+        )
 
 
 def read_log(run_dir: Path, name: str) -> list[tuple[int, float]]:

@@ -18,6 +18,7 @@ The curve file::
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -152,8 +153,8 @@ def read_curve(path: Path) -> Curve:
 
     Raises:
         ResultFileError: the file is unparsable, lacks its header or marker, has a wrong
-            column line, a row with missing or non-numeric fields, or a row count that
-            disagrees with its marker.
+            column line, a row with missing or non-numeric fields, a row count that
+            disagrees with its marker, or rows out of training order.
     """
     lines = _read_text(path).splitlines()
     if len(lines) < 6 or lines[0] != VERSION:
@@ -170,7 +171,21 @@ def read_curve(path: Path) -> Curve:
     if lines[-1] != marker:
         raise ResultFileError(path, f"{len(rows)} rows but the marker says {lines[-1]!r}")
     points = tuple(_point(path, number, row) for number, row in enumerate(rows, start=6))
+    _check_order(path, points)
     return Curve(cell, config, random_return, points)
+
+
+def _check_order(path: Path, points: tuple[CurvePoint, ...]) -> None:
+    """Refuses evaluations that are not in the order training makes them: env steps rising
+    strictly, episodes never falling (interpolating onto common marks needs the first)."""
+    for number, (before, point) in enumerate(itertools.pairwise(points), start=7):
+        if point.env_steps <= before.env_steps or point.episodes < before.episodes:
+            raise ResultFileError(
+                path,
+                f"line {number}: evaluations must come in training order (env_steps rising, "
+                f"episodes never falling), but {point.env_steps} env steps / {point.episodes} "
+                f"episodes follow {before.env_steps} / {before.episodes}",
+            )
 
 
 def _after(path: Path, line: str, prefix: str) -> str:

@@ -7,13 +7,17 @@ writes its output to ``RUN_DIR.log`` beside its run folder.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
+from typing import Any
 
 from gradcem_torchrl.study.cells import CellPaths, cell_status, finished_curve, run_cell
 from gradcem_torchrl.study.curves import Curve
@@ -24,6 +28,10 @@ __all__ = ["CellFailed", "result_line", "run_cells"]
 OnResult = Callable[[Cell, Curve | None, str], None]
 """``on_result(cell, curve, how)``: ``how`` is ``done before``, ``done`` or ``failed: ...``
 (then ``curve`` is ``None``)."""
+
+
+PARENT = "GRADCEM_STUDY_PARENT"
+"""The environment variable that gives a cell's child process the study's pid."""
 
 
 class CellFailed(RuntimeError):
@@ -112,7 +120,9 @@ def _run_children(pending: list[CellPaths], jobs: int, report) -> None:
         )
     running: set[subprocess.Popen] = set()
     pool = ThreadPoolExecutor(max_workers=jobs)
+    stack = contextlib.ExitStack()
     try:
+        stack.enter_context(_stopping_on(signal.SIGTERM, signal.SIGHUP))
         futures = {pool.submit(_run_child, path, running): path for path in pending}
         for future in as_completed(futures):
             error = future.result()
@@ -128,6 +138,28 @@ def _run_children(pending: list[CellPaths], jobs: int, report) -> None:
         raise
     finally:
         pool.shutdown(wait=True)
+        stack.close()
+
+
+@contextlib.contextmanager
+def _stopping_on(*signals: signal.Signals) -> Iterator[None]:
+    """``signals`` (a ``kill``, a closed terminal) raise :class:`SystemExit` in the main thread
+    while the block runs, as Ctrl-C raises ``KeyboardInterrupt``, so that the cells' child
+    processes are stopped before this one ends instead of training on as orphans. Nothing
+    changes off the main thread, where Python cannot take signals."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame: Any) -> None:
+        raise SystemExit(128 + signum)
+
+    previous = {each: signal.signal(each, stop) for each in signals}
+    try:
+        yield
+    finally:
+        for each, handler in previous.items():
+            signal.signal(each, handler)
 
 
 def _run_child(paths: CellPaths, running: set[subprocess.Popen]) -> str | None:
@@ -136,7 +168,7 @@ def _run_child(paths: CellPaths, running: set[subprocess.Popen]) -> str | None:
     log.parent.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, "-m", "gradcem_torchrl.study.runner", paths.cell.grid.name]
     command += [paths.cell.name, str(paths.results), str(paths.runs)]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", PARENT: str(os.getpid())}
     with open(log, "a") as out:  # appended: an earlier session's traceback is kept
         out.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {paths.cell.name}\n")
         out.flush()
@@ -156,7 +188,24 @@ def _child(argv: Sequence[str]) -> None:
     import torch
 
     torch.set_num_threads(1)
+    _exit_with_parent(int(os.environ.get(PARENT, os.getppid())))
     run_cell(CellPaths(GRIDS[grid].cell(name), Path(results), Path(runs)))
+
+
+def _exit_with_parent(parent: int, period: float = 1.0) -> threading.Thread:
+    """Ends this process, as a kill would (``SIGTERM``), within ``period`` seconds of the end
+    of its parent (the pid ``parent``, as the parent passed it: one that died while this
+    process started is seen too): a study killed with ``SIGKILL`` leaves no cell training on
+    unseen (its checkpoints let the next session resume the cell)."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    watcher = threading.Thread(target=watch, name="exit-with-parent", daemon=True)
+    watcher.start()
+    return watcher
 
 
 if __name__ == "__main__":
