@@ -28,8 +28,14 @@ from gradcem_torchrl.benchmarks.control_report import (
     plot_control,
     plot_prediction,
 )
-from gradcem_torchrl.benchmarks.timing import machine_info
-from pipelines.cli_types import device_name, non_negative_int, out_folder, positive_int
+from gradcem_torchrl.benchmarks.timing import device_label, machine_info
+from pipelines.cli_types import (
+    device_name,
+    non_negative_int,
+    out_folder,
+    positive_int,
+    seed_value,
+)
 
 DEFAULT_SPECS = ("cem", "gradcem", "gradcem@authors", "gradcem@paper", "cem:warm_start=true")
 
@@ -45,7 +51,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="planner specs; the first is the timing baseline",
     )
     parser.add_argument("--episodes", type=positive_int, default=10)
-    parser.add_argument("--seed", type=int, default=12345, help="seed of the evaluation env")
+    parser.add_argument("--seed", type=seed_value, default=12345, help="seed of the evaluation env")
     parser.add_argument("--jobs", type=positive_int, default=2, help="evaluations at once")
     parser.add_argument(
         "--device", type=device_name, default="cpu", help="where the model plans (default: cpu)"
@@ -96,7 +102,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = control_rows(args.specs, results, timing)
     table = control_table(rows)
     document = {
-        "machine": machine_info(args.device),
+        # The episodes' processes and the timing run on one thread, whatever this one has.
+        "machine": {**machine_info(args.device), "torch_threads": 1},
         "checkpoint": str(args.checkpoint),
         "episodes": args.episodes,
         "seed": args.seed,
@@ -106,7 +113,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     (args.out / "control.md").write_text(table + "\n")
     plot_control(rows, args.out / "control.png")
     plot_prediction(args.specs, results, args.out / "prediction.png")
-    print(f"{document['machine']['device_name']}, {args.episodes} episodes per spec")
+    print(f"{device_label(document['machine'])}, 1 thread, {args.episodes} episodes per spec")
     print(table)
     return rows
 

@@ -84,11 +84,12 @@ def main(argv: list[str] | None = None) -> dict:
     if args.out is not None and args.out.is_dir() and any(args.out.iterdir()):
         # episode logs are never overwritten: a second run would fail partway through
         raise SystemExit(f"bench_mcap: error: --out {args.out} is not empty: give a new folder")
-    results: dict = {"machine": machine_info("cpu")}
+    # The collection-overhead runs take one thread (bench_overhead), the rest this process's.
+    results: dict = {"machine": {**machine_info("cpu"), "overhead_threads": 1}}
     machine = results["machine"]
     print(
         f"{machine['device_name']} ({machine['cpu_count']} cores), torch {machine['torch']}, "
-        f"{machine['torch_threads']} thread(s)"
+        f"{machine['torch_threads']} thread(s), the collection overhead on 1"
     )
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)

@@ -39,6 +39,7 @@ from gradcem_torchrl.benchmarks import (
     LatencyCase,
     ModelSize,
     QualitySweep,
+    device_label,
     grid,
     latent_planning_env,
     machine_info,
@@ -53,7 +54,13 @@ from gradcem_torchrl.benchmarks import (
     time_to_target,
 )
 from gradcem_torchrl.envs import PointMassEnv
-from pipelines.cli_types import device_name, out_folder, point_mass_dims, positive_int
+from pipelines.cli_types import (
+    device_name,
+    out_folder,
+    point_mass_dims,
+    positive_int,
+    seed_value,
+)
 
 
 @dataclass(frozen=True)
@@ -131,7 +138,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--toy-dims", type=point_mass_dims, nargs="*", help="quality: toy env D values (none: skip)"
     )
     parser.add_argument("--runs", type=positive_int, help="quality: planning calls per point")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_value, default=0)
     args = parser.parse_args(argv)
     what = args.what or ["latency", "quality"]
     for part, flags in PART_FLAGS.items():
@@ -259,7 +266,7 @@ def _section(title: str, table: str, *notes: str) -> list[str]:
 def summarise(latency: list | None, quality: dict | None, info: dict[str, Any]) -> str:
     """The markdown summary: machine, latency and memory tables, quality findings."""
     lines = [
-        f"Measured on {info['device_name']} ({info['device']}), torch {info['torch']} with "
+        f"Measured on {device_label(info)} ({info['device']}), torch {info['torch']} with "
         f"{info['torch_threads']} thread(s), torchrl {info['torchrl']}; command: "
         f"`{info['command']}`.",
         "",

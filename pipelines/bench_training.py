@@ -24,7 +24,7 @@ from typing import Any
 
 import torch
 
-from gradcem_torchrl.benchmarks.timing import machine_info
+from gradcem_torchrl.benchmarks.timing import device_label, machine_info
 from gradcem_torchrl.benchmarks.training import PHASES, bench_config, measure_training
 from gradcem_torchrl.training import PRESETS
 from gradcem_torchrl.training.builders import resolve_device
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     with tempfile.TemporaryDirectory() as scratch:
         rows = [run_preset(name, args, Path(scratch)) for name in args.presets]
     text = table(rows)
-    print(f"\n{info['device_name']}, torch {torch.__version__}, {args.threads} thread(s)\n")
+    print(f"\n{device_label(info)}, torch {torch.__version__}, {args.threads} thread(s)\n")
     print(text)
     write_results(args.out, {"machine": info, "rows": rows}, text + "\n")
     return rows

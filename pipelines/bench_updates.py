@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from gradcem_torchrl.benchmarks.timing import machine_info
+from gradcem_torchrl.benchmarks.timing import device_label, machine_info
 from gradcem_torchrl.benchmarks.updates import measure_updates
 from gradcem_torchrl.precision import has_fast_bfloat16
 from gradcem_torchrl.training import PRESETS, build_agent
@@ -68,7 +68,7 @@ def table(result: dict[str, Any]) -> str:
     machine = result["machine"]
     units = "with" if machine["fast_bfloat16"] else "without"
     lines = [
-        f"Measured on {machine['device_name']} ({machine['device']}, {units} bf16 matrix "
+        f"Measured on {device_label(machine)} ({machine['device']}, {units} bf16 matrix "
         f"units), torch {machine['torch']} with {machine['torch_threads']} thread(s), torchrl "
         f"{machine['torchrl']}; command: `{machine['command']}`.",
         "",

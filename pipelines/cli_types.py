@@ -18,6 +18,7 @@ __all__ = [
     "out_file",
     "out_folder",
     "positive_int",
+    "seed_value",
     "task_name",
 ]
 
@@ -43,6 +44,24 @@ def non_negative_int(text: str) -> int:
     value = _int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text}")
+    return value
+
+
+SEED_LIMIT = 2**31
+"""Seeds are below this: an env's NumPy seed (below 2**32) is offset from its run's seed."""
+
+
+def seed_value(text: str) -> int:
+    """A seed: an ``int`` in ``[0, 2**31)``, what torch, NumPy and the envs all take (a run's
+    env seeds are offset from it), refused before anything is made.
+
+    Examples:
+        >>> seed_value("12345")
+        12345
+    """
+    value = _int(text)
+    if not 0 <= value < SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"expected a seed in [0, 2**31), got {text}")
     return value
 
 

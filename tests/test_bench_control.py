@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
+import torch
 
 from gradcem_torchrl.benchmarks.control import parse_control_spec, run_episodes, time_specs
 from gradcem_torchrl.benchmarks.control_report import (
@@ -260,5 +261,12 @@ def test_the_timing_uses_the_checkpoint_and_seed_of_the_episodes(tmp_path, monke
     monkeypatch.setattr(bench_control, "run_episodes", episodes)
     monkeypatch.setattr(bench_control, "time_specs", timing)
     argv = [SHIPPED, "--specs", "cem", "gradcem", "--out", tmp_path / "out", "--seed", "5"]
-    bench_control.main([str(a) for a in argv] + ["--timing-repeats", "1"])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(threads + 1)  # this process's threads are not what the figures ran on
+    try:
+        bench_control.main([str(a) for a in argv] + ["--timing-repeats", "1"])
+    finally:
+        torch.set_num_threads(threads)
     assert seen == {"episodes": SHIPPED, "timing": SHIPPED, "seed": 5}
+    document = json.loads((tmp_path / "out" / "control.json").read_text())
+    assert document["machine"]["torch_threads"] == 1

@@ -445,6 +445,21 @@ def test_benchmark_presets_and_overrides():
     assert WorldModelConfig().belief_size == bench_planners.PRESETS["cpu"].size.belief
 
 
+def test_the_stale_variant_acts_on_its_last_gradient_step_not_on_cems_pick():
+    # Ranked by pre-step returns, the best *evaluated* sequence at T=1 is a sample's: CEM's
+    # pick, with the gradient step timed and thrown away. The variant acts on the step.
+    env = PointMassEnv.single_obstacle(dims=10, horizon=10)
+    start = env.reset()
+    budget = {"planning_horizon": 10, "num_candidates": 20, "top_k": 4, "optim_steps": 1}
+    plans = {}
+    for spec in ("cem", "gradcem+stale"):
+        planner = planner_on(planner_spec(spec, warm_start=False, **budget), env)
+        torch.manual_seed(0)
+        planner(start.clone())
+        plans[spec] = planner.last_plan["action_sequence"]
+    assert not torch.equal(plans["gradcem+stale"], plans["cem"])
+
+
 def test_planner_specs_name_variants_and_refuse_bad_ones():
     config = planner_spec("gradcem+stale+compile", num_candidates=100, top_k=10, optim_steps=3)
     assert (config.name, config.rank, config.compile, config.optim_steps) == (
@@ -453,6 +468,7 @@ def test_planner_specs_name_variants_and_refuse_bad_ones():
         True,
         3,
     )
+    assert config.act_on == "final"  # the authors' code acts on the stepped slot
     assert planner_spec("cem+cudagraphs").compile_mode == "reduce-overhead"
     assert planner_spec("cem").rank == "rescore" and not planner_spec("cem").compile
     assert planner_spec("gradcem+gradtop", top_k=7).grad_top == 7

@@ -24,6 +24,16 @@ from pipelines import train as train_cli
         (evaluate.parse_args, ["ckpt", "--frames", "f.jpg"], "--frames f.jpg: choose a .png"),
         (bench_planners.parse_args, ["--out", "o", "--repeats", "0"], "--repeats"),
         (bench_planners.parse_args, ["--out", "o", "--batches", "0"], "--batches"),
+        (
+            bench_planners.parse_args,
+            ["--out", "o", "--seed", str(2**64)],
+            "expected a seed in [0, 2**31)",
+        ),
+        (
+            bench_control.parse_args,
+            ["ckpt", "--out", "o", "--seed", "-1"],
+            "--seed: expected a seed",
+        ),
         # were measured as "not run: refused by the pipeline", exiting 0
         (bench_collection.parse_args, ["--cases", "state single 0"], "WORKERS must be at least 1"),
         (bench_collection.parse_args, ["--cases", "state single 2"], "with one worker, not 2"),

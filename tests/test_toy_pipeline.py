@@ -241,3 +241,14 @@ def test_mpc_may_plan_over_fewer_steps_than_an_episode_has(monkeypatch):
     assert parsed.horizon == 30 and parsed.planner.planning_horizon == 10
     with pytest.raises(SystemExit):
         toy.parse_args(["--preset", "debug", "--episode-horizon", "30", "--out", "x"])
+
+
+def test_one_run_has_no_standard_error_and_its_results_are_standard_json():
+    import torch
+
+    from gradcem_torchrl.experiments.toy import CellResult
+
+    one = CellResult("cem", 2, [-1.5], 0.1, torch.zeros(1, 3, 2), torch.zeros(1, 2, 2))
+    summary = one.summary()
+    assert summary["sem"] is None and summary["std"] == 0.0 and summary["mean"] == -1.5
+    assert json.loads(json.dumps(summary, allow_nan=False)) == summary  # no NaN in the file

@@ -24,6 +24,7 @@ from gradcem_torchrl.benchmarks.quality import (
 )
 from gradcem_torchrl.benchmarks.specs import VARIANTS, planner_on, planner_spec
 from gradcem_torchrl.benchmarks.timing import (
+    device_label,
     machine_info,
     median_ms,
     peak_memory_bytes,
@@ -38,6 +39,7 @@ __all__ = [
     "LatencyCase",
     "ModelSize",
     "QualitySweep",
+    "device_label",
     "float32_returns",
     "grid",
     "latent_planning_env",

@@ -17,14 +17,16 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "bf16": {"precision": "bfloat16"},
     "compile": {"compile": True},
     "cudagraphs": {"compile": True, "compile_mode": "reduce-overhead"},
-    "stale": {"rank": "stale"},
+    "stale": {"rank": "stale", "act_on": "final"},
     "gradtop": {},  # grad_top = the budget's top_k, set in planner_spec
 }
 """What each variant changes in the :class:`~gradcem_torchrl.planners.PlannerConfig`:
 ``bf16`` imagines in bfloat16 (a learned model only), ``compile`` scores through
 :func:`torch.compile`, ``cudagraphs`` adds CUDA graphs, and
-``stale`` ranks Grad+CEM's candidates by their returns before the gradient step (the
-authors' code) instead of rescoring them, and ``gradtop`` scores all G first and takes
+``stale`` ranks Grad+CEM's candidates by their returns before the gradient step instead of
+rescoring them and acts on the first-ranked slot after its last step (``act_on="final"``),
+as the authors' code does (acting on the best *evaluated* sequence instead would throw the
+last step away: at T=1 that is CEM's pick), and ``gradtop`` scores all G first and takes
 Grad+CEM's gradient steps on the best K only (``grad_top = top_k``)."""
 
 
@@ -33,8 +35,8 @@ def planner_spec(spec: str, **budget: Any) -> PlannerConfig:
 
     Examples:
         >>> config = planner_spec("gradcem+stale+compile", num_candidates=100, top_k=10)
-        >>> config.name, config.rank, config.compile, config.num_candidates
-        ('gradcem', 'stale', True, 100)
+        >>> config.name, config.rank, config.act_on, config.compile, config.num_candidates
+        ('gradcem', 'stale', 'final', True, 100)
         >>> planner_spec("gradcem+gradtop", num_candidates=100, top_k=10).grad_top
         10
     """

@@ -19,6 +19,7 @@ from gradcem_torchrl.devices import synchronize
 
 __all__ = [
     "MATMUL_OPS",
+    "device_label",
     "machine_info",
     "median_ms",
     "peak_memory_bytes",
@@ -156,7 +157,9 @@ def _quiet_stderr() -> Iterator[None]:
 
 
 def machine_info(device: torch.device | str = "cpu") -> dict[str, Any]:
-    """What the figures were measured on: versions, device, torch threads."""
+    """What the figures were measured on: versions, device, torch threads, and the CPU
+    (``cpu_name``) on every device: small GPU calls are mostly the host's Python and launch
+    overhead."""
     import tensordict
     import torchrl
 
@@ -165,6 +168,7 @@ def machine_info(device: torch.device | str = "cpu") -> dict[str, Any]:
     return {
         "device": str(device),
         "device_name": name,
+        "cpu_name": _cpu_name(),
         "torch_threads": torch.get_num_threads(),
         "cpu_count": _cpu_count(),
         "torch": torch.__version__,
@@ -173,6 +177,20 @@ def machine_info(device: torch.device | str = "cpu") -> dict[str, Any]:
         "python": platform.python_version(),
         "memory_method": MEMORY_METHOD["cuda" if device.type == "cuda" else "cpu"],
     }
+
+
+def device_label(machine: dict[str, Any]) -> str:
+    """The device of :func:`machine_info` as a header names it: the CPU, or the GPU with its
+    host's CPU.
+
+    Examples:
+        >>> device_label({"device_name": "NVIDIA H100", "cpu_name": "AMD EPYC"})
+        'NVIDIA H100 (host CPU: AMD EPYC)'
+        >>> device_label({"device_name": "AMD EPYC", "cpu_name": "AMD EPYC"})
+        'AMD EPYC'
+    """
+    name, cpu = machine["device_name"], machine.get("cpu_name")
+    return name if cpu in (None, name) else f"{name} (host CPU: {cpu})"
 
 
 def _cpu_count() -> int:

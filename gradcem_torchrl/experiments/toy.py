@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import io
 import json
-import math
 import pickle
 import time
 from collections.abc import Callable, Iterator
@@ -154,17 +153,18 @@ class CellResult:
     actions: torch.Tensor = field(repr=False)
     """Executed actions ``[runs, H, D]``."""
 
-    def summary(self) -> dict[str, float | int | list[float]]:
+    def summary(self) -> dict[str, float | int | list[float] | None]:
         """Mean, the runs' spread (``std``, over the runs as a population) and the mean's
-        standard error (``sem``, from the sample standard deviation; NaN for one run)."""
+        standard error (``sem``, from the sample standard deviation; ``None``, JSON's
+        ``null``, for one run: NaN is no JSON)."""
         returns = torch.tensor(self.returns, dtype=torch.float64)
         runs = len(self.returns)
-        sample_std = float(returns.std(correction=1)) if runs > 1 else math.nan
+        sem = float(returns.std(correction=1)) / runs**0.5 if runs > 1 else None
         return {
             "x": self.x,
             "mean": float(returns.mean()),
             "std": float(returns.std(correction=0)),
-            "sem": sample_std / runs**0.5,
+            "sem": sem,
             "wall_time_s": self.wall_time_s,
             "returns": self.returns,
         }
