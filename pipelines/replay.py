@@ -118,7 +118,7 @@ def _damaged(files: list[Path]) -> list[Path]:
     (a ``.part`` whole file, which conversion and offline training leave out until it is
     recovered)."""
     out = []
-    for file in files:
+    for file in tqdm(files, desc="check", unit="file", disable=len(files) < 2):
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", TruncatedEpisodeWarning)

@@ -73,8 +73,11 @@ def check_read(path: Path, expected: TensorDict) -> str:
         except EpisodeLogError:
             return "error"
     assert log.steps <= STEPS
-    for key in ("observation", "action", ("next", "reward")) if log.steps else ():
-        assert torch.equal(log.data[key], expected[key][: log.steps]), key
+    if log.steps:  # every entry of the known steps, not a few
+        keys = sorted(expected.keys(True, True), key=str)
+        assert sorted(log.data.keys(True, True), key=str) == keys
+        for key in keys:
+            assert torch.equal(log.data[key], expected[key][: log.steps]), key
     if log.complete:
         assert log.steps == STEPS, "a complete file must hold every step"
     return "complete" if log.complete else "partial"

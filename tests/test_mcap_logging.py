@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -502,6 +503,7 @@ def test_recover_a_folder_twice_and_past_a_bad_file(episode_file, tmp_path, caps
     cut.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
     assert replay.main(["recover", str(folder)]) == 1  # one file failed ...
     captured = capsys.readouterr()
+    assert re.search(r"check: 100%.* 2/2", captured.err)  # the scan shows its progress
     assert "episode_000000.mcap.part: not recovered" in captured.err
     assert "1 of 2 files could not be recovered" in captured.err
     assert (folder / "episode_000001.mcap").exists()  # ... the other was recovered anyway

@@ -565,3 +565,21 @@ def test_a_clean_file_with_a_non_finite_return_is_summarised_from_its_footer(tmp
     fast = summary._fast(path)
     assert fast is not None and (fast.status, fast.steps) == ("ok", 4)
     assert str(fast.episode_return) == str(reward)
+
+
+def test_an_episode_cut_before_its_first_record_is_called_cut_short(tmp_path):
+    # It used to be "not an episode log of this package", which sends one looking for
+    # another program's file, not for an interrupted copy.
+    steps = TensorDict({"action": torch.zeros(3, 1), "next": {"reward": torch.ones(3, 1)}}, [3])
+    path = tmp_path / "episode_000000.mcap"
+    with EpisodeWriter(path, run=RUN) as writer:
+        for step in steps.unbind(0):
+            writer.write(step)
+    data = path.read_bytes()
+    for size in (10, 100):
+        cut = tmp_path / f"cut-{size}.mcap"
+        cut.write_bytes(data[:size])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", TruncatedEpisodeWarning)
+            with pytest.raises(EpisodeFormatError, match="cut short before its first record"):
+                read_episode_log(cut)

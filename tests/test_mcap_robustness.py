@@ -3,6 +3,7 @@ episodes of other entries side by side, refused steps, resets without ``done``, 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import shutil
@@ -483,6 +484,97 @@ def test_a_conversion_is_reused_from_another_working_folder(tmp_path, monkeypatc
     again = episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "buffer")
     assert len(again) == len(first) == 6
     assert_bit_equal(again[:], first[:])
+
+
+def test_a_damaged_conversion_is_refused_before_it_is_mapped_and_left_as_it_is(tmp_path):
+    # A short storage file (an interrupted copy of a run folder) used to load as zeros, and
+    # loading filled the file back to its size with them.
+    write_episode(tmp_path / "logs" / "episode_000000.mcap", make_steps(10, seed=0))
+    episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "buffer")
+    storage = tmp_path / "buffer" / "storage"
+    cut = max(storage.rglob("*.memmap"), key=lambda path: path.stat().st_size)
+    size = cut.stat().st_size
+    cut.write_bytes(cut.read_bytes()[: size // 2])
+    for load in (
+        lambda: load_replay_buffer(tmp_path / "buffer"),
+        lambda: episodes_to_replay_buffer(tmp_path / "logs", tmp_path / "buffer"),
+    ):
+        with pytest.raises(EpisodeFormatError, match=rf"{re.escape(cut.name)}: holds {size // 2}"):
+            load()
+    assert cut.stat().st_size == size // 2
+    cut.unlink()
+    with pytest.raises(EpisodeFormatError, match="missing from the converted buffer"):
+        load_replay_buffer(tmp_path / "buffer")
+
+
+def test_a_conversion_of_files_collected_again_under_the_same_names_is_refused(tmp_path):
+    logs = tmp_path / "logs"
+    write_episode(logs / "episode_000000.mcap", make_steps(10, seed=0))
+    episodes_to_replay_buffer(logs, tmp_path / "buffer")
+    # The same file copied (a new modification time, the same bytes) is the same episode.
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    shutil.copy(logs / "episode_000000.mcap", copy / "episode_000000.mcap")
+    (logs / "episode_000000.mcap").unlink()
+    shutil.move(copy / "episode_000000.mcap", logs / "episode_000000.mcap")
+    assert len(episodes_to_replay_buffer(logs, tmp_path / "buffer")) == 10
+    # Another episode under that name (a run collected again) is not.
+    (logs / "episode_000000.mcap").unlink()
+    write_episode(logs / "episode_000000.mcap", make_steps(30, seed=1))
+    with pytest.raises(ValueError, match=r"have changed since .* --overwrite"):
+        episodes_to_replay_buffer(logs, tmp_path / "buffer")
+    # The same length and size, other values: the hash tells them apart.
+    (logs / "episode_000000.mcap").unlink()
+    write_episode(logs / "episode_000000.mcap", make_steps(10, seed=2))
+    with pytest.raises(ValueError, match=r"have changed since"):
+        episodes_to_replay_buffer(logs, tmp_path / "buffer")
+
+
+def test_an_overwrite_stopped_while_writing_keeps_the_earlier_conversion(tmp_path, monkeypatch):
+    # The earlier conversion used to be deleted before the files were read a second time:
+    # a kill, a full disk or a refusal there left no buffer at all.
+    from gradcem_torchrl.logging import buffer as buffer_module
+
+    logs, out = tmp_path / "logs", tmp_path / "buffer"
+    write_episode(logs / "episode_000000.mcap", make_steps(6, seed=0))
+    convert_to_buffer(logs, out)
+    first = load_replay_buffer(out)[:]
+    write_episode(logs / "episode_000001.mcap", make_steps(4, seed=1))
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(buffer_module, "_extend", killed)
+    with pytest.raises(KeyboardInterrupt):
+        convert_to_buffer(logs, out, overwrite=True)
+    assert_bit_equal(load_replay_buffer(out)[:], first)  # the earlier one, whole
+    monkeypatch.undo()
+    assert len(load_replay_buffer(convert_to_buffer(logs, out, overwrite=True))) == 10
+    assert sorted(p.name for p in out.iterdir()) == ["episodes.json", "storage"]
+
+
+def test_a_part_file_written_on_between_the_two_reads_is_cut_to_its_summary(tmp_path, monkeypatch):
+    from gradcem_torchrl.logging import buffer as buffer_module
+
+    logs = tmp_path / "logs"
+    write_episode(logs / "episode_000000.mcap", make_steps(6, seed=0))
+    live = write_episode(logs / "episode_000001.mcap", make_steps(5, seed=1))
+    live = live.rename(live.with_name(live.name + ".part"))
+    real = buffer_module.read_episode_log
+
+    def grown(path):  # the live run flushed three more steps after the summary
+        log = real(path)
+        if path == live:
+            log = dataclasses.replace(log, data=torch.cat([log.data, log.data[:3]]))
+        return log
+
+    monkeypatch.setattr(buffer_module, "read_episode_log", grown)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TruncatedEpisodeWarning)
+        out = convert_to_buffer(logs, tmp_path / "buffer", include_partial=True)
+    stored = load_replay_buffer(out)[:]
+    assert len(stored) == 11
+    assert torch.equal(stored[6:]["action"], real(live).data["action"])
 
 
 def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):

@@ -698,6 +698,28 @@ def test_offline_training_from_logged_episodes(tmp_path):
     assert json.loads((tmp_path / "e.json").read_text())["returns"] == result["returns"]
 
 
+def test_offline_training_shows_the_conversion_and_the_updates_progress(tmp_path, capsys):
+    from gradcem_torchrl.training.offline import train_offline
+
+    train(DEBUG, tmp_path / "online")
+    capsys.readouterr()
+    shown = dataclasses.replace(DEBUG, log=dataclasses.replace(DEBUG.log, progress_bar=True))
+    trainer = train_offline(
+        shown,
+        tmp_path / "online" / "episodes",
+        tmp_path / "offline",
+        updates=25,
+        checkpoint_every=20,
+    )
+    err = capsys.readouterr().err
+    assert re.search(r"episodes: 100%.* 6/6", err)  # the conversion, file by file
+    assert re.search(r"100%.* 25/25 .*update", err) and "10/25" in err  # as they are made
+    # The checkpoints are where they were before the bar: every 20 updates and at the end.
+    names = sorted(path.name for path in (tmp_path / "offline" / "checkpoints").iterdir())
+    assert names == ["checkpoint-000000000020", "checkpoint-000000000025"]
+    assert trainer.state.updates == 25
+
+
 def test_exported_checkpoint_is_small_and_evaluates(tmp_path):
     from pipelines import evaluate as evaluate_cli
     from pipelines import export

@@ -12,6 +12,7 @@ manifest recording them.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import warnings
@@ -26,6 +27,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm import tqdm
 
 from gradcem_torchrl.files import write_atomic
+from gradcem_torchrl.logging.buffer_files import source_fingerprint, storage_sizes
 from gradcem_torchrl.logging.errors import (
     EpisodeFormatError,
     LeftOutEntriesWarning,
@@ -35,15 +37,18 @@ from gradcem_torchrl.logging.folder import list_episode_files
 from gradcem_torchrl.logging.layout import as_tuple
 from gradcem_torchrl.logging.reader import Entry, EpisodeLog, Key, data_entries, read_episode_log
 from gradcem_torchrl.logging.summary import EpisodeSummary, summarize
+from gradcem_torchrl.logging.writer import PART_SUFFIX
 
 __all__ = ["CONVERTING", "MANIFEST", "convert_to_buffer"]
 
 MANIFEST = "episodes.json"
 """A converted folder's manifest: its episodes, entries and sources; written last."""
 CONVERTING = ".converting"
-"""The marker of a conversion under way (or interrupted): such a folder is not loaded."""
-"""Written into ``out`` while a conversion runs: a folder holding it and no manifest is an
-interrupted conversion, which the next one may clear."""
+"""The marker of a conversion being swapped in (or interrupted then): such a folder is not
+loaded, and the next conversion may clear it."""
+STAGING = ".staging"
+"""Where a conversion is written inside ``out`` before it replaces the earlier one there:
+killed or refused while writing, it leaves that one as it was."""
 _FORMAT = "gradcem_torchrl.buffer/1"
 
 
@@ -112,20 +117,22 @@ def convert_to_buffer(
     total = sum(s.steps for s in summaries)
     if not total:  # before the clear: an earlier conversion is not dropped for nothing
         raise _no_complete_step(path, files)
-    stored, left_out = _common_entries(summaries)  # before the clear, as the check above
-    _clear(out)  # an earlier conversion goes only once these can replace it
-    out.mkdir(parents=True, exist_ok=True)
-    (out / CONVERTING).touch()
-    storage = LazyMemmapStorage(max(total, 1), scratch_dir=out / "storage")
+    stored, left_out = _common_entries(summaries)  # before anything is written, as above
+    staging = out / STAGING
+    if staging.exists():  # a killed conversion's
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True)
+    storage = LazyMemmapStorage(max(total, 1), scratch_dir=staging / "storage")
     buffer = TensorDictReplayBuffer(storage=storage)
-    logs = _read_logs([s.path for s in summaries], progress)
-    episodes = _extend(buffer, logs, stored, traj_key=traj_key, total=total)
+    episodes = _extend(
+        buffer, _read_logs(summaries, progress), stored, traj_key=traj_key, total=total
+    )
     steps = sum(e["steps"] for e in episodes)
     if not steps:
         raise _no_complete_step(path, files)
     if left_out:
         warnings.warn(_left_out_note(path, left_out, len(episodes)), LeftOutEntriesWarning, 2)
-    storage.dumps(out / "storage")
+    storage.dumps(staging / "storage")
     manifest = {
         "format": _FORMAT,
         "steps": steps,
@@ -133,12 +140,24 @@ def convert_to_buffer(
         **_entries_manifest(stored, left_out),
         "episodes": episodes,
         "sources": [str(file.resolve()) for file in files],  # whatever the working folder
+        "source_files": [source_fingerprint(file) for file in files],  # --resume's check
         "include_partial": include_partial,
         "skipped": [{"file": str(f), "status": status, "error": e} for f, status, e in skipped],
     }
+    _swap_in(out, manifest)
+    return out
+
+
+def _swap_in(out: Path, manifest: dict[str, Any]) -> None:
+    """Replaces the conversion in ``out`` with the one in its staging folder: only now does
+    an earlier one go (marked as interrupted while the two are swapped)."""
+    (out / CONVERTING).touch()
+    _clear(out)
+    (out / STAGING / "storage").rename(out / "storage")
+    (out / STAGING).rmdir()
+    manifest["storage_files"] = storage_sizes(out / "storage")  # a damaged copy is refused
     write_atomic(out / MANIFEST, json.dumps(manifest, indent=1))  # whole, or not there
     (out / CONVERTING).unlink()
-    return out
 
 
 def _refuse_out(out: Path, overwrite: bool) -> None:
@@ -146,7 +165,7 @@ def _refuse_out(out: Path, overwrite: bool) -> None:
     files that are not a conversion's (whatever ``overwrite`` says)."""
     if (out / MANIFEST).exists() and not overwrite:
         raise FileExistsError(f"{out} holds a converted buffer (pass overwrite=True)")
-    ours = (out / MANIFEST).exists() or (out / CONVERTING).exists()
+    ours = any((out / name).exists() for name in (MANIFEST, CONVERTING, STAGING))
     if out.is_dir() and any(out.iterdir()) and not ours:
         raise FileExistsError(
             f"{out} holds other files than a converted buffer: convert into a new or empty "
@@ -198,9 +217,14 @@ def _unreadable_note(bad: Skipped, files: int, *, skipping: bool) -> str:
     )
 
 
-def _read_logs(files: list[Path], progress: bool) -> Iterator[EpisodeLog]:
-    for file in tqdm(files, desc="episodes", unit="file", disable=not progress):
-        yield read_episode_log(file)
+def _read_logs(summaries: list[EpisodeSummary], progress: bool) -> Iterator[EpisodeLog]:
+    """The summarised files, decoded; a ``.part`` file a live run went on writing since its
+    summary is cut to the steps the summary counted (which the storage was sized for)."""
+    for summary in tqdm(summaries, desc="episodes", unit="file", disable=not progress):
+        log = read_episode_log(summary.path)
+        if summary.path.name.endswith(PART_SUFFIX) and log.steps > summary.steps:
+            log = dataclasses.replace(log, data=log.data[: summary.steps])
+        yield log
 
 
 def _entries_manifest(stored: dict[Key, Entry], left_out: dict[Key, int]) -> dict[str, list]:

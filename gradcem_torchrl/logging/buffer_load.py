@@ -13,6 +13,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from gradcem_torchrl.logging.buffer import CONVERTING, MANIFEST, convert_to_buffer
+from gradcem_torchrl.logging.buffer_files import changed_sources, check_storage_sizes
 from gradcem_torchrl.logging.errors import EpisodeFormatError
 from gradcem_torchrl.logging.folder import list_episode_files
 
@@ -57,6 +58,11 @@ def load_replay_buffer(
             f"{buffer_dir}: not a converted buffer (no {MANIFEST}); run convert_to_buffer"
         )
     manifest = _read_manifest(buffer_dir)
+    if "storage_files" in manifest:  # conversions before it was recorded are not checked
+        fix = (
+            "convert the episodes again with overwrite=True (pipelines.replay convert --overwrite)"
+        )
+        check_storage_sizes(buffer_dir / "storage", manifest["storage_files"], fix)
     storage = LazyMemmapStorage(max(manifest["steps"], 1), scratch_dir=buffer_dir / "storage")
     storage.loads(buffer_dir / "storage")
     return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size, **kwargs)
@@ -115,13 +121,23 @@ def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
     converted = {Path(file).resolve() for file in sources}
     partial = manifest.get("include_partial", False)
     listed = {Path(file).resolve() for file in list_episode_files(path, include_partial=partial)}
+    again = (
+        f"pass the episodes it was converted from, convert them into another folder, or "
+        f"convert them again over this one (python -m pipelines.replay convert {path} --out "
+        f"{buffer_dir} --overwrite)."
+    )
     if converted != listed:
         raise ValueError(
             f"{buffer_dir} holds a conversion of other episode files than those under {path} "
             f"({len(converted - listed)} converted files are not there, {len(listed - converted)}"
-            " there were not converted): pass the episodes it was converted from, convert "
-            "them into another folder, or convert them again over this one (python -m "
-            f"pipelines.replay convert {path} --out {buffer_dir} --overwrite)."
+            f" there were not converted): {again}"
+        )
+    changed = changed_sources(manifest.get("source_files", []))
+    if changed:
+        raise ValueError(
+            f"{buffer_dir} holds a conversion of episode files that have changed since (same "
+            f"names, other contents: {len(changed)} of them, e.g. {changed[0]}; a run "
+            f"collected again under the same name?): {again}"
         )
 
 

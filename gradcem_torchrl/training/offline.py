@@ -9,6 +9,7 @@ import warnings
 from pathlib import Path
 
 from torchrl.data import ReplayBuffer, SliceSampler
+from tqdm import tqdm
 
 from gradcem_torchrl.envs import canonical_task
 from gradcem_torchrl.logging import (
@@ -28,6 +29,9 @@ from gradcem_torchrl.training.rewind import rewind_scalars
 from gradcem_torchrl.world_model import PlaNetLoss
 
 __all__ = ["train_offline"]
+
+PROGRESS_EVERY = 10
+"""Updates between two refreshes of the progress bar."""
 
 
 def train_offline(
@@ -121,10 +125,23 @@ def _train_offline(
         checkpointer=checkpointer,
     )
     step = checkpoint_every if checkpoint_every > 0 else updates
-    while trainer.state.updates < updates:
-        trainer.update(min(step, updates - trainer.state.updates))
-        checkpointer.save(trainer.state, agent.model, optimizer, None)
+    _update_to(trainer, updates, step, progress=config.log.progress_bar)
     return trainer
+
+
+def _update_to(trainer: Trainer, updates: int, step: int, *, progress: bool) -> None:
+    """Updates until ``trainer`` has made ``updates``, checkpointed every ``step`` and at the
+    end, with a progress bar over the updates."""
+    with tqdm(
+        total=updates, initial=trainer.state.updates, unit="update", disable=not progress
+    ) as bar:
+        while trainer.state.updates < updates:
+            due = min(trainer.state.updates + step, updates)  # the next checkpoint's
+            while trainer.state.updates < due:
+                trainer.update(min(PROGRESS_EVERY, due - trainer.state.updates))
+                bar.n = trainer.state.updates
+                bar.refresh()
+            trainer.checkpointer.save(trainer.state, trainer.model, trainer.optimizer, None)
 
 
 def _check_resumable(done: TrainState, run_dir: Path, updates: int) -> None:
@@ -188,7 +205,11 @@ def _logged_buffer(config: TrainConfig, episodes: Path, folder: RunFolder) -> Re
     with warnings.catch_warnings():  # the planner diagnostics only some episodes hold:
         warnings.simplefilter("ignore", LeftOutEntriesWarning)  # training never reads them
         return episodes_to_replay_buffer(
-            episodes, folder.buffers, sampler=sampler, batch_size=batch
+            episodes,
+            folder.buffers,
+            sampler=sampler,
+            batch_size=batch,
+            progress=config.log.progress_bar,
         )
 
 

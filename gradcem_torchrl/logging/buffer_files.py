@@ -1,0 +1,74 @@
+"""What a converted buffer's manifest records of its files, to tell a conversion that can be
+reused from one that cannot: the storage files' sizes (a truncated copy is refused before it
+is mapped) and each episode file's size, modification time and SHA-256 (a log collected
+again under the same name is not taken for the one converted)."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+from gradcem_torchrl.logging.errors import EpisodeFormatError
+
+__all__ = ["changed_sources", "check_storage_sizes", "source_fingerprint", "storage_sizes"]
+
+
+def storage_sizes(folder: Path) -> dict[str, int]:
+    """``relative path -> bytes`` of every file under a converted buffer's ``storage``."""
+    return {
+        path.relative_to(folder).as_posix(): path.stat().st_size
+        for path in sorted(folder.rglob("*"))
+        if path.is_file()
+    }
+
+
+def check_storage_sizes(folder: Path, recorded: dict[str, int], fix: str) -> None:
+    """Raises :class:`EpisodeFormatError` naming the first storage file of ``folder`` that
+    is missing or not the size the conversion wrote (``fix`` says what to run instead):
+    mapped, a short file would be filled with zeros and read as steps."""
+    for name, size in recorded.items():
+        path = folder / name
+        if not path.is_file():
+            raise EpisodeFormatError(path, f"missing from the converted buffer; {fix}")
+        found = path.stat().st_size
+        if found != size:
+            raise EpisodeFormatError(
+                path,
+                f"holds {found} bytes, the conversion wrote {size}: the buffer is damaged (an "
+                f"interrupted copy?), and mapped it would read zeros as steps; {fix}",
+            )
+
+
+def source_fingerprint(path: Path) -> dict[str, Any]:
+    """An episode file as a conversion records it: its resolved path, size, modification
+    time (ns) and SHA-256."""
+    stat = path.stat()
+    return {
+        "file": str(path.resolve()),
+        "size": stat.st_size,
+        "mtime_ns": stat.st_mtime_ns,
+        "sha256": _sha256(path),
+    }
+
+
+def changed_sources(recorded: list[dict[str, Any]]) -> list[str]:
+    """The recorded episode files whose content is not what was converted: another size, or
+    another modification time and another SHA-256 (a copy with a new time is the same
+    file; the hash is only read when the time differs)."""
+    changed = []
+    for source in recorded:
+        path = Path(source["file"])
+        stat = path.stat()
+        moved = stat.st_mtime_ns != source["mtime_ns"]
+        if stat.st_size != source["size"] or (moved and _sha256(path) != source["sha256"]):
+            changed.append(source["file"])
+    return changed
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
