@@ -61,8 +61,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def bench_scene(
     scene: str, root: Path, steps: int, episodes: int, batch: int, compression: str
 ) -> dict:
-    """Write (collector batches, and one step at a time), read back, and size, for a scene."""
+    """Write (collector batches, and one step at a time), read back, and size, for a scene;
+    after one untimed write and read of the scene, so that the first scene timed does not
+    carry the one-off costs (imports, caches, the first files)."""
     episode = make_episode(steps, scene)
+    with tempfile.TemporaryDirectory() as warm:
+        bench_read(bench_write(episode, Path(warm), 1, batch, compression)["files"], episode)
     written = bench_write(episode, root / scene, episodes, batch, compression)
     read = bench_read(written["files"], episode)
     one = bench_step_write(episode, root / scene, compression)

@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> str:
             )
     try:
         runs = {label: read_run_curves(run) for label, run in zip(labels, args.runs, strict=True)}
-    except FileNotFoundError as error:
+    except (FileNotFoundError, ValueError, TypeError) as error:  # no run, or unreadable logs
         raise SystemExit(f"plot_runs: error: {error}") from None
     plot_runs(runs, args.out, title=args.title)
     if args.csv is not None:

@@ -76,3 +76,27 @@ def test_export_refuses_what_is_not_a_run_in_one_line(tmp_path):
     with pytest.raises(SystemExit, match="export: error: No such checkpoint or run folder"):
         export.main([str(tmp_path / "missing"), str(tmp_path / "out")])
     assert not (tmp_path / "out").exists()
+
+
+def test_a_live_runs_half_written_row_is_left_out_and_bad_files_are_named(debug_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(debug_run, run)
+    scalars = RunFolder(run).logs / "scalars"
+    losses = scalars / "train" / "loss.csv"
+    with open(losses, "a") as log:
+        log.write("10,0.5")  # a row the live run has not finished writing
+    assert len(read_run_curves(run).loss) == 9  # its logged rows, not the half-written one
+    out = str(tmp_path / "x.png")
+    losses.write_text(losses.read_text() + "\n11\n")  # a malformed row
+    with pytest.raises(SystemExit, match=r"plot_runs: error: .*loss\.csv, line 11: '11' is not"):
+        plot_runs.main([str(run), "--out", out])
+    losses.write_text("1,0.5\n")
+    config = RunFolder(run).config_file
+    config.write_text("{\n")
+    with pytest.raises(SystemExit, match=r"plot_runs: error: .*config\.json is unreadable"):
+        plot_runs.main([str(run), "--out", out])
+    config.write_text('{"log": {"every_updates": 0}}')
+    with pytest.raises(SystemExit, match=r"plot_runs: error: log\.every_updates must be"):
+        plot_runs.main([str(run), "--out", out])

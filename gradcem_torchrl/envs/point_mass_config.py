@@ -20,9 +20,12 @@ class PointMassConfig:
 
     Args:
         dims (int): dimension ``D`` of the position, velocity and action (``>= 2``).
-        variant (str): ``"reference"`` (the authors' released code: sparse reward,
+        variant (str): ``"reference"`` (the authors' released code:
             ``F = k·c·(pen/d + 1e-16)^0.3``) or ``"paper"`` (the text of Section 4.1:
-            a linear spring ``F = k·pen·c/d``). Defaults to ``"reference"``.
+            a linear spring ``F = k·pen·c/d``). Both pay the released code's sparse
+            reward, once at step ``H - 1``: Section 4.1 does not say when the reward is
+            paid (Section 3's return sums ``r(s_h)`` over the horizon; a reward summed over
+            every step is not offered). Defaults to ``"reference"``.
         obstacles (str): ``"single"`` (centre ``(0.5, 0.5)``, radius 0.5) or ``"grid"``
             (``N×N`` jittered centres on ``linspace(-0.7, 1.3, N)``, radius ``0.8/N``).
         grid_size (int): ``N`` for the grid setting (``>= 1``). Defaults to 5.

@@ -78,7 +78,9 @@ class CurvePoint:
     train_return: float
     """Return of the last collected (noisy) episode."""
     wall_s: float
-    """Wall-clock seconds the cell had run (``nan``: not measured)."""
+    """Wall-clock seconds the cell's training had run when this evaluation was logged, over
+    all its sessions (``nan``: not measured); the last row's leaves out the final save and
+    the cross-evaluation after it."""
     planning_ms: float
     """Planning milliseconds per action in the evaluation."""
 

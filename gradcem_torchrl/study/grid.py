@@ -245,7 +245,8 @@ def training_sections(config: TrainConfig) -> dict[str, Any]:
 # core: 4-8 thousand env steps a task (a small fraction of the paper's, Figs. 4-5). The first
 # full run (2026-12-16, two one-thread cells at a time on the 2-core Intel machine, with
 # other work beside them) took 3-15 min a CEM cell and 7-21 min a Grad+CEM cell; each
-# cell's wall time is the last `wall_s` of its curve file.
+# cell's training time is the last `wall_s` of its curve file (its final save and
+# cross-evaluation after that are not counted).
 #   task              steps/episode  eval       episodes
 #   cartpole-swingup  125            2 per 10   50
 #   pendulum          100            2 per 10   60

@@ -168,12 +168,25 @@ class RunFolder:
 
 
 def scalar_rows(path: Path) -> list[tuple[int, float]]:
-    """The ``(step, value)`` rows of one of TorchRL's ``CSVLogger`` files."""
+    """The ``(step, value)`` rows of one of TorchRL's ``CSVLogger`` files. A last line without
+    its newline is a row still being written (a live or killed run) and is left out.
+
+    Raises:
+        ValueError: a line that is not ``step,value``, naming the file and the line.
+    """
+    text = path.read_text()
+    lines = text.splitlines()
+    if lines and not text.endswith("\n"):
+        lines.pop()
     rows = []
-    for line in path.read_text().splitlines():
-        if line.strip():
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
             step, value = line.split(",")
             rows.append((int(float(step)), float(value)))
+        except ValueError:
+            raise ValueError(f"{path}, line {number}: {line!r} is not a step,value row") from None
     return rows
 
 

@@ -43,6 +43,7 @@ def read_run_curves(run_dir: Path) -> RunCurves:
     Raises:
         FileNotFoundError: ``run_dir`` holds no training logs (not a run folder, or a run
             that died before logging), or no ``config.json``.
+        ValueError: a log line or the ``config.json`` that cannot be read.
     """
     folder = RunFolder(Path(run_dir))
     losses = [value for _, value in folder.scalars("train/loss")]
@@ -57,7 +58,11 @@ def read_run_curves(run_dir: Path) -> RunCurves:
             f"{folder.config_file} is missing: the run's logging period (log.every_updates) "
             "places its losses; runs of pipelines.train write it."
         )
-    every = config_from_dict(json.loads(folder.config_file.read_text())).log.every_updates
+    try:
+        saved = json.loads(folder.config_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{folder.config_file} is unreadable ({error})") from None
+    every = config_from_dict(saved).log.every_updates
     return RunCurves(
         eval_return=folder.scalars("eval/return_mean"),
         collect_return=collected,
