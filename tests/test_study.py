@@ -780,3 +780,26 @@ def test_the_random_return_is_that_of_the_seed_episodes_in_batches_of_several(tm
     curve = build_curve(CELL, config, run_dir)
     assert curve.random_return == pytest.approx(2.0)  # not the first 4 rows' mean (31)
     assert curve.column("episodes") == [4, 8]
+
+
+def test_a_row_a_resume_rewrites_unchanged_is_stamped_when_it_is_written_again(tmp_path):
+    # A deterministic resume cuts the killed session's row at 80 and writes it again, the
+    # same text: a look that misses the cut used to keep the stamp of the session's start.
+    import os
+    import time
+
+    from gradcem_torchrl.study.clock import EVAL_LOG, EvalClock
+    from gradcem_torchrl.training.layout import RunFolder
+
+    log = RunFolder(tmp_path).logs / EVAL_LOG
+    log.parent.mkdir(parents=True)
+    log.write_text("40,1.5\n80,2.5\n")
+    os.utime(log, ns=(1, 1))  # written before this session
+    clock = EvalClock(tmp_path, kept_below=80, period=3600)  # polled by hand here
+    with clock:
+        clock.poll()
+        assert 80 not in clock.rows and 40 in clock.rows  # the killed session's row waits
+        time.sleep(0.2)
+        log.write_text("40,1.5\n80,2.5\n")  # cut and rewritten between two looks
+        clock.poll()
+    assert clock.rows[80] >= 0.2

@@ -38,7 +38,9 @@ class EvalClock:
     A context manager around a training session. Rows already stamped are kept when they
     are before ``kept_below`` (the env steps of the checkpoint the session resumes from);
     rows the resume cuts and rewrites (see :func:`~gradcem_torchrl.training.rewind`) are
-    stamped again when they reappear.
+    stamped again when they reappear: the killed session's rows from ``kept_below`` on are
+    not stamped while the log is as the session found it (a deterministic resume rewrites
+    them with the same text, which a look between the cut and the rewrite may miss).
 
     Args:
         run_dir: the run folder (the clock file goes there).
@@ -60,6 +62,7 @@ class EvalClock:
         self.path = run_dir / CLOCK_FILE
         self.log = RunFolder(run_dir).logs / EVAL_LOG
         self.period = period
+        self._kept_below = kept_below
         saved = json.loads(self.path.read_text()) if self.path.exists() else {}
         self.sessions: list[float] = list(saved.get("sessions", []))
         self.rows = {
@@ -69,12 +72,17 @@ class EvalClock:
         }
         self._offset = sum(self.sessions)
         self._mine: set[int] = set()
+        self._stale: set[int] = set()
+        self._found: tuple[int, int] | None = None
         self._lines = 0
         self._start = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, name="eval-clock", daemon=True)
 
     def __enter__(self) -> EvalClock:
+        # The killed session's rows the resume will cut, and the log as it is before the cut.
+        self._stale = {step for step in self._steps() if step >= self._kept_below}
+        self._found = self._stamp_of_log()
         self._start = time.perf_counter()
         self.sessions.append(0.0)
         self._thread.start()
@@ -103,14 +111,26 @@ class EvalClock:
                 self.rows.pop(step, None)
             self._mine.clear()
         self._lines = len(lines)
+        if self._stale and self._stamp_of_log() != self._found:
+            self._stale = set()  # the log was written since: cut, and rewritten or not yet
         for line in lines:
             step = int(float(line.split(",", 1)[0]))
-            if step not in self.rows:
+            if step not in self.rows and step not in self._stale:
                 self.rows[step] = self._offset + elapsed
                 self._mine.add(step)
         self.sessions[-1] = elapsed
         document = {"sessions": self.sessions, "rows": {str(k): v for k, v in self.rows.items()}}
         write_atomic(self.path, json.dumps(document))
+
+    def _steps(self) -> list[int]:
+        return [int(float(line.split(",", 1)[0])) for line in self._complete_lines()]
+
+    def _stamp_of_log(self) -> tuple[int, int] | None:
+        """The log's modification time and size (``None``: not written yet)."""
+        if not self.log.exists():
+            return None
+        stat = self.log.stat()
+        return stat.st_mtime_ns, stat.st_size
 
     def _complete_lines(self) -> list[str]:
         if not self.log.exists():
