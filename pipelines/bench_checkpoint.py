@@ -21,7 +21,7 @@ from gradcem_torchrl.benchmarks.checkpoints import measure_checkpoints
 from gradcem_torchrl.benchmarks.timing import machine_info
 from gradcem_torchrl.training import PRESETS
 from pipelines.cli_types import out_folder, positive_int
-from pipelines.outputs import write_results
+from pipelines.outputs import run_benchmark
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -75,11 +75,7 @@ def table(result: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = parse_args(argv)
-    result = run(args)
-    text = table(result)
-    print(text)
-    write_results(args.out, result, text)
+    run_benchmark(argv, parse_args, run, table)
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ from gradcem_torchrl.benchmarks.timing import machine_info
 from gradcem_torchrl.training import PRESETS
 from gradcem_torchrl.training.config import COLLECTORS
 from pipelines.cli_types import out_folder, positive_int
-from pipelines.outputs import write_results
+from pipelines.outputs import run_benchmark
 
 DEFAULT_CASES = [
     f"{kind} {collector} {workers}"
@@ -176,11 +176,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = parse_args(argv)
-    result = run(args)
-    text = table(result)
-    print(text)
-    write_results(args.out, result, text)
+    args, result = run_benchmark(argv, parse_args, run, table)
     if args.out is not None:
         plot(result, args.out / "collection.png")
 

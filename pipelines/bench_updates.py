@@ -27,7 +27,7 @@ from gradcem_torchrl.precision import has_fast_bfloat16
 from gradcem_torchrl.training import PRESETS, build_agent
 from gradcem_torchrl.training.builders import resolve_device
 from pipelines.cli_types import device_name, out_folder, positive_int
-from pipelines.outputs import write_results
+from pipelines.outputs import run_benchmark
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
@@ -84,11 +84,7 @@ def table(result: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = parse_args(argv)
-    result = run(args)
-    text = table(result)
-    print(text)
-    write_results(args.out, result, text)
+    run_benchmark(argv, parse_args, run, table)
 
 
 if __name__ == "__main__":

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["write_results"]
+__all__ = ["run_benchmark", "write_results"]
 
 
 def write_results(out: Path | None, result: Any, table: str) -> None:
@@ -25,3 +27,19 @@ def write_results(out: Path | None, result: Any, table: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(result, indent=2))
     (out / "table.md").write_text(table)
+
+
+def run_benchmark(
+    argv: Sequence[str] | None,
+    parse_args: Callable[[Sequence[str] | None], argparse.Namespace],
+    run: Callable[[argparse.Namespace], Any],
+    table: Callable[[Any], str],
+) -> tuple[argparse.Namespace, Any]:
+    """A benchmark's command line: parses ``argv``, runs, prints the table and writes it with
+    the results under ``--out`` (:func:`write_results`); returns the arguments and result."""
+    args = parse_args(argv)
+    result = run(args)
+    text = table(result)
+    print(text)
+    write_results(args.out, result, text)
+    return args, result
