@@ -165,7 +165,7 @@ def test_an_overwrite_with_nothing_to_convert_keeps_the_earlier_buffer(tmp_path)
 
 def test_loading_an_unfinished_or_damaged_conversion_says_so(tmp_path):
     from gradcem_torchrl.logging import EpisodeFormatError, convert_to_buffer, load_replay_buffer
-    from gradcem_torchrl.logging.buffer import CONVERTING, MANIFEST
+    from gradcem_torchrl.logging.buffer import CONVERTING, MANIFEST, STAGING
 
     path = _one_episode(tmp_path / "logs" / "episode_000000.mcap", 2)
     out = convert_to_buffer(path.parent, tmp_path / "buffer")
@@ -173,11 +173,19 @@ def test_loading_an_unfinished_or_damaged_conversion_says_so(tmp_path):
     (out / MANIFEST).write_text(manifest[: len(manifest) // 2])  # cut short
     with pytest.raises(EpisodeFormatError, match=r"episodes\.json.*unreadable manifest"):
         load_replay_buffer(out)
-    (out / MANIFEST).write_text(manifest)
-    (out / CONVERTING).touch()  # as a conversion killed before its end leaves it
-    with pytest.raises(FileNotFoundError, match="did not finish"):
-        load_replay_buffer(out)
-    assert len(load_replay_buffer(convert_to_buffer(path.parent, out, overwrite=True))) == 2
+    # A conversion killed before its manifest landed: the manifest goes first (an earlier
+    # version marked the folder with CONVERTING, this one leaves its staging folder).
+    for marker in (out / CONVERTING, out / STAGING):
+        (out / MANIFEST).unlink()
+        marker.mkdir() if marker.name == STAGING else marker.touch()
+        with pytest.raises(FileNotFoundError, match="did not finish"):
+            load_replay_buffer(out)
+        assert len(load_replay_buffer(convert_to_buffer(path.parent, out, overwrite=True))) == 2
+        assert not marker.exists()
+    # With its manifest, a folder holds a conversion, whatever else is there: the manifest
+    # is written last, and whole.
+    (out / STAGING).mkdir()  # an overwrite under way, or killed, beside it
+    assert len(load_replay_buffer(out)) == 2
 
 
 def test_converting_into_a_folder_of_other_files_touches_none_of_them(tmp_path):

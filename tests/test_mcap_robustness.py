@@ -523,11 +523,17 @@ def test_a_conversion_of_files_collected_again_under_the_same_names_is_refused(t
     write_episode(logs / "episode_000000.mcap", make_steps(30, seed=1))
     with pytest.raises(ValueError, match=r"have changed since .* --overwrite"):
         episodes_to_replay_buffer(logs, tmp_path / "buffer")
-    # The same length and size, other values: the hash tells them apart.
+    # The same size, another modification time and other bytes: the hash tells them apart
+    # (the manifest made to record another file of this size).
     (logs / "episode_000000.mcap").unlink()
-    write_episode(logs / "episode_000000.mcap", make_steps(10, seed=2))
+    write_episode(logs / "episode_000000.mcap", make_steps(10, seed=0))
+    episodes_to_replay_buffer(logs, tmp_path / "fresh")
+    manifest = tmp_path / "fresh" / "episodes.json"
+    document = json.loads(manifest.read_text())
+    document["source_files"][0].update(mtime_ns=0, sha256="0" * 64)
+    manifest.write_text(json.dumps(document))
     with pytest.raises(ValueError, match=r"have changed since"):
-        episodes_to_replay_buffer(logs, tmp_path / "buffer")
+        episodes_to_replay_buffer(logs, tmp_path / "fresh")
 
 
 def test_an_overwrite_stopped_while_writing_keeps_the_earlier_conversion(tmp_path, monkeypatch):
@@ -548,6 +554,20 @@ def test_an_overwrite_stopped_while_writing_keeps_the_earlier_conversion(tmp_pat
     with pytest.raises(KeyboardInterrupt):
         convert_to_buffer(logs, out, overwrite=True)
     assert_bit_equal(load_replay_buffer(out)[:], first)  # the earlier one, whole
+    monkeypatch.undo()
+    # A file gone between the two reads (a live episode renamed from .part as it ended).
+    real = buffer_module.read_episode_log
+
+    def gone(path):
+        if path.name == "episode_000001.mcap":
+            raise FileNotFoundError(path)
+        return real(path)
+
+    monkeypatch.setattr(buffer_module, "read_episode_log", gone)
+    with pytest.raises(EpisodeFormatError, match="moved or deleted while it was being conv"):
+        convert_to_buffer(logs, out, overwrite=True)
+    assert sorted(p.name for p in out.iterdir()) == ["episodes.json", "storage"]  # no staging
+    assert_bit_equal(load_replay_buffer(out)[:], first)
     monkeypatch.undo()
     assert len(load_replay_buffer(convert_to_buffer(logs, out, overwrite=True))) == 10
     assert sorted(p.name for p in out.iterdir()) == ["episodes.json", "storage"]

@@ -107,3 +107,15 @@ def test_a_runs_checkpoint_holds_the_steps_collected_not_the_buffers_capacity(tm
     saved = TensorDict.load_memmap(latest / "components" / "0001-buffer" / "storage")
     assert debug.replay.capacity > len(trainer.buffer) > 0
     assert saved.shape == (len(trainer.buffer),)
+
+
+def test_the_storages_own_scratch_folder_is_refused_as_a_checkpoint_folder(tmp_path):
+    storage = LazyMemmapStorage(CAPACITY, scratch_dir=tmp_path / "same")
+    buffer = TensorDictReplayBuffer(
+        storage=storage, batch_size=4, checkpointer=WrittenStepsCheckpointer()
+    )
+    buffer.extend(_steps(0, 5))
+    for call in (storage.dumps, storage.loads):
+        with pytest.raises(ValueError, match="is the storage's own scratch_dir"):
+            call(tmp_path / "same")
+    assert len(buffer) == 5 and buffer.storage[torch.arange(5)]["traj"].tolist() == [0] * 5

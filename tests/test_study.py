@@ -557,6 +557,39 @@ def test_a_cell_process_ends_when_its_study_is_killed_outright():
         study.wait()
 
 
+def test_a_cells_process_watches_its_study_before_it_trains(monkeypatch):
+    from gradcem_torchrl.study import runner
+
+    calls = []
+    monkeypatch.setenv(runner.PARENT, "4242")
+    monkeypatch.setattr(runner, "_exit_with_parent", lambda parent: calls.append(("watch", parent)))
+    monkeypatch.setattr(runner, "run_cell", lambda paths: calls.append(("cell", paths.cell.name)))
+    runner._child(["debug", CELL.name, "out", "runs"])
+    assert calls == [("watch", 4242), ("cell", CELL.name)]
+
+
+def test_an_ignored_hangup_stays_ignored_and_a_stopped_study_starts_no_process():
+    # nohup ignores SIGHUP so that a study outlives its terminal: it used to be caught.
+    import signal
+    import sys
+
+    from gradcem_torchrl.study import runner
+
+    before = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        with runner._stopping_on(signal.SIGTERM, signal.SIGHUP):
+            assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, signal.SIG_IGN)
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGHUP, before)
+    children = runner._Children()
+    sleeper = children.start([sys.executable, "-c", "import time; time.sleep(30)"])
+    children.stop()
+    assert sleeper.wait(timeout=10) == -signal.SIGTERM  # the running one is stopped
+    assert children.start([sys.executable, "-c", "pass"]) is None  # and none starts after
+
+
 def test_an_interrupted_study_says_how_to_go_on(tmp_path, monkeypatch, capsys):
     def interrupted(args):
         raise KeyboardInterrupt
@@ -656,6 +689,16 @@ def test_a_cross_evaluation_of_another_model_or_budget_is_refused(debug_study, t
         with pytest.raises(ResultFileError, match=match):
             run_cell(paths)
         assert not paths.curve.exists()
+    # One written before cross files named their checkpoint: its counters are checked.
+    from gradcem_torchrl.study.curves import LegacyCrossWarning
+
+    legacy = json.loads(json.dumps(document))
+    del legacy["model"]["checkpoint"]
+    paths.cross.write_text(json.dumps(legacy))
+    with pytest.warns(LegacyCrossWarning, match="counters only"):
+        run_cell(paths)
+    assert paths.curve.exists()
+    paths.curve.unlink()
     paths.cross.write_text(json.dumps(document))  # the current one is kept, the curve written
     run_cell(paths)
     assert paths.curve.exists() and json.loads(paths.cross.read_text()) == document
@@ -677,6 +720,29 @@ def test_a_run_folder_trained_with_other_settings_is_refused_not_recorded_under_
     with pytest.raises(CellError, match=r"training\.planner\.num_candidates differ.*aside"):
         run_cell(paths)
     assert calls == [] and not paths.curve.exists()
+
+
+def test_a_run_folder_is_compared_on_the_settings_its_results_depend_on_only(debug_study, tmp_path):
+    # A field of a section no result depends on (log), unknown to this version, is no
+    # reason to refuse the cell: a resume would accept it too. Other settings are refused.
+    from torchrl.checkpoint import Checkpoint
+
+    from gradcem_torchrl.study.cells import CellError, _check_trained_as
+    from gradcem_torchrl.training.checkpointing import RunCheckpointer
+
+    paths = _finished_copy(debug_study, tmp_path)
+    latest = RunCheckpointer(paths.run_dir / "checkpoints", CELL.config().to_dict()).latest()
+    saved: dict = {}
+    Checkpoint(config=saved).load(latest, components=["config"])
+    _check_trained_as(CELL.config(), saved, paths.run_dir)
+    saved["log"]["some_removed_field"] = 1
+    _check_trained_as(CELL.config(), saved, paths.run_dir)  # no refusal
+    saved["optim"]["lr"] = saved["optim"]["lr"] * 2
+    with pytest.raises(CellError, match=r"training\.optim\.lr differ"):
+        _check_trained_as(CELL.config(), saved, paths.run_dir)
+    saved["collect"]["total_episodes"] += 10  # the budget may grow: a run trains on
+    saved["optim"]["lr"] = saved["optim"]["lr"] / 2
+    _check_trained_as(CELL.config(), saved, paths.run_dir)
 
 
 def test_a_cross_evaluation_of_an_earlier_model_is_refused_after_retraining(

@@ -26,7 +26,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
 ``stale`` ranks Grad+CEM's candidates by their returns before the gradient step instead of
 rescoring them and acts on the first-ranked slot after its last step (``act_on="final"``),
 as the authors' code does (acting on the best *evaluated* sequence instead would throw the
-last step away: at T=1 that is CEM's pick), and ``gradtop`` scores all G first and takes
+last step away: at T=1 that is CEM's pick; the acted sequence is scored once for the
+plan's reported return, one rollout of 1 sequence the authors' code does not make), and
+``gradtop`` scores all G first and takes
 Grad+CEM's gradient steps on the best K only (``grad_top = top_k``)."""
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import warnings
 from collections import Counter
@@ -44,8 +45,8 @@ __all__ = ["CONVERTING", "MANIFEST", "convert_to_buffer"]
 MANIFEST = "episodes.json"
 """A converted folder's manifest: its episodes, entries and sources; written last."""
 CONVERTING = ".converting"
-"""The marker of a conversion being swapped in (or interrupted then): such a folder is not
-loaded, and the next conversion may clear it."""
+"""The marker of a conversion under way that earlier versions wrote: a folder holding it and
+no manifest is an interrupted conversion, which the next one may clear."""
 STAGING = ".staging"
 """Where a conversion is written inside ``out`` before it replaces the earlier one there:
 killed or refused while writing, it leaves that one as it was."""
@@ -122,42 +123,64 @@ def convert_to_buffer(
     if staging.exists():  # a killed conversion's
         shutil.rmtree(staging)
     staging.mkdir(parents=True)
-    storage = LazyMemmapStorage(max(total, 1), scratch_dir=staging / "storage")
-    buffer = TensorDictReplayBuffer(storage=storage)
-    episodes = _extend(
-        buffer, _read_logs(summaries, progress), stored, traj_key=traj_key, total=total
-    )
-    steps = sum(e["steps"] for e in episodes)
-    if not steps:
-        raise _no_complete_step(path, files)
-    if left_out:
-        warnings.warn(_left_out_note(path, left_out, len(episodes)), LeftOutEntriesWarning, 2)
-    storage.dumps(staging / "storage")
-    manifest = {
-        "format": _FORMAT,
-        "steps": steps,
-        "traj_key": list(as_tuple(traj_key)),
-        **_entries_manifest(stored, left_out),
-        "episodes": episodes,
-        "sources": [str(file.resolve()) for file in files],  # whatever the working folder
-        "source_files": [source_fingerprint(file) for file in files],  # --resume's check
-        "include_partial": include_partial,
-        "skipped": [{"file": str(f), "status": status, "error": e} for f, status, e in skipped],
-    }
-    _swap_in(out, manifest)
+    try:
+        episodes, fingerprints = _write_storage(staging, summaries, stored, traj_key, progress)
+        if not episodes:
+            raise _no_complete_step(path, files)
+        if left_out:
+            note = _left_out_note(path, left_out, len(episodes))
+            warnings.warn(note, LeftOutEntriesWarning, 2)
+        manifest = {
+            "format": _FORMAT,
+            "steps": sum(e["steps"] for e in episodes),
+            "traj_key": list(as_tuple(traj_key)),
+            **_entries_manifest(stored, left_out),
+            "episodes": episodes,
+            "sources": [str(file.resolve()) for file in files],  # whatever the working folder
+            "source_files": [fingerprints.get(f) or _fingerprint(f) for f in files],  # --resume
+            "storage_files": storage_sizes(staging / "storage"),  # a damaged copy is refused
+            "include_partial": include_partial,
+            "skipped": [{"file": str(f), "status": st, "error": e} for f, st, e in skipped],
+        }
+        write_atomic(staging / MANIFEST, json.dumps(manifest, indent=1))
+    except BaseException:  # refused or interrupted: the earlier conversion stays as it was
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    _swap_in(out)
     return out
 
 
-def _swap_in(out: Path, manifest: dict[str, Any]) -> None:
-    """Replaces the conversion in ``out`` with the one in its staging folder: only now does
-    an earlier one go (marked as interrupted while the two are swapped)."""
-    (out / CONVERTING).touch()
+def _write_storage(
+    staging: Path,
+    summaries: list[EpisodeSummary],
+    stored: dict[Key, Entry],
+    traj_key: NestedKey,
+    progress: bool,
+) -> tuple[list[dict[str, Any]], dict[Path, dict[str, Any]]]:
+    """The summarised episodes written into ``staging/storage``; returns the manifest's
+    episode entries and each read file's fingerprint, taken as it was read."""
+    total = sum(s.steps for s in summaries)
+    storage = LazyMemmapStorage(max(total, 1), scratch_dir=staging / "storage")
+    buffer = TensorDictReplayBuffer(storage=storage)
+    fingerprints: dict[Path, dict[str, Any]] = {}
+    logs = _read_logs(summaries, progress, fingerprints)
+    episodes = _extend(buffer, logs, stored, traj_key=traj_key, total=total)
+    if episodes:
+        storage.dumps(staging / "storage")
+    return episodes, fingerprints
+
+
+def _swap_in(out: Path) -> None:
+    """Replaces the conversion in ``out`` with the one written in its staging folder. Only
+    now does an earlier one go; ``out`` holds a conversion again once the new manifest, moved
+    in last and whole, is there (a kill in between leaves an interrupted conversion)."""
+    staging = out / STAGING
+    (out / MANIFEST).unlink(missing_ok=True)
     _clear(out)
-    (out / STAGING / "storage").rename(out / "storage")
-    (out / STAGING).rmdir()
-    manifest["storage_files"] = storage_sizes(out / "storage")  # a damaged copy is refused
-    write_atomic(out / MANIFEST, json.dumps(manifest, indent=1))  # whole, or not there
-    (out / CONVERTING).unlink()
+    (out / CONVERTING).unlink(missing_ok=True)  # an earlier version's marker
+    (staging / "storage").rename(out / "storage")
+    os.replace(staging / MANIFEST, out / MANIFEST)
+    staging.rmdir()
 
 
 def _refuse_out(out: Path, overwrite: bool) -> None:
@@ -217,14 +240,36 @@ def _unreadable_note(bad: Skipped, files: int, *, skipping: bool) -> str:
     )
 
 
-def _read_logs(summaries: list[EpisodeSummary], progress: bool) -> Iterator[EpisodeLog]:
-    """The summarised files, decoded; a ``.part`` file a live run went on writing since its
-    summary is cut to the steps the summary counted (which the storage was sized for)."""
+def _read_logs(
+    summaries: list[EpisodeSummary], progress: bool, fingerprints: dict[Path, dict[str, Any]]
+) -> Iterator[EpisodeLog]:
+    """The summarised files, decoded, each one's fingerprint put in ``fingerprints`` as it is
+    read; a ``.part`` file a live run went on writing since its summary is cut to the steps
+    the summary counted (which the storage was sized for)."""
     for summary in tqdm(summaries, desc="episodes", unit="file", disable=not progress):
-        log = read_episode_log(summary.path)
+        try:
+            log = read_episode_log(summary.path)
+            fingerprints[summary.path] = source_fingerprint(summary.path)
+        except FileNotFoundError:
+            raise _gone(summary.path) from None
         if summary.path.name.endswith(PART_SUFFIX) and log.steps > summary.steps:
             log = dataclasses.replace(log, data=log.data[: summary.steps])
         yield log
+
+
+def _fingerprint(file: Path) -> dict[str, Any]:
+    try:
+        return source_fingerprint(file)
+    except FileNotFoundError:
+        raise _gone(file) from None
+
+
+def _gone(file: Path) -> EpisodeFormatError:
+    return EpisodeFormatError(
+        file,
+        "was moved or deleted while it was being converted (a live run's episode that "
+        "finished, renamed from .part to .mcap?): convert again",
+    )
 
 
 def _entries_manifest(stored: dict[Key, Entry], left_out: dict[Key, int]) -> dict[str, list]:

@@ -12,7 +12,7 @@ from typing import Any
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 
-from gradcem_torchrl.logging.buffer import CONVERTING, MANIFEST, convert_to_buffer
+from gradcem_torchrl.logging.buffer import CONVERTING, MANIFEST, STAGING, convert_to_buffer
 from gradcem_torchrl.logging.buffer_files import changed_sources, check_storage_sizes
 from gradcem_torchrl.logging.errors import EpisodeFormatError
 from gradcem_torchrl.logging.folder import list_episode_files
@@ -48,7 +48,10 @@ def load_replay_buffer(
         FileNotFoundError: ...: not a converted buffer (no episodes.json); run convert_to_buffer
     """
     buffer_dir = Path(buffer_dir)
-    if (buffer_dir / CONVERTING).exists():
+    # The manifest is written last, whole: with it the folder holds a conversion (an
+    # overwrite under way leaves the earlier one until its own manifest replaces it).
+    interrupted = any((buffer_dir / name).exists() for name in (CONVERTING, STAGING))
+    if interrupted and not (buffer_dir / MANIFEST).exists():
         raise FileNotFoundError(
             f"{buffer_dir}: a conversion into it did not finish (interrupted); run "
             "convert_to_buffer again with overwrite=True"

@@ -33,11 +33,11 @@ from gradcem_torchrl.study.curves import (
     write_cross,
     write_curve,
 )
-from gradcem_torchrl.study.grid import TRAINING_KEY, Cell, training_sections
+from gradcem_torchrl.study.grid import RESULT_SECTIONS, TRAINING_KEY, Cell, training_sections
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
 from gradcem_torchrl.training.checksums import checkpoint_digest
-from gradcem_torchrl.training.config import TrainConfig, config_from_dict
+from gradcem_torchrl.training.config import TrainConfig, config_from_dict, section_from_dict
 from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.inference import load_agent
 from gradcem_torchrl.training.layout import RunFolder
@@ -271,13 +271,19 @@ def _checkpoint_state(config: TrainConfig, run_dir: Path) -> TrainState | None:
     return saved.state
 
 
+def _as_dict(section: Any) -> Any:
+    return dataclasses.asdict(section) if dataclasses.is_dataclass(section) else section
+
+
 def _check_trained_as(config: TrainConfig, saved: dict[str, Any], run_dir: Path) -> None:
     """Refuses a run folder whose newest checkpoint was trained with other settings than the
     cell's (a resume checks only what the model and buffer need; the planner, collection
     and evaluation may change there, not in a cell whose curve records them). Only the
     budget, ``collect.total_episodes``, may differ: a run trains on to a larger one."""
-    try:
-        recorded = training_sections(config_from_dict(saved))
+    try:  # these sections only: what else the checkpoint holds is not this check's concern
+        recorded = {
+            name: _as_dict(section_from_dict(name, saved[name])) for name in RESULT_SECTIONS
+        }
     except (ValueError, TypeError, KeyError) as error:
         raise CellError(
             f"{run_dir}: its checkpoint's configuration is unreadable ({error})."

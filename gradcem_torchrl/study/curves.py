@@ -21,6 +21,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ __all__ = [
     "COLUMNS",
     "Curve",
     "CurvePoint",
+    "LegacyCrossWarning",
     "ResultFileError",
     "read_cross",
     "read_curve",
@@ -260,9 +262,8 @@ def read_cross(
         raise ResultFileError(path, f"not a cross-evaluation file ({CROSS_VERSION!r})")
     if cell is not None and document.get("cell") != cell:
         raise ResultFileError(path, f"of another cell ({document.get('cell')}, not {cell})")
-    if model is not None and document.get("model") != model:
-        recorded = document.get("model") or "not recorded"
-        raise ResultFileError(path, f"of another model ({recorded}, the run's is {model})")
+    if model is not None:
+        _check_model(path, document.get("model"), model)
     results = document.get("results")
     if not isinstance(results, dict) or not results:
         raise ResultFileError(path, "no results")
@@ -276,6 +277,28 @@ def read_cross(
                 path, f"the result of {planner!r} holds a return that is not a finite number"
             )
     return results
+
+
+class LegacyCrossWarning(UserWarning):
+    """A cross-evaluation file written before they named their checkpoint: it is checked
+    on the checkpoint's counters only."""
+
+
+def _check_model(path: Path, recorded: Any, model: dict[str, Any]) -> None:
+    """Refuses a cross-evaluation of another model than ``model``. A file that predates the
+    checkpoint digest (``checkpoint``) is compared on the counters, with a warning."""
+    legacy = isinstance(recorded, dict) and "checkpoint" in model and "checkpoint" not in recorded
+    expected = {k: v for k, v in model.items() if k != "checkpoint"} if legacy else model
+    if recorded != expected:
+        shown = recorded or "not recorded"
+        raise ResultFileError(path, f"of another model ({shown}, the run's is {model})")
+    if legacy:
+        warnings.warn(
+            f"{path} predates cross-evaluation files that name their checkpoint: it is "
+            "taken for the run's model on the checkpoint's counters only.",
+            LegacyCrossWarning,
+            stacklevel=4,
+        )
 
 
 def _finite_number(value: Any) -> bool:

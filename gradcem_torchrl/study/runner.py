@@ -118,12 +118,12 @@ def _run_children(pending: list[CellPaths], jobs: int, report) -> None:
             f"GRIDS: {grid.name!r} is not the registered grid of that name. Register it, or "
             "run with jobs=1."
         )
-    running: set[subprocess.Popen] = set()
+    children = _Children()
     pool = ThreadPoolExecutor(max_workers=jobs)
     stack = contextlib.ExitStack()
     try:
         stack.enter_context(_stopping_on(signal.SIGTERM, signal.SIGHUP))
-        futures = {pool.submit(_run_child, path, running): path for path in pending}
+        futures = {pool.submit(_run_child, path, children): path for path in pending}
         for future in as_completed(futures):
             error = future.result()
             path = futures[future]
@@ -133,12 +133,43 @@ def _run_children(pending: list[CellPaths], jobs: int, report) -> None:
                 report(path, None, f"failed: {error}")
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
-        for child in list(running):
-            child.terminate()
+        children.stop()
         raise
     finally:
-        pool.shutdown(wait=True)
-        stack.close()
+        try:
+            pool.shutdown(wait=True)
+        finally:
+            stack.close()
+
+
+class _Children:
+    """The cells' running processes. Once :meth:`stop` is called, those running are
+    terminated and any a thread was about to start is not started (a stop while a thread is
+    inside ``Popen`` would otherwise leave that cell training, and the study waiting)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._running: set[subprocess.Popen] = set()
+        self._stopped = False
+
+    def start(self, command: list[str], **kwargs: Any) -> subprocess.Popen | None:
+        """The started process, or ``None`` once stopped."""
+        with self._lock:
+            if self._stopped:
+                return None
+            child = subprocess.Popen(command, **kwargs)
+            self._running.add(child)
+            return child
+
+    def finished(self, child: subprocess.Popen) -> None:
+        with self._lock:
+            self._running.discard(child)
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stopped = True
+            for child in self._running:
+                child.terminate()
 
 
 @contextlib.contextmanager
@@ -154,7 +185,9 @@ def _stopping_on(*signals: signal.Signals) -> Iterator[None]:
     def stop(signum: int, frame: Any) -> None:
         raise SystemExit(128 + signum)
 
-    previous = {each: signal.signal(each, stop) for each in signals}
+    # A signal ignored (SIGHUP under nohup, so that a study outlives its terminal) stays so.
+    caught = [each for each in signals if signal.getsignal(each) is not signal.SIG_IGN]
+    previous = {each: signal.signal(each, stop) for each in caught}
     try:
         yield
     finally:
@@ -162,7 +195,7 @@ def _stopping_on(*signals: signal.Signals) -> Iterator[None]:
             signal.signal(each, handler)
 
 
-def _run_child(paths: CellPaths, running: set[subprocess.Popen]) -> str | None:
+def _run_child(paths: CellPaths, children: _Children) -> str | None:
     """Runs one cell in a one-thread child process; ``None`` or the tail of its output."""
     log = paths.run_dir.with_name(paths.run_dir.name + ".log")
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -172,12 +205,13 @@ def _run_child(paths: CellPaths, running: set[subprocess.Popen]) -> str | None:
     with open(log, "a") as out:  # appended: an earlier session's traceback is kept
         out.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {paths.cell.name}\n")
         out.flush()
-        child = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
-        running.add(child)
+        child = children.start(command, stdout=out, stderr=subprocess.STDOUT, env=env)
+        if child is None:
+            return "not started: the study was stopping"
         try:
             returncode = child.wait()
         finally:
-            running.discard(child)
+            children.finished(child)
     if returncode == 0:
         return None
     return f"exit status {returncode}, {log}:\n{log.read_text()[-2000:]}"

@@ -48,6 +48,7 @@ class WrittenStepsCheckpointer(TensorStorageCheckpointer):
 
     def dumps(self, storage: TensorStorage, path: str | Path) -> None:
         path = Path(path)
+        _refuse_scratch_dir(storage, path)
         path.mkdir(exist_ok=True)
         written = len(storage)
         if written:
@@ -57,6 +58,7 @@ class WrittenStepsCheckpointer(TensorStorageCheckpointer):
 
     def loads(self, storage: TensorStorage, path: str | Path) -> None:
         path = Path(path)
+        _refuse_scratch_dir(storage, path)
         metadata = json.loads((path / "storage_metadata.json").read_text())
         written = metadata["len"]
         if not written:
@@ -78,6 +80,18 @@ class WrittenStepsCheckpointer(TensorStorageCheckpointer):
         _check_one_dimensional(storage)
         storage._storage[: saved.shape[0]].update_(saved)
         storage._len = written
+
+
+def _refuse_scratch_dir(storage: TensorStorage, path: Path) -> None:
+    """Refuses a checkpoint folder that is the memory-mapped storage's own (TorchRL's
+    checkpointer maps such a folder in place; this one writes and reads a copy)."""
+    scratch = getattr(storage, "scratch_dir", None)
+    if scratch is not None and Path(scratch).resolve() == path.resolve():
+        raise ValueError(
+            f"{path} is the storage's own scratch_dir: WrittenStepsCheckpointer saves a copy "
+            "of the steps written, into another folder (or use TorchRL's "
+            "TensorStorageCheckpointer, which maps that folder in place)."
+        )
 
 
 def _check_one_dimensional(storage: TensorStorage) -> None:
