@@ -573,6 +573,29 @@ def test_an_overwrite_stopped_while_writing_keeps_the_earlier_conversion(tmp_pat
     assert sorted(p.name for p in out.iterdir()) == ["episodes.json", "storage"]
 
 
+@pytest.mark.parametrize("killed_after", ["manifest unlinked", "storage moved in"])
+def test_a_swap_killed_midway_is_finished_by_the_next_load(tmp_path, killed_after):
+    logs, out, other = tmp_path / "logs", tmp_path / "buffer", tmp_path / "other"
+    write_episode(logs / "episode_000000.mcap", make_steps(6, seed=0))
+    convert_to_buffer(logs, out)
+    write_episode(logs / "episode_000001.mcap", make_steps(4, seed=1))
+    convert_to_buffer(logs, other)  # the new conversion, as staged
+    new = load_replay_buffer(other)[:]
+    staging = out / ".staging"
+    staging.mkdir()
+    (out / "episodes.json").unlink()  # the swap's first step
+    if killed_after == "storage moved in":
+        shutil.rmtree(out / "storage")
+        (other / "storage").rename(out / "storage")
+    else:
+        (other / "storage").rename(staging / "storage")
+    (other / "episodes.json").rename(staging / "episodes.json")
+    for _ in range(2):  # finished once, then a plain load
+        assert_bit_equal(load_replay_buffer(out)[:], new)
+    assert sorted(p.name for p in out.iterdir()) == ["episodes.json", "storage"]
+    assert len(episodes_to_replay_buffer(logs, out)) == 10  # offline --resume reuses it
+
+
 def test_a_part_file_written_on_between_the_two_reads_is_cut_to_its_summary(tmp_path, monkeypatch):
     from gradcem_torchrl.logging import buffer as buffer_module
 

@@ -576,11 +576,12 @@ def test_an_ignored_hangup_stays_ignored_and_a_stopped_study_starts_no_process()
     from gradcem_torchrl.study import runner
 
     before = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    terminate = signal.getsignal(signal.SIGTERM)  # another library's handler, maybe
     try:
         with runner._stopping_on(signal.SIGTERM, signal.SIGHUP):
             assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
-            assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, signal.SIG_IGN)
-        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+            assert signal.getsignal(signal.SIGTERM) not in (terminate, signal.SIG_IGN)
+        assert signal.getsignal(signal.SIGTERM) is terminate  # put back as it was
     finally:
         signal.signal(signal.SIGHUP, before)
     children = runner._Children()
@@ -588,6 +589,50 @@ def test_an_ignored_hangup_stays_ignored_and_a_stopped_study_starts_no_process()
     children.stop()
     assert sleeper.wait(timeout=10) == -signal.SIGTERM  # the running one is stopped
     assert children.start([sys.executable, "-c", "pass"]) is None  # and none starts after
+
+
+def test_a_second_signal_does_not_interrupt_the_stop_the_first_began():
+    import os
+    import signal
+    import time
+
+    from gradcem_torchrl.study import runner
+
+    stopped = []
+    with pytest.raises(SystemExit) as first, runner._stopping_on(signal.SIGTERM):
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises here
+        except SystemExit:
+            os.kill(os.getpid(), signal.SIGTERM)  # while the cells are being stopped
+            time.sleep(0.2)
+            stopped.append("stop finished")
+            raise
+    assert first.value.code == 128 + signal.SIGTERM and stopped == ["stop finished"]
+
+
+def test_a_resume_keeps_the_stamp_of_the_evaluation_its_checkpoint_holds(tmp_path):
+    # A finished run's last checkpoint is saved after its last evaluation: trained on to a
+    # larger budget, that row is kept by the resume, and so is its time.
+    from gradcem_torchrl.study.cells import _kept_below
+    from gradcem_torchrl.study.clock import CLOCK_FILE, EVAL_LOG, EvalClock
+    from gradcem_torchrl.training import TrainState
+    from gradcem_torchrl.training.layout import RunFolder
+
+    assert _kept_below(None) == 0
+    assert _kept_below(TrainState(frames=80, pending_eval=True)) == 80  # its row is redone
+    assert _kept_below(TrainState(frames=80, pending_eval=False)) == 81
+    log = RunFolder(tmp_path).logs / EVAL_LOG
+    log.parent.mkdir(parents=True)
+    log.write_text("40,1.5\n80,2.5\n")
+    (tmp_path / CLOCK_FILE).write_text(
+        json.dumps({"sessions": [3.6], "rows": {"40": 2.6, "80": 3.6}})
+    )
+    with EvalClock(tmp_path, kept_below=_kept_below(TrainState(frames=80)), period=3600) as clock:
+        with open(log, "a") as out:
+            out.write("120,3.5\n")
+        clock.poll()
+    assert clock.rows[80] == 3.6 and clock.rows[120] >= 3.6
 
 
 def test_an_interrupted_study_says_how_to_go_on(tmp_path, monkeypatch, capsys):
@@ -808,8 +853,8 @@ def test_a_cell_log_keeps_the_output_of_earlier_sessions(tmp_path, monkeypatch):
 
     monkeypatch.setattr(runner.subprocess, "Popen", FailingChild)
     paths = CellPaths(CELL, tmp_path / "out", tmp_path / "runs")
-    first = runner._run_child(paths, set())
-    second = runner._run_child(paths, set())
+    first = runner._run_child(paths, runner._Children())
+    second = runner._run_child(paths, runner._Children())
     assert "the first session broke" in first and "the second one too" in second
     log = paths.run_dir.with_name(paths.run_dir.name + ".log").read_text()
     assert log.count("--- ") == 2 and log.index("first session") < log.index("second one")

@@ -173,14 +173,25 @@ def _write_storage(
 def _swap_in(out: Path) -> None:
     """Replaces the conversion in ``out`` with the one written in its staging folder. Only
     now does an earlier one go; ``out`` holds a conversion again once the new manifest, moved
-    in last and whole, is there (a kill in between leaves an interrupted conversion)."""
+    in last and whole, is there. A swap killed midway is finished by calling this again
+    (:func:`finish_swap`): the staged manifest is written only once its storage is."""
     staging = out / STAGING
     (out / MANIFEST).unlink(missing_ok=True)
-    _clear(out)
-    (out / CONVERTING).unlink(missing_ok=True)  # an earlier version's marker
-    (staging / "storage").rename(out / "storage")
+    if (staging / "storage").exists():  # not moved in yet
+        _clear(out)
+        (out / CONVERTING).unlink(missing_ok=True)  # an earlier version's marker
+        (staging / "storage").rename(out / "storage")
     os.replace(staging / MANIFEST, out / MANIFEST)
     staging.rmdir()
+
+
+def finish_swap(out: Path) -> bool:
+    """Finishes the swap of a conversion killed while it replaced the earlier one (``out``
+    holds no manifest, its staging folder a whole conversion); returns whether it did."""
+    if (out / MANIFEST).exists() or not (out / STAGING / MANIFEST).exists():
+        return False
+    _swap_in(out)
+    return True
 
 
 def _refuse_out(out: Path, overwrite: bool) -> None:

@@ -12,7 +12,13 @@ from typing import Any
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 
-from gradcem_torchrl.logging.buffer import CONVERTING, MANIFEST, STAGING, convert_to_buffer
+from gradcem_torchrl.logging.buffer import (
+    CONVERTING,
+    MANIFEST,
+    STAGING,
+    convert_to_buffer,
+    finish_swap,
+)
 from gradcem_torchrl.logging.buffer_files import changed_sources, check_storage_sizes
 from gradcem_torchrl.logging.errors import EpisodeFormatError
 from gradcem_torchrl.logging.folder import list_episode_files
@@ -30,7 +36,9 @@ def load_replay_buffer(
     """Maps a converted folder back into a ``TensorDictReplayBuffer`` (no copy).
 
     The storage maps the converted files: extending the buffer overwrites them (from the
-    first row, as a full ring buffer does). Keep a copy of the folder if that matters.
+    first row, as a full ring buffer does). Keep a copy of the folder if that matters. A
+    conversion killed while it replaced the one there, its own whole in the staging folder,
+    is moved in first (:func:`~gradcem_torchrl.logging.buffer.finish_swap`).
 
     Args:
         buffer_dir (str or Path): a folder written by :func:`convert_to_buffer`.
@@ -48,6 +56,7 @@ def load_replay_buffer(
         FileNotFoundError: ...: not a converted buffer (no episodes.json); run convert_to_buffer
     """
     buffer_dir = Path(buffer_dir)
+    finish_swap(buffer_dir)  # a conversion killed while it replaced the earlier one
     # The manifest is written last, whole: with it the folder holds a conversion (an
     # overwrite under way leaves the earlier one until its own manifest replaces it).
     interrupted = any((buffer_dir / name).exists() for name in (CONVERTING, STAGING))
@@ -109,6 +118,7 @@ def episodes_to_replay_buffer(
         torch.Size([8])
     """
     buffer_dir = Path(buffer_dir)
+    finish_swap(buffer_dir)
     if not (buffer_dir / MANIFEST).exists():
         convert_to_buffer(path, buffer_dir, progress=progress)
     else:

@@ -212,7 +212,7 @@ def run_cell(paths: CellPaths) -> tuple[Curve, bool]:
     if state is None or state.episodes < config.collect.total_episodes or owed:
         # A run killed after its last checkpoint resumes and makes the updates it owed.
         run_dir.mkdir(parents=True, exist_ok=True)
-        with EvalClock(run_dir, kept_below=0 if state is None else state.frames):
+        with EvalClock(run_dir, kept_below=_kept_below(state)):
             train(config, run_dir, resume=state is not None)
     episodes = paths.cell.grid.cross_episodes
     if episodes:
@@ -224,6 +224,16 @@ def run_cell(paths: CellPaths) -> tuple[Curve, bool]:
             _check_cross(paths, model, episodes)
     write_curve(build_curve(paths.cell, config, run_dir), paths.curve)
     return read_curve(paths.curve), False
+
+
+def _kept_below(state: TrainState | None) -> int:
+    """The env step below which a resume keeps the evaluation rows of its checkpoint
+    ``state``: the checkpoint's frames, and those too when its evaluation there had run
+    before it was saved (the last checkpoint of a finished run, trained on to a larger
+    budget); 0 for a fresh run."""
+    if state is None:
+        return 0
+    return state.frames + (0 if state.pending_eval else 1)
 
 
 def model_record(config: TrainConfig, run_dir: Path) -> dict[str, int | str]:

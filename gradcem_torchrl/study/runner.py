@@ -176,13 +176,19 @@ class _Children:
 def _stopping_on(*signals: signal.Signals) -> Iterator[None]:
     """``signals`` (a ``kill``, a closed terminal) raise :class:`SystemExit` in the main thread
     while the block runs, as Ctrl-C raises ``KeyboardInterrupt``, so that the cells' child
-    processes are stopped before this one ends instead of training on as orphans. Nothing
-    changes off the main thread, where Python cannot take signals."""
+    processes are stopped before this one ends instead of training on as orphans. Only the
+    first does: a second one would interrupt that stop. Nothing changes off the main thread,
+    where Python cannot take signals."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
+    stopping = []
+
     def stop(signum: int, frame: Any) -> None:
+        if stopping:  # a second signal: the first one's stop is under way, let it finish
+            return
+        stopping.append(signum)
         raise SystemExit(128 + signum)
 
     # A signal ignored (SIGHUP under nohup, so that a study outlives its terminal) stays so.
