@@ -620,6 +620,20 @@ def test_a_part_file_written_on_between_the_two_reads_is_cut_to_its_summary(tmp_
     assert torch.equal(stored[6:]["action"], real(live).data["action"])
 
 
+def test_a_conversion_of_logs_moved_elsewhere_is_reused_and_one_of_others_is_not(tmp_path):
+    logs = tmp_path / "run-a" / "episodes"
+    for i in range(2):
+        write_episode(logs / f"episode_00000{i}.mcap", make_steps(5, seed=i))
+    first = episodes_to_replay_buffer(logs, tmp_path / "buffer")[:]
+    moved = tmp_path / "run-b"
+    (tmp_path / "run-a").rename(moved)  # a run folder renamed: same files, other paths
+    assert_bit_equal(episodes_to_replay_buffer(moved / "episodes", tmp_path / "buffer")[:], first)
+    (moved / "episodes" / "episode_000001.mcap").unlink()
+    write_episode(moved / "episodes" / "episode_000001.mcap", make_steps(5, seed=7))
+    with pytest.raises(ValueError, match="other episode files than those under"):
+        episodes_to_replay_buffer(moved / "episodes", tmp_path / "buffer")
+
+
 def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):
     good, bad = _folder_with_bad_files(tmp_path / "logs")
     for path in bad:

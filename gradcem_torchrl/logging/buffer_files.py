@@ -6,12 +6,19 @@ again under the same name is not taken for the one converted)."""
 from __future__ import annotations
 
 import hashlib
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 from gradcem_torchrl.logging.errors import EpisodeFormatError
 
-__all__ = ["changed_sources", "check_storage_sizes", "source_fingerprint", "storage_sizes"]
+__all__ = [
+    "changed_sources",
+    "check_storage_sizes",
+    "same_contents",
+    "source_fingerprint",
+    "storage_sizes",
+]
 
 
 def storage_sizes(folder: Path) -> dict[str, int]:
@@ -64,6 +71,19 @@ def changed_sources(recorded: list[dict[str, Any]]) -> list[str]:
         if stat.st_size != source["size"] or (moved and _sha256(path) != source["sha256"]):
             changed.append(source["file"])
     return changed
+
+
+def same_contents(recorded: list[dict[str, Any]], files: list[Path]) -> bool:
+    """Whether ``files`` are the recorded episode files moved elsewhere: the same names and
+    contents (size and SHA-256), wherever they are now. Sizes are compared first, so a
+    folder of other files is told apart without reading it."""
+    if not recorded or len(recorded) != len(files):
+        return False
+    ours = Counter((Path(r["file"]).name, r["size"]) for r in recorded)
+    if ours != Counter((f.name, f.stat().st_size) for f in files):
+        return False
+    hashed = Counter((Path(r["file"]).name, r["sha256"]) for r in recorded)
+    return hashed == Counter((f.name, _sha256(f)) for f in files)
 
 
 def _sha256(path: Path) -> str:

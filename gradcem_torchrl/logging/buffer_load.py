@@ -19,7 +19,11 @@ from gradcem_torchrl.logging.buffer import (
     convert_to_buffer,
     finish_swap,
 )
-from gradcem_torchrl.logging.buffer_files import changed_sources, check_storage_sizes
+from gradcem_torchrl.logging.buffer_files import (
+    changed_sources,
+    check_storage_sizes,
+    same_contents,
+)
 from gradcem_torchrl.logging.errors import EpisodeFormatError
 from gradcem_torchrl.logging.folder import list_episode_files
 
@@ -127,18 +131,22 @@ def episodes_to_replay_buffer(
 
 
 def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
-    """Refuses to reuse a conversion of other episode files than those under ``path``."""
+    """Refuses to reuse a conversion of other episode files than those under ``path``; the
+    same files moved (other paths, the same names and contents) are those."""
     manifest = _read_manifest(buffer_dir)
     # Conversions before "sources" was written list only the episodes with steps.
     sources = manifest.get("sources", [episode["file"] for episode in manifest["episodes"]])
     converted = {Path(file).resolve() for file in sources}
     partial = manifest.get("include_partial", False)
-    listed = {Path(file).resolve() for file in list_episode_files(path, include_partial=partial)}
+    files = list_episode_files(path, include_partial=partial)
+    listed = {file.resolve() for file in files}
     again = (
         f"pass the episodes it was converted from, convert them into another folder, or "
         f"convert them again over this one (python -m pipelines.replay convert {path} --out "
         f"{buffer_dir} --overwrite)."
     )
+    if converted != listed and same_contents(manifest.get("source_files", []), files):
+        return  # the same files, moved (a run folder renamed, a copy of the logs)
     if converted != listed:
         raise ValueError(
             f"{buffer_dir} holds a conversion of other episode files than those under {path} "
