@@ -634,6 +634,33 @@ def test_a_conversion_of_logs_moved_elsewhere_is_reused_and_one_of_others_is_not
         episodes_to_replay_buffer(moved / "episodes", tmp_path / "buffer")
 
 
+def test_a_conversions_storage_is_on_the_disk_before_its_manifest_is_written(tmp_path, monkeypatch):
+    import os
+
+    from gradcem_torchrl.logging import buffer as buffer_module
+    from gradcem_torchrl.logging import buffer_files
+
+    events = []
+    real_fsync, real_write = os.fsync, buffer_module.write_atomic
+
+    def fsync(descriptor):
+        events.append(("sync", os.readlink(f"/proc/self/fd/{descriptor}")))
+        return real_fsync(descriptor)
+
+    def write(path, data):
+        events.append(("write", str(path)))
+        return real_write(path, data)
+
+    monkeypatch.setattr(buffer_files.os, "fsync", fsync)
+    monkeypatch.setattr(buffer_module, "write_atomic", write)
+    write_episode(tmp_path / "logs" / "episode_000000.mcap", make_steps(5, seed=0))
+    out = convert_to_buffer(tmp_path / "logs", tmp_path / "buffer")
+    manifest = next(i for i, (kind, path) in enumerate(events) if kind == "write")
+    synced = {Path(path).name for kind, path in events[:manifest] if kind == "sync"}
+    stored = {path.name for path in (out / "storage").rglob("*.memmap")}
+    assert stored and stored <= synced
+
+
 def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):
     good, bad = _folder_with_bad_files(tmp_path / "logs")
     for path in bad:

@@ -28,7 +28,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm import tqdm
 
 from gradcem_torchrl.files import write_atomic
-from gradcem_torchrl.logging.buffer_files import source_fingerprint, storage_sizes
+from gradcem_torchrl.logging.buffer_files import source_fingerprint, storage_sizes, sync_folder
 from gradcem_torchrl.logging.errors import (
     EpisodeFormatError,
     LeftOutEntriesWarning,
@@ -167,6 +167,7 @@ def _write_storage(
     episodes = _extend(buffer, logs, stored, traj_key=traj_key, total=total)
     if episodes:
         storage.dumps(staging / "storage")
+        sync_folder(staging / "storage")  # on the disk before the manifest that vouches for it
     return episodes, fingerprints
 
 
@@ -183,6 +184,7 @@ def _swap_in(out: Path) -> None:
         (staging / "storage").rename(out / "storage")
     os.replace(staging / MANIFEST, out / MANIFEST)
     staging.rmdir()
+    sync_folder(out)  # the renames, and the manifest, on the disk
 
 
 def finish_swap(out: Path) -> bool:

@@ -6,6 +6,7 @@ again under the same name is not taken for the one converted)."""
 from __future__ import annotations
 
 import hashlib
+import os
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ __all__ = [
     "same_contents",
     "source_fingerprint",
     "storage_sizes",
+    "sync_folder",
 ]
 
 
@@ -45,6 +47,23 @@ def check_storage_sizes(folder: Path, recorded: dict[str, int], fix: str) -> Non
                 f"holds {found} bytes, the conversion wrote {size}: the buffer is damaged (an "
                 f"interrupted copy?), and mapped it would read zeros as steps; {fix}",
             )
+
+
+def sync_folder(folder: Path) -> None:
+    """Syncs every file under ``folder``, and the folders, to the disk: a manifest written
+    after this never sits, after a power cut, beside storage files the cut left unwritten
+    (of the right size, but zeros, which the size check would not see)."""
+    paths = sorted(folder.rglob("*"))
+    for path in paths:
+        if path.is_file():
+            with open(path, "rb") as stream:
+                os.fsync(stream.fileno())
+    for directory in [folder, *(p for p in paths if p.is_dir())]:
+        descriptor = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(descriptor)
+        finally:
+            os.close(descriptor)
 
 
 def source_fingerprint(path: Path) -> dict[str, Any]:
