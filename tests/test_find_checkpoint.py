@@ -47,3 +47,27 @@ def test_an_unverifiable_checkpoint_loads_with_a_warning_and_a_damaged_one_is_re
     (damaged / "manifest.json").write_text((damaged / "manifest.json").read_text() + " ")
     with pytest.raises(CheckpointCorruptError, match=r"changed or truncated manifest\.json"):
         load_agent(damaged, device="cpu")
+
+
+def test_a_newer_checkpoint_with_a_damaged_manifest_is_refused_not_passed_over(tmp_path):
+    # TorchRL's rotation skips it silently: evaluation took the older model for the run's.
+    _, new = _rotation(tmp_path / "run", 100, 200)
+    (new / "manifest.json").unlink()
+    with pytest.raises(
+        CheckpointCorruptError, match=rf"{new.name} \(step 200\) is newer .* evaluate"
+    ):
+        find_checkpoint(tmp_path / "run")
+
+
+def test_evaluate_names_a_damaged_configuration_in_one_line(tmp_path, capsys):
+    from pipelines import evaluate
+
+    copy = tmp_path / "copy"
+    shutil.copytree(SHIPPED, copy)
+    (config,) = copy.glob("components/*-config/value.json")
+    config.write_text("{\n")  # its checksum no longer matches
+    with pytest.raises(SystemExit, match=r"evaluate: error: .*damaged: changed or truncated"):
+        evaluate.main([str(copy), "--episodes", "1"])
+    (copy / "checksums.json").unlink()  # unverifiable: the configuration is named
+    with pytest.raises(SystemExit, match=r"evaluate: error: The checkpoint .* no readable conf"):
+        evaluate.main([str(copy), "--episodes", "1"])

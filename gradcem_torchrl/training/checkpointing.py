@@ -29,6 +29,7 @@ from gradcem_torchrl.training.checksums import (
 from gradcem_torchrl.training.config import section_from_dict
 from gradcem_torchrl.training.rotation import (
     checkpoint_step,
+    refuse_unreadable_newer,
     remove_leftovers,
     replace_checkpoint,
 )
@@ -236,7 +237,7 @@ class RunCheckpointer:
         found = self.rotation.checkpoints()
         if self._checked is not None and self._checked[0] == tuple(found):
             return self._checked[1]
-        self._refuse_unreadable_newer(found[-1] if found else None)
+        refuse_unreadable_newer(self.rotation, found[-1] if found else None, "resume")
         if not found:
             raise FileNotFoundError(f"No checkpoint to resume from in {self.rotation.directory}.")
         path = newest_complete(found, stacklevel=3)
@@ -252,21 +253,6 @@ class RunCheckpointer:
         check_config(saved, self.config, path)
         self._checked = (tuple(found), path)
         return path
-
-    def _refuse_unreadable_newer(self, latest: Path | None) -> None:
-        """A newer checkpoint folder whose manifest is gone or damaged is not skipped silently."""
-        directory, prefix = self.rotation.directory, f"{self.rotation.prefix}-"
-        if not directory.is_dir():
-            return
-        newest = checkpoint_step(latest, prefix) if latest is not None else -1
-        for folder in directory.iterdir():
-            step = checkpoint_step(folder, prefix)
-            if step > newest and folder.is_dir():
-                raise CheckpointCorruptError(
-                    f"{folder} (step {step}) is newer than the last readable checkpoint "
-                    f"({latest}) but its manifest is missing or damaged. Delete it to resume "
-                    "from the older one."
-                )
 
     def read_state(self) -> TrainState:
         """The counters of the newest checkpoint (its configuration checked), nothing loaded."""

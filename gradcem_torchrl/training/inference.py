@@ -7,7 +7,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from torchrl.checkpoint import Checkpoint, CheckpointRotation
+from torchrl.checkpoint import Checkpoint, CheckpointError, CheckpointRotation
 
 from gradcem_torchrl.planners import PlannerConfig
 from gradcem_torchrl.training.agent import Agent, AgentSpec, build_agent
@@ -20,6 +20,7 @@ from gradcem_torchrl.training.checkpointing import (
 from gradcem_torchrl.training.checksums import has_checksums, newest_complete
 from gradcem_torchrl.training.config import TrainConfig, config_from_dict
 from gradcem_torchrl.training.layout import RunFolder
+from gradcem_torchrl.training.rotation import refuse_unreadable_newer
 
 __all__ = ["export_checkpoint", "find_checkpoint", "load_agent", "load_config"]
 
@@ -29,7 +30,8 @@ def find_checkpoint(path: str | Path) -> Path:
 
     In a folder, the newest checkpoint with its checksums: a newer one without them is being
     written (a live run) or was interrupted, and is passed over with a warning naming it. A
-    folder whose checkpoints all predate checksums gives its newest.
+    folder whose checkpoints all predate checksums gives its newest. A newer checkpoint
+    folder whose manifest is damaged is a :class:`CheckpointCorruptError`, not skipped.
     """
     path = Path(path)
     if not path.exists():
@@ -38,7 +40,9 @@ def find_checkpoint(path: str | Path) -> Path:
         return path
     for folder in (RunFolder(path).checkpoints, path):
         if folder.is_dir():
-            found = CheckpointRotation(folder, keep_last=1_000_000).checkpoints()
+            rotation = CheckpointRotation(folder, keep_last=1_000_000)
+            found = rotation.checkpoints()
+            refuse_unreadable_newer(rotation, found[-1] if found else None, "evaluate")
             if found:
                 return newest_complete(found, stacklevel=2)
     raise ValueError(f"{path} is neither a checkpoint nor a folder holding checkpoints.")
@@ -49,11 +53,19 @@ def load_config(path: str | Path) -> TrainConfig:
 
     Raises:
         ValueError: a configuration this version cannot read (an unknown field, written by
-            a newer version), naming the checkpoint.
+            a newer version), naming the checkpoint; or none it can read (missing or damaged:
+            a :class:`CheckpointCorruptError` naming the file, where the checksums do).
     """
     checkpoint = find_checkpoint(path)
     saved: dict[str, Any] = {}
-    Checkpoint(config=saved).load(checkpoint, components=["config"])
+    try:
+        Checkpoint(config=saved).load(checkpoint, components=["config"])
+    except CheckpointError as error:  # damaged: the checksums say which file, when it has them
+        if checkpoint.is_dir() and has_checksums(checkpoint):
+            verify_checksums(checkpoint)
+        raise ValueError(
+            f"The checkpoint {checkpoint} holds no readable configuration ({error})."
+        ) from None
     try:
         return config_from_dict(saved)
     except (TypeError, ValueError) as error:

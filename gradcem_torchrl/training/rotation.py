@@ -10,9 +10,19 @@ from pathlib import Path
 
 from torchrl.checkpoint import Checkpoint, CheckpointRotation
 
-from gradcem_torchrl.training.checksums import has_checksums, write_checksums
+from gradcem_torchrl.training.checksums import (
+    CheckpointCorruptError,
+    has_checksums,
+    write_checksums,
+)
 
-__all__ = ["CHECKPOINT_PREFIX", "checkpoint_step", "remove_leftovers", "replace_checkpoint"]
+__all__ = [
+    "CHECKPOINT_PREFIX",
+    "checkpoint_step",
+    "refuse_unreadable_newer",
+    "remove_leftovers",
+    "replace_checkpoint",
+]
 
 CHECKPOINT_PREFIX = "checkpoint-"
 """The names of a rotation's entries before their step (TorchRL's default prefix)."""
@@ -24,6 +34,25 @@ def checkpoint_step(path: Path, prefix: str) -> int:
     name = path.name.removesuffix(".torchrl")
     text = name[len(prefix) :] if name.startswith(prefix) else ""
     return int(text) if text.isdigit() else -1
+
+
+def refuse_unreadable_newer(rotation: CheckpointRotation, latest: Path | None, use: str) -> None:
+    """Raises :class:`CheckpointCorruptError` for a checkpoint folder newer than ``latest``
+    (the newest the rotation can read) whose manifest is gone or damaged: the rotation
+    skips such folders silently, and a ``use`` (``resume``, ``evaluate``) would take the
+    older checkpoint for the run's."""
+    directory, prefix = rotation.directory, f"{rotation.prefix}-"
+    if not directory.is_dir():
+        return
+    newest = checkpoint_step(latest, prefix) if latest is not None else -1
+    for folder in directory.iterdir():
+        step = checkpoint_step(folder, prefix)
+        if step > newest and folder.is_dir():
+            raise CheckpointCorruptError(
+                f"{folder} (step {step}) is newer than the last readable checkpoint "
+                f"({latest}) but its manifest is missing or damaged. Delete it to {use} "
+                "from the older one."
+            )
 
 
 def remove_leftovers(rotation: CheckpointRotation) -> None:
