@@ -11,6 +11,7 @@ import collections
 import dataclasses
 import subprocess
 import sys
+import zlib
 from typing import ClassVar
 
 import gymnasium
@@ -190,7 +191,7 @@ def test_a_gymnasium_env_of_float64_actions_takes_float32_actions_in_minus_one_o
 def test_gymnasium_envs_the_world_model_cannot_use_are_refused(observation, action, message):
     from gradcem_torchrl.envs.gymnasium_envs import make_gymnasium_env
 
-    name = f"GradCEMStandIn{abs(hash(message)) % 10_000}-v0"
+    name = f"GradCEMStandIn{zlib.crc32(message.encode())}-v0"  # the same in every process
     if name not in gymnasium.registry:
         gymnasium.register(name, entry_point=lambda: _StandIn(observation, action))
     with pytest.raises(ValueError, match=message):
@@ -502,6 +503,70 @@ def test_gymnasium_repeat_stops_at_episode_end():
     assert step.calls == 2 and not truncated
     *_, truncated, _ = env.step(np.zeros(1, dtype=np.float32))
     assert step.calls == 3 and truncated
+
+
+class _EndsAt(_StandIn):
+    """:class:`_StandIn` that pays 1 a step and terminates at its ``end``-th step."""
+
+    def __init__(self, end):
+        super().__init__(
+            gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32),
+            gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32),
+        )
+        self.end, self.steps = end, 0
+
+    def step(self, action):
+        self.steps += 1
+        return self.observation_space.sample(), 1.0, self.steps >= self.end, False, {}
+
+
+def test_gymnasium_repeat_stops_at_a_termination_inside_it():
+    inner = _EndsAt(end=2)
+    env = ActionRepeatPixels(inner, repeat=4, from_pixels=False, seed=0)
+    env.reset()
+    _, reward, terminated, truncated, _ = env.step(np.zeros(1, dtype=np.float32))
+    # Two steps of the four: the termination ends the repeat, with the reward up to it.
+    assert inner.steps == 2 and reward == 2.0 and terminated and not truncated
+
+
+def test_gymnasium_pixels_are_the_frame_after_the_last_repeated_step():
+    config = EnvConfig("pendulum", seed=5).resolved()
+    assert config.action_repeat > 1 and config.from_pixels
+    env = make_env(config)
+    actions = iter(torch.tensor([[0.5], [-0.75], [1.0]]))
+    rollout = env.rollout(3, policy=lambda td: td.set("action", next(actions)))
+    raw = gymnasium.make("Pendulum-v1", render_mode="rgb_array")
+    raw.reset(seed=5)
+    space = raw.action_space
+    for step, action in enumerate(torch.tensor([[0.5], [-0.75], [1.0]])):
+        action = space.low + (action.numpy() + 1) / 2 * (space.high - space.low)
+        for _ in range(config.action_repeat):
+            raw.step(action)
+            if _ == 0:
+                first = frame_to_chw(raw.render(), config.image_size)
+        last = frame_to_chw(raw.render(), config.image_size)
+        assert np.array_equal(rollout["next", "pixels"][step].numpy(), last), step
+        assert not np.array_equal(first, last)  # the check can tell the two apart
+    env.close()
+    raw.close()
+
+
+def test_a_gymnasium_id_with_its_module_and_a_seed_numpy_cannot_take(tmp_path, monkeypatch):
+    (tmp_path / "gradcem_review_module.py").write_text(
+        "import gymnasium\n"
+        "gymnasium.register('GradCEMModuleEnv-v0', entry_point='gymnasium.envs.classic_control"
+        ".pendulum:PendulumEnv', max_episode_steps=20)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    config = EnvConfig("gradcem_review_module:GradCEMModuleEnv-v0", from_pixels=False)
+    assert config.backend == "gymnasium" and config.resolved().max_episode_steps == 20
+    env = make_env(config)
+    assert env.rollout(2)["next", "reward"].shape == (2, 1)
+    env.close()
+    with pytest.raises(ValueError, match="not a registered Gymnasium id"):
+        EnvConfig("no_such_module_here:Nothing-v0")
+    with pytest.raises(ValueError, match=r"seed must be below 2\*\*32"):
+        EnvConfig("cartpole-swingup", seed=2**32)
 
 
 def test_frame_to_chw():

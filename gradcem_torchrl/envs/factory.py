@@ -12,8 +12,10 @@ looked up.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import re
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict.utils import NestedKey
@@ -129,10 +131,12 @@ def check_task(task: str) -> str:
     if is_gymnasium_id(task):
         import gymnasium
 
-        if task not in gymnasium.registry:
+        try:
+            gymnasium_spec(task)
+        except (gymnasium.error.Error, ImportError) as error:
             raise ValueError(
-                f"unknown task {task!r}: not a registered Gymnasium id (gymnasium.registry)"
-            )
+                f"unknown task {task!r}: not a registered Gymnasium id ({error})"
+            ) from None
         return task
     from gradcem_torchrl.envs.dmc import dmc_tasks
 
@@ -213,6 +217,8 @@ class EnvConfig:
         _check_int("action_repeat", self.action_repeat, 1, optional=True)
         _check_int("max_episode_steps", self.max_episode_steps, 1, optional=True)
         _check_int("seed", self.seed, 0)
+        if self.seed >= 2**32:  # what NumPy, and so every env, takes
+            raise ValueError(f"seed must be below 2**32, got {self.seed}")
         _check_gymnasium_kwargs(self.gymnasium_kwargs, self.backend)
 
     @property
@@ -285,14 +291,23 @@ def _check_gymnasium_kwargs(pairs: object, backend: str) -> None:
             )
 
 
+def gymnasium_spec(env_id: str) -> Any:
+    """Gymnasium's ``EnvSpec`` of an id, ``module:Name-vN`` too: the module, which registers
+    the id when imported, is imported first, as :func:`gymnasium.make` does."""
+    import gymnasium
+
+    module, _, name = env_id.rpartition(":")
+    if module:
+        importlib.import_module(module)
+    return gymnasium.spec(name)
+
+
 def _gymnasium_defaults(env_id: str) -> tuple[int, int | None]:
     """The default action repeat and Gymnasium's step limit (``None``: none) of an id."""
     for known_id, repeat, limit in GYMNASIUM_TASKS.values():
         if env_id == known_id:
             return repeat, limit
-    import gymnasium
-
-    return GYMNASIUM_DEFAULT_ACTION_REPEAT, gymnasium.spec(env_id).max_episode_steps
+    return GYMNASIUM_DEFAULT_ACTION_REPEAT, gymnasium_spec(env_id).max_episode_steps
 
 
 def make_env(

@@ -39,6 +39,8 @@ from gymnasium.wrappers import RescaleAction, TransformAction
 from torchrl.envs import GymWrapper
 from torchrl.envs.libs import utils as _torchrl_gym_utils
 
+from gradcem_torchrl.envs.factory import gymnasium_spec
+
 # TorchRL keeps the ImportError of its ``import gym`` attempt in a module global; its
 # traceback pins every frame on the stack at first import (GymWrapper imports it lazily),
 # so the caller's locals (e.g. other envs and their GL contexts) would live until exit.
@@ -248,7 +250,7 @@ def make_gymnasium_env(
         (torch.Size([3, 64, 64]), torch.uint8, tensor([1.]))
     """
     kwargs: dict = {"max_episode_steps": max_episode_steps * action_repeat}
-    is_mujoco = "mujoco" in str(gymnasium.spec(env_id).entry_point)
+    is_mujoco = "mujoco" in str(gymnasium_spec(env_id).entry_point)
     if from_pixels:
         kwargs["render_mode"] = "rgb_array"
         if is_mujoco:
