@@ -607,3 +607,50 @@ def test_evaluate_warns_for_the_seed_of_any_env_the_run_collected_from(capsys):
         assert f"--seed {seed} is the seed of the episodes the run" in capsys.readouterr().err
     _warn_seen_start_states(12345, config)
     assert capsys.readouterr().err == ""
+
+
+def test_in_a_batched_env_only_the_env_whose_episode_ended_starts_its_belief_afresh():
+    # Two pendulums of episodes 3 and 5 steps, collected together: at each step each row's
+    # belief is its own previous next-belief, except where that row's episode began, and
+    # every next-belief is the filter of the action the env executed (noise included).
+    import functools
+
+    from torchrl.collectors import Collector
+    from torchrl.envs import SerialEnv
+
+    from gradcem_torchrl import CEMPlanner
+    from gradcem_torchrl.world_model import (
+        LatentImaginationEnv,
+        PlaNetPolicy,
+        PlaNetWorldModel,
+        WorldModelConfig,
+    )
+
+    torch.manual_seed(0)
+    makers = [
+        functools.partial(make_env, EnvConfig("pendulum", max_episode_steps=n, seed=i))
+        for i, n in enumerate((3, 5))
+    ]
+    env = TransformedEnv(SerialEnv(2, makers))
+    config = WorldModelConfig("vector", observation_dim=3, action_dim=1, belief_size=16)
+    model = PlaNetWorldModel(dataclasses.replace(config, state_size=6, hidden_size=24))
+    planner = CEMPlanner(LatentImaginationEnv(model, env.action_spec[0]), 4, 2, 8, 2)
+    policy = PlaNetPolicy(model, planner, exploration_noise=0.3)
+    env.append_transform(policy.make_tensordict_primer())
+    collector = Collector(env, policy, frames_per_batch=20, total_frames=20)
+    batch = next(iter(collector))  # [2, 10]
+    collector.shutdown()
+    init = batch["is_init"].squeeze(-1)
+    assert init[0].nonzero().flatten().tolist() == [0, 3, 6, 9]
+    assert init[1].nonzero().flatten().tolist() == [0, 5]
+    for row in range(2):
+        for step in range(1, batch.shape[1]):
+            if not init[row, step]:  # carried: the row's own belief, not reset with the other
+                assert torch.equal(
+                    batch["belief"][row, step], batch["next", "belief"][row, step - 1]
+                )
+    with torch.no_grad():
+        belief = torch.where(batch["is_init"], model.initial_belief(batch.shape), batch["belief"])
+        state, _ = model.posterior(belief, model.encode(model.preprocess(batch["observation"])))
+        expected = model.transition(state, belief, batch["action"])[2]
+    torch.testing.assert_close(batch["next", "belief"], expected, rtol=0, atol=1e-6)
