@@ -554,7 +554,8 @@ def test_gymnasium_pixels_are_the_frame_after_the_last_repeated_step():
 def test_a_gymnasium_id_with_its_module_and_a_seed_numpy_cannot_take(tmp_path, monkeypatch):
     (tmp_path / "gradcem_review_module.py").write_text(
         "import gymnasium\n"
-        "gymnasium.register('GradCEMModuleEnv-v0', entry_point='gymnasium.envs.classic_control"
+        "for name in ('GradCEMModuleEnv-v0', 'GradCEMReview/Namespaced-v0'):\n"
+        "    gymnasium.register(name, entry_point='gymnasium.envs.classic_control"
         ".pendulum:PendulumEnv', max_episode_steps=20)\n"
     )
     monkeypatch.syspath_prepend(str(tmp_path))
@@ -563,8 +564,11 @@ def test_a_gymnasium_id_with_its_module_and_a_seed_numpy_cannot_take(tmp_path, m
     env = make_env(config)
     assert env.rollout(2)["next", "reward"].shape == (2, 1)
     env.close()
-    with pytest.raises(ValueError, match="not a registered Gymnasium id"):
-        EnvConfig("no_such_module_here:Nothing-v0")
+    namespaced = EnvConfig("gradcem_review_module:GradCEMReview/Namespaced-v0")
+    assert namespaced.backend == "gymnasium"
+    for unknown in ("no_such_module_here:Nothing-v0", ".relative_module:Nothing-v0"):
+        with pytest.raises(ValueError, match="not a registered Gymnasium id"):
+            EnvConfig(unknown)
     with pytest.raises(ValueError, match=r"seed must be below 2\*\*32"):
         EnvConfig("cartpole-swingup", seed=2**32)
 

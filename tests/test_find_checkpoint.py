@@ -59,6 +59,27 @@ def test_a_newer_checkpoint_with_a_damaged_manifest_is_refused_not_passed_over(t
         find_checkpoint(tmp_path / "run")
 
 
+def test_a_checkpoint_a_live_run_publishes_while_evaluation_looks_is_taken_not_refused(
+    tmp_path, monkeypatch
+):
+    # The rotation is listed, then a live run publishes a newer, whole checkpoint: it is
+    # read again before it could be called damaged.
+    from torchrl.checkpoint import CheckpointRotation
+
+    (old,) = _rotation(tmp_path / "run", 100)
+    listed = CheckpointRotation.checkpoints
+
+    def publishing(self):
+        found = listed(self)
+        newer = RunFolder(tmp_path / "run").checkpoints / "checkpoint-000000000300"
+        if not newer.exists():
+            shutil.copytree(SHIPPED, newer)
+        return found
+
+    monkeypatch.setattr(CheckpointRotation, "checkpoints", publishing)
+    assert find_checkpoint(tmp_path / "run") == old  # the listing's newest, not refused
+
+
 def test_evaluate_names_a_damaged_configuration_in_one_line(tmp_path, capsys):
     from pipelines import evaluate
 
@@ -71,3 +92,7 @@ def test_evaluate_names_a_damaged_configuration_in_one_line(tmp_path, capsys):
     (copy / "checksums.json").unlink()  # unverifiable: the configuration is named
     with pytest.raises(SystemExit, match=r"evaluate: error: The checkpoint .* no readable conf"):
         evaluate.main([str(copy), "--episodes", "1"])
+    for value in ("null", "[1, 2]"):  # JSON, but no configuration: not the defaults
+        config.write_text(value)
+        with pytest.raises(SystemExit, match=r"no readable configuration \(not a mapping"):
+            evaluate.main([str(copy), "--episodes", "1"])

@@ -628,10 +628,25 @@ def test_a_conversion_of_logs_moved_elsewhere_is_reused_and_one_of_others_is_not
     moved = tmp_path / "run-b"
     (tmp_path / "run-a").rename(moved)  # a run folder renamed: same files, other paths
     assert_bit_equal(episodes_to_replay_buffer(moved / "episodes", tmp_path / "buffer")[:], first)
+    # Recorded where they are now: the next resume reads no file to know them.
+    manifest = json.loads((tmp_path / "buffer" / "episodes.json").read_text())
+    assert all("run-b" in source for source in manifest["sources"])
+    assert all("run-b" in episode["file"] for episode in manifest["episodes"])
+    from gradcem_torchrl.logging import buffer_files
+
+    def unread(path):
+        raise AssertionError(f"{path} was read")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(buffer_files, "_sha256", unread)
+        assert len(episodes_to_replay_buffer(moved / "episodes", tmp_path / "buffer")) == 10
     (moved / "episodes" / "episode_000001.mcap").unlink()
     write_episode(moved / "episodes" / "episode_000001.mcap", make_steps(5, seed=7))
-    with pytest.raises(ValueError, match="other episode files than those under"):
+    with pytest.raises(ValueError, match="episode files that have changed since"):
         episodes_to_replay_buffer(moved / "episodes", tmp_path / "buffer")
+    (moved / "episodes").rename(tmp_path / "again")  # moved, and one of them another episode
+    with pytest.raises(ValueError, match="other episode files than those under"):
+        episodes_to_replay_buffer(tmp_path / "again", tmp_path / "buffer")
 
 
 def test_a_conversions_storage_is_on_the_disk_before_its_manifest_is_written(tmp_path, monkeypatch):
@@ -659,6 +674,25 @@ def test_a_conversions_storage_is_on_the_disk_before_its_manifest_is_written(tmp
     synced = {Path(path).name for kind, path in events[:manifest] if kind == "sync"}
     stored = {path.name for path in (out / "storage").rglob("*.memmap")}
     assert stored and stored <= synced
+
+
+def test_a_conversion_goes_on_where_the_file_system_cannot_sync_a_folder(tmp_path, monkeypatch):
+    import errno
+    import os
+    import stat
+
+    from gradcem_torchrl.logging import buffer_files
+
+    real = os.fsync
+
+    def fsync(descriptor):
+        if stat.S_ISDIR(os.fstat(descriptor).st_mode):  # some network and FUSE mounts
+            raise OSError(errno.EINVAL, "Invalid argument")
+        return real(descriptor)
+
+    monkeypatch.setattr(buffer_files.os, "fsync", fsync)
+    write_episode(tmp_path / "logs" / "episode_000000.mcap", make_steps(5, seed=0))
+    assert len(load_replay_buffer(convert_to_buffer(tmp_path / "logs", tmp_path / "b"))) == 5
 
 
 def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):

@@ -380,8 +380,8 @@ def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
         checkpointer.read_state()
     assert str(error.value) == (
         f"{rotation / 'checkpoint-000000000000'} (step 0) is newer than the last readable "
-        "checkpoint (None) but its manifest is missing or damaged. Delete it to resume from "
-        "the older one."
+        "checkpoint (None) but has no manifest. If it is damaged, delete it to resume from "
+        "the older one (one written by a newer version loads with that version)."
     )
 
 

@@ -60,8 +60,8 @@ DMC_DEFAULT_ACTION_REPEAT = 2
 GYMNASIUM_DEFAULT_ACTION_REPEAT = 1
 """The action repeat of a Gymnasium id outside :data:`GYMNASIUM_TASKS` (no repeat)."""
 
-_GYMNASIUM_ID = re.compile(r"^(?:[\w.-]+/)?[\w.:-]+-v\d+$")
-"""A Gymnasium id: ``[namespace/]Name-vN``. DMC task names have no ``-vN`` suffix."""
+_GYMNASIUM_ID = re.compile(r"^(?:[\w.]+:)?(?:[\w.-]+/)?[\w.-]+-v\d+$")
+"""A Gymnasium id: ``[module:][namespace/]Name-vN``. DMC task names have no ``-vN`` suffix."""
 
 DMC_TASKS = (
     "cartpole-balance",
@@ -133,7 +133,7 @@ def check_task(task: str) -> str:
 
         try:
             gymnasium_spec(task)
-        except (gymnasium.error.Error, ImportError) as error:
+        except (gymnasium.error.Error, ImportError, TypeError, ValueError) as error:
             raise ValueError(
                 f"unknown task {task!r}: not a registered Gymnasium id ({error})"
             ) from None

@@ -28,7 +28,12 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm import tqdm
 
 from gradcem_torchrl.files import write_atomic
-from gradcem_torchrl.logging.buffer_files import source_fingerprint, storage_sizes, sync_folder
+from gradcem_torchrl.logging.buffer_files import (
+    source_fingerprint,
+    storage_sizes,
+    sync_directory,
+    sync_folder,
+)
 from gradcem_torchrl.logging.errors import (
     EpisodeFormatError,
     LeftOutEntriesWarning,
@@ -143,6 +148,7 @@ def convert_to_buffer(
             "skipped": [{"file": str(f), "status": st, "error": e} for f, st, e in skipped],
         }
         write_atomic(staging / MANIFEST, json.dumps(manifest, indent=1))
+        sync_directory(staging)  # the staged storage's and manifest's entries too
     except BaseException:  # refused or interrupted: the earlier conversion stays as it was
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -182,9 +188,10 @@ def _swap_in(out: Path) -> None:
         _clear(out)
         (out / CONVERTING).unlink(missing_ok=True)  # an earlier version's marker
         (staging / "storage").rename(out / "storage")
+        sync_directory(out)  # the storage in place on the disk before the manifest is
     os.replace(staging / MANIFEST, out / MANIFEST)
     staging.rmdir()
-    sync_folder(out)  # the renames, and the manifest, on the disk
+    sync_directory(out)
 
 
 def finish_swap(out: Path) -> bool:

@@ -5,6 +5,7 @@ again under the same name is not taken for the one converted)."""
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 from collections import Counter
@@ -16,9 +17,10 @@ from gradcem_torchrl.logging.errors import EpisodeFormatError
 __all__ = [
     "changed_sources",
     "check_storage_sizes",
-    "same_contents",
+    "moved_sources",
     "source_fingerprint",
     "storage_sizes",
+    "sync_directory",
     "sync_folder",
 ]
 
@@ -59,11 +61,21 @@ def sync_folder(folder: Path) -> None:
             with open(path, "rb") as stream:
                 os.fsync(stream.fileno())
     for directory in [folder, *(p for p in paths if p.is_dir())]:
-        descriptor = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(descriptor)
-        finally:
-            os.close(descriptor)
+        sync_directory(directory)
+
+
+def sync_directory(directory: Path) -> None:
+    """Syncs a folder's entries (renames, new files) to the disk, where the file system can:
+    some network and FUSE mounts refuse to sync a folder, which is then left to them (as
+    databases do)."""
+    descriptor = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    except OSError as error:
+        if error.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EBADF):
+            raise
+    finally:
+        os.close(descriptor)
 
 
 def source_fingerprint(path: Path) -> dict[str, Any]:
@@ -92,17 +104,19 @@ def changed_sources(recorded: list[dict[str, Any]]) -> list[str]:
     return changed
 
 
-def same_contents(recorded: list[dict[str, Any]], files: list[Path]) -> bool:
-    """Whether ``files`` are the recorded episode files moved elsewhere: the same names and
-    contents (size and SHA-256), wherever they are now. Sizes are compared first, so a
-    folder of other files is told apart without reading it."""
+def moved_sources(recorded: list[dict[str, Any]], files: list[Path]) -> list[dict[str, Any]]:
+    """The fingerprints of ``files`` when they are the recorded episode files moved elsewhere
+    (the same names and contents: size and SHA-256, wherever they are now), else ``[]``.
+    Sizes are compared first, so a folder of other files is told apart without reading it."""
     if not recorded or len(recorded) != len(files):
-        return False
+        return []
     ours = Counter((Path(r["file"]).name, r["size"]) for r in recorded)
     if ours != Counter((f.name, f.stat().st_size) for f in files):
-        return False
+        return []
+    found = [source_fingerprint(file) for file in files]
     hashed = Counter((Path(r["file"]).name, r["sha256"]) for r in recorded)
-    return hashed == Counter((f.name, _sha256(f)) for f in files)
+    same = hashed == Counter((Path(f["file"]).name, f["sha256"]) for f in found)
+    return found if same else []
 
 
 def _sha256(path: Path) -> str:

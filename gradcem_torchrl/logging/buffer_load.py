@@ -12,6 +12,7 @@ from typing import Any
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 
+from gradcem_torchrl.files import write_atomic
 from gradcem_torchrl.logging.buffer import (
     CONVERTING,
     MANIFEST,
@@ -22,7 +23,7 @@ from gradcem_torchrl.logging.buffer import (
 from gradcem_torchrl.logging.buffer_files import (
     changed_sources,
     check_storage_sizes,
-    same_contents,
+    moved_sources,
 )
 from gradcem_torchrl.logging.errors import EpisodeFormatError
 from gradcem_torchrl.logging.folder import list_episode_files
@@ -145,8 +146,16 @@ def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
         f"convert them again over this one (python -m pipelines.replay convert {path} --out "
         f"{buffer_dir} --overwrite)."
     )
-    if converted != listed and same_contents(manifest.get("source_files", []), files):
-        return  # the same files, moved (a run folder renamed, a copy of the logs)
+    moved = [] if converted == listed else moved_sources(manifest.get("source_files", []), files)
+    if moved:  # the same files, moved (a run folder renamed): recorded where they are now
+        manifest["sources"] = [source["file"] for source in moved]
+        manifest["source_files"] = moved
+        now = {Path(source["file"]).name: source["file"] for source in moved}
+        if len(now) == len(moved):  # names unique: each episode's file, where it is now
+            for episode in manifest["episodes"]:
+                episode["file"] = now.get(Path(episode["file"]).name, episode["file"])
+        write_atomic(buffer_dir / MANIFEST, json.dumps(manifest, indent=1))
+        return
     if converted != listed:
         raise ValueError(
             f"{buffer_dir} holds a conversion of other episode files than those under {path} "

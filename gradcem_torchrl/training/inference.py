@@ -66,6 +66,11 @@ def load_config(path: str | Path) -> TrainConfig:
         raise ValueError(
             f"The checkpoint {checkpoint} holds no readable configuration ({error})."
         ) from None
+    if not saved:  # a value that is no mapping (null, a list) leaves it empty: no defaults
+        raise ValueError(
+            f"The checkpoint {checkpoint} holds no readable configuration (not a mapping of "
+            "its sections)."
+        )
     try:
         return config_from_dict(saved)
     except (TypeError, ValueError) as error:

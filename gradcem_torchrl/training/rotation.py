@@ -8,7 +8,7 @@ import shutil
 import uuid
 from pathlib import Path
 
-from torchrl.checkpoint import Checkpoint, CheckpointRotation
+from torchrl.checkpoint import Checkpoint, CheckpointError, CheckpointRotation
 
 from gradcem_torchrl.training.checksums import (
     CheckpointCorruptError,
@@ -47,12 +47,23 @@ def refuse_unreadable_newer(rotation: CheckpointRotation, latest: Path | None, u
     newest = checkpoint_step(latest, prefix) if latest is not None else -1
     for folder in directory.iterdir():
         step = checkpoint_step(folder, prefix)
-        if step > newest and folder.is_dir():
-            raise CheckpointCorruptError(
-                f"{folder} (step {step}) is newer than the last readable checkpoint "
-                f"({latest}) but its manifest is missing or damaged. Delete it to {use} "
-                "from the older one."
-            )
+        if step <= newest or not folder.is_dir():
+            continue
+        try:  # read now: a live run may have published it since the rotation was listed
+            Checkpoint.manifest(folder)
+        except FileNotFoundError:  # no manifest, or pruned meanwhile
+            if not folder.exists():
+                continue
+            problem = "has no manifest"
+        except (CheckpointError, OSError, TypeError, ValueError) as error:
+            problem = f"has a manifest that cannot be read ({error})"
+        else:
+            continue
+        raise CheckpointCorruptError(
+            f"{folder} (step {step}) is newer than the last readable checkpoint ({latest}) "
+            f"but {problem}. If it is damaged, delete it to {use} from the older one (one "
+            "written by a newer version loads with that version)."
+        )
 
 
 def remove_leftovers(rotation: CheckpointRotation) -> None:
