@@ -435,7 +435,7 @@ def test_a_conversion_names_every_unreadable_file_or_skips_them_when_asked(tmp_p
     )
     assert "note: left out 2 of its 6 episode files" in capsys.readouterr().out
     manifest = json.loads((out / "episodes.json").read_text())
-    assert [Path(s["file"]) for s in manifest["skipped"]] == bad
+    assert [Path(s["file"]) for s in manifest["skipped"]] == [path.resolve() for path in bad]
     assert len(manifest["sources"]) == 6 and len(manifest["episodes"]) == 3
     stored = load_replay_buffer(out)[:]
     assert len(stored) == sum(len(steps) for steps in good)
@@ -693,6 +693,25 @@ def test_a_conversion_goes_on_where_the_file_system_cannot_sync_a_folder(tmp_pat
     monkeypatch.setattr(buffer_files.os, "fsync", fsync)
     write_episode(tmp_path / "logs" / "episode_000000.mcap", make_steps(5, seed=0))
     assert len(load_replay_buffer(convert_to_buffer(tmp_path / "logs", tmp_path / "b"))) == 5
+
+
+def test_moved_logs_of_several_runs_are_recorded_file_by_file_where_they_are_now(tmp_path):
+    # The same names in every run's folder: each file follows its own contents.
+    logs = tmp_path / "logs"
+    for run, seed in (("run-a", 0), ("run-b", 5)):
+        for i in range(2):
+            write_episode(
+                logs / run / "episodes" / f"episode_00000{i}.mcap", make_steps(4, seed + i)
+            )
+    first = episodes_to_replay_buffer(logs, tmp_path / "buffer")[:]
+    logs.rename(tmp_path / "moved")
+    assert_bit_equal(episodes_to_replay_buffer(tmp_path / "moved", tmp_path / "buffer")[:], first)
+    manifest = json.loads((tmp_path / "buffer" / "episodes.json").read_text())
+    files = [Path(episode["file"]) for episode in manifest["episodes"]]
+    assert all(path.exists() and "moved" in path.parts for path in files)
+    rows = [(episode["row"], episode["steps"]) for episode in manifest["episodes"]]
+    for (row, steps), path in zip(rows, files, strict=True):  # each episode's own steps
+        assert torch.equal(first["action"][row : row + steps], read_episode(path)["action"])
 
 
 def test_a_conversion_of_a_folder_with_an_empty_episode_is_reused(tmp_path):

@@ -145,7 +145,9 @@ def convert_to_buffer(
             "source_files": [fingerprints.get(f) or _fingerprint(f) for f in files],  # --resume
             "storage_files": storage_sizes(staging / "storage"),  # a damaged copy is refused
             "include_partial": include_partial,
-            "skipped": [{"file": str(f), "status": st, "error": e} for f, st, e in skipped],
+            "skipped": [
+                {"file": str(f.resolve()), "status": st, "error": e} for f, st, e in skipped
+            ],
         }
         write_atomic(staging / MANIFEST, json.dumps(manifest, indent=1))
         sync_directory(staging)  # the staged storage's and manifest's entries too
@@ -368,7 +370,9 @@ def _extend(
         if row + log.steps > total:
             raise EpisodeFormatError(log.path, "holds more steps than its summary said")
         buffer.extend(data)
-        episodes.append({"file": str(log.path), "row": row, "steps": log.steps, **_ids(log)})
+        episodes.append(
+            {"file": str(log.path.resolve()), "row": row, "steps": log.steps, **_ids(log)}
+        )
         row += log.steps
     return episodes
 

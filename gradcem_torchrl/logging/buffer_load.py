@@ -148,13 +148,7 @@ def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
     )
     moved = [] if converted == listed else moved_sources(manifest.get("source_files", []), files)
     if moved:  # the same files, moved (a run folder renamed): recorded where they are now
-        manifest["sources"] = [source["file"] for source in moved]
-        manifest["source_files"] = moved
-        now = {Path(source["file"]).name: source["file"] for source in moved}
-        if len(now) == len(moved):  # names unique: each episode's file, where it is now
-            for episode in manifest["episodes"]:
-                episode["file"] = now.get(Path(episode["file"]).name, episode["file"])
-        write_atomic(buffer_dir / MANIFEST, json.dumps(manifest, indent=1))
+        _record_moved(buffer_dir, manifest, moved)
         return
     if converted != listed:
         raise ValueError(
@@ -169,6 +163,24 @@ def _check_same_sources(path: str | Path, buffer_dir: Path) -> None:
             f"names, other contents: {len(changed)} of them, e.g. {changed[0]}; a run "
             f"collected again under the same name?): {again}"
         )
+
+
+def _record_moved(buffer_dir: Path, manifest: dict[str, Any], moved: list[dict[str, Any]]) -> None:
+    """Rewrites the manifest with the moved files where they are now: each recorded file is
+    paired with a moved one of its name and contents (two such are the same file), and its
+    episodes' and skipped files' paths follow it."""
+    now: dict[tuple[str, str], list[str]] = {}
+    for source in moved:
+        now.setdefault((Path(source["file"]).name, source["sha256"]), []).append(source["file"])
+    new_path = {
+        old["file"]: now[(Path(old["file"]).name, old["sha256"])].pop(0)
+        for old in manifest["source_files"]
+    }
+    manifest["sources"] = [source["file"] for source in moved]
+    manifest["source_files"] = moved
+    for entry in [*manifest["episodes"], *manifest.get("skipped", [])]:
+        entry["file"] = new_path.get(entry["file"], entry["file"])
+    write_atomic(buffer_dir / MANIFEST, json.dumps(manifest, indent=1))
 
 
 def converted_episodes(buffer_dir: str | Path) -> list[dict[str, Any]]:
