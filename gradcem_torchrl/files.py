@@ -1,12 +1,14 @@
 """Files written whole or not at all: the atomic write of the package's writers of small files
-(an episode log's recovery streams its rewrite, with the same steps, in ``logging.recover``)."""
+(an episode log's recovery streams its rewrite, with the same steps, in ``logging.recover``),
+and the hashing and syncing that checkpoints and converted buffers share."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
-__all__ = ["free_name", "write_atomic"]
+__all__ = ["free_name", "sha256", "sync_folder", "write_atomic"]
 
 
 def write_atomic(path: Path, data: str | bytes) -> Path:
@@ -51,3 +53,30 @@ def free_name(path: Path, suffix: str) -> Path:
         number += 1
         candidate = path.with_name(f"{path.name}{suffix}-{number}")
     return candidate
+
+
+def sha256(path: Path, *, sync: bool = False) -> str:
+    """The file's SHA-256; with ``sync``, its data flushed to the disk too (``fsync``)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+        if sync:
+            os.fsync(stream.fileno())
+    return digest.hexdigest()
+
+
+def sync_folder(folder: Path) -> None:
+    """Makes the entries of ``folder`` (names, renames) durable, where the OS allows it: a
+    folder that cannot be opened as a file (Windows) or synced (some network and FUSE
+    mounts) is left to the file system."""
+    try:
+        descriptor = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(descriptor)
+    except OSError:
+        pass
+    finally:
+        os.close(descriptor)

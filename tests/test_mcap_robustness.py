@@ -638,7 +638,7 @@ def test_a_conversion_of_logs_moved_elsewhere_is_reused_and_one_of_others_is_not
         raise AssertionError(f"{path} was read")
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(buffer_files, "_sha256", unread)
+        patch.setattr(buffer_files, "sha256", unread)
         assert len(episodes_to_replay_buffer(moved / "episodes", tmp_path / "buffer")) == 10
     (moved / "episodes" / "episode_000001.mcap").unlink()
     write_episode(moved / "episodes" / "episode_000001.mcap", make_steps(5, seed=7))

@@ -27,13 +27,8 @@ from tensordict import NestedKey, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm import tqdm
 
-from gradcem_torchrl.files import write_atomic
-from gradcem_torchrl.logging.buffer_files import (
-    source_fingerprint,
-    storage_sizes,
-    sync_directory,
-    sync_folder,
-)
+from gradcem_torchrl.files import sync_folder, write_atomic
+from gradcem_torchrl.logging.buffer_files import source_fingerprint, storage_sizes, sync_tree
 from gradcem_torchrl.logging.errors import (
     EpisodeFormatError,
     LeftOutEntriesWarning,
@@ -150,7 +145,7 @@ def convert_to_buffer(
             ],
         }
         write_atomic(staging / MANIFEST, json.dumps(manifest, indent=1))
-        sync_directory(staging)  # the staged storage's and manifest's entries too
+        sync_folder(staging)  # the staged storage's and manifest's entries too
     except BaseException:  # refused or interrupted: the earlier conversion stays as it was
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -175,7 +170,7 @@ def _write_storage(
     episodes = _extend(buffer, logs, stored, traj_key=traj_key, total=total)
     if episodes:
         storage.dumps(staging / "storage")
-        sync_folder(staging / "storage")  # on the disk before the manifest that vouches for it
+        sync_tree(staging / "storage")  # on the disk before the manifest that vouches for it
     return episodes, fingerprints
 
 
@@ -190,10 +185,10 @@ def _swap_in(out: Path) -> None:
         _clear(out)
         (out / CONVERTING).unlink(missing_ok=True)  # an earlier version's marker
         (staging / "storage").rename(out / "storage")
-        sync_directory(out)  # the storage in place on the disk before the manifest is
+        sync_folder(out)  # the storage in place on the disk before the manifest is
     os.replace(staging / MANIFEST, out / MANIFEST)
     staging.rmdir()
-    sync_directory(out)
+    sync_folder(out)
 
 
 def finish_swap(out: Path) -> bool:
@@ -271,9 +266,9 @@ def _read_logs(
     for summary in tqdm(summaries, desc="episodes", unit="file", disable=not progress):
         try:
             log = read_episode_log(summary.path)
-            fingerprints[summary.path] = source_fingerprint(summary.path)
         except FileNotFoundError:
             raise _gone(summary.path) from None
+        fingerprints[summary.path] = _fingerprint(summary.path)
         if summary.path.name.endswith(PART_SUFFIX) and log.steps > summary.steps:
             log = dataclasses.replace(log, data=log.data[: summary.steps])
         yield log

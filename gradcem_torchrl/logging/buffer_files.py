@@ -5,13 +5,12 @@ again under the same name is not taken for the one converted)."""
 
 from __future__ import annotations
 
-import errno
-import hashlib
 import os
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from gradcem_torchrl.files import sha256, sync_folder
 from gradcem_torchrl.logging.errors import EpisodeFormatError
 
 __all__ = [
@@ -20,8 +19,7 @@ __all__ = [
     "moved_sources",
     "source_fingerprint",
     "storage_sizes",
-    "sync_directory",
-    "sync_folder",
+    "sync_tree",
 ]
 
 
@@ -51,7 +49,7 @@ def check_storage_sizes(folder: Path, recorded: dict[str, int], fix: str) -> Non
             )
 
 
-def sync_folder(folder: Path) -> None:
+def sync_tree(folder: Path) -> None:
     """Syncs every file under ``folder``, and the folders, to the disk: a manifest written
     after this never sits, after a power cut, beside storage files the cut left unwritten
     (of the right size, but zeros, which the size check would not see)."""
@@ -61,21 +59,7 @@ def sync_folder(folder: Path) -> None:
             with open(path, "rb") as stream:
                 os.fsync(stream.fileno())
     for directory in [folder, *(p for p in paths if p.is_dir())]:
-        sync_directory(directory)
-
-
-def sync_directory(directory: Path) -> None:
-    """Syncs a folder's entries (renames, new files) to the disk, where the file system can:
-    some network and FUSE mounts refuse to sync a folder, which is then left to them (as
-    databases do)."""
-    descriptor = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(descriptor)
-    except OSError as error:
-        if error.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EBADF):
-            raise
-    finally:
-        os.close(descriptor)
+        sync_folder(directory)
 
 
 def source_fingerprint(path: Path) -> dict[str, Any]:
@@ -86,7 +70,7 @@ def source_fingerprint(path: Path) -> dict[str, Any]:
         "file": str(path.resolve()),
         "size": stat.st_size,
         "mtime_ns": stat.st_mtime_ns,
-        "sha256": _sha256(path),
+        "sha256": sha256(path),
     }
 
 
@@ -99,7 +83,7 @@ def changed_sources(recorded: list[dict[str, Any]]) -> list[str]:
         path = Path(source["file"])
         stat = path.stat()
         moved = stat.st_mtime_ns != source["mtime_ns"]
-        if stat.st_size != source["size"] or (moved and _sha256(path) != source["sha256"]):
+        if stat.st_size != source["size"] or (moved and sha256(path) != source["sha256"]):
             changed.append(source["file"])
     return changed
 
@@ -117,11 +101,3 @@ def moved_sources(recorded: list[dict[str, Any]], files: list[Path]) -> list[dic
     hashed = Counter((Path(r["file"]).name, r["sha256"]) for r in recorded)
     same = hashed == Counter((Path(f["file"]).name, f["sha256"]) for f in found)
     return found if same else []
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as stream:
-        for block in iter(lambda: stream.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()

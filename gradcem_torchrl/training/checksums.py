@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from gradcem_torchrl.files import write_atomic
+from gradcem_torchrl.files import sha256, sync_folder, write_atomic
 
 __all__ = [
     "CHECKSUMS",
@@ -29,31 +28,6 @@ class CheckpointCorruptError(ValueError):
     """A checkpoint's files are missing, truncated or changed since it was written."""
 
 
-def _digest(path: Path, *, sync: bool = False) -> str:
-    """The file's SHA-256; with ``sync``, its data flushed to the disk too (``fsync``)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as stream:
-        for block in iter(lambda: stream.read(1 << 20), b""):
-            digest.update(block)
-        if sync:
-            os.fsync(stream.fileno())
-    return digest.hexdigest()
-
-
-def _sync_folder(folder: Path) -> None:
-    """Makes the entries of ``folder`` (names, renames) durable, where the OS allows it."""
-    try:
-        descriptor = os.open(folder, os.O_RDONLY)
-    except OSError:  # not openable as a file (Windows): nothing to sync
-        return
-    try:
-        os.fsync(descriptor)
-    except OSError:
-        pass  # a file system that cannot sync a folder
-    finally:
-        os.close(descriptor)
-
-
 def _files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.rglob("*") if p.is_file() and p.name != CHECKSUMS)
 
@@ -64,13 +38,13 @@ def checkpoint_digest(folder: Path) -> str:
     for a checkpoint written before checksums, of its files' own digests; for a checkpoint
     that is one file, of the file."""
     if folder.is_file():
-        return _digest(folder)
+        return sha256(folder)
     path = folder / CHECKSUMS
     if path.is_file():
-        return _digest(path)
+        return sha256(path)
     digest = hashlib.sha256()
     for file in _files(folder):
-        digest.update(f"{file.relative_to(folder)}:{_digest(file)}\n".encode())
+        digest.update(f"{file.relative_to(folder)}:{sha256(file)}\n".encode())
     return digest.hexdigest()
 
 
@@ -82,11 +56,11 @@ def write_checksums(folder: Path) -> Path:
     a power cut after that must not find this one's files unwritten.
     """
     files = _files(folder)
-    sums = {str(p.relative_to(folder)): _digest(p, sync=True) for p in files}
+    sums = {str(p.relative_to(folder)): sha256(p, sync=True) for p in files}
     for parent in sorted({p.parent for p in files} | {folder, folder.parent}):
-        _sync_folder(parent)
+        sync_folder(parent)
     path = write_atomic(folder / CHECKSUMS, json.dumps(sums, indent=1, sort_keys=True))
-    _sync_folder(folder)
+    sync_folder(folder)
     return path
 
 
@@ -130,7 +104,7 @@ def verify_checksums(folder: Path) -> None:
         raise CheckpointCorruptError(f"{path} is unreadable: {err}") from err
     actual = {str(p.relative_to(folder)) for p in _files(folder)}
     missing = sorted(set(expected) - actual)
-    changed = sorted(n for n in set(expected) & actual if _digest(folder / n) != expected[n])
+    changed = sorted(n for n in set(expected) & actual if sha256(folder / n) != expected[n])
     if missing or changed:
         raise CheckpointCorruptError(
             f"{folder} is damaged: "
