@@ -49,7 +49,10 @@ def measure_checkpoints(
     with tempfile.TemporaryDirectory(dir=folder) as scratch:
         for fill in fills:
             steps = synthetic_steps(config, fill)
-            runs = {name: _saver(config, Path(scratch) / name, steps) for name in CHECKPOINTERS}
+            runs = {
+                name: _saver(config, Path(scratch) / name, steps, torchrl=name == "torchrl")
+                for name in CHECKPOINTERS
+            }
             seconds: dict[str, list[float]] = {name: [] for name in CHECKPOINTERS}
             for round_ in range(repeats):
                 for name, (checkpointer, buffer) in runs.items():
@@ -69,10 +72,11 @@ def measure_checkpoints(
     return rows
 
 
-def _saver(config: TrainConfig, run_dir: Path, steps: TensorDict):
-    """A run's checkpointer in ``run_dir`` and a buffer holding ``steps``."""
+def _saver(config: TrainConfig, run_dir: Path, steps: TensorDict, *, torchrl: bool):
+    """A run's checkpointer in ``run_dir`` and the run's buffer holding ``steps``, saved by
+    TorchRL's storage checkpointer where ``torchrl``."""
     buffer = builders.build_replay_buffer(config.replay, run_dir / "buffer")
-    if run_dir.name == "torchrl":
+    if torchrl:
         buffer = TensorDictReplayBuffer(
             storage=buffer.storage,
             sampler=buffer.sampler,

@@ -99,17 +99,20 @@ class _Entries:
     channels_first: bool = False
 
 
+_CUT_SHORT = (
+    "cut short before its first record (a truncated copy, or a writer killed as it began), or "
+)
+"""What a file of no episode topics and no footer may also be: one of ours, cut short."""
+
+
 def _stream_info(scan: ScanResult) -> list[tuple[int, _Entries]]:
     streams = _channel_entries(scan.path, scan.channels, scan.schemas)
     start = scan.metadata_record("episode_start") or {}
     if not streams and start.get("format") != to_json(FORMAT):
-        if not scan.complete:  # ours cut before its first record, or another file cut short
-            raise EpisodeFormatError(
-                scan.path,
-                "no episode topics: cut short before its first record (a truncated copy, or a "
-                "writer killed as it began), or not an episode log of this package",
-            )
-        raise EpisodeFormatError(scan.path, "no episode topics: not an episode log of this package")
+        cut = "" if scan.complete else _CUT_SHORT
+        raise EpisodeFormatError(
+            scan.path, f"no episode topics: {cut}not an episode log of this package"
+        )
     return streams  # empty for an episode that ended (or crashed) before its first step
 
 

@@ -37,7 +37,12 @@ from gradcem_torchrl.study.grid import RESULT_SECTIONS, TRAINING_KEY, Cell, trai
 from gradcem_torchrl.training import builders
 from gradcem_torchrl.training.checkpointing import RunCheckpointer, TrainState
 from gradcem_torchrl.training.checksums import checkpoint_digest
-from gradcem_torchrl.training.config import TrainConfig, config_from_dict, section_from_dict
+from gradcem_torchrl.training.config import (
+    TrainConfig,
+    config_from_dict,
+    section_as_json,
+    section_from_dict,
+)
 from gradcem_torchrl.training.evaluation import evaluate
 from gradcem_torchrl.training.inference import load_agent
 from gradcem_torchrl.training.layout import RunFolder
@@ -281,10 +286,6 @@ def _checkpoint_state(config: TrainConfig, run_dir: Path) -> TrainState | None:
     return saved.state
 
 
-def _as_dict(section: Any) -> Any:
-    return dataclasses.asdict(section) if dataclasses.is_dataclass(section) else section
-
-
 def _check_trained_as(config: TrainConfig, saved: dict[str, Any], run_dir: Path) -> None:
     """Refuses a run folder whose newest checkpoint was trained with other settings than the
     cell's (a resume checks only what the model and buffer need; the planner, collection
@@ -292,19 +293,16 @@ def _check_trained_as(config: TrainConfig, saved: dict[str, Any], run_dir: Path)
     budget, ``collect.total_episodes``, may differ: a run trains on to a larger one."""
     try:  # these sections only: what else the checkpoint holds is not this check's concern
         recorded = {
-            name: _as_dict(section_from_dict(name, saved[name])) for name in RESULT_SECTIONS
+            name: section_as_json(section_from_dict(name, saved[name])) for name in RESULT_SECTIONS
         }
     except (ValueError, TypeError, KeyError) as error:
         raise CellError(
             f"{run_dir}: its checkpoint's configuration is unreadable ({error})."
         ) from None
-    expected = training_sections(config)
+    expected = section_as_json(training_sections(config))
     for sections in (recorded, expected):
         sections["collect"] = {**sections["collect"], "total_episodes": None}
-    differ = _differing(
-        json.loads(json.dumps({TRAINING_KEY: recorded})),
-        json.loads(json.dumps({TRAINING_KEY: expected})),
-    )
+    differ = _differing({TRAINING_KEY: recorded}, {TRAINING_KEY: expected})
     if differ:
         raise CellError(
             f"{run_dir} holds a run trained with other settings than the cell's "

@@ -120,26 +120,22 @@ def _run_children(pending: list[CellPaths], jobs: int, report) -> None:
         )
     children = _Children()
     pool = ThreadPoolExecutor(max_workers=jobs)
-    stack = contextlib.ExitStack()
-    try:
-        stack.enter_context(_stopping_on(signal.SIGTERM, signal.SIGHUP))
-        futures = {pool.submit(_run_child, path, children): path for path in pending}
-        for future in as_completed(futures):
-            error = future.result()
-            path = futures[future]
-            if error is None:
-                report(path, finished_curve(path), "done")
-            else:
-                report(path, None, f"failed: {error}")
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        children.stop()
-        raise
-    finally:
+    with _stopping_on(signal.SIGTERM, signal.SIGHUP):
         try:
-            pool.shutdown(wait=True)
+            futures = {pool.submit(_run_child, path, children): path for path in pending}
+            for future in as_completed(futures):
+                error = future.result()
+                path = futures[future]
+                if error is None:
+                    report(path, finished_curve(path), "done")
+                else:
+                    report(path, None, f"failed: {error}")
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            children.stop()
+            raise
         finally:
-            stack.close()
+            pool.shutdown(wait=True)
 
 
 class _Children:

@@ -26,7 +26,7 @@ from gradcem_torchrl.training.checksums import (
     verify_checksums,
     write_checksums,
 )
-from gradcem_torchrl.training.config import section_from_dict
+from gradcem_torchrl.training.config import section_as_json, section_from_dict
 from gradcem_torchrl.training.rotation import (
     checkpoint_step,
     refuse_unreadable_newer,
@@ -340,14 +340,14 @@ def check_config(saved: dict[str, Any], current: dict[str, Any], path: Path) -> 
     differing, changes = [], []
     for name in RESUME_SECTIONS:
         try:
-            old = _as_json(section_from_dict(name, saved[name])) if name in saved else None
+            old = section_as_json(section_from_dict(name, saved[name])) if name in saved else None
         except (TypeError, ValueError) as error:
             raise CheckpointMismatchError(
                 f"The checkpoint {path} holds a configuration this version cannot read "
                 f"({error}): resume it with the version that wrote it, or start a new run "
                 "directory."
             ) from None
-        new = _as_json(current.get(name))  # a to_dict() holds tuples where JSON has lists
+        new = section_as_json(current.get(name))  # a to_dict() holds tuples where JSON has lists
         if old != new:
             differing.append(name)
             changes.extend(_changed_fields(name, old, new))
@@ -358,12 +358,6 @@ def check_config(saved: dict[str, Any], current: dict[str, Any], path: Path) -> 
         f"(differs in: {', '.join(differing)}). {_describe(changes)}Resume with the same "
         "configuration, or start a new run directory."
     )
-
-
-def _as_json(section: Any) -> Any:
-    """A section as ``TrainConfig.to_dict`` then JSON give it (tuples → lists)."""
-    value = dataclasses.asdict(section) if dataclasses.is_dataclass(section) else section
-    return json.loads(json.dumps(value))
 
 
 def _changed_fields(name: str, old: Any, new: Any) -> list[tuple[str, Any, Any]]:

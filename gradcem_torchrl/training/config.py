@@ -343,6 +343,13 @@ def section_from_dict(name: str, value: Any) -> Any:
     return type(default)(**fields)
 
 
+def section_as_json(section: Any) -> Any:
+    """A section as :meth:`TrainConfig.to_dict` then JSON give it (tuples → lists), to
+    compare with one read back from a file."""
+    value = dataclasses.asdict(section) if dataclasses.is_dataclass(section) else section
+    return json.loads(json.dumps(value))
+
+
 def _check_at_least(minimum: int, **values: int) -> None:
     """Each value is an int (not a bool) of at least ``minimum``, else a ``ValueError``
     naming its field."""
